@@ -1,0 +1,26 @@
+"""NBF: neural precomputed radiance transfer for Blender. register() / unregister() only."""
+import bpy
+
+from . import operators, panels
+from .operators import properties
+
+_CLASSES = operators.CLASSES + panels.CLASSES
+
+
+def register():
+    # idempotent: a second register() (reload scripts, re-enable) first undoes the first
+    if getattr(bpy.types.Scene, "nbf", None) is not None or hasattr(bpy.types, "NBF_OT_bake_transport"):
+        unregister()
+    panels.preferences.add_site_packages_to_path()
+    for cls in _CLASSES:
+        bpy.utils.register_class(cls)
+    properties.register_properties()
+
+
+def unregister():
+    properties.unregister_properties()
+    for cls in reversed(_CLASSES):
+        # by name, so classes of a previous import of this module (reload scripts) go too
+        registered = getattr(bpy.types, cls.__name__, None)
+        if registered is not None and getattr(registered, "is_registered", False):
+            bpy.utils.unregister_class(registered)

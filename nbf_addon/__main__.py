@@ -1,0 +1,198 @@
+"""Command line: python -m nbf_addon {bake,shade,demo,bench,train,encode} --help.
+
+Exit codes: 0 success, 2 bad input (one line on stderr), 130 cancelled with Ctrl-C.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+import numpy as np
+
+from . import envmap, io, scenes, sphere
+from .bake import BakeJob, BakeResult, content_hash
+from .errors import Cancelled, InputError
+from .shade import ReferenceShader, relative_rmse, to_texture
+
+
+def _progress(desc: str, total: int = 1000):
+    try:
+        from tqdm import tqdm
+    except ImportError:  # plain text fallback
+        state = {"last": -1}
+
+        def update(f):
+            pct = int(f * 100)
+            if pct // 10 != state["last"] // 10:
+                print(f"{desc}: {pct}%", file=sys.stderr)
+                state["last"] = pct
+
+        return update, lambda: None
+    bar = tqdm(total=total, desc=desc, unit="‰", leave=False, file=sys.stderr)
+
+    def update(f):
+        bar.n = int(f * total)
+        bar.refresh()
+
+    return update, bar.close
+
+
+def _load_env(spec: str) -> np.ndarray:
+    path = spec if os.path.splitext(spec)[1].lower() == ".exr" else envmap.bundled_hdri(spec)
+    clean = envmap.sanitize(envmap.read_exr(path))
+    if clean.nonfinite:
+        print(f"warning: {clean.nonfinite} NaN/Inf texels in {os.path.basename(path)} treated as black",
+              file=sys.stderr)
+    return clean.radiance
+
+
+def bake_default_scene(texture_size: int, direction_res: int, threads: int | None = None,
+                       backend: str = "auto", quiet: bool = False) -> list[BakeResult]:
+    receivers, occluders = scenes.default_scene()
+    tris = scenes.all_triangles(receivers + occluders)
+    results = []
+    for mesh in receivers:
+        samples = mesh.rasterize(texture_size)
+        albedo = np.tile(np.asarray(mesh.albedo, np.float32), (len(samples.texel_index), 1))
+        key = content_hash(tris, albedo, texture_size=texture_size, direction_res=direction_res)
+        job = BakeJob(samples, tris, albedo, direction_res, object_name=mesh.name, backend=backend,
+                      threads=threads, content_hash=key)
+        update, close = _progress(f"bake {mesh.name}") if not quiet else (None, lambda: None)
+        try:
+            results.append(job.run(progress=update))
+        finally:
+            close()
+    return results
+
+
+def cmd_bake(a) -> int:
+    if a.scene != "default":
+        raise InputError(f"unknown scene {a.scene!r}: the command line bakes the embedded 'default' scene; "
+                         "bake your own scenes in Blender (nbf.bake_transport)")
+    for result in bake_default_scene(a.texture_size, a.direction_res, a.threads):
+        path = os.path.join(a.out, f"{result.object_name}.nbfbake.npz")
+        result.save(path)
+        st = result.stats
+        print(f"{path}: {st['covered_texels']} texels x {result.direction_res ** 2} directions, "
+              f"{st['rays'] / 1e6:.1f} M rays in {st['seconds']:.2f} s ({st['backend']}, {st['threads']} threads)")
+    return 0
+
+
+def shade_bake(bake: BakeResult, equirect: np.ndarray, rotation) -> np.ndarray:
+    light = envmap.equirect_to_octahedral(equirect, bake.direction_res, sphere.euler_xyz_matrix(rotation))
+    return ReferenceShader(bake).shade(light)
+
+
+def write_outputs(folder: str, stem: str, bake: BakeResult, radiance: np.ndarray) -> None:
+    tex = to_texture(bake, radiance)[::-1]  # files store row 0 at the top
+    io.write_exr(os.path.join(folder, f"{stem}.exr"), tex)
+    io.write_png(os.path.join(folder, f"{stem}.png"), io.tonemap_srgb8(tex[..., :3]))
+
+
+def cmd_shade(a) -> int:
+    bake = BakeResult.load(a.bake)
+    equirect = _load_env(a.env)
+    t0 = time.perf_counter()
+    radiance = shade_bake(bake, equirect, a.rotation)
+    ms = (time.perf_counter() - t0) * 1e3
+    stem = f"{bake.object_name}_shaded"
+    write_outputs(a.out, stem, bake, radiance)
+    print(f"{os.path.join(a.out, stem)}.exr/.png: REFERENCE, {bake.n_texels} texels in {ms:.0f} ms "
+          "(including the environment resample)")
+    return 0
+
+
+def cmd_demo(a) -> int:
+    """bake -> shade on the embedded scene; train and encode join when the neural networks land."""
+    t0 = time.perf_counter()
+    bake = bake_default_scene(a.texture_size, a.direction_res, a.threads)[0]
+    t_bake = time.perf_counter() - t0
+    equirect = _load_env(a.env)
+    t1 = time.perf_counter()
+    radiance = shade_bake(bake, equirect, a.rotation)
+    t_shade = time.perf_counter() - t1
+    write_outputs(a.out, "shaded", bake, radiance)
+    # discretisation error of the directions: against the same scene at twice the direction_res
+    fine = bake_default_scene(a.texture_size, 2 * a.direction_res, a.threads, quiet=True)[0]
+    fine_radiance = shade_bake(fine, equirect, a.rotation)
+    summary = {
+        "scene": "default", "env": a.env, "rotation": list(a.rotation), "method": "REFERENCE",
+        "texture_size": a.texture_size, "direction_res": a.direction_res,
+        "steps": ["bake", "shade"], "not_yet_available": ["train", "encode"],
+        "timings_s": {"bake": round(t_bake, 3), "shade": round(t_shade, 4)},
+        "bake": {k: v for k, v in bake.stats.items()},
+        "errors": {f"rel_rmse_vs_direction_res_{2 * a.direction_res}": relative_rmse(radiance, fine_radiance)},
+    }
+    io.atomic_write_json(os.path.join(a.out, "summary.json"), summary)
+    print(json.dumps(summary["timings_s"]), "->", a.out)
+    return 0
+
+
+def cmd_bench(a) -> int:
+    from . import bench
+
+    return bench.main(quick=a.quick, out=a.out)
+
+
+def cmd_unavailable(a) -> int:
+    raise InputError(f"'{a.command}' is not in this version yet: the neural networks have not landed "
+                     "(use bake and shade, method REFERENCE)")
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m nbf_addon", description=__doc__.splitlines()[0])
+    sub = p.add_subparsers(dest="command", required=True)
+
+    def common(sp, out):
+        sp.add_argument("--texture-size", type=int, default=128, help="texels per side (default 128)")
+        sp.add_argument("--direction-res", type=int, default=32, help="octahedral side per texel (default 32)")
+        sp.add_argument("--threads", type=int, default=None, help="ray-tracing threads (default: all cores)")
+        sp.add_argument("--out", default=out, help=f"output folder (default {out})")
+
+    b = sub.add_parser("bake", help="bake visibility and transport of the embedded scene")
+    b.add_argument("--scene", default="default", help="'default', the embedded scene")
+    common(b, "out/bake")
+    b.set_defaults(run=cmd_bake)
+
+    s = sub.add_parser("shade", help="shade a bake file under an environment (REFERENCE)")
+    s.add_argument("bake", help="a .nbfbake.npz file")
+    s.add_argument("--env", default="courtyard", help="an .exr file or a bundled HDRI name (default courtyard)")
+    s.add_argument("--rotation", type=float, nargs=3, default=(0.0, 0.0, 0.0), metavar=("X", "Y", "Z"),
+                   help="Euler XYZ in radians")
+    s.add_argument("--out", default="out/shade", help="output folder")
+    s.set_defaults(run=cmd_shade)
+
+    d = sub.add_parser("demo", help="bake and shade the embedded scene into out/demo")
+    d.add_argument("--env", default="courtyard", help="an .exr file or a training HDRI name (default courtyard)")
+    d.add_argument("--rotation", type=float, nargs=3, default=(0.4, -0.3, 1.2), metavar=("X", "Y", "Z"))
+    common(d, "out/demo")
+    d.set_defaults(run=cmd_demo)
+
+    e = sub.add_parser("bench", help="benchmarks: bake rays/s, relight times (docs/benchmarks.md)")
+    e.add_argument("--quick", action="store_true", help="a small version")
+    e.add_argument("--out", default="out/bench")
+    e.set_defaults(run=cmd_bench)
+
+    for name in ("train", "encode"):
+        u = sub.add_parser(name, help="not in this version yet")
+        u.set_defaults(run=cmd_unavailable)
+    return p
+
+
+def main(argv=None) -> int:
+    args = parser().parse_args(argv)
+    try:
+        return args.run(args)
+    except InputError as e:
+        print(f"nbf: {e}", file=sys.stderr)
+        return 2
+    except (Cancelled, KeyboardInterrupt):
+        print("nbf: cancelled; earlier results are intact", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

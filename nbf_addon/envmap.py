@@ -1,0 +1,146 @@
+"""Environment lighting: reading equirect HDRs and resampling them to octahedral maps.
+
+Resampling splats area-weighted sub-pixels of the equirect image into the octahedral texels, so the
+integral of the light is preserved exactly (to float rounding): sum_texels L * 4pi/N^2 equals
+sum_pixels L * dOmega_pixel, however small and bright a sun is. Point lookups would not.
+"""
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import sphere
+from .errors import InputError
+
+
+@dataclass
+class Sanitized:
+    radiance: np.ndarray  # (H, W, 3) float32, finite, >= 0
+    nonfinite: int  # texels that were NaN or +-Inf, now 0
+    negative: int  # texels below 0 (compression ringing), now 0
+
+
+def sanitize(equirect) -> Sanitized:
+    """Documented handling of bad texels: NaN, +-Inf and negative values become 0 and are counted."""
+    a = np.asarray(equirect, dtype=np.float32)
+    if a.ndim != 3 or a.shape[2] < 3 or a.shape[0] < 2 or a.shape[1] < 2:
+        raise InputError(f"environment must be an H x W x 3 image, got shape {a.shape}")
+    a = a[..., :3]
+    bad = ~np.isfinite(a)
+    neg = a < 0
+    nonfinite = int(np.any(bad, axis=2).sum())
+    negative = int(np.any(neg & ~bad, axis=2).sum())
+    if nonfinite or negative:
+        a = np.where(bad | neg, np.float32(0.0), a)
+    return Sanitized(np.ascontiguousarray(a), nonfinite, negative)
+
+
+def read_exr(path: str) -> np.ndarray:
+    """An EXR file -> (H, W, 3) float32 equirect, row 0 at the top."""
+    try:
+        import OpenEXR
+    except ImportError as e:  # pragma: no cover - depends on the install
+        raise InputError("the OpenEXR module is missing: install it from the NBF preferences") from e
+    if not os.path.isfile(path):
+        raise InputError(f"environment file not found: {path}")
+    try:
+        with OpenEXR.File(path) as f:
+            channels = f.channels()
+            if "RGB" in channels:
+                px = channels["RGB"].pixels
+            elif "RGBA" in channels:
+                px = channels["RGBA"].pixels[..., :3]
+            elif all(c in channels for c in "RGB"):
+                px = np.stack([channels[c].pixels for c in "RGB"], axis=-1)
+            else:
+                raise InputError(f"{os.path.basename(path)} has no RGB channels ({', '.join(channels)})")
+            return np.asarray(px, dtype=np.float32)
+    except InputError:
+        raise
+    except Exception as e:
+        raise InputError(f"cannot read {os.path.basename(path)} as OpenEXR: {e}") from e
+
+
+def equirect_to_octahedral(equirect, n: int, rotation_matrix=None, supersample: int | None = None) -> np.ndarray:
+    """Resample an equirect map to an n x n octahedral map of radiance, (n*n, 3) float32.
+
+    With rotation matrix R (sphere.euler_xyz_matrix), texel d receives the map's light at q = R d:
+    each sub-pixel seen at map direction q lands in the texel of world direction R^T q.
+    """
+    a = np.asarray(equirect, dtype=np.float32)
+    h, w = a.shape[:2]
+    if supersample is None:
+        # Each sub-pixel lands whole in one texel, so a texel's area is quantised by the sub-pixel
+        # grid: aim for 16 sub-pixels across a texel (about 1-2% per-texel error on smooth maps,
+        # none on the integral), at 2x2 to 4x4 per pixel to bound the cost.
+        texel_angle = np.sqrt(sphere.texel_solid_angle(n))
+        supersample = int(np.clip(np.ceil(16.0 * (np.pi / h) / texel_angle), 2, 4))
+    s = supersample
+    rows = h * s
+    cols = w * s
+    # exact solid angle of a sub-pixel row: (2 pi / cols) * (sin(lat_top) - sin(lat_bottom))
+    lat_edges = np.pi * (0.5 - np.arange(rows + 1) / rows)
+    row_omega = (2.0 * np.pi / cols) * (np.sin(lat_edges[:-1]) - np.sin(lat_edges[1:]))
+    u = (np.arange(cols) + 0.5) / cols
+    v = 1.0 - (np.arange(rows) + 0.5) / rows
+    out = np.zeros((n * n, 3), dtype=np.float64)
+    r_t = None if rotation_matrix is None else np.asarray(rotation_matrix, dtype=np.float64).T
+    # one source row band at a time keeps memory at O(cols * s)
+    band = max(1, 262144 // cols)
+    for r0 in range(0, rows, band):
+        r1 = min(rows, r0 + band)
+        uu, vv = np.meshgrid(u, v[r0:r1])
+        q = sphere.equirect_to_direction(uu.ravel(), vv.ravel())
+        d = q if r_t is None else q @ r_t.T  # d = R^T q, row-vector form q @ R
+        idx = sphere.direction_to_texel(d, n)
+        src = a[(np.arange(r0, r1) // s)][:, np.arange(cols) // s]  # (r1-r0, cols, 3)
+        weight = np.repeat(row_omega[r0:r1], cols)
+        for c in range(3):
+            out[:, c] += np.bincount(idx, weights=src[..., c].ravel() * weight, minlength=n * n)
+    return (out / sphere.texel_solid_angle(n)).astype(np.float32)
+
+
+def equirect_integral(equirect) -> np.ndarray:
+    """sum over pixels of L * dOmega, (3,) float64: what a resampled map must preserve."""
+    a = np.asarray(equirect, dtype=np.float64)
+    h, w = a.shape[:2]
+    lat_edges = np.pi * (0.5 - np.arange(h + 1) / h)
+    omega = (2.0 * np.pi / w) * (np.sin(lat_edges[:-1]) - np.sin(lat_edges[1:]))
+    return np.einsum("hwc,h->c", a[..., :3], omega)
+
+
+def octahedral_integral(radiance, n: int) -> np.ndarray:
+    return np.asarray(radiance, dtype=np.float64).sum(axis=0) * sphere.texel_solid_angle(n)
+
+
+def bundled_hdri_dir() -> str | None:
+    """Folder of Blender's bundled studio-light HDRIs, found without importing bpy."""
+    import importlib.util
+
+    try:
+        spec = importlib.util.find_spec("bpy")
+    except (ImportError, ValueError):
+        spec = None
+    roots = list(spec.submodule_search_locations or []) if spec else []
+    for root in roots:
+        for entry in sorted(os.listdir(root)):
+            p = os.path.join(root, entry, "datafiles", "studiolights", "world")
+            if os.path.isdir(p):
+                return p
+    return None
+
+
+TRAINING_HDRIS = ("city", "courtyard", "forest", "interior", "studio")
+EVALUATION_HDRIS = ("sunrise", "sunset", "night")
+
+
+def bundled_hdri(name: str) -> str:
+    folder = bundled_hdri_dir()
+    if folder is None:
+        raise InputError("Blender's bundled HDRIs were not found: pass --env FILE.exr")
+    path = os.path.join(folder, f"{name}.exr")
+    if not os.path.isfile(path):
+        raise InputError(f"no bundled HDRI named {name!r} in {folder}")
+    return path

@@ -1,0 +1,85 @@
+"""Atomic file writes and image output. Every write goes to a temporary file, then os.replace."""
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import tempfile
+
+import numpy as np
+
+from .errors import InputError
+
+
+@contextlib.contextmanager
+def atomic_path(path: str):
+    """Yields a temporary path beside `path`; on success it replaces `path`, on failure it vanishes."""
+    folder = os.path.dirname(os.path.abspath(path)) or "."
+    try:
+        os.makedirs(folder, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=os.path.splitext(path)[1], dir=folder)
+        os.close(fd)
+    except OSError as e:
+        raise InputError(f"cannot write to {folder}: {e.strerror or e}") from e
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
+
+
+def atomic_savez(path: str, **arrays) -> None:
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as f:
+            np.savez(f, **arrays)
+
+
+def atomic_write_json(path: str, data) -> None:
+    with atomic_path(path) as tmp:
+        with open(tmp, "w") as f:
+            json.dump(data, f, indent=2, sort_keys=True)
+            f.write("\n")
+
+
+def write_exr(path: str, rgba: np.ndarray, header: dict | None = None, half: bool = False) -> None:
+    """(H, W, C) float image, row 0 at the top, to OpenEXR, atomically."""
+    import OpenEXR
+
+    px = np.ascontiguousarray(rgba, dtype=np.float16 if half else np.float32)
+    name = "RGBA" if px.shape[2] == 4 else "RGB"
+    hdr = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+    hdr.update(header or {})
+    with atomic_path(path) as tmp:
+        with OpenEXR.File(hdr, {name: px}) as f:
+            f.write(tmp)
+
+
+def tonemap_srgb8(rgb: np.ndarray, exposure: float | None = None) -> np.ndarray:
+    """Linear HDR -> 8-bit sRGB preview; exposure defaults to mapping the 99th percentile to 1."""
+    rgb = np.nan_to_num(np.asarray(rgb, dtype=np.float64), nan=0.0, posinf=0.0, neginf=0.0).clip(min=0)
+    if exposure is None:
+        p = np.percentile(rgb, 99) if rgb.size else 1.0
+        exposure = 1.0 / p if p > 0 else 1.0
+    x = np.clip(rgb * exposure, 0.0, 1.0)
+    srgb = np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055)
+    return (srgb * 255.0 + 0.5).astype(np.uint8)
+
+
+def write_png(path: str, rgb8: np.ndarray) -> None:
+    """(H, W, 3) uint8, row 0 at the top, as PNG with zlib only (no imaging library needed)."""
+    import struct
+    import zlib
+
+    h, w = rgb8.shape[:2]
+    raw = b"".join(b"\x00" + np.ascontiguousarray(rgb8[r, :, :3]).tobytes() for r in range(h))
+
+    def chunk(tag, data):
+        return struct.pack(">I", len(data)) + tag + data + struct.pack(">I", zlib.crc32(tag + data) & 0xFFFFFFFF)
+
+    png = (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0))
+           + chunk(b"IDAT", zlib.compress(raw, 6)) + chunk(b"IEND", b""))
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as f:
+            f.write(png)

@@ -1,0 +1,169 @@
+"""nbf.bake_transport: per-texel visibility and diffuse transport of the selected meshes."""
+from __future__ import annotations
+
+import bpy
+
+from ..nbf_addon import bake as core_bake
+from ..nbf_addon.errors import InputError
+from ..nbf_addon.raster import rasterize
+from . import common, extract
+
+
+def prepare_jobs(context) -> tuple[list, list[str]]:
+    """Extract the scene and set up one BakeJob per selected mesh. Raises InputError on bad input."""
+    scene = context.scene
+    settings = scene.nbf
+    objects = common.selected_meshes(context)
+    size, n = int(settings.texture_size), int(settings.direction_res)
+    if n % 4:
+        raise InputError(f"direction_res {n} is not a multiple of 4: use {max(4, n - n % 4)} or {n + 4 - n % 4}")
+    depsgraph = context.evaluated_depsgraph_get()
+    occluders = extract.occluder_triangles(scene, context.view_layer, depsgraph)
+    occluder_key = core_bake.content_hash(occluders)
+    jobs, notes = [], []
+    for obj in objects:
+        arrays = extract.receiver_arrays(obj, depsgraph)
+        samples = rasterize(arrays["uv"], arrays["positions"], arrays["normals"], size)
+        if not len(samples.texel_index):
+            raise InputError(f"'{obj.name}' covers no texel of its UV map (all UV faces have zero area): "
+                             "unwrap it again")
+        albedo, warnings = extract.texel_albedo(obj, arrays["material_index"], samples)
+        notes += warnings
+        if samples.skipped_faces:
+            notes.append(f"'{obj.name}': {samples.skipped_faces} zero-area faces skipped")
+        key = core_bake.content_hash(arrays["positions"], arrays["uv"], arrays["normals"], albedo,
+                                     extract.material_signature(obj), occluder=occluder_key,
+                                     texture_size=size, direction_res=n)
+        job = core_bake.BakeJob(samples, occluders, albedo, n, object_name=obj.name, content_hash=key)
+        job.uv_name = arrays["uv_name"]
+        jobs.append((obj, job))
+    return jobs, notes
+
+
+def finish_jobs(context, jobs) -> str:
+    """Save each finished bake atomically and link it from the object; returns the summary line."""
+    scene = context.scene
+    rays = texels = skipped = 0
+    seconds = 0.0
+    backend = threads = None
+    for obj, job in jobs:
+        result = job.result()
+        path = common.bake_path(scene, obj)
+        result.save(path)
+        obj.nbf.bake_file = common.stored_path(path)
+        obj.nbf.content_hash = result.content_hash
+        obj.nbf.uv_map = job.uv_name
+        st = result.stats
+        rays += st["rays"]
+        texels += st["covered_texels"]
+        skipped += st["uncovered_texels"]
+        seconds += st["seconds"]
+        backend, threads = st["backend"], st["threads"]
+    n = jobs[0][1].n if jobs else 0
+    rate = rays / seconds / 1e6 if seconds > 0 else 0.0
+    return (f"Baked {len(jobs)} object(s): {texels} texels x {n * n} directions, {rays / 1e6:.1f} M rays in "
+            f"{seconds:.2f} s ({rate:.1f} M rays/s, {backend}, {threads} threads); "
+            f"{skipped} uncovered texels skipped")
+
+
+class NBF_OT_bake_transport(bpy.types.Operator):
+    """Bake per-texel visibility and diffuse transport of the selected meshes (Esc cancels)"""
+
+    bl_idname = "nbf.bake_transport"
+    bl_label = "Bake Transport"
+    bl_options = {'REGISTER'}
+
+    @classmethod
+    def poll(cls, context):
+        return context.scene is not None
+
+    def _report_notes(self, notes):
+        for note in notes:
+            self.report({'WARNING'}, note)
+
+    def execute(self, context):
+        wm = context.window_manager
+        try:
+            jobs, notes = prepare_jobs(context)
+            self._report_notes(notes)
+            total = sum(j.n_texels for _, j in jobs)
+            done = 0
+            wm.progress_begin(0, 1)
+            try:
+                for _, job in jobs:
+                    job.run(progress=lambda f, job=job, base=done: wm.progress_update(
+                        (base + f * job.n_texels) / max(1, total)))
+                    done += job.n_texels
+            finally:
+                wm.progress_end()
+            message = finish_jobs(context, jobs)
+        except InputError as e:
+            self.report({'ERROR'}, str(e))
+            return {'CANCELLED'}
+        context.scene.nbf.last_report = message
+        self.report({'INFO'}, message)
+        return {'FINISHED'}
+
+    # ---- modal: one chunk per timer tick, Esc cancels
+    def invoke(self, context, event):
+        if bpy.app.background or context.window is None:
+            return self.execute(context)
+        try:
+            self._jobs, notes = prepare_jobs(context)
+        except InputError as e:
+            self.report({'ERROR'}, str(e))
+            return {'CANCELLED'}
+        self._report_notes(notes)
+        self._index = 0
+        self._total = sum(j.n_texels for _, j in self._jobs)
+        wm = context.window_manager
+        self._timer = wm.event_timer_add(0.01, window=context.window)
+        wm.modal_handler_add(self)
+        wm.progress_begin(0, 1)
+        context.scene.nbf.busy = "Baking transport (Esc to cancel)"
+        return {'RUNNING_MODAL'}
+
+    def _end(self, context):
+        wm = context.window_manager
+        wm.event_timer_remove(self._timer)
+        wm.progress_end()
+        context.scene.nbf.busy = ""
+        context.scene.nbf.progress = 0.0
+        common.redraw(context)
+
+    def modal(self, context, event):
+        if event.type == 'ESC':
+            for _, job in self._jobs:
+                job.close()
+            self._end(context)
+            self.report({'WARNING'}, "Bake cancelled; earlier bakes are intact")
+            return {'CANCELLED'}
+        if event.type != 'TIMER':
+            return {'PASS_THROUGH'}
+        obj, job = self._jobs[self._index]
+        job.step()
+        if job.done:
+            self._index += 1
+        done = sum(j.n_texels for _, j in self._jobs[:self._index])
+        if self._index < len(self._jobs):
+            cur = self._jobs[self._index][1]
+            done += cur.cursor
+        fraction = done / max(1, self._total)
+        context.window_manager.progress_update(fraction)
+        context.scene.nbf.progress = fraction
+        common.redraw(context)
+        if self._index < len(self._jobs):
+            return {'RUNNING_MODAL'}
+        try:
+            message = finish_jobs(context, self._jobs)
+        except InputError as e:
+            self._end(context)
+            self.report({'ERROR'}, str(e))
+            return {'CANCELLED'}
+        self._end(context)
+        context.scene.nbf.last_report = message
+        self.report({'INFO'}, message)
+        return {'FINISHED'}
+
+
+CLASSES = (NBF_OT_bake_transport,)

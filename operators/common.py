@@ -1,0 +1,156 @@
+"""Shared pieces of the operators: selection, cache paths, result images and material wiring."""
+from __future__ import annotations
+
+import os
+import re
+import tempfile
+
+import numpy as np
+
+import bpy
+
+from ..nbf_addon.errors import InputError
+from .extract import NBF_OUTPUT
+
+
+def selected_meshes(context) -> list:
+    """The selected mesh objects; an error names what was selected when none is a mesh."""
+    selected = list(context.selected_objects)
+    meshes = [o for o in selected if o.type == 'MESH']
+    if not meshes:
+        if selected:
+            kinds = ", ".join(f"'{o.name}' ({o.type.lower()})" for o in selected[:3])
+            raise InputError(f"no mesh selected ({kinds}): select the mesh objects to bake")
+        raise InputError("nothing selected: select the mesh objects to bake")
+    return meshes
+
+
+def cache_dir(scene) -> str:
+    """Absolute cache folder: scene.nbf.cache_dir, '//' beside the .blend or in a temp folder."""
+    raw = scene.nbf.cache_dir or "//nbf_cache/"
+    if raw.startswith("//") and not bpy.data.filepath:
+        return os.path.join(tempfile.gettempdir(), "nbf_cache", raw[2:])
+    return os.path.abspath(bpy.path.abspath(raw))
+
+
+def _safe(name: str) -> str:
+    return re.sub(r"[^A-Za-z0-9._-]+", "_", name) or "object"
+
+
+def bake_path(scene, obj) -> str:
+    return os.path.join(cache_dir(scene), f"{_safe(obj.name)}.nbfbake.npz")
+
+
+def stored_path(path: str) -> str:
+    """Relative ('//…') when the .blend is saved, so a moved project still resolves."""
+    if bpy.data.filepath:
+        try:
+            return bpy.path.relpath(path)
+        except ValueError:  # another drive on Windows
+            return path
+    return path
+
+
+def resolve(path: str) -> str:
+    return os.path.abspath(bpy.path.abspath(path)) if path else ""
+
+
+def result_image_name(obj) -> str:
+    return f"NBF_{obj.name}"
+
+
+def write_result_image(obj, texture: np.ndarray):
+    """texture: (S, S, 4) float32 in bpy row order -> bpy.data.images['NBF_<object>'], packed."""
+    s = texture.shape[0]
+    name = result_image_name(obj)
+    image = bpy.data.images.get(name)
+    if image is not None and (tuple(image.size) != (s, s) or not image.is_float):
+        bpy.data.images.remove(image)
+        image = None
+    if image is None:
+        image = bpy.data.images.new(name, s, s, alpha=True, float_buffer=True)
+    image.colorspace_settings.name = 'Linear Rec.709' if 'Linear Rec.709' in _colorspaces() else image.colorspace_settings.name
+    image.alpha_mode = 'STRAIGHT'
+    image.pixels.foreach_set(np.ascontiguousarray(texture, dtype=np.float32).ravel())
+    image.update()
+    image.pack()  # the shaded texture lives in the .blend; it is re-made by every shade
+    return image
+
+
+def _colorspaces():
+    try:
+        return {i.identifier for i in bpy.types.ColorManagedInputColorspaceSettings.bl_rna.properties["name"].enum_items}
+    except Exception:  # pragma: no cover
+        return set()
+
+
+def _objects_using(material) -> int:
+    return sum(1 for o in bpy.data.objects for s in o.material_slots if s.material == material)
+
+
+def wire_material(obj, image, uv_name: str) -> None:
+    """Show `image` on `obj` as emission through an NBF output node; the user's nodes stay as they are.
+
+    A material shared with other objects is copied first, so each object shows its own texture.
+    """
+    if not obj.material_slots:
+        obj.data.materials.append(bpy.data.materials.new(f"NBF {obj.name}"))
+    for slot in obj.material_slots:
+        mat = slot.material
+        if mat is None:
+            mat = bpy.data.materials.new(f"NBF {obj.name}")
+            slot.material = mat
+        elif _objects_using(mat) > 1:
+            mat = mat.copy()
+            mat.name = f"{slot.material.name} NBF {obj.name}"
+            slot.link = 'OBJECT'
+            slot.material = mat
+        mat.use_nodes = True
+        nodes, links = mat.node_tree.nodes, mat.node_tree.links
+
+        def node(kind, name, location):
+            n = nodes.get(name)
+            if n is None or n.bl_idname != kind:
+                if n is not None:
+                    nodes.remove(n)
+                n = nodes.new(kind)
+                n.name = n.label = name
+                n.location = location
+            return n
+
+        uv = node("ShaderNodeUVMap", "NBF UV", (-700, -400))
+        uv.uv_map = uv_name
+        tex = node("ShaderNodeTexImage", "NBF Texture", (-500, -400))
+        tex.image = image
+        emit = node("ShaderNodeEmission", "NBF Emission", (-200, -400))
+        emit.inputs["Strength"].default_value = 1.0
+        out = node("ShaderNodeOutputMaterial", NBF_OUTPUT, (0, -400))
+        out.target = 'ALL'
+        links.new(uv.outputs["UV"], tex.inputs["Vector"])
+        links.new(tex.outputs["Color"], emit.inputs["Color"])
+        links.new(emit.outputs["Emission"], out.inputs["Surface"])
+        for n in nodes:
+            if n.type == 'OUTPUT_MATERIAL':
+                n.is_active_output = n == out
+
+
+def unwire_material(obj) -> None:
+    """Make the user's own output active again (the NBF nodes stay, inactive)."""
+    for slot in obj.material_slots:
+        mat = slot.material
+        if mat is None or mat.node_tree is None:
+            continue
+        outs = [n for n in mat.node_tree.nodes if n.type == 'OUTPUT_MATERIAL']
+        own = [n for n in outs if n.name != NBF_OUTPUT]
+        if own:
+            for n in outs:
+                n.is_active_output = n == own[0]
+
+
+def redraw(context) -> None:
+    screen = getattr(context, "screen", None)
+    if screen is None:
+        return
+    for area in screen.areas:
+        if area.type in ('VIEW_3D', 'PROPERTIES'):
+            area.tag_redraw()

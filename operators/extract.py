@@ -1,0 +1,193 @@
+"""Scene extraction: bpy data -> numpy arrays, through foreach_get, with no per-vertex Python loops."""
+from __future__ import annotations
+
+import zlib
+
+import numpy as np
+
+import bpy
+
+from ..nbf_addon.errors import InputError
+
+
+def _world_triangles(obj, depsgraph, need_uv: bool):
+    """Evaluated (modifiers applied) mesh of `obj` in world space, triangulated."""
+    eval_obj = obj.evaluated_get(depsgraph)
+    mesh = eval_obj.to_mesh()
+    try:
+        mesh.calc_loop_triangles()
+        nv, nt, nl = len(mesh.vertices), len(mesh.loop_triangles), len(mesh.loops)
+        co = np.empty(nv * 3, dtype=np.float32)
+        mesh.vertices.foreach_get("co", co)
+        tri_vert = np.empty(nt * 3, dtype=np.int32)
+        mesh.loop_triangles.foreach_get("vertices", tri_vert)
+        tri_loop = np.empty(nt * 3, dtype=np.int32)
+        mesh.loop_triangles.foreach_get("loops", tri_loop)
+        mat_index = np.empty(nt, dtype=np.int32)
+        mesh.loop_triangles.foreach_get("material_index", mat_index)
+        out = {"material_index": mat_index}
+        m = np.array(eval_obj.matrix_world, dtype=np.float64)
+        co = co.reshape(-1, 3).astype(np.float64) @ m[:3, :3].T + m[:3, 3]
+        out["positions"] = co[tri_vert.reshape(-1, 3)]
+        if need_uv:
+            uv_layer = mesh.uv_layers.active
+            if uv_layer is None:
+                raise InputError(f"'{obj.name}' has no UV map: add one (UV > Smart UV Project) and bake again")
+            uv = np.empty(nl * 2, dtype=np.float32)
+            uv_layer.uv.foreach_get("vector", uv)
+            out["uv"] = uv.reshape(-1, 2)[tri_loop.reshape(-1, 3)]
+            out["uv_name"] = uv_layer.name
+            # corner normals respect smooth/flat shading, sharp edges and custom normals
+            cn = np.empty(nl * 3, dtype=np.float32)
+            mesh.corner_normals.foreach_get("vector", cn)
+            normal_matrix = np.linalg.inv(m[:3, :3]).T
+            cn = cn.reshape(-1, 3).astype(np.float64) @ normal_matrix.T
+            cn /= np.maximum(np.linalg.norm(cn, axis=1, keepdims=True), 1e-300)
+            out["normals"] = cn[tri_loop.reshape(-1, 3)]
+        return out
+    finally:
+        eval_obj.to_mesh_clear()
+
+
+def receiver_arrays(obj, depsgraph) -> dict:
+    if obj.type != 'MESH':
+        raise InputError(f"'{obj.name}' is a {obj.type.lower()}, not a mesh: select mesh objects to bake")
+    return _world_triangles(obj, depsgraph, need_uv=True)
+
+
+def is_occluder(obj, view_layer) -> bool:
+    return obj.type == 'MESH' and obj.visible_get(view_layer=view_layer) and not obj.hide_render
+
+
+def occluder_triangles(scene, view_layer, depsgraph) -> np.ndarray:
+    """(T, 3, 3) float32 world triangles of every visible, renderable mesh object."""
+    parts = [_world_triangles(o, depsgraph, need_uv=False)["positions"]
+             for o in scene.objects if is_occluder(o, view_layer)]
+    if not parts:
+        return np.zeros((0, 3, 3), dtype=np.float32)
+    return np.concatenate(parts).astype(np.float32)
+
+
+# ---------------------------------------------------------------- materials
+DEFAULT_ALBEDO = (0.8, 0.8, 0.8)
+NBF_OUTPUT = "NBF Output"
+
+
+def _surface_bsdf(material):
+    if material is None or not material.use_nodes or material.node_tree is None:
+        return None
+    # NBF's own output (the shaded texture) is skipped: albedo comes from the user's surface
+    outputs = [n for n in material.node_tree.nodes if n.type == 'OUTPUT_MATERIAL' and n.name != NBF_OUTPUT]
+    active = [n for n in outputs if n.is_active_output] or outputs
+    for out in active:
+        for link in out.inputs["Surface"].links:
+            return link.from_node
+    return None
+
+
+def _albedo_input(material):
+    """The colour socket that sets diffuse albedo, or None for an unsupported surface."""
+    node = _surface_bsdf(material)
+    if node is None:
+        return None
+    if node.type == 'BSDF_DIFFUSE':
+        return node.inputs["Color"]
+    if node.type == 'BSDF_PRINCIPLED':
+        return node.inputs["Base Color"]
+    return None
+
+
+def image_pixels(image) -> np.ndarray:
+    """(H, W, 4) float32 pixels of a bpy Image, bpy row order (row 0 at the bottom)."""
+    w, h = image.size
+    if w == 0 or h == 0:
+        raise InputError(f"image '{image.name}' has no pixels (missing file?): reload or replace it")
+    px = np.empty(w * h * image.channels, dtype=np.float32)
+    image.pixels.foreach_get(px)
+    px = px.reshape(h, w, image.channels)
+    if image.channels < 4:
+        px = np.concatenate([px, np.ones((h, w, 4 - image.channels), np.float32)], axis=2)[..., :4]
+        if image.channels == 1:
+            px[..., 1] = px[..., 2] = px[..., 0]
+    return px
+
+
+def _srgb_to_linear(c):
+    return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
+
+
+def _sample_image(image, uv) -> np.ndarray:
+    """Bilinear, repeating lookup of an image at (n, 2) UVs -> (n, 3) linear colour."""
+    px = image_pixels(image)[..., :3].astype(np.float64)
+    if not image.is_float and image.colorspace_settings.name == 'sRGB':
+        px = _srgb_to_linear(px)
+    h, w = px.shape[:2]
+    x = np.mod(uv[:, 0], 1.0) * w - 0.5
+    y = np.mod(uv[:, 1], 1.0) * h - 0.5
+    x0, y0 = np.floor(x).astype(int), np.floor(y).astype(int)
+    fx, fy = (x - x0)[:, None], (y - y0)[:, None]
+    x0, x1, y0, y1 = x0 % w, (x0 + 1) % w, y0 % h, (y0 + 1) % h
+    return ((px[y0, x0] * (1 - fx) + px[y0, x1] * fx) * (1 - fy)
+            + (px[y1, x0] * (1 - fx) + px[y1, x1] * fx) * fy)
+
+
+def texel_albedo(obj, material_index: np.ndarray, samples) -> tuple[np.ndarray, list[str]]:
+    """(n, 3) linear albedo per covered texel from each slot's Diffuse/Principled colour or image.
+
+    Returns the albedo and a list of warnings for slots whose surface is not understood (those
+    texels get DEFAULT_ALBEDO).
+    """
+    n = len(samples.texel_index)
+    albedo = np.tile(np.array(DEFAULT_ALBEDO, dtype=np.float32), (n, 1))
+    warnings = []
+    slot_of_texel = material_index[samples.triangle]
+    slots = obj.material_slots
+    for slot_index in np.unique(slot_of_texel):
+        material = slots[slot_index].material if slot_index < len(slots) else None
+        sel = slot_of_texel == slot_index
+        if material is None:
+            continue
+        socket = _albedo_input(material)
+        if socket is None:
+            warnings.append(f"material '{material.name}' has no Diffuse or Principled BSDF at its output: "
+                            f"albedo {DEFAULT_ALBEDO[0]} assumed")
+            continue
+        linked = socket.links[0].from_node if socket.is_linked else None
+        if linked is not None and linked.type == 'TEX_IMAGE' and linked.image is not None:
+            albedo[sel] = _sample_image(linked.image, samples.uv[sel].astype(np.float64))
+        elif linked is not None:
+            warnings.append(f"material '{material.name}': albedo input is driven by a '{linked.type}' node; "
+                            "its unlinked colour is used")
+            albedo[sel] = np.array(socket.default_value[:3], dtype=np.float32)
+        else:
+            albedo[sel] = np.array(socket.default_value[:3], dtype=np.float32)
+    return albedo.astype(np.float32), warnings
+
+
+def material_signature(obj) -> np.ndarray:
+    """Albedo-relevant material state as numbers, for the content hash."""
+    vals = []
+    for slot in obj.material_slots:
+        socket = _albedo_input(slot.material)
+        if socket is None:
+            vals += [-1.0, -1.0, -1.0]
+        else:
+            vals += list(socket.default_value[:3])
+            if socket.is_linked and socket.links[0].from_node.type == 'TEX_IMAGE':
+                img = socket.links[0].from_node.image
+                vals += [float(zlib.crc32((img.filepath_raw if img else "").encode()))]
+    return np.array(vals, dtype=np.float64)
+
+
+def environment_equirect(image) -> np.ndarray:
+    """(H, W, 3) float32 equirect of a bpy Image, row 0 at the top (NBF's array convention)."""
+    if image is None:
+        raise InputError("no environment image: pick one in the NBF panel (scene.nbf.env_image)")
+    try:
+        px = image_pixels(image)
+    except RuntimeError as e:
+        raise InputError(f"environment '{image.name}' cannot be read: {e}") from e
+    rgb = px[::-1, :, :3]
+    if not image.is_float and image.colorspace_settings.name == 'sRGB':
+        rgb = _srgb_to_linear(rgb.astype(np.float64))
+    return np.ascontiguousarray(rgb, dtype=np.float32)

@@ -1,0 +1,52 @@
+"""Scene.nbf and Object.nbf settings (CONTRACT.md: Blender API)."""
+import bpy
+from bpy.props import (EnumProperty, FloatProperty, FloatVectorProperty, IntProperty, PointerProperty,
+                       StringProperty)
+
+METHODS = [
+    ("REFERENCE", "Reference", "Exact discrete integral of light x transport (slow, exact)"),
+]
+
+
+class NBF_SceneSettings(bpy.types.PropertyGroup):
+    env_image: PointerProperty(name="Environment", type=bpy.types.Image,
+                               description="Equirectangular HDR environment that lights the baked objects")
+    rotation: FloatVectorProperty(name="Rotation", size=3, subtype='EULER', unit='ROTATION',
+                                  description="Environment rotation, Euler XYZ: light from world direction d "
+                                              "is the map's value at R d")
+    texture_size: IntProperty(name="Texture Size", default=128, min=8, max=4096,
+                              description="Texels per side of the baked textures")
+    direction_res: IntProperty(name="Direction Resolution", default=32, min=8, max=256, step=4,
+                               description="Side of the octahedral map of each spherical function "
+                                           "(a multiple of 4)")
+    method: EnumProperty(name="Method", items=METHODS, default="REFERENCE",
+                         description="How baked textures are shaded")
+    cache_dir: StringProperty(name="Cache", subtype='DIR_PATH', default="//nbf_cache/",
+                              description="Where bakes are stored; '//' is beside the .blend "
+                                          "(a temporary folder while the file is unsaved)")
+    # status shown in the panel
+    progress: FloatProperty(name="Progress", min=0.0, max=1.0, subtype='FACTOR', options={'SKIP_SAVE'})
+    busy: StringProperty(name="Busy", options={'SKIP_SAVE'})
+    last_report: StringProperty(name="Last result")
+
+
+class NBF_ObjectSettings(bpy.types.PropertyGroup):
+    bake_file: StringProperty(name="Bake file", subtype='FILE_PATH',
+                              description="Bake of this object's visibility and transport")
+    content_hash: StringProperty(name="Content hash",
+                                 description="Hash of geometry, materials and settings at bake time")
+    uv_map: StringProperty(name="UV map", description="UV map the bake was rasterised in")
+
+
+CLASSES = (NBF_SceneSettings, NBF_ObjectSettings)
+
+
+def register_properties():
+    bpy.types.Scene.nbf = PointerProperty(type=NBF_SceneSettings)
+    bpy.types.Object.nbf = PointerProperty(type=NBF_ObjectSettings)
+
+
+def unregister_properties():
+    for owner in (bpy.types.Scene, bpy.types.Object):
+        if hasattr(owner, "nbf"):
+            del owner.nbf

@@ -1,0 +1,103 @@
+"""nbf.shade: shade the baked objects under scene.nbf's environment and rotation."""
+from __future__ import annotations
+
+import os
+import time
+
+import numpy as np
+
+import bpy
+
+from ..nbf_addon import envmap, sphere
+from ..nbf_addon.bake import BakeResult
+from ..nbf_addon.errors import InputError
+from ..nbf_addon.shade import ReferenceShader, to_texture
+from . import common, extract
+
+# Loaded bakes and their transport matrices, keyed by file path and modification time, so a
+# relight after a rotation change costs one matrix product, not a file read.
+_SHADERS: dict = {}
+_LIGHTS: dict = {}
+
+
+def shader_for(obj) -> ReferenceShader:
+    path = common.resolve(obj.nbf.bake_file)
+    if not path or not os.path.isfile(path):
+        raise InputError(f"'{obj.name}' has no bake: run Bake Transport (nbf.bake_transport) first")
+    key = (path, os.path.getmtime(path))
+    shader = _SHADERS.get(path)
+    if shader is None or shader[0] != key:
+        shader = (key, ReferenceShader(BakeResult.load(path)))
+        _SHADERS[path] = shader
+    return shader[1]
+
+
+def light_map(scene, n: int) -> tuple[np.ndarray, list[str]]:
+    """The environment of scene.nbf, rotated and resampled to an n x n octahedral map."""
+    settings = scene.nbf
+    image = settings.env_image
+    equirect = extract.environment_equirect(image)
+    rotation = tuple(round(float(a), 9) for a in settings.rotation)
+    key = (image.name, image.filepath_raw, equirect.shape, float(equirect.sum()), rotation, n)
+    cached = _LIGHTS.get("last")
+    if cached is not None and cached[0] == key:
+        return cached[1], cached[2]
+    clean = envmap.sanitize(equirect)
+    notes = []
+    if clean.nonfinite:
+        notes.append(f"environment '{image.name}': {clean.nonfinite} NaN/Inf texels treated as black")
+    light = envmap.equirect_to_octahedral(clean.radiance, n, sphere.euler_xyz_matrix(rotation))
+    _LIGHTS["last"] = (key, light, notes)
+    return light, notes
+
+
+def shade_objects(context, objects) -> tuple[str, list[str]]:
+    scene = context.scene
+    method = scene.nbf.method
+    if method != 'REFERENCE':
+        raise InputError(f"method {method!r} is not available in this version: use REFERENCE")
+    # everything is computed first, so a failure leaves every earlier result untouched
+    t0 = time.perf_counter()
+    shaders = [(obj, shader_for(obj)) for obj in objects]
+    notes = []
+    results = []
+    for obj, shader in shaders:
+        if shader.bake.content_hash and obj.nbf.content_hash and shader.bake.content_hash != obj.nbf.content_hash:
+            notes.append(f"'{obj.name}': its bake file belongs to another bake; bake again")
+        light, light_notes = light_map(scene, shader.n)
+        notes += [n for n in light_notes if n not in notes]
+        results.append((obj, shader, shader.shade(light)))
+    for obj, shader, radiance in results:
+        image = common.write_result_image(obj, to_texture(shader.bake, radiance))
+        common.wire_material(obj, image, obj.nbf.uv_map or obj.data.uv_layers.active.name)
+    ms = (time.perf_counter() - t0) * 1e3
+    texels = sum(s.bake.n_texels for _, s in shaders)
+    return f"Shaded {len(objects)} object(s), {texels} texels, {method} in {ms:.0f} ms", notes
+
+
+class NBF_OT_shade(bpy.types.Operator):
+    """Shade the selected baked meshes with the current environment, rotation and method"""
+
+    bl_idname = "nbf.shade"
+    bl_label = "Shade"
+    bl_options = {'REGISTER', 'UNDO'}
+
+    @classmethod
+    def poll(cls, context):
+        return context.scene is not None
+
+    def execute(self, context):
+        try:
+            objects = common.selected_meshes(context)
+            message, notes = shade_objects(context, objects)
+        except InputError as e:
+            self.report({'ERROR'}, str(e))
+            return {'CANCELLED'}
+        for note in notes:
+            self.report({'WARNING'}, note)
+        context.scene.nbf.last_report = message
+        self.report({'INFO'}, message)
+        return {'FINISHED'}
+
+
+CLASSES = (NBF_OT_shade,)

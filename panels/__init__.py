@@ -1,0 +1,4 @@
+"""N-panel and preferences."""
+from . import main, preferences
+
+CLASSES = preferences.CLASSES + main.CLASSES

@@ -1,0 +1,46 @@
+"""The N-panel: 3D View > Sidebar > NBF."""
+import bpy
+
+
+class NBF_PT_main(bpy.types.Panel):
+    bl_idname = "NBF_PT_main"
+    bl_label = "Neural Basis Functions"
+    bl_space_type = 'VIEW_3D'
+    bl_region_type = 'UI'
+    bl_category = "NBF"
+
+    def draw(self, context):
+        layout = self.layout
+        settings = context.scene.nbf
+        col = layout.column()
+        col.template_ID(settings, "env_image", open="image.open")
+        col.prop(settings, "rotation")
+        col.prop(settings, "method")
+        col.separator()
+        col.prop(settings, "texture_size")
+        col.prop(settings, "direction_res")
+        col.prop(settings, "cache_dir")
+        col.separator()
+        col.operator("nbf.bake_neural_basis", icon='RENDER_STILL')
+        row = col.row(align=True)
+        row.operator("nbf.bake_transport")
+        row.operator("nbf.train")
+        row = col.row(align=True)
+        row.operator("nbf.encode")
+        row.operator("nbf.shade")
+        if settings.busy:
+            box = col.box()
+            box.label(text=settings.busy, icon='TIME')
+            box.prop(settings, "progress", text="Progress", slider=True)
+        if settings.last_report:
+            box = col.box()
+            for line in settings.last_report.split("; "):
+                box.label(text=line)
+        obj = context.active_object
+        if obj is not None and obj.type == 'MESH' and hasattr(obj, "nbf"):
+            col.separator()
+            col.label(text=f"{obj.name}: " + ("baked" if obj.nbf.bake_file else "not baked"),
+                      icon='CHECKMARK' if obj.nbf.bake_file else 'INFO')
+
+
+CLASSES = (NBF_PT_main,)

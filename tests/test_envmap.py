@@ -1,0 +1,79 @@
+"""Environment import: energy preservation, bad texels, EXR IO."""
+import numpy as np
+import pytest
+
+from nbf_addon import envmap, io, sphere
+from nbf_addon.errors import InputError
+
+
+def sun_equirect(h=512, w=1024, sun_dir=(0.3, -0.5, 0.8), width_deg=1.5, value=4e4, sky=0.5):
+    rows, cols = np.meshgrid((np.arange(h) + 0.5) / h, (np.arange(w) + 0.5) / w, indexing="ij")
+    q = sphere.equirect_to_direction(cols, 1.0 - rows)
+    s = np.asarray(sun_dir, float) / np.linalg.norm(sun_dir)
+    disc = q @ s > np.cos(np.radians(width_deg / 2))
+    img = np.full((h, w, 3), sky, dtype=np.float32)
+    img[disc] = value
+    return img, disc
+
+
+@pytest.mark.parametrize("n", [16, 32, 64, 128])
+@pytest.mark.parametrize("rotation", [(0, 0, 0), (0.7, -1.1, 2.5)])
+def test_a_small_bright_sun_keeps_its_integral(n, rotation):
+    img, disc = sun_equirect()
+    light = envmap.equirect_to_octahedral(img, n, sphere.euler_xyz_matrix(rotation))
+    assert np.allclose(envmap.octahedral_integral(light, n), envmap.equirect_integral(img), rtol=1e-5)
+    # the sun's energy stays in a few texels around its (rotated) direction, not smeared
+    s = np.array([0.3, -0.5, 0.8]) / np.linalg.norm([0.3, -0.5, 0.8])
+    d_world = sphere.euler_xyz_matrix(rotation).T @ s
+    near = sphere.texel_directions(n) @ d_world > np.cos(np.radians(1.5) + 2 * np.sqrt(sphere.texel_solid_angle(n)))
+    sun_energy = 4e4 * 2 * np.pi * (1 - np.cos(np.radians(0.75)))
+    near_energy = (light[near, 0] - 0.5).sum() * sphere.texel_solid_angle(n)
+    assert near_energy == pytest.approx(sun_energy, rel=0.1)
+
+
+def test_sanitize_zeroes_and_counts_nan_inf_and_negative():
+    img = np.ones((8, 16, 3), np.float32)
+    img[0, 0, 0] = np.nan
+    img[1, 1, :] = np.inf
+    img[2, 2, 1] = -np.inf
+    img[3, 3, 2] = -0.5
+    out = envmap.sanitize(img)
+    assert out.nonfinite == 3 and out.negative == 1
+    assert np.isfinite(out.radiance).all() and (out.radiance >= 0).all()
+    assert out.radiance[5, 5, 0] == 1.0
+    light = envmap.equirect_to_octahedral(out.radiance, 8)
+    assert np.isfinite(light).all()
+
+
+def test_sanitize_rejects_a_non_image():
+    with pytest.raises(InputError, match="H x W x 3"):
+        envmap.sanitize(np.ones((4, 4)))
+
+
+def test_exr_round_trip(tmp_path):
+    img, _ = sun_equirect(h=32, w=64, value=3.5e4)
+    path = str(tmp_path / "env.exr")
+    io.write_exr(path, img)
+    back = envmap.read_exr(path)
+    assert back.shape == img.shape and np.array_equal(back, img)
+
+
+def test_truncated_exr_is_a_clear_error(tmp_path):
+    img, _ = sun_equirect(h=32, w=64)
+    path = tmp_path / "env.exr"
+    io.write_exr(str(path), img)
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 3])
+    with pytest.raises(InputError, match="cannot read env.exr"):
+        envmap.read_exr(str(path))
+
+
+def test_missing_exr_is_a_clear_error(tmp_path):
+    with pytest.raises(InputError, match="not found"):
+        envmap.read_exr(str(tmp_path / "nope.exr"))
+
+
+def test_bundled_hdris_are_found_and_resample_finite():
+    path = envmap.bundled_hdri("courtyard")
+    light = envmap.equirect_to_octahedral(envmap.sanitize(envmap.read_exr(path)).radiance, 32)
+    assert light.shape == (1024, 3) and np.isfinite(light).all() and light.max() > 1
