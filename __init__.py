@@ -21,6 +21,6 @@ def unregister():
     properties.unregister_properties()
     for cls in reversed(_CLASSES):
         # by name, so classes of a previous import of this module (reload scripts) go too
-        registered = getattr(bpy.types, cls.__name__, None)
+        registered = cls if cls.is_registered else getattr(bpy.types, cls.__name__, None)
         if registered is not None and getattr(registered, "is_registered", False):
             bpy.utils.unregister_class(registered)

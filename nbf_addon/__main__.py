@@ -107,10 +107,10 @@ def cmd_shade(a) -> int:
 
 def cmd_demo(a) -> int:
     """bake -> shade on the embedded scene; train and encode join when the neural networks land."""
+    equirect = _load_env(a.env)  # bad input fails before any work
     t0 = time.perf_counter()
     bake = bake_default_scene(a.texture_size, a.direction_res, a.threads)[0]
     t_bake = time.perf_counter() - t0
-    equirect = _load_env(a.env)
     t1 = time.perf_counter()
     radiance = shade_bake(bake, equirect, a.rotation)
     t_shade = time.perf_counter() - t1

@@ -1,0 +1,302 @@
+"""The Blender layer under the bpy module: operators, errors, materials, panel, registration."""
+import os
+
+import numpy as np
+import pytest
+
+from nbf_addon import envmap, scenes, sphere
+from nbf_addon.bake import BakeJob
+from nbf_addon.shade import ReferenceShader
+
+
+def setup_scene(bpy, size=16, n=8, scale=1.0, env="courtyard", rotation=(0.3, -0.2, 0.9)):
+    import blender_scene
+
+    recv, occ = blender_scene.default_scene(scale=scale)
+    sc = bpy.context.scene
+    sc.nbf.texture_size = size
+    sc.nbf.direction_res = n
+    sc.nbf.rotation = rotation
+    if env:
+        sc.nbf.env_image = blender_scene.load_env(env)
+    return recv, occ
+
+
+def pixels(bpy, name):
+    img = bpy.data.images[name]
+    px = np.empty(img.size[0] * img.size[1] * 4, np.float32)
+    img.pixels.foreach_get(px)
+    return px.reshape(-1, 4)
+
+
+def test_bake_and_shade_match_the_core_library(blender):
+    bpy = blender
+    recv, _ = setup_scene(bpy)
+    assert bpy.ops.nbf.bake_transport() == {'FINISHED'}
+    assert os.path.isfile(bpy.path.abspath(recv[0].nbf.bake_file))
+    assert bpy.ops.nbf.shade() == {'FINISHED'}
+    px = pixels(bpy, "NBF_Plane")
+    # the same scene through the core library directly
+    receivers, occluders = scenes.default_scene()
+    s = receivers[0].rasterize(16)
+    job = BakeJob(s, scenes.all_triangles(receivers + occluders), np.full((len(s.texel_index), 3), 0.8, np.float32), 8)
+    equirect = envmap.sanitize(envmap.read_exr(envmap.bundled_hdri("courtyard"))).radiance
+    light = envmap.equirect_to_octahedral(equirect, 8, sphere.euler_xyz_matrix((0.3, -0.2, 0.9)))
+    expected = ReferenceShader(job.run()).shade(light)
+    assert np.allclose(px[s.texel_index, :3], expected, rtol=1e-4, atol=1e-6)
+    assert np.all(px[:, 3] == 1.0)  # the plane covers its whole UV square
+
+
+def test_result_is_wired_into_the_material_and_albedo_survives_a_rebake(blender):
+    bpy = blender
+    recv, _ = setup_scene(bpy)
+    bpy.ops.nbf.bake_transport()
+    bpy.ops.nbf.shade()
+    mat = recv[0].material_slots[0].material
+    nodes = mat.node_tree.nodes
+    out = nodes["NBF Output"]
+    assert out.is_active_output and not nodes["Material Output"].is_active_output
+    assert nodes["NBF Texture"].image == bpy.data.images["NBF_Plane"]
+    assert out.inputs["Surface"].links[0].from_node == nodes["NBF Emission"]
+    # a second bake still reads the Diffuse BSDF's albedo, not the NBF emission
+    bpy.ops.nbf.bake_transport()
+    bpy.ops.nbf.shade()
+    assert not any("albedo" in r for r in [bpy.context.scene.nbf.last_report])
+
+
+def test_albedo_from_slots_and_image_texture(blender):
+    bpy = blender
+    recv, _ = setup_scene(bpy, env=None)
+    plane = recv[0]
+    # two material slots: triangle 0 red Diffuse, triangle 1 Principled with a green image texture
+    red = plane.material_slots[0].material
+    red.node_tree.nodes["Diffuse BSDF"].inputs["Color"].default_value = (1.0, 0.0, 0.0, 1.0)
+    green = bpy.data.materials.new("green")
+    green.use_nodes = True
+    tex = green.node_tree.nodes.new("ShaderNodeTexImage")
+    tex.image = bpy.data.images.new("green", 4, 4, float_buffer=True)
+    tex.image.pixels.foreach_set(np.tile([0.0, 0.5, 0.0, 1.0], 16).astype(np.float32))
+    green.node_tree.links.new(tex.outputs["Color"], green.node_tree.nodes["Principled BSDF"].inputs["Base Color"])
+    plane.data.materials.append(green)
+    plane.data.polygons[1].material_index = 1
+    env = bpy.data.images.new("white", 8, 4, float_buffer=True)
+    env.pixels.foreach_set(np.ones(8 * 4 * 4, np.float32))
+    bpy.context.scene.nbf.env_image = env
+    assert bpy.ops.nbf.bake_transport() == {'FINISHED'}
+    assert bpy.ops.nbf.shade() == {'FINISHED'}
+    px = pixels(bpy, "NBF_Plane").reshape(16, 16, 4)
+    # triangle 0 (below the diagonal u > v) is red, triangle 1 green, far from the occluders' footprint
+    assert px[1, 14, 0] > 0.5 and px[1, 14, 1] == 0
+    assert px[14, 1, 1] > 0.25 and px[14, 1, 0] == 0
+
+
+def test_world_transforms_and_modifiers_are_evaluated(blender):
+    bpy = blender
+    recv, occ = setup_scene(bpy, env="forest")
+    bpy.ops.nbf.bake_transport()
+    bpy.ops.nbf.shade()
+    before = pixels(bpy, "NBF_Plane").copy()
+    # translating every object changes nothing under a distant environment: world matrices apply
+    for o in bpy.context.scene.objects:
+        o.location = (5.0, -3.0, 2.0)
+    bpy.ops.nbf.bake_transport()
+    bpy.ops.nbf.shade()
+    moved = pixels(bpy, "NBF_Plane")
+    # only rays through the exact edges of the axis-aligned boxes may flip with float rounding
+    assert np.abs(moved - before).sum() / before.sum() < 3e-3
+    # an Array modifier on the pillar adds evaluated geometry, which then casts shadow
+    pillar = bpy.data.objects["Pillar"]
+    mod = pillar.modifiers.new("array", 'ARRAY')
+    mod.count = 4
+    mod.relative_offset_displace = (2.0, 0.0, 0.0)
+    bpy.ops.nbf.bake_transport()
+    bpy.ops.nbf.shade()
+    assert pixels(bpy, "NBF_Plane")[:, :3].sum() < before[:, :3].sum() * 0.995
+
+
+def test_extreme_scene_scales_shade_the_same(blender):
+    bpy = blender
+    results = []
+    for scale in (1.0, 1e-3, 1e4):
+        bpy.ops.wm.read_factory_settings(use_empty=True)
+        setup_scene(bpy, scale=scale, env="city")
+        bpy.context.scene.nbf.cache_dir = os.path.join(os.path.dirname(bpy.app.tempdir.rstrip("/")), f"s{scale}") + "/"
+        assert bpy.ops.nbf.bake_transport() == {'FINISHED'}
+        assert bpy.ops.nbf.shade() == {'FINISHED'}
+        results.append(pixels(bpy, "NBF_Plane")[:, :3].copy())
+    for r in results[1:]:
+        # only rays through the exact edges of the axis-aligned boxes may flip with float rounding
+        assert np.abs(r - results[0]).sum() / results[0].sum() < 3e-3
+
+
+def test_two_objects_get_their_own_textures_from_a_shared_material(blender):
+    bpy = blender
+    recv, _ = setup_scene(bpy)
+    second = recv[0].copy()
+    second.data = recv[0].data.copy()
+    second.location.x = 10.0
+    bpy.context.scene.collection.objects.link(second)
+    second.select_set(True)
+    assert bpy.ops.nbf.bake_transport() == {'FINISHED'}
+    assert bpy.ops.nbf.shade() == {'FINISHED'}
+    a, b = recv[0].material_slots[0].material, second.material_slots[0].material
+    assert a != b
+    assert a.node_tree.nodes["NBF Texture"].image.name == "NBF_Plane"
+    assert b.node_tree.nodes["NBF Texture"].image.name == f"NBF_{second.name}"
+    # the copy far away is unshadowed: brighter than the original plane
+    assert pixels(bpy, f"NBF_{second.name}")[:, :3].sum() > pixels(bpy, "NBF_Plane")[:, :3].sum()
+
+
+def test_zero_area_faces_are_skipped_with_a_warning(blender):
+    bpy = blender
+    recv, _ = setup_scene(bpy)
+    me = recv[0].data
+    # collapse one extra triangle onto a point: no UV area, no 3D area
+    import bmesh
+
+    bm = bmesh.new()
+    bm.from_mesh(me)
+    v = [bm.verts.new((0.1, 0.1, 0.0)) for _ in range(3)]
+    bm.faces.new(v)
+    bm.to_mesh(me)
+    bm.free()
+    assert bpy.ops.nbf.bake_transport() == {'FINISHED'}
+    assert bpy.ops.nbf.shade() == {'FINISHED'}
+    assert np.isfinite(pixels(bpy, "NBF_Plane")).all()
+
+
+# ---------------------------------------------------------------- bad input
+def test_a_selection_that_is_not_a_mesh(blender):
+    bpy = blender
+    setup_scene(bpy)
+    cam = bpy.data.objects.new("Cam", bpy.data.cameras.new("Cam"))
+    bpy.context.scene.collection.objects.link(cam)
+    for o in bpy.context.scene.objects:
+        o.select_set(o == cam)
+    with pytest.raises(RuntimeError, match="no mesh selected .*'Cam' \\(camera\\)"):
+        bpy.ops.nbf.bake_transport()
+    with pytest.raises(RuntimeError, match="no mesh selected"):
+        bpy.ops.nbf.shade()
+
+
+def test_a_mesh_without_uvs(blender):
+    bpy = blender
+    recv, _ = setup_scene(bpy)
+    recv[0].data.uv_layers.remove(recv[0].data.uv_layers[0])
+    with pytest.raises(RuntimeError, match="'Plane' has no UV map"):
+        bpy.ops.nbf.bake_transport()
+    assert not recv[0].nbf.bake_file
+
+
+def test_shading_before_baking(blender):
+    bpy = blender
+    setup_scene(bpy)
+    with pytest.raises(RuntimeError, match="'Plane' has no bake: run Bake Transport"):
+        bpy.ops.nbf.shade()
+    assert "NBF_Plane" not in bpy.data.images
+
+
+def test_no_environment_keeps_earlier_results(blender):
+    bpy = blender
+    recv, _ = setup_scene(bpy)
+    bpy.ops.nbf.bake_transport()
+    bpy.ops.nbf.shade()
+    before = pixels(bpy, "NBF_Plane").copy()
+    bake_file = bpy.path.abspath(recv[0].nbf.bake_file)
+    stamp = os.path.getmtime(bake_file)
+    bpy.context.scene.nbf.env_image = None
+    with pytest.raises(RuntimeError, match="no environment image"):
+        bpy.ops.nbf.shade()
+    assert np.array_equal(pixels(bpy, "NBF_Plane"), before)
+    assert os.path.getmtime(bake_file) == stamp
+
+
+def test_nan_and_inf_in_the_environment_are_treated_as_black(blender):
+    bpy = blender
+    setup_scene(bpy, env=None)
+    env = bpy.data.images.new("bad", 16, 8, float_buffer=True)
+    px = np.ones((8, 16, 4), np.float32)
+    px[2, 3, 0] = np.nan
+    px[4, 5, :3] = np.inf
+    env.pixels.foreach_set(px.ravel())
+    bpy.context.scene.nbf.env_image = env
+    bpy.ops.nbf.bake_transport()
+    assert bpy.ops.nbf.shade() == {'FINISHED'}
+    out = pixels(bpy, "NBF_Plane")
+    assert np.isfinite(out).all() and out[:, :3].max() > 0
+
+
+def test_direction_res_not_a_multiple_of_four(blender):
+    bpy = blender
+    setup_scene(bpy)
+    bpy.context.scene.nbf.direction_res = 10
+    with pytest.raises(RuntimeError, match="not a multiple of 4"):
+        bpy.ops.nbf.bake_transport()
+
+
+def test_hidden_objects_do_not_occlude(blender):
+    bpy = blender
+    recv, occ = setup_scene(bpy)
+    for o in occ:
+        o.hide_render = True
+    bpy.ops.nbf.bake_transport()
+    bpy.ops.nbf.shade()
+    px = pixels(bpy, "NBF_Plane")[:, :3]
+    assert px.std(axis=0).max() < 1e-3 * px.mean()  # no shadows left: uniform plane
+
+
+def test_neural_operators_are_disabled_with_a_reason(blender):
+    bpy = blender
+    for op in (bpy.ops.nbf.train, bpy.ops.nbf.encode, bpy.ops.nbf.bake_neural_basis):
+        assert not op.poll()
+        with pytest.raises(RuntimeError, match="not in this version yet"):
+            op()
+
+
+# ---------------------------------------------------------------- UI and registration
+class RecordingLayout:
+    """Stands in for bpy's UILayout: records every call, returns itself for sub-layouts."""
+
+    def __init__(self, calls=None):
+        self.calls = [] if calls is None else calls
+
+    def __getattr__(self, name):
+        def call(*args, **kwargs):
+            self.calls.append((name, args, kwargs))
+            return RecordingLayout(self.calls)
+
+        return call
+
+
+def test_panel_and_preferences_draw(blender):
+    bpy = blender
+    setup_scene(bpy)
+    bpy.context.scene.nbf.last_report = "Baked 1 object; 0 uncovered texels skipped"
+    bpy.context.scene.nbf.busy = "Baking"
+    panel_cls = bpy.types.NBF_PT_main
+    assert panel_cls.bl_space_type == 'VIEW_3D' and panel_cls.bl_category == "NBF"
+    fake = type("P", (), {"layout": RecordingLayout()})()
+    panel_cls.draw(fake, bpy.context)
+    ops = [a[0] for n, a, k in fake.layout.calls if n == "operator"]
+    assert {"nbf.bake_neural_basis", "nbf.bake_transport", "nbf.train", "nbf.encode", "nbf.shade"} <= set(ops)
+    props = [a[1] for n, a, k in fake.layout.calls if n == "prop"]
+    assert {"rotation", "method", "texture_size", "direction_res", "progress"} <= set(props)
+    prefs = next(c for c in bpy.types.AddonPreferences.__subclasses__() if c.__name__ == "NBF_AddonPreferences")
+    fake = type("P", (), {"layout": RecordingLayout()})()
+    prefs.draw(fake, bpy.context)
+    labels = [k.get("text", "") for n, a, k in fake.layout.calls if n == "label"]
+    assert any(t.startswith("embreex: found") for t in labels)
+    assert any(t.startswith("torch: ") for t in labels)
+
+
+def test_register_unregister_ten_times(blender):
+    import conftest
+
+    bpy = blender
+    ext = conftest.extension_module()
+    for _ in range(10):
+        ext.unregister()
+        assert not hasattr(bpy.types.Scene, "nbf") and not hasattr(bpy.types, "NBF_OT_bake_transport")
+        ext.register()
+        ext.register()  # a second register is harmless
+    assert hasattr(bpy.types.Scene, "nbf") and bpy.ops.nbf.bake_transport.poll() in (True, False)

@@ -1,0 +1,39 @@
+"""The package: Blender's own extension tool accepts it, and the zip installs into a clean Blender."""
+import os
+import subprocess
+import sys
+import textwrap
+import zipfile
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def blender_ext_tool():
+    code = ("import bpy, os; print(os.path.join(bpy.utils.system_resource('SCRIPTS'), "
+            "'addons_core', 'bl_pkg', 'cli', 'blender_ext.py'))")
+    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip()
+
+
+def test_validate_build_and_install_into_a_clean_blender(tmp_path):
+    tool = blender_ext_tool()
+    r = subprocess.run([sys.executable, tool, "validate", ROOT], capture_output=True, text=True)
+    assert r.returncode == 0, r.stdout + r.stderr
+    r = subprocess.run([sys.executable, tool, "build", "--source-dir", ROOT, "--output-dir", str(tmp_path)],
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stdout + r.stderr
+    (zip_path,) = tmp_path.glob("*.zip")
+    names = zipfile.ZipFile(zip_path).namelist()
+    assert "blender_manifest.toml" in names and "nbf_addon/sphere.py" in names
+    assert not any(n.startswith(("tests/", ".venv/", "benchmarks/", "out/")) for n in names)
+    script = textwrap.dedent(f"""
+        import sys, bpy
+        r = bpy.ops.extensions.package_install_files(filepath={str(zip_path)!r}, repo="user_default",
+                                                     enable_on_install=True)
+        assert r == {{'FINISHED'}}, r
+        assert "torch" not in sys.modules, "registration imported torch"
+        assert hasattr(bpy.context.scene, "nbf") and bpy.ops.nbf.bake_transport.poll() in (True, False)
+        print("installed-ok")
+    """)
+    env = dict(os.environ, BLENDER_USER_RESOURCES=str(tmp_path / "user"))
+    r = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env)
+    assert "installed-ok" in r.stdout, r.stdout + r.stderr

@@ -1,0 +1,65 @@
+"""Reference shading: the exact discrete integral."""
+import numpy as np
+import pytest
+
+from nbf_addon import envmap, scenes, sphere
+from nbf_addon.bake import BakeJob
+from nbf_addon.errors import InputError
+from nbf_addon.shade import ReferenceShader, relative_rmse, to_texture
+
+
+@pytest.fixture(scope="module")
+def scene_bake():
+    receivers, occluders = scenes.default_scene()
+    s = receivers[0].rasterize(16)
+    albedo = np.random.default_rng(1).uniform(0.2, 0.9, (len(s.texel_index), 3)).astype(np.float32)
+    return BakeJob(s, scenes.all_triangles(receivers + occluders), albedo, 16).run()
+
+
+def test_reference_equals_the_sum_written_out(scene_bake):
+    light = np.random.default_rng(2).uniform(0, 5, (256, 3)).astype(np.float32)
+    out = ReferenceShader(scene_bake).shade(light)
+    d = sphere.texel_directions(16).astype(np.float64)
+    vis = scene_bake.visibility().astype(np.float64)
+    for i in (0, 37, 200):
+        cos = np.maximum(d @ scene_bake.normal[i].astype(np.float64), 0)
+        expected = scene_bake.albedo[i] / np.pi * ((vis[i] * cos) @ light.astype(np.float64)) * (4 * np.pi / 256)
+        assert np.allclose(out[i], expected, rtol=1e-5)
+
+
+def test_chunked_path_equals_matrix_path(scene_bake):
+    light = np.random.default_rng(3).uniform(0, 5, (256, 3)).astype(np.float32)
+    a = ReferenceShader(scene_bake).shade(light)
+    b = ReferenceShader(scene_bake, max_entries=4096)
+    assert b.matrix is None
+    assert np.allclose(a, b.shade(light), rtol=1e-5)
+
+
+def test_open_plane_under_unit_light_returns_its_albedo():
+    p = scenes.plane()
+    s = p.rasterize(4)
+    r = BakeJob(s, p.triangle_positions, np.full((16, 3), 0.6, np.float32), 32).run()
+    out = ReferenceShader(r).shade(np.ones((1024, 3), np.float32))
+    assert np.allclose(out, 0.6, rtol=0.01)  # (a/pi) * integral of cos over the hemisphere = a
+
+
+def test_wrong_light_resolution_is_a_clear_error(scene_bake):
+    with pytest.raises(InputError, match="direction_res 16"):
+        ReferenceShader(scene_bake).shade(np.ones((64, 3)))
+
+
+def test_texture_layout_and_alpha(scene_bake):
+    rad = np.ones((scene_bake.n_texels, 3), np.float32)
+    tex = to_texture(scene_bake, rad)
+    assert tex.shape == (16, 16, 4)
+    assert np.array_equal(tex[..., 3].ravel() > 0, np.isin(np.arange(256), scene_bake.texel_index))
+
+
+def test_bright_sun_shading_stays_finite_and_linear(scene_bake):
+    sky = np.full((32, 64, 3), 0.1, np.float32)
+    sky[5, 10] = 3.5e4
+    light = envmap.equirect_to_octahedral(sky, 16)
+    sh = ReferenceShader(scene_bake)
+    out = sh.shade(light)
+    assert np.isfinite(out).all()
+    assert relative_rmse(sh.shade(2 * light), 2 * out) < 1e-6
