@@ -89,9 +89,14 @@ def equirect_to_octahedral(equirect, n: int, rotation_matrix=None, supersample: 
     r_t = None if rotation_matrix is None else np.asarray(rotation_matrix, dtype=np.float64).T
     # one source row band at a time keeps memory at O(cols * s)
     band = max(1, 262144 // cols)
+    # Stratified jitter inside each sub-pixel turns the aliasing of the sub-pixel grid against the
+    # texel edges into noise that averages out; fixed seed, so resampling is deterministic.
+    rng = np.random.default_rng(0x4E4246)
     for r0 in range(0, rows, band):
         r1 = min(rows, r0 + band)
         uu, vv = np.meshgrid(u, v[r0:r1])
+        uu = uu + (rng.random(uu.shape) - 0.5) / cols
+        vv = vv + (rng.random(vv.shape) - 0.5) / rows
         q = sphere.equirect_to_direction(uu.ravel(), vv.ravel())
         d = q if r_t is None else q @ r_t.T  # d = R^T q, row-vector form q @ R
         idx = sphere.direction_to_texel(d, n)

@@ -300,3 +300,24 @@ def test_register_unregister_ten_times(blender):
         ext.register()
         ext.register()  # a second register is harmless
     assert hasattr(bpy.types.Scene, "nbf") and bpy.ops.nbf.bake_transport.poll() in (True, False)
+
+
+def test_batch_script_bakes_shades_and_reports_bad_input(blender, tmp_path, capsys):
+    import importlib.util
+
+    bpy = blender
+    setup_scene(bpy, env=None)
+    spec = importlib.util.spec_from_file_location("nbf_batch", os.path.join(os.path.dirname(__file__), "..",
+                                                                            "scripts", "nbf_batch.py"))
+    batch = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(batch)
+    out = tmp_path / "out"
+    env = envmap.bundled_hdri("studio")
+    assert batch.run(["--objects", "Plane", "--env", env, "--out", str(out), "--texture-size", "8",
+                      "--direction-res", "8"]) == 0
+    assert (out / "NBF_Plane.exr").stat().st_size > 0 and (out / "summary.json").exists()
+    assert batch.run(["--objects", "Nope", "--env", env, "--out", str(out)]) == 2
+    assert batch.run(["--objects", "Plane", "--env", str(tmp_path / "x.exr"), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-2] == "nbf: no object named Nope in this file"
+    assert err[-1].startswith("nbf: environment file not found")

@@ -1,0 +1,123 @@
+"""Benchmarks of the foundation: bake throughput and REFERENCE relight time (plain Python, no bpy).
+
+`make bench` runs benchmarks/run.py, which adds what needs Blender (BVHTree, Cycles) and calls
+`run_core` here. Every figure is a median of repeated runs inside one warm process.
+"""
+from __future__ import annotations
+
+import os
+import platform
+import statistics
+import time
+
+import numpy as np
+
+from . import envmap, io, scenes, sphere
+from .bake import BakeJob
+from .shade import ReferenceShader
+
+
+def machine() -> dict:
+    return {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(),
+            "python": platform.python_version(), "numpy": np.__version__}
+
+
+def median_ms(fn, repeat: int = 15, warmup: int = 2) -> float:
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        times.append((time.perf_counter() - t0) * 1e3)
+    return statistics.median(times)
+
+
+def default_scene_samples(size: int):
+    receivers, occluders = scenes.default_scene()
+    return receivers[0].rasterize(size), scenes.all_triangles(receivers + occluders)
+
+
+def bake_once(size: int, n: int, threads: int, backend: str = "embreex") -> dict:
+    samples, tris = default_scene_samples(size)
+    albedo = np.full((len(samples.texel_index), 3), 0.8, np.float32)
+    t0 = time.perf_counter()
+    result = BakeJob(samples, tris, albedo, n, threads=threads, backend=backend).run()
+    seconds = time.perf_counter() - t0
+    st = result.stats
+    return {"texture_size": size, "direction_res": n, "threads": st["threads"], "backend": st["backend"],
+            "rays": st["rays"], "seconds": seconds, "mrays_per_s": st["rays"] / seconds / 1e6,
+            "trace_mrays_per_s": st["rays"] / st["trace_seconds"] / 1e6}, result
+
+
+def bake_bench(size: int, n: int, repeat: int) -> list[dict]:
+    bake_once(min(size, 64), n, threads=2)  # warm-up: page faults, Embree's first BVH build
+    rows = []
+    for threads in (1, 2):
+        runs = [bake_once(size, n, threads)[0] for _ in range(repeat)]
+        best = sorted(runs, key=lambda r: r["seconds"])[len(runs) // 2]  # the median run
+        rows.append(best)
+    return rows
+
+
+def relight_bench(sizes, n: int, env: str = "courtyard") -> list[dict]:
+    equirect = envmap.sanitize(envmap.read_exr(envmap.bundled_hdri(env))).radiance
+    rot = sphere.euler_xyz_matrix((0.4, -0.3, 1.2))
+    resample_ms = median_ms(lambda: envmap.equirect_to_octahedral(equirect, n, rot), repeat=5, warmup=1)
+    light = envmap.equirect_to_octahedral(equirect, n, rot)
+    rows = []
+    for size in sizes:
+        _, result = bake_once(size, n, threads=2)
+        shader = ReferenceShader(result)
+        rows.append({"texture_size": size, "direction_res": n, "texels": result.n_texels,
+                     "relight_ms": median_ms(lambda: shader.shade(light)),
+                     "env_resample_ms": resample_ms})
+    return rows
+
+
+def run_core(quick: bool = False) -> dict:
+    if quick:
+        return {"machine": machine(), "quick": True,
+                "bake": bake_bench(64, 32, repeat=1), "relight": relight_bench([64, 128], 32)}
+    return {"machine": machine(), "quick": False,
+            "bake": bake_bench(256, 32, repeat=3),
+            "bake_large": bake_once(512, 64, threads=2)[0],
+            "relight": relight_bench([128, 256], 32)}
+
+
+def markdown(report: dict) -> str:
+    lines = [f"# NBF benchmark{' (quick)' if report.get('quick') else ''}", "",
+             f"Machine: {report['machine']}", "", "## Bake (default scene, embreex)", "",
+             "| texels | directions | threads | rays | seconds | M rays/s (whole bake) | M rays/s (trace only) |",
+             "| --- | --- | --- | --- | --- | --- | --- |"]
+    bakes = list(report["bake"]) + ([report["bake_large"]] if "bake_large" in report else [])
+    for r in bakes + report.get("bake_other", []):
+        lines.append(f"| {r['texture_size']}² | {r['direction_res']}² | {r['threads']} ({r['backend']}) | "
+                     f"{r['rays'] / 1e6:.1f} M | {r['seconds']:.2f} | {r['mrays_per_s']:.2f} | "
+                     f"{r['trace_mrays_per_s']:.2f} |")
+    if "cycles_ao" in report:
+        c = report["cycles_ao"]
+        lines += ["", f"Cycles AO bake of the same {c['texture_size']}² texture at {c['samples']} samples: "
+                      f"{c['seconds']:.2f} s (NBF: {c['nbf_seconds']:.2f} s for {c['nbf_rays_per_texel']:.0f} "
+                      "rays a texel)"]
+    lines += ["", "## REFERENCE relight (warm, median of 15)", "",
+              "| texels | directions | relight ms | environment resample ms |", "| --- | --- | --- | --- |"]
+    for r in report["relight"]:
+        lines.append(f"| {r['texture_size']}² | {r['direction_res']}² | {r['relight_ms']:.1f} | "
+                     f"{r['env_resample_ms']:.0f} |")
+    return "\n".join(lines) + "\n"
+
+
+def write(report: dict, out: str) -> None:
+    os.makedirs(out, exist_ok=True)
+    io.atomic_write_json(os.path.join(out, "report.json"), report)
+    with io.atomic_path(os.path.join(out, "report.md")) as tmp:
+        with open(tmp, "w") as f:
+            f.write(markdown(report))
+
+
+def main(quick: bool = False, out: str = "out/bench") -> int:
+    report = run_core(quick)
+    write(report, out)
+    print(markdown(report))
+    return 0

@@ -1,0 +1,86 @@
+"""Headless batch bake for Blender:
+
+    blender -b scene.blend --python scripts/nbf_batch.py -- --objects Plane Floor --env sky.exr --out DIR
+
+Bakes visibility and transport of the named objects (every visible mesh occludes), shades them
+under the environment and rotation, and writes DIR/NBF_<object>.exr and DIR/summary.json.
+Exit code 0 on success, 2 on bad input with a one-line message. Needs the NBF extension enabled.
+"""
+import argparse
+import json
+import os
+import sys
+import time
+
+import bpy
+
+
+def parse(argv):
+    ap = argparse.ArgumentParser(prog="blender -b scene.blend --python nbf_batch.py --",
+                                 description="NBF headless bake and shade")
+    ap.add_argument("--objects", nargs="+", required=True, help="names of the mesh objects to bake")
+    ap.add_argument("--env", required=True, help="equirectangular .exr environment")
+    ap.add_argument("--out", required=True, help="output folder")
+    ap.add_argument("--rotation", type=float, nargs=3, default=None, metavar=("X", "Y", "Z"),
+                    help="Euler XYZ radians (default: the scene's scene.nbf.rotation)")
+    ap.add_argument("--texture-size", type=int, default=None)
+    ap.add_argument("--direction-res", type=int, default=None)
+    return ap.parse_args(argv)
+
+
+def fail(message):
+    print(f"nbf: {message}", file=sys.stderr)
+    return 2
+
+
+def run(argv) -> int:
+    a = parse(argv)
+    if not hasattr(bpy.types.Scene, "nbf"):
+        return fail("the NBF extension is not enabled in this Blender")
+    scene = bpy.context.scene
+    missing = [n for n in a.objects if n not in bpy.data.objects]
+    if missing:
+        return fail(f"no object named {', '.join(missing)} in {bpy.data.filepath or 'this file'}")
+    if not os.path.isfile(a.env):
+        return fail(f"environment file not found: {a.env}")
+    try:
+        scene.nbf.env_image = bpy.data.images.load(os.path.abspath(a.env), check_existing=True)
+    except RuntimeError as e:
+        return fail(f"cannot load {a.env}: {e}")
+    if a.rotation is not None:
+        scene.nbf.rotation = a.rotation
+    if a.texture_size:
+        scene.nbf.texture_size = a.texture_size
+    if a.direction_res:
+        scene.nbf.direction_res = a.direction_res
+    for o in scene.objects:
+        o.select_set(o.name in a.objects)
+    bpy.context.view_layer.objects.active = bpy.data.objects[a.objects[0]]
+    timings = {}
+    for step, op in (("bake", bpy.ops.nbf.bake_transport), ("shade", bpy.ops.nbf.shade)):
+        t0 = time.perf_counter()
+        try:
+            op()
+        except RuntimeError as e:  # the operator's ERROR report
+            return fail(str(e).strip().removeprefix("Error: ").strip())
+        timings[step] = round(time.perf_counter() - t0, 3)
+    os.makedirs(a.out, exist_ok=True)
+    for name in a.objects:
+        image = bpy.data.images[f"NBF_{name}"]
+        copy = image.copy()
+        copy.filepath_raw = os.path.join(os.path.abspath(a.out), f"NBF_{name}.exr")
+        copy.file_format = 'OPEN_EXR'
+        copy.save()
+        bpy.data.images.remove(copy)
+    with open(os.path.join(a.out, "summary.json"), "w") as f:
+        json.dump({"objects": a.objects, "env": a.env, "rotation": list(scene.nbf.rotation),
+                   "method": scene.nbf.method, "timings_s": timings, "report": scene.nbf.last_report}, f, indent=2)
+    print(f"nbf: {len(a.objects)} object(s) -> {a.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    argv = sys.argv[sys.argv.index("--") + 1:] if "--" in sys.argv else []
+    code = run(argv)
+    if bpy.app.background:
+        sys.exit(code)
