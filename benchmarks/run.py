@@ -49,7 +49,7 @@ def main():
     report["bake_other"] = [other]
     size, n = (64, 32) if a.quick else (256, 32)
     samples = 64 if a.quick else 512
-    nbf_row = next(r for r in report["bake"] if r["threads"] == 2 and r["texture_size"] == size)
+    nbf_row = next(r for r in report["bake"] if r["threads"] == 2 and r["scene"] == "default")
     report["cycles_ao"] = {"texture_size": size, "samples": samples, "seconds": cycles_ao_seconds(size, samples),
                            "nbf_seconds": nbf_row["seconds"], "nbf_rays_per_texel": nbf_row["rays"] / size ** 2}
     bench.write(report, a.out)

@@ -187,7 +187,7 @@ class BakeJob:
         self.content_hash = content_hash
         self.cursor = 0
         self.rays = 0
-        self.trace_seconds = 0.0
+        self.step_seconds = 0.0
         self.started = time.perf_counter()
         self._pool = ThreadPoolExecutor(self.threads) if self.threads > 1 else None
 
@@ -203,27 +203,30 @@ class BakeJob:
     def progress(self) -> float:
         return 1.0 if not self.n_texels else self.cursor / self.n_texels
 
-    def _trace(self, origins, directions):
-        if self._pool is None or len(origins) < 4096:
-            return self.occlusion.occluded(origins, directions)
-        parts = np.array_split(np.arange(len(origins)), self.threads)
-        futures = [self._pool.submit(self.occlusion.occluded, origins[p[0]:p[-1] + 1], directions[p[0]:p[-1] + 1])
-                   for p in parts if len(p)]
-        return np.concatenate([f.result() for f in futures])
+    def _bake_range(self, a: int, b: int) -> int:
+        """Trace texels a:b and write their bits; returns the rays cast. Threads take disjoint ranges."""
+        above = (self.samples.normal[a:b] @ self.dirs.T) > 0.0
+        ti, di = np.nonzero(above)
+        blocked = self.occlusion.occluded(self.origins[a:b][ti], self.dirs[di])
+        above[ti[blocked], di[blocked]] = False
+        self.bits[a:b] = np.packbits(above, axis=1)
+        return len(ti)
 
     def step(self) -> float:
         """Trace one chunk of texels; returns the progress in [0, 1]."""
         if self.done:
             return 1.0
         a, b = self.cursor, min(self.n_texels, self.cursor + self.chunk_texels)
-        above = (self.samples.normal[a:b] @ self.dirs.T) > 0.0
-        ti, di = np.nonzero(above)
         t0 = time.perf_counter()
-        blocked = self._trace(self.origins[a:b][ti], self.dirs[di])
-        self.trace_seconds += time.perf_counter() - t0
-        above[ti[blocked], di[blocked]] = False
-        self.bits[a:b] = np.packbits(above, axis=1)
-        self.rays += len(ti)
+        if self._pool is None or b - a < 2 * self.threads:
+            self.rays += self._bake_range(a, b)
+        else:
+            # the ray set-up in numpy and the Embree calls both release the GIL, so each thread
+            # does the whole pipeline for its own slice of texels
+            edges = np.linspace(a, b, self.threads + 1).astype(int)
+            futures = [self._pool.submit(self._bake_range, lo, hi) for lo, hi in zip(edges[:-1], edges[1:])]
+            self.rays += sum(f.result() for f in futures)
+        self.step_seconds += time.perf_counter() - t0
         self.cursor = b
         return self.progress
 
@@ -254,7 +257,7 @@ class BakeJob:
             stats={"backend": self.occlusion.name, "threads": self.threads, "rays": self.rays,
                    "covered_texels": self.n_texels, "skipped_faces": s.skipped_faces,
                    "uncovered_texels": s.size * s.size - self.n_texels, "seconds": seconds,
-                   "trace_seconds": self.trace_seconds, "ray_offset": self.offset},
+                   "step_seconds": self.step_seconds, "ray_offset": self.offset},
         )
 
 

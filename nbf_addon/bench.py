@@ -33,30 +33,29 @@ def median_ms(fn, repeat: int = 15, warmup: int = 2) -> float:
     return statistics.median(times)
 
 
-def default_scene_samples(size: int):
-    receivers, occluders = scenes.default_scene()
+def default_scene_samples(size: int, scene: str = "default"):
+    receivers, occluders = scenes.cluttered_scene() if scene == "cluttered" else scenes.default_scene()
     return receivers[0].rasterize(size), scenes.all_triangles(receivers + occluders)
 
 
-def bake_once(size: int, n: int, threads: int, backend: str = "embreex") -> dict:
-    samples, tris = default_scene_samples(size)
+def bake_once(size: int, n: int, threads: int, backend: str = "embreex", scene: str = "default") -> dict:
+    samples, tris = default_scene_samples(size, scene)
     albedo = np.full((len(samples.texel_index), 3), 0.8, np.float32)
     t0 = time.perf_counter()
     result = BakeJob(samples, tris, albedo, n, threads=threads, backend=backend).run()
     seconds = time.perf_counter() - t0
     st = result.stats
-    return {"texture_size": size, "direction_res": n, "threads": st["threads"], "backend": st["backend"],
-            "rays": st["rays"], "seconds": seconds, "mrays_per_s": st["rays"] / seconds / 1e6,
-            "trace_mrays_per_s": st["rays"] / st["trace_seconds"] / 1e6}, result
+    return {"scene": scene, "texture_size": size, "direction_res": n, "threads": st["threads"], "backend": st["backend"],
+            "rays": st["rays"], "seconds": seconds, "mrays_per_s": st["rays"] / seconds / 1e6}, result
 
 
 def bake_bench(size: int, n: int, repeat: int) -> list[dict]:
     bake_once(min(size, 64), n, threads=2)  # warm-up: page faults, Embree's first BVH build
     rows = []
-    for threads in (1, 2):
-        runs = [bake_once(size, n, threads)[0] for _ in range(repeat)]
-        best = sorted(runs, key=lambda r: r["seconds"])[len(runs) // 2]  # the median run
-        rows.append(best)
+    for scene in ("default", "cluttered"):
+        for threads in (1, 2):
+            runs = [bake_once(size, n, threads, scene=scene)[0] for _ in range(repeat)]
+            rows.append(sorted(runs, key=lambda r: r["seconds"])[len(runs) // 2])  # the median run
     return rows
 
 
@@ -87,14 +86,13 @@ def run_core(quick: bool = False) -> dict:
 
 def markdown(report: dict) -> str:
     lines = [f"# NBF benchmark{' (quick)' if report.get('quick') else ''}", "",
-             f"Machine: {report['machine']}", "", "## Bake (default scene, embreex)", "",
-             "| texels | directions | threads | rays | seconds | M rays/s (whole bake) | M rays/s (trace only) |",
+             f"Machine: {report['machine']}", "", "## Bake", "",
+             "| scene | texels | directions | threads | rays | seconds | M rays/s (whole bake) |",
              "| --- | --- | --- | --- | --- | --- | --- |"]
     bakes = list(report["bake"]) + ([report["bake_large"]] if "bake_large" in report else [])
     for r in bakes + report.get("bake_other", []):
-        lines.append(f"| {r['texture_size']}² | {r['direction_res']}² | {r['threads']} ({r['backend']}) | "
-                     f"{r['rays'] / 1e6:.1f} M | {r['seconds']:.2f} | {r['mrays_per_s']:.2f} | "
-                     f"{r['trace_mrays_per_s']:.2f} |")
+        lines.append(f"| {r['scene']} | {r['texture_size']}² | {r['direction_res']}² | {r['threads']} ({r['backend']}) | "
+                     f"{r['rays'] / 1e6:.1f} M | {r['seconds']:.2f} | {r['mrays_per_s']:.2f} |")
     if "cycles_ao" in report:
         c = report["cycles_ao"]
         lines += ["", f"Cycles AO bake of the same {c['texture_size']}² texture at {c['samples']} samples: "
@@ -103,7 +101,7 @@ def markdown(report: dict) -> str:
     lines += ["", "## REFERENCE relight (warm, median of 15)", "",
               "| texels | directions | relight ms | environment resample ms |", "| --- | --- | --- | --- |"]
     for r in report["relight"]:
-        lines.append(f"| {r['texture_size']}² | {r['direction_res']}² | {r['relight_ms']:.1f} | "
+        lines.append(f"| {r['scene']} | {r['texture_size']}² | {r['direction_res']}² | {r['relight_ms']:.1f} | "
                      f"{r['env_resample_ms']:.0f} |")
     return "\n".join(lines) + "\n"
 

@@ -87,5 +87,18 @@ def default_scene() -> tuple[list[MeshData], list[MeshData]]:
     return receivers, occluders
 
 
+def cluttered_scene(count: int = 400, seed: int = 7) -> tuple[list[MeshData], list[MeshData]]:
+    """A harder bake: the plane under `count` random boxes and spheres (most rays hit something)."""
+    rng = np.random.default_rng(seed)
+    occluders = []
+    for i in range(count):
+        c = (*rng.uniform(-2.2, 2.2, 2), rng.uniform(0.2, 1.5))
+        if i % 2:
+            occluders.append(box(f"Box{i}", c, rng.uniform(0.05, 0.35, 3)))
+        else:
+            occluders.append(uv_sphere(f"Ball{i}", c, rng.uniform(0.03, 0.2), segments=12, rings=6))
+    return [plane()], occluders
+
+
 def all_triangles(meshes) -> np.ndarray:
     return np.concatenate([m.triangle_positions for m in meshes]).astype(np.float32)

@@ -321,3 +321,14 @@ def test_batch_script_bakes_shades_and_reports_bad_input(blender, tmp_path, caps
     err = capsys.readouterr().err.strip().splitlines()
     assert err[-2] == "nbf: no object named Nope in this file"
     assert err[-1].startswith("nbf: environment file not found")
+
+
+def test_bvhtree_fallback_bakes_the_same_visibility(blender):
+    receivers, occluders = scenes.default_scene()
+    s = receivers[0].rasterize(8)
+    tris = scenes.all_triangles(receivers + occluders)
+    albedo = np.full((len(s.texel_index), 3), 0.8, np.float32)
+    a = BakeJob(s, tris, albedo, 8, backend="embreex").run()
+    b = BakeJob(s, tris, albedo, 8, backend="bvhtree").run()
+    assert b.stats["backend"] == "bvhtree" and b.stats["threads"] == 1
+    assert (a.visibility() != b.visibility()).mean() < 2e-3  # edge-grazing rays may differ between tracers
