@@ -101,7 +101,7 @@ def markdown(report: dict) -> str:
     lines += ["", "## REFERENCE relight (warm, median of 15)", "",
               "| texels | directions | relight ms | environment resample ms |", "| --- | --- | --- | --- |"]
     for r in report["relight"]:
-        lines.append(f"| {r['scene']} | {r['texture_size']}² | {r['direction_res']}² | {r['relight_ms']:.1f} | "
+        lines.append(f"| {r['texture_size']}² | {r['direction_res']}² | {r['relight_ms']:.1f} | "
                      f"{r['env_resample_ms']:.0f} |")
     return "\n".join(lines) + "\n"
 
