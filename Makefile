@@ -27,6 +27,7 @@ bench: setup
 
 package: setup
 	$(PY) $(BLENDER_EXT) validate .
+	mkdir -p dist
 	$(PY) $(BLENDER_EXT) build --source-dir . --output-dir dist
 
 clean:

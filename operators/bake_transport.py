@@ -71,7 +71,7 @@ class NBF_OT_bake_transport(bpy.types.Operator):
 
     bl_idname = "nbf.bake_transport"
     bl_label = "Bake Transport"
-    bl_options = {'REGISTER'}
+    bl_options = {'REGISTER', 'UNDO'}
 
     @classmethod
     def poll(cls, context):
