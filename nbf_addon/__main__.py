@@ -137,6 +137,43 @@ def cmd_bench(a) -> int:
     return bench.main(quick=a.quick, out=a.out)
 
 
+def cmd_train(a) -> int:
+    """Train the networks on procedural data (training-list HDRIs only); resumes from --out."""
+    import numpy as np
+
+    try:
+        from . import datasets, train
+    except ImportError as e:
+        raise InputError(f"training needs torch and safetensors ({e.name} is missing): make setup") from e
+    if a.n not in (16, 32, 64, 128):
+        raise InputError(f"--n {a.n}: maps must be 16, 32, 64 or 128 texels a side")
+    rng = np.random.default_rng(a.seed)
+    vis = datasets.random_visibility(a.n, a.maps, rng)
+    pools = train.Pools(light=datasets.random_lights(a.n, a.lights, rng), visibility=vis,
+                        transport=datasets.transport(vis, datasets.random_unit(rng, a.maps, upper=True)),
+                        brdf=datasets.random_ggx(a.n, a.maps, rng))
+    config = train.TrainConfig(n=a.n, mode=a.mode, steps=a.steps, batch=a.batch, lr=a.lr, seed=a.seed)
+    if a.json:
+        def report(d):
+            print(json.dumps(d), flush=True)
+        close = lambda: None  # noqa: E731
+    else:
+        update, close = _progress(f"train {a.mode}")
+
+        def report(d):
+            update(d["fraction"])
+    try:
+        model, state = train.train(pools, config, a.out, progress=report)
+    except train.TrainingDiverged as e:
+        raise InputError(str(e)) from e
+    finally:
+        close()
+    error = train.evaluate(model, pools, a.mode) if a.mode != "rotation" else None
+    print(json.dumps({"done": True, "out": a.out, "step": state.step, "seconds": round(state.seconds, 1),
+                      "train_relative_error": error}))
+    return 0
+
+
 def cmd_unavailable(a) -> int:
     raise InputError(f"'{a.command}' is not in this version yet: the neural networks have not landed "
                      "(use bake and shade, method REFERENCE)")
@@ -176,9 +213,21 @@ def parser() -> argparse.ArgumentParser:
     e.add_argument("--out", default="out/bench")
     e.set_defaults(run=cmd_bench)
 
-    for name in ("train", "encode"):
-        u = sub.add_parser(name, help="not in this version yet")
-        u.set_defaults(run=cmd_unavailable)
+    t = sub.add_parser("train", help="train the networks on procedural maps (training HDRIs only); resumes")
+    t.add_argument("--mode", choices=("dpi", "tpi", "rotation"), default="dpi")
+    t.add_argument("--n", type=int, default=32, help="octahedral map side (16, 32, 64, 128)")
+    t.add_argument("--steps", type=int, default=2000)
+    t.add_argument("--batch", type=int, default=32)
+    t.add_argument("--lr", type=float, default=1e-4)
+    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--lights", type=int, default=256, help="light maps in the pool")
+    t.add_argument("--maps", type=int, default=512, help="visibility/transport/BRDF maps in the pool")
+    t.add_argument("--json", action="store_true", help="progress as JSON lines on stdout")
+    t.add_argument("--out", default="out/train/model.safetensors", help="checkpoint (resumed when present)")
+    t.set_defaults(run=cmd_train)
+
+    u = sub.add_parser("encode", help="not in this version yet")
+    u.set_defaults(run=cmd_unavailable)
     return p
 
 

@@ -41,10 +41,25 @@ def test_bake_then_shade(tmp_path):
     (["demo", "--env", "/nonexistent/env.exr", "--texture-size", "8", "--direction-res", "8"], "not found"),
     (["demo", "--direction-res", "10", "--texture-size", "8"], "multiple of 4"),
     (["bake", "--scene", "elsewhere"], "unknown scene"),
-    (["train"], "not in this version yet"),
+    (["encode"], "not in this version yet"),
+    (["train", "--n", "24"], "must be 16, 32, 64 or 128"),
 ])
 def test_bad_input_exits_2_with_one_line(tmp_path, args, message):
-    r = run(*args, *(["--out", str(tmp_path)] if args[0] != "train" else []))
+    out = {"encode": [], "train": ["--out", str(tmp_path / "m.safetensors")]}.get(args[0], ["--out", str(tmp_path)])
+    r = run(*args, *out)
     assert r.returncode == 2
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and message in lines[0] and "Traceback" not in r.stderr
+
+
+def test_train_streams_json_progress_and_resumes(tmp_path):
+    out = str(tmp_path / "m.safetensors")
+    args = ["train", "--n", "16", "--steps", "100", "--batch", "4", "--lights", "4", "--maps", "8", "--json",
+            "--out", out]
+    r = run(*args)
+    assert r.returncode == 0, r.stderr
+    lines = [json.loads(line) for line in r.stdout.splitlines()]
+    assert [d["step"] for d in lines[:-1]] == [50, 100] and lines[-1]["done"]
+    r = run(*args[:4], "200", *args[5:])  # 200 steps: resumes at 100
+    lines = [json.loads(line) for line in r.stdout.splitlines()]
+    assert r.returncode == 0 and [d["step"] for d in lines[:-1]] == [150, 200]
