@@ -81,9 +81,13 @@ def cmd_bake(a) -> int:
     return 0
 
 
-def shade_bake(bake: BakeResult, equirect: np.ndarray, rotation) -> np.ndarray:
+def shade_bake(bake: BakeResult, equirect: np.ndarray, rotation, method: str = "REFERENCE",
+               budget: int = 192) -> np.ndarray:
+    from . import bases
+
     light = envmap.equirect_to_octahedral(equirect, bake.direction_res, sphere.euler_xyz_matrix(rotation))
-    return ReferenceShader(bake).shade(light)
+    shader = ReferenceShader(bake) if method == "REFERENCE" else bases.make_shader(method, bake, budget)
+    return shader.shade(light)
 
 
 def write_outputs(folder: str, stem: str, bake: BakeResult, radiance: np.ndarray) -> None:
@@ -96,12 +100,12 @@ def cmd_shade(a) -> int:
     bake = BakeResult.load(a.bake)
     equirect = _load_env(a.env)
     t0 = time.perf_counter()
-    radiance = shade_bake(bake, equirect, a.rotation)
+    radiance = shade_bake(bake, equirect, a.rotation, a.method, a.budget)
     ms = (time.perf_counter() - t0) * 1e3
     stem = f"{bake.object_name}_shaded"
     write_outputs(a.out, stem, bake, radiance)
-    print(f"{os.path.join(a.out, stem)}.exr/.png: REFERENCE, {bake.n_texels} texels in {ms:.0f} ms "
-          "(including the environment resample)")
+    print(f"{os.path.join(a.out, stem)}.exr/.png: {a.method}, {bake.n_texels} texels in {ms:.0f} ms "
+          "(including the environment resample and the method's set-up)")
     return 0
 
 
@@ -118,13 +122,15 @@ def cmd_demo(a) -> int:
     # discretisation error of the directions: against the same scene at twice the direction_res
     fine = bake_default_scene(a.texture_size, 2 * a.direction_res, a.threads, quiet=True)[0]
     fine_radiance = shade_bake(fine, equirect, a.rotation)
+    pca_radiance = shade_bake(bake, equirect, a.rotation, "PCA", 192)
     summary = {
         "scene": "default", "env": a.env, "rotation": list(a.rotation), "method": "REFERENCE",
         "texture_size": a.texture_size, "direction_res": a.direction_res,
         "steps": ["bake", "shade"], "not_yet_available": ["train", "encode"],
         "timings_s": {"bake": round(t_bake, 3), "shade": round(t_shade, 4)},
         "bake": {k: v for k, v in bake.stats.items()},
-        "errors": {f"rel_rmse_vs_direction_res_{2 * a.direction_res}": relative_rmse(radiance, fine_radiance)},
+        "errors": {f"rel_rmse_vs_direction_res_{2 * a.direction_res}": relative_rmse(radiance, fine_radiance),
+                   "rel_rmse_pca192_vs_reference": relative_rmse(pca_radiance, radiance)},
     }
     io.atomic_write_json(os.path.join(a.out, "summary.json"), summary)
     print(json.dumps(summary["timings_s"]), "->", a.out)
@@ -199,6 +205,8 @@ def parser() -> argparse.ArgumentParser:
     s.add_argument("--env", default="courtyard", help="an .exr file or a bundled HDRI name (default courtyard)")
     s.add_argument("--rotation", type=float, nargs=3, default=(0.0, 0.0, 0.0), metavar=("X", "Y", "Z"),
                    help="Euler XYZ in radians")
+    s.add_argument("--method", choices=("REFERENCE", "PCA", "SH", "HAAR"), default="REFERENCE")
+    s.add_argument("--budget", type=int, default=192, help="floats per texel for PCA, SH and HAAR")
     s.add_argument("--out", default="out/shade", help="output folder")
     s.set_defaults(run=cmd_shade)
 

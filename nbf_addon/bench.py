@@ -74,14 +74,67 @@ def relight_bench(sizes, n: int, env: str = "courtyard") -> list[dict]:
     return rows
 
 
+def methods_bench(texture_size: int = 64, n: int = 64, budgets=(16, 48, 192, 768), rotations: int = 3,
+                  seed: int = 2022) -> list[dict]:
+    """Error and relight time of every basis against REFERENCE, on the evaluation HDRIs (measured only)."""
+    from . import bases, datasets
+
+    samples, tris = default_scene_samples(texture_size)
+    albedo = np.full((len(samples.texel_index), 3), 0.8, np.float32)
+    bake = BakeJob(samples, tris, albedo, n).run()
+    reference = ReferenceShader(bake)
+    rng = np.random.default_rng(seed)
+    lights = []
+    for name in envmap.EVALUATION_HDRIS:
+        img = envmap.sanitize(envmap.read_exr(envmap.bundled_hdri(name))).radiance
+        for k in range(rotations):
+            lights.append((name, k, envmap.equirect_to_octahedral(img, n, datasets.random_rotation(rng))))
+    refs = [reference.shade(light) for _, _, light in lights]
+    rows = [{"scene": "default", "env": name, "rotation": k, "method": "REFERENCE", "floats_per_texel": n * n // 32,
+             "relight_ms": median_ms(lambda: reference.shade(lights[0][2]), repeat=10), "precompute_s": 0.0,
+             "rel_rmse": 0.0} for name, k, _ in lights[:1]]
+    for method in ("SH", "HAAR", "PCA"):
+        for budget in budgets:
+            t0 = time.perf_counter()
+            shader = bases.make_shader(method, bake, budget)
+            precompute = time.perf_counter() - t0
+            ms = median_ms(lambda: shader.shade(lights[0][2]), repeat=10)
+            for (name, k, light), ref in zip(lights, refs):
+                rows.append({"scene": "default", "env": name, "rotation": k, "method": method,
+                             "floats_per_texel": shader.floats_used, "relight_ms": ms, "precompute_s": precompute,
+                             "rel_rmse": relative_rmse(shader.shade(light), ref)})
+    return rows
+
+
+def methods_table(rows: list[dict]) -> str:
+    """Mean relative RMSE per method and budget, per evaluation HDRI."""
+    envs = list(dict.fromkeys(r["env"] for r in rows))
+    keys = list(dict.fromkeys((r["method"], r["floats_per_texel"]) for r in rows if r["method"] != "REFERENCE"))
+    lines = ["| method | floats/texel | " + " | ".join(envs) + " | relight ms |",
+             "| --- | --- | " + " | ".join("---" for _ in envs) + " | --- |"]
+    for method, floats in keys:
+        sel = [r for r in rows if r["method"] == method and r["floats_per_texel"] == floats]
+        cells = [f"{100 * np.mean([r['rel_rmse'] for r in sel if r['env'] == e]):.1f}%" for e in envs]
+        lines.append(f"| {method} | {floats} | " + " | ".join(cells) + f" | {sel[0]['relight_ms']:.2f} |")
+    return "\n".join(lines)
+
+
+def relative_rmse(a, b):
+    from .shade import relative_rmse as rel
+
+    return rel(a, b)
+
+
 def run_core(quick: bool = False) -> dict:
     if quick:
         return {"machine": machine(), "quick": True,
-                "bake": bake_bench(64, 32, repeat=1), "relight": relight_bench([64, 128], 32)}
+                "bake": bake_bench(64, 32, repeat=1), "relight": relight_bench([64, 128], 32),
+                "methods": methods_bench(32, 32, budgets=(16, 192), rotations=1)}
     return {"machine": machine(), "quick": False,
             "bake": bake_bench(256, 32, repeat=3),
             "bake_large": bake_once(512, 64, threads=2)[0],
-            "relight": relight_bench([128, 256], 32)}
+            "relight": relight_bench([128, 256], 32),
+            "methods": methods_bench()}
 
 
 def markdown(report: dict) -> str:
@@ -103,6 +156,9 @@ def markdown(report: dict) -> str:
     for r in report["relight"]:
         lines.append(f"| {r['texture_size']}² | {r['direction_res']}² | {r['relight_ms']:.1f} | "
                      f"{r['env_resample_ms']:.0f} |")
+    if report.get("methods"):
+        lines += ["", "## Bases against REFERENCE (evaluation HDRIs, mean relative RMSE over rotations)", "",
+                  methods_table(report["methods"])]
     return "\n".join(lines) + "\n"
 
 

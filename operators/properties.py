@@ -4,7 +4,10 @@ from bpy.props import (EnumProperty, FloatProperty, FloatVectorProperty, IntProp
                        StringProperty)
 
 METHODS = [
-    ("REFERENCE", "Reference", "Exact discrete integral of light x transport (slow, exact)"),
+    ("REFERENCE", "Reference", "Exact discrete integral of light x transport (exact, the slowest)"),
+    ("PCA", "PCA", "Principal components of this scene's transport (Sloan 2003), Budget coefficients a texel"),
+    ("SH", "Spherical Harmonics", "Spherical harmonics up to the order that fits the budget (low frequency)"),
+    ("HAAR", "Haar Wavelets", "Non-linear Haar wavelets on the octahedral map, Budget/2 coefficients a texel"),
 ]
 
 
@@ -21,6 +24,8 @@ class NBF_SceneSettings(bpy.types.PropertyGroup):
                                            "(a multiple of 4)")
     method: EnumProperty(name="Method", items=METHODS, default="REFERENCE",
                          description="How baked textures are shaded")
+    budget: IntProperty(name="Budget", default=192, min=1, max=4096,
+                        description="Floats per texel for the compressed methods (the paper's budget is 192)")
     cache_dir: StringProperty(name="Cache", subtype='DIR_PATH', default="//nbf_cache/",
                               description="Where bakes are stored; '//' is beside the .blend "
                                           "(a temporary folder while the file is unsaved)")

@@ -8,7 +8,7 @@ import numpy as np
 
 import bpy
 
-from ..nbf_addon import envmap, sphere
+from ..nbf_addon import bases, envmap, sphere
 from ..nbf_addon.bake import BakeResult
 from ..nbf_addon.errors import InputError
 from ..nbf_addon.shade import ReferenceShader, to_texture
@@ -16,19 +16,26 @@ from . import common, extract
 
 # Loaded bakes and their transport matrices, keyed by file path and modification time, so a
 # relight after a rotation change costs one matrix product, not a file read.
+_BAKES: dict = {}
 _SHADERS: dict = {}
 _LIGHTS: dict = {}
 
 
-def shader_for(obj) -> ReferenceShader:
+def shader_for(obj, method: str = "REFERENCE", budget: int = 192):
+    """The shader of obj's bake for a method, cached until the bake file or the settings change."""
     path = common.resolve(obj.nbf.bake_file)
     if not path or not os.path.isfile(path):
         raise InputError(f"'{obj.name}' has no bake: run Bake Transport (nbf.bake_transport) first")
-    key = (path, os.path.getmtime(path))
-    shader = _SHADERS.get(path)
+    mtime = os.path.getmtime(path)
+    cached = _BAKES.get(path)
+    if cached is None or cached[0] != mtime:
+        cached = _BAKES[path] = (mtime, BakeResult.load(path))
+    key = (mtime, budget if method != "REFERENCE" else 0)
+    shader = _SHADERS.get((path, method))
     if shader is None or shader[0] != key:
-        shader = (key, ReferenceShader(BakeResult.load(path)))
-        _SHADERS[path] = shader
+        bake = cached[1]
+        shader = _SHADERS[(path, method)] = (key, ReferenceShader(bake) if method == "REFERENCE"
+                                             else bases.make_shader(method, bake, budget))
     return shader[1]
 
 
@@ -54,11 +61,9 @@ def light_map(scene, n: int) -> tuple[np.ndarray, list[str]]:
 def shade_objects(context, objects) -> tuple[str, list[str]]:
     scene = context.scene
     method = scene.nbf.method
-    if method != 'REFERENCE':
-        raise InputError(f"method {method!r} is not available in this version: use REFERENCE")
     # everything is computed first, so a failure leaves every earlier result untouched
     t0 = time.perf_counter()
-    shaders = [(obj, shader_for(obj)) for obj in objects]
+    shaders = [(obj, shader_for(obj, method, int(scene.nbf.budget))) for obj in objects]
     notes = []
     results = []
     for obj, shader in shaders:
@@ -72,7 +77,8 @@ def shade_objects(context, objects) -> tuple[str, list[str]]:
         common.wire_material(obj, image, obj.nbf.uv_map or obj.data.uv_layers.active.name)
     ms = (time.perf_counter() - t0) * 1e3
     texels = sum(s.bake.n_texels for _, s in shaders)
-    return f"Shaded {len(objects)} object(s), {texels} texels, {method} in {ms:.0f} ms", notes
+    budget = "" if method == "REFERENCE" else f" ({shaders[0][1].floats_used} floats a texel)"
+    return f"Shaded {len(objects)} object(s), {texels} texels, {method}{budget} in {ms:.0f} ms", notes
 
 
 class NBF_OT_shade(bpy.types.Operator):

@@ -16,6 +16,8 @@ class NBF_PT_main(bpy.types.Panel):
         col.template_ID(settings, "env_image", open="image.open")
         col.prop(settings, "rotation")
         col.prop(settings, "method")
+        if settings.method != 'REFERENCE':
+            col.prop(settings, "budget")
         col.separator()
         col.prop(settings, "texture_size")
         col.prop(settings, "direction_res")

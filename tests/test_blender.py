@@ -332,3 +332,19 @@ def test_bvhtree_fallback_bakes_the_same_visibility(blender):
     b = BakeJob(s, tris, albedo, 8, backend="bvhtree").run()
     assert b.stats["backend"] == "bvhtree" and b.stats["threads"] == 1
     assert (a.visibility() != b.visibility()).mean() < 2e-3  # edge-grazing rays may differ between tracers
+
+
+@pytest.mark.parametrize("method", ["PCA", "SH", "HAAR"])
+def test_compressed_methods_shade_close_to_reference(blender, method):
+    bpy = blender
+    setup_scene(bpy, size=16, n=16)
+    bpy.ops.nbf.bake_transport()
+    bpy.ops.nbf.shade()
+    reference = pixels(bpy, "NBF_Plane")[:, :3].copy()
+    bpy.context.scene.nbf.method = method
+    bpy.context.scene.nbf.budget = 192
+    assert bpy.ops.nbf.shade() == {'FINISHED'}
+    assert method in bpy.context.scene.nbf.last_report and "floats a texel" in bpy.context.scene.nbf.last_report
+    approx = pixels(bpy, "NBF_Plane")[:, :3]
+    err = np.sqrt(((approx - reference) ** 2).sum() / (reference ** 2).sum())
+    assert 0 < err < 0.2

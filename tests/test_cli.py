@@ -30,10 +30,11 @@ def test_demo_writes_shaded_exr_png_and_summary(tmp_path):
 def test_bake_then_shade(tmp_path):
     r = run("bake", "--texture-size", "8", "--direction-res", "8", "--out", str(tmp_path))
     assert r.returncode == 0, r.stderr
-    r = run("shade", str(tmp_path / "Plane.nbfbake.npz"), "--env", "forest", "--rotation", "0.3", "0.2", "1",
-            "--out", str(tmp_path))
-    assert r.returncode == 0, r.stderr
-    assert (tmp_path / "Plane_shaded.exr").exists()
+    for method in ("REFERENCE", "PCA"):
+        r = run("shade", str(tmp_path / "Plane.nbfbake.npz"), "--env", "forest", "--rotation", "0.3", "0.2", "1",
+                "--method", method, "--budget", "16", "--out", str(tmp_path))
+        assert r.returncode == 0, r.stderr
+        assert (tmp_path / "Plane_shaded.exr").exists() and method in r.stdout
 
 
 @pytest.mark.parametrize("args, message", [

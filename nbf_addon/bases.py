@@ -1,0 +1,198 @@
+"""Classic bases for the double product integral (light x transport): SH, Haar wavelets, PCA.
+
+Every method turns a bake into per-texel coefficients once (`prepare`) and relights with one
+small product per texel (`shade`). Storage is counted in floats per texel, as the paper counts:
+- SH of order l: (l + 1)^2 coefficients;
+- Haar top-k: 2 floats a kept coefficient (value and index), non-linear per texel;
+- PCA of the scene's transport (Sloan 2003, unclustered): K coefficients (the K basis maps are
+  shared by all texels and not counted per texel).
+The light is projected in full each relight; rotation re-projects the rotated light, which is
+what `envmap.equirect_to_octahedral` produces.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from . import sphere
+from .bake import BakeResult
+from .errors import InputError
+
+
+# ---------------------------------------------------------------- spherical harmonics
+def real_sh(order: int, dirs: np.ndarray) -> np.ndarray:
+    """Orthonormal real SH Y_lm for l <= order at unit directions (M, 3) -> (M, (order+1)^2).
+
+    Index l*l + l + m. Associated Legendre functions by the standard stable recurrences
+    (Press et al., Numerical Recipes 6.7), with the Condon-Shortley phase.
+    """
+    d = np.asarray(dirs, dtype=np.float64)
+    x, y, z = d[:, 0], d[:, 1], d[:, 2]
+    phi = np.arctan2(y, x)
+    ct = np.clip(z, -1.0, 1.0)
+    st = np.sqrt(np.maximum(0.0, 1.0 - ct * ct))
+    out = np.zeros((len(d), (order + 1) ** 2))
+    pmm = np.ones_like(ct)
+    for m in range(order + 1):
+        if m > 0:
+            pmm = pmm * (-(2 * m - 1)) * st
+        plm_prev, plm = None, pmm
+        for l in range(m, order + 1):
+            if l == m + 1:
+                plm_prev, plm = plm, ct * (2 * m + 1) * pmm
+            elif l > m + 1:
+                plm_prev, plm = plm, ((2 * l - 1) * ct * plm - (l + m - 1) * plm_prev) / (l - m)
+            k = math.sqrt((2 * l + 1) / (4 * math.pi) * math.exp(math.lgamma(l - m + 1) - math.lgamma(l + m + 1)))
+            if m == 0:
+                out[:, l * l + l] = k * plm
+            else:
+                out[:, l * l + l + m] = math.sqrt(2) * k * plm * np.cos(m * phi)
+                out[:, l * l + l - m] = math.sqrt(2) * k * plm * np.sin(m * phi)
+    return out
+
+
+def sh_order_for(floats: int) -> int:
+    """The largest order whose (order+1)^2 coefficients fit the budget (at least order 0)."""
+    return max(0, int(math.isqrt(max(1, floats))) - 1)
+
+
+# ---------------------------------------------------------------- Haar wavelets on the octahedral map
+def haar2d(maps: np.ndarray) -> np.ndarray:
+    """Orthonormal 2D Haar transform (standard decomposition) of (B, N, N) maps, N a power of two."""
+    a = np.array(maps, dtype=np.float64, copy=True)
+    n = a.shape[-1]
+    size = n
+    while size > 1:
+        h = size // 2
+        blk = a[:, :size, :size]
+        lo = (blk[:, :, 0::2] + blk[:, :, 1::2]) / math.sqrt(2)
+        hi = (blk[:, :, 0::2] - blk[:, :, 1::2]) / math.sqrt(2)
+        blk = np.concatenate([lo, hi], axis=2)
+        lo = (blk[:, 0::2, :] + blk[:, 1::2, :]) / math.sqrt(2)
+        hi = (blk[:, 0::2, :] - blk[:, 1::2, :]) / math.sqrt(2)
+        a[:, :size, :size] = np.concatenate([lo, hi], axis=1)
+        size = h
+    return a
+
+
+def ihaar2d(coeffs: np.ndarray) -> np.ndarray:
+    a = np.array(coeffs, dtype=np.float64, copy=True)
+    n = a.shape[-1]
+    size = 2
+    while size <= n:
+        h = size // 2
+        blk = a[:, :size, :size]
+        lo, hi = blk[:, :h, :], blk[:, h:, :]
+        rows = np.empty_like(blk)
+        rows[:, 0::2, :] = (lo + hi) / math.sqrt(2)
+        rows[:, 1::2, :] = (lo - hi) / math.sqrt(2)
+        lo, hi = rows[:, :, :h], rows[:, :, h:]
+        cols = np.empty_like(rows)
+        cols[:, :, 0::2] = (lo + hi) / math.sqrt(2)
+        cols[:, :, 1::2] = (lo - hi) / math.sqrt(2)
+        a[:, :size, :size] = cols
+        size *= 2
+    return a
+
+
+# ---------------------------------------------------------------- the shaders
+class BasisShader:
+    """Common interface: prepare once from a bake, then shade(light (N^2, 3)) -> (n_texels, 3)."""
+
+    method = ""
+
+    def __init__(self, bake: BakeResult, floats: int):
+        if floats < 1:
+            raise InputError(f"a budget of {floats} floats per texel is too small")
+        self.bake = bake
+        self.n = bake.direction_res
+        self.floats = floats
+        self.omega = sphere.texel_solid_angle(self.n)
+
+    def _check(self, light):
+        light = np.asarray(light, dtype=np.float32)
+        if light.shape != (self.n * self.n, 3):
+            raise InputError(f"light map has shape {light.shape}, the bake needs ({self.n * self.n}, 3)")
+        return light
+
+    def _chunks(self, size=2048):
+        for a in range(0, self.bake.n_texels, size):
+            yield a, min(self.bake.n_texels, a + size)
+
+
+class SHShader(BasisShader):
+    method = "SH"
+
+    def __init__(self, bake, floats):
+        super().__init__(bake, floats)
+        self.order = sh_order_for(floats)
+        self.floats_used = (self.order + 1) ** 2
+        self.basis = real_sh(self.order, sphere.texel_directions(self.n)).astype(np.float32)  # (N^2, K)
+        self.coeffs = np.empty((bake.n_texels, self.floats_used), np.float32)
+        for a, b in self._chunks():
+            self.coeffs[a:b] = bake.transport(a, b) @ self.basis * np.float32(self.omega)
+
+    def shade(self, light):
+        # both projections carry dOmega: Y is orthonormal over the sphere, not over texels
+        light_coeffs = self.basis.T @ self._check(light) * np.float32(self.omega)  # (K, 3)
+        return self.bake.albedo * (self.coeffs @ light_coeffs)
+
+
+class PCAShader(BasisShader):
+    """Uncentred PCA of the scene's transport rows: the K leading right singular vectors."""
+
+    method = "PCA"
+
+    def __init__(self, bake, floats):
+        super().__init__(bake, floats)
+        k = min(floats, self.n * self.n, bake.n_texels)
+        gram = np.zeros((self.n * self.n,) * 2, dtype=np.float64)
+        for a, b in self._chunks():
+            t = bake.transport(a, b).astype(np.float64)
+            gram += t.T @ t
+        w, v = np.linalg.eigh(gram)
+        self.basis = np.ascontiguousarray(v[:, ::-1][:, :k], dtype=np.float32)  # (N^2, K) orthonormal
+        self.floats_used = k
+        self.coeffs = np.empty((bake.n_texels, k), np.float32)
+        for a, b in self._chunks():
+            self.coeffs[a:b] = bake.transport(a, b) @ self.basis * np.float32(self.omega)
+
+    def shade(self, light):
+        return self.bake.albedo * (self.coeffs @ (self.basis.T @ self._check(light)))
+
+
+class HaarShader(BasisShader):
+    """Non-linear Haar approximation: each texel keeps its k largest coefficients (2 floats each)."""
+
+    method = "HAAR"
+
+    def __init__(self, bake, floats):
+        super().__init__(bake, floats)
+        n2 = self.n * self.n
+        self.k = max(1, min(n2, floats // 2))
+        self.floats_used = 2 * self.k
+        self.index = np.empty((bake.n_texels, self.k), np.int32)
+        self.value = np.empty((bake.n_texels, self.k), np.float32)
+        for a, b in self._chunks(1024):
+            c = haar2d(bake.transport(a, b).reshape(-1, self.n, self.n)).reshape(b - a, n2)
+            top = np.argpartition(-np.abs(c), self.k - 1, axis=1)[:, :self.k]
+            self.index[a:b] = top
+            self.value[a:b] = np.take_along_axis(c, top, axis=1) * self.omega
+
+    def shade(self, light):
+        light = self._check(light)
+        lc = haar2d(light.T.reshape(3, self.n, self.n)).reshape(3, -1).T.astype(np.float32)  # (N^2, 3)
+        out = np.empty((self.bake.n_texels, 3), np.float32)
+        for a, b in self._chunks(4096):
+            out[a:b] = np.einsum("tk,tkc->tc", self.value[a:b], lc[self.index[a:b]])
+        return self.bake.albedo * out
+
+
+METHODS = {"SH": SHShader, "PCA": PCAShader, "HAAR": HaarShader}
+
+
+def make_shader(method: str, bake: BakeResult, floats: int = 192):
+    if method not in METHODS:
+        raise InputError(f"unknown method {method!r}: one of REFERENCE, {', '.join(METHODS)}")
+    return METHODS[method](bake, floats)

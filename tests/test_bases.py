@@ -1,0 +1,78 @@
+"""SH, Haar and PCA bases: exactness at full budget, orthonormality, storage accounting."""
+import numpy as np
+import pytest
+
+from nbf_addon import bases, envmap, scenes, sphere
+from nbf_addon.bake import BakeJob
+from nbf_addon.shade import ReferenceShader, relative_rmse
+
+
+@pytest.fixture(scope="module")
+def scene_bake():
+    receivers, occluders = scenes.default_scene()
+    s = receivers[0].rasterize(16)
+    return BakeJob(s, scenes.all_triangles(receivers + occluders), np.full((len(s.texel_index), 3), 0.8, np.float32),
+                   16).run()
+
+
+@pytest.fixture(scope="module")
+def light():
+    img = envmap.sanitize(envmap.read_exr(envmap.bundled_hdri("forest"))).radiance
+    return envmap.equirect_to_octahedral(img, 16, sphere.euler_xyz_matrix((0.3, 1.0, -0.4)))
+
+
+def test_real_sh_is_orthonormal_on_the_octahedral_map():
+    y = bases.real_sh(6, sphere.texel_directions(64))
+    gram = y.T @ y * sphere.texel_solid_angle(64)
+    assert np.abs(gram - np.eye(49)).max() < 0.02
+
+
+def test_real_sh_known_values():
+    d = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
+    y = bases.real_sh(1, d)
+    c0, c1 = 0.5 / np.sqrt(np.pi), np.sqrt(3 / (4 * np.pi))
+    assert np.allclose(y[:, 0], c0)
+    # l = 1: index 1 is m = -1 (y), 2 is m = 0 (z), 3 is m = 1 (x), up to the Condon-Shortley sign
+    assert np.allclose(np.abs(y[0, 2]), c1) and np.allclose(np.abs(y[1, 3]), c1) and np.allclose(np.abs(y[2, 1]), c1)
+
+
+@pytest.mark.parametrize("order", [0, 2, 5])
+def test_sh_reproduces_band_limited_light_exactly(scene_bake, order):
+    """A light inside the SH band is shaded like REFERENCE, up to the quadrature of the map."""
+    y = bases.real_sh(order, sphere.texel_directions(16))
+    c = np.random.default_rng(order).normal(size=((order + 1) ** 2, 3))
+    light = (y @ c).astype(np.float32)
+    sh = bases.SHShader(scene_bake, (order + 1) ** 2)
+    ref = ReferenceShader(scene_bake).shade(light)
+    assert relative_rmse(sh.shade(light), ref) < 0.05
+
+
+def test_haar_is_orthonormal_and_inverts():
+    m = np.random.default_rng(0).normal(size=(3, 16, 16))
+    c = bases.haar2d(m)
+    assert np.allclose(bases.ihaar2d(c), m)
+    assert np.allclose((c ** 2).sum(axis=(1, 2)), (m ** 2).sum(axis=(1, 2)))
+
+
+@pytest.mark.parametrize("method", ["HAAR", "PCA"])
+def test_full_budget_equals_reference(scene_bake, light, method):
+    shader = bases.make_shader(method, scene_bake, 2 * 256)
+    assert relative_rmse(shader.shade(light), ReferenceShader(scene_bake).shade(light)) < 1e-4
+
+
+@pytest.mark.parametrize("method", ["SH", "HAAR", "PCA"])
+def test_error_falls_with_budget(scene_bake, light, method):
+    ref = ReferenceShader(scene_bake).shade(light)
+    errors = [relative_rmse(bases.make_shader(method, scene_bake, f).shade(light), ref) for f in (16, 48, 192)]
+    assert errors[0] > errors[1] > errors[2]
+
+
+def test_storage_is_counted_as_the_paper_counts(scene_bake):
+    assert bases.SHShader(scene_bake, 192).floats_used == 169  # order 12: 13^2 <= 192 < 14^2
+    assert bases.HaarShader(scene_bake, 192).floats_used == 192  # 96 kept coefficients, value + index
+    assert bases.PCAShader(scene_bake, 192).floats_used == 192
+
+
+def test_unknown_method_is_a_clear_error(scene_bake):
+    with pytest.raises(Exception, match="unknown method 'SG'"):
+        bases.make_shader("SG", scene_bake)
