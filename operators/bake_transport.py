@@ -9,20 +9,35 @@ from ..nbf_addon.raster import rasterize
 from . import common, extract
 
 
-def prepare_jobs(context) -> tuple[list, list[str]]:
-    """Extract the scene and set up one BakeJob per selected mesh. Raises InputError on bad input."""
+def scene_state(context, objects):
+    """Extracted arrays of each object and its content hash (geometry, UVs, normals, materials,
+    occluders and settings): what a bake depends on. Raises InputError on bad input."""
     scene = context.scene
     settings = scene.nbf
+    size, n = int(settings.texture_size), int(settings.direction_res)
+    depsgraph = context.evaluated_depsgraph_get()
+    occluders = extract.occluder_triangles(scene, context.view_layer, depsgraph)
+    occluder_key = core_bake.content_hash(occluders)
+    states = []
+    for obj in objects:
+        arrays = extract.receiver_arrays(obj, depsgraph)
+        key = core_bake.content_hash(arrays["positions"], arrays["uv"], arrays["normals"],
+                                     extract.material_signature(obj), occluder=occluder_key,
+                                     texture_size=size, direction_res=n)
+        states.append((obj, arrays, key))
+    return states, occluders
+
+
+def prepare_jobs(context) -> tuple[list, list[str]]:
+    """Extract the scene and set up one BakeJob per selected mesh. Raises InputError on bad input."""
+    settings = context.scene.nbf
     objects = common.selected_meshes(context)
     size, n = int(settings.texture_size), int(settings.direction_res)
     if n % 4:
         raise InputError(f"direction_res {n} is not a multiple of 4: use {max(4, n - n % 4)} or {n + 4 - n % 4}")
-    depsgraph = context.evaluated_depsgraph_get()
-    occluders = extract.occluder_triangles(scene, context.view_layer, depsgraph)
-    occluder_key = core_bake.content_hash(occluders)
+    states, occluders = scene_state(context, objects)
     jobs, notes = [], []
-    for obj in objects:
-        arrays = extract.receiver_arrays(obj, depsgraph)
+    for obj, arrays, key in states:
         samples = rasterize(arrays["uv"], arrays["positions"], arrays["normals"], size)
         if not len(samples.texel_index):
             raise InputError(f"'{obj.name}' covers no texel of its UV map (all UV faces have zero area): "
@@ -31,9 +46,6 @@ def prepare_jobs(context) -> tuple[list, list[str]]:
         notes += warnings
         if samples.skipped_faces:
             notes.append(f"'{obj.name}': {samples.skipped_faces} zero-area faces skipped")
-        key = core_bake.content_hash(arrays["positions"], arrays["uv"], arrays["normals"], albedo,
-                                     extract.material_signature(obj), occluder=occluder_key,
-                                     texture_size=size, direction_res=n)
         job = core_bake.BakeJob(samples, occluders, albedo, n, object_name=obj.name, content_hash=key)
         job.uv_name = arrays["uv_name"]
         jobs.append((obj, job))

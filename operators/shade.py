@@ -58,6 +58,15 @@ def light_map(scene, n: int) -> tuple[np.ndarray, list[str]]:
     return light, notes
 
 
+def stale_notes(context, objects) -> list[str]:
+    """Objects whose geometry, materials, occluders or settings changed since their bake."""
+    from .bake_transport import scene_state
+
+    states, _ = scene_state(context, objects)
+    return [f"'{obj.name}' changed since it was baked (geometry, materials, occluders or settings): "
+            "the shading is stale, bake again" for obj, _, key in states if obj.nbf.content_hash != key]
+
+
 def shade_objects(context, objects) -> tuple[str, list[str]]:
     scene = context.scene
     method = scene.nbf.method
@@ -66,6 +75,7 @@ def shade_objects(context, objects) -> tuple[str, list[str]]:
     shaders = [(obj, shader_for(obj, method, int(scene.nbf.budget))) for obj in objects]
     notes = []
     results = []
+    notes += stale_notes(context, objects)
     for obj, shader in shaders:
         if shader.bake.content_hash and obj.nbf.content_hash and shader.bake.content_hash != obj.nbf.content_hash:
             notes.append(f"'{obj.name}': its bake file belongs to another bake; bake again")

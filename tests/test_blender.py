@@ -348,3 +348,20 @@ def test_compressed_methods_shade_close_to_reference(blender, method):
     approx = pixels(bpy, "NBF_Plane")[:, :3]
     err = np.sqrt(((approx - reference) ** 2).sum() / (reference ** 2).sum())
     assert 0 < err < 0.2
+
+
+def test_a_mesh_edited_after_baking_is_reported_stale(blender):
+    bpy = blender
+    recv, occ = setup_scene(bpy)
+    bpy.ops.nbf.bake_transport()
+    bpy.ops.nbf.shade()
+    assert "stale" not in bpy.context.scene.nbf.last_report
+    from nbf.operators import shade as shade_op
+
+    assert shade_op.stale_notes(bpy.context, recv) == []
+    occ[0].location.z += 0.5  # an occluder moved
+    notes = shade_op.stale_notes(bpy.context, recv)
+    assert len(notes) == 1 and "'Plane' changed since it was baked" in notes[0]
+    assert bpy.ops.nbf.shade() == {'FINISHED'}  # still shades, with the warning
+    bpy.ops.nbf.bake_transport()
+    assert shade_op.stale_notes(bpy.context, recv) == []
