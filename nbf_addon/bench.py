@@ -110,8 +110,12 @@ def methods_table(rows: list[dict]) -> str:
     """Mean relative RMSE per method and budget, per evaluation HDRI."""
     envs = list(dict.fromkeys(r["env"] for r in rows))
     keys = list(dict.fromkeys((r["method"], r["floats_per_texel"]) for r in rows if r["method"] != "REFERENCE"))
+    ref = [r for r in rows if r["method"] == "REFERENCE"]
     lines = ["| method | floats/texel | " + " | ".join(envs) + " | relight ms |",
              "| --- | --- | " + " | ".join("---" for _ in envs) + " | --- |"]
+    if ref:
+        lines.append(f"| REFERENCE | {ref[0]['floats_per_texel']} (bits) | " + " | ".join("0%" for _ in envs)
+                     + f" | {ref[0]['relight_ms']:.2f} |")
     for method, floats in keys:
         sel = [r for r in rows if r["method"] == method and r["floats_per_texel"] == floats]
         cells = [f"{100 * np.mean([r['rel_rmse'] for r in sel if r['env'] == e]):.1f}%" for e in envs]
