@@ -2,7 +2,7 @@
 import bpy
 
 from . import operators, panels
-from .operators import properties
+from .operators import live, properties
 
 _CLASSES = operators.CLASSES + panels.CLASSES
 
@@ -15,9 +15,11 @@ def register():
     for cls in _CLASSES:
         bpy.utils.register_class(cls)
     properties.register_properties()
+    live.register_handlers()
 
 
 def unregister():
+    live.unregister_handlers()
     properties.unregister_properties()
     for cls in reversed(_CLASSES):
         # by name, so classes of a previous import of this module (reload scripts) go too

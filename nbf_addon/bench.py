@@ -129,16 +129,37 @@ def relative_rmse(a, b):
     return rel(a, b)
 
 
+def live_bench(size: int = 256, ns=(32, 64), env: str = "city") -> list[dict]:
+    """What a rotation drag costs: the fast rotated light plus a PCA-192 relight, warm medians."""
+    from . import bases
+
+    equirect = envmap.sanitize(envmap.read_exr(envmap.bundled_hdri(env))).radiance
+    rot = sphere.euler_xyz_matrix((0.4, -0.3, 1.2))
+    rows = []
+    for n in ns:
+        _, result = bake_once(size, n, threads=2)
+        fast = envmap.FastRotation(equirect, n)
+        pca = bases.PCAShader(result, 192)
+        light = fast.light(rot)
+        rotate_ms = median_ms(lambda: fast.light(rot))
+        shade_ms = median_ms(lambda: pca.shade(light))
+        rows.append({"texture_size": size, "direction_res": n, "rotate_ms": rotate_ms, "pca192_shade_ms": shade_ms,
+                     "total_ms": rotate_ms + shade_ms})
+    return rows
+
+
 def run_core(quick: bool = False) -> dict:
     if quick:
         return {"machine": machine(), "quick": True,
                 "bake": bake_bench(64, 32, repeat=1), "relight": relight_bench([64, 128], 32),
-                "methods": methods_bench(32, 32, budgets=(16, 192), rotations=1)}
+                "methods": methods_bench(32, 32, budgets=(16, 192), rotations=1),
+                "live": live_bench(64, ns=(32,))}
     return {"machine": machine(), "quick": False,
             "bake": bake_bench(256, 32, repeat=3),
             "bake_large": bake_once(512, 64, threads=2)[0],
             "relight": relight_bench([128, 256], 32),
-            "methods": methods_bench()}
+            "methods": methods_bench(),
+            "live": live_bench()}
 
 
 def markdown(report: dict) -> str:
@@ -160,6 +181,12 @@ def markdown(report: dict) -> str:
     for r in report["relight"]:
         lines.append(f"| {r['texture_size']}² | {r['direction_res']}² | {r['relight_ms']:.1f} | "
                      f"{r['env_resample_ms']:.0f} |")
+    if report.get("live"):
+        lines += ["", "## Live rotation (fast rotated light + PCA-192 relight, warm, median of 15)", "",
+                  "| texels | directions | rotate ms | PCA-192 shade ms | total ms |", "| --- | --- | --- | --- | --- |"]
+        for r in report["live"]:
+            lines.append(f"| {r['texture_size']}² | {r['direction_res']}² | {r['rotate_ms']:.1f} | "
+                         f"{r['pca192_shade_ms']:.1f} | {r['total_ms']:.1f} |")
     if report.get("methods"):
         lines += ["", "## Bases against REFERENCE (evaluation HDRIs, mean relative RMSE over rotations)", "",
                   methods_table(report["methods"])]

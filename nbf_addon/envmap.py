@@ -149,3 +149,45 @@ def bundled_hdri(name: str) -> str:
     if not os.path.isfile(path):
         raise InputError(f"no bundled HDRI named {name!r} in {folder}")
     return path
+
+
+class FastRotation:
+    """Rotated octahedral light maps in milliseconds, for live updates while a rotation is dragged.
+
+    The environment is splatted once, exactly, into an octahedral map `oversample` times finer than
+    the target. Its brightest texels (a sun) are kept apart and splatted, with their exact energy,
+    into the target texel that each lands in after the rotation. The rest, dim and smooth, is
+    gathered: a rotated target texel is the mean of `oversample`^2 lookups of the fine map at R d,
+    d spread evenly over the texel. Each rotation costs a gather, not a full splat. Renders and
+    nbf.shade use the exact `equirect_to_octahedral`.
+    """
+
+    def __init__(self, equirect, n: int, oversample: int = 4, bright_fraction: float = 1 / 256):
+        self.n = n
+        self.fine_n = n * oversample
+        fine = equirect_to_octahedral(equirect, self.fine_n)
+        luminance = fine @ np.array([0.2126, 0.7152, 0.0722], np.float32)
+        m = max(1, int(bright_fraction * len(fine)))
+        self.bright_index = np.argpartition(-luminance, m - 1)[:m]
+        self.bright_dirs = sphere.texel_directions(self.fine_n)[self.bright_index].astype(np.float64)
+        # energy of each bright fine texel, expressed as radiance over one target texel
+        self.bright_value = fine[self.bright_index] * np.float32(oversample ** -2)
+        fine[self.bright_index] = 0.0
+        self.fine = fine
+        g = (np.arange(n * oversample) + 0.5) / (n * oversample)
+        u, v = np.meshgrid(g, g)
+        d = sphere.equal_area_square_to_sphere(u, v)  # (n*k, n*k, 3), k x k per target texel
+        k = oversample
+        self.sub = d.reshape(n, k, n, k, 3).transpose(0, 2, 1, 3, 4).reshape(n * n, k * k, 3)
+        self.k2 = k * k
+
+    def light(self, rotation_matrix) -> np.ndarray:
+        r = np.asarray(rotation_matrix, dtype=np.float64)
+        q = self.sub.reshape(-1, 3) @ r.T  # R d for every sub-direction
+        idx = sphere.direction_to_texel(q, self.fine_n)
+        light = self.fine[idx].reshape(self.n * self.n, self.k2, 3).mean(axis=1)
+        # map direction q lands at world direction R^T q (row form: q @ R)
+        target = sphere.direction_to_texel(self.bright_dirs @ r, self.n)
+        for c in range(3):
+            light[:, c] += np.bincount(target, weights=self.bright_value[:, c], minlength=self.n * self.n)
+        return light.astype(np.float32)

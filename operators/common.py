@@ -59,8 +59,11 @@ def result_image_name(obj) -> str:
     return f"NBF_{obj.name}"
 
 
-def write_result_image(obj, texture: np.ndarray):
-    """texture: (S, S, 4) float32 in bpy row order -> bpy.data.images['NBF_<object>'], packed."""
+def write_result_image(obj, texture: np.ndarray, pack: bool = True):
+    """texture: (S, S, 4) float32 in bpy row order -> bpy.data.images['NBF_<object>'].
+
+    Packed into the .blend unless `pack` is False (live updates: the save_pre handler packs then).
+    """
     s = texture.shape[0]
     name = result_image_name(obj)
     image = bpy.data.images.get(name)
@@ -73,7 +76,8 @@ def write_result_image(obj, texture: np.ndarray):
     image.alpha_mode = 'STRAIGHT'
     image.pixels.foreach_set(np.ascontiguousarray(texture, dtype=np.float32).ravel())
     image.update()
-    image.pack()  # the shaded texture lives in the .blend; it is re-made by every shade
+    if pack:
+        image.pack()  # the shaded texture lives in the .blend
     return image
 
 

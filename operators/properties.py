@@ -1,5 +1,7 @@
 """Scene.nbf and Object.nbf settings (CONTRACT.md: Blender API)."""
 import bpy
+
+from .live import on_setting_change
 from bpy.props import (EnumProperty, FloatProperty, FloatVectorProperty, IntProperty, PointerProperty,
                        StringProperty)
 
@@ -13,19 +15,22 @@ METHODS = [
 
 class NBF_SceneSettings(bpy.types.PropertyGroup):
     env_image: PointerProperty(name="Environment", type=bpy.types.Image,
-                               description="Equirectangular HDR environment that lights the baked objects")
+                               description="Equirectangular HDR environment that lights the baked objects",
+                               update=on_setting_change)
     rotation: FloatVectorProperty(name="Rotation", size=3, subtype='EULER', unit='ROTATION',
                                   description="Environment rotation, Euler XYZ: light from world direction d "
-                                              "is the map's value at R d")
+                                              "is the map's value at R d",
+                                  update=on_setting_change)
     texture_size: IntProperty(name="Texture Size", default=128, min=8, max=4096,
                               description="Texels per side of the baked textures")
     direction_res: IntProperty(name="Direction Resolution", default=32, min=8, max=256, step=4,
                                description="Side of the octahedral map of each spherical function "
                                            "(a multiple of 4)")
     method: EnumProperty(name="Method", items=METHODS, default="REFERENCE",
-                         description="How baked textures are shaded")
+                         description="How baked textures are shaded", update=on_setting_change)
     budget: IntProperty(name="Budget", default=192, min=1, max=4096,
-                        description="Floats per texel for the compressed methods (the paper's budget is 192)")
+                        description="Floats per texel for the compressed methods (the paper's budget is 192)",
+                        update=on_setting_change)
     cache_dir: StringProperty(name="Cache", subtype='DIR_PATH', default="//nbf_cache/",
                               description="Where bakes are stored; '//' is beside the .blend "
                                           "(a temporary folder while the file is unsaved)")

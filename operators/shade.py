@@ -85,6 +85,9 @@ def shade_objects(context, objects) -> tuple[str, list[str]]:
     for obj, shader, radiance in results:
         image = common.write_result_image(obj, to_texture(shader.bake, radiance))
         common.wire_material(obj, image, obj.nbf.uv_map or obj.data.uv_layers.active.name)
+    from . import live
+
+    live.remember(scene)
     ms = (time.perf_counter() - t0) * 1e3
     texels = sum(s.bake.n_texels for _, s in shaders)
     budget = "" if method == "REFERENCE" else f" ({shaders[0][1].floats_used} floats a texel)"

@@ -77,3 +77,23 @@ def test_bundled_hdris_are_found_and_resample_finite():
     path = envmap.bundled_hdri("courtyard")
     light = envmap.equirect_to_octahedral(envmap.sanitize(envmap.read_exr(path)).radiance, 32)
     assert light.shape == (1024, 3) and np.isfinite(light).all() and light.max() > 1
+
+
+@pytest.mark.parametrize("n", [32, 64])
+def test_fast_rotation_keeps_the_energy_and_shades_close_to_the_exact_resample(n):
+    from nbf_addon import datasets, scenes, shade
+    from nbf_addon.bake import BakeJob
+
+    img, _ = sun_equirect(h=256, w=512, value=3.5e4)
+    fast = envmap.FastRotation(img, n)
+    receivers, occluders = scenes.default_scene()
+    s = receivers[0].rasterize(16)
+    ref = shade.ReferenceShader(BakeJob(s, scenes.all_triangles(receivers + occluders),
+                                        np.full((len(s.texel_index), 3), 0.8, np.float32), n).run())
+    rng = np.random.default_rng(3)
+    for _ in range(4):
+        r = datasets.random_rotation(rng)
+        exact = envmap.equirect_to_octahedral(img, n, r)
+        approx = fast.light(r)
+        assert np.allclose(envmap.octahedral_integral(approx, n), envmap.octahedral_integral(exact, n), rtol=0.01)
+        assert shade.relative_rmse(ref.shade(approx), ref.shade(exact)) < 0.1

@@ -1,0 +1,125 @@
+"""The driver pass: re-shade the baked objects whenever the light changes.
+
+- Property update callbacks on scene.nbf's env_image, rotation, method and budget (the N-panel and
+  Python assignments).
+- A frame_change_post handler for keyframes and drivers, which the animation system writes without
+  calling update callbacks: F12 and `blender -b -a` render each frame under its own rotation.
+- A key of everything that decides the light (environment, rotation, method, budget) is kept per
+  scene: when nothing changed, nothing is recomputed.
+
+Interactive updates use envmap.FastRotation (a few ms a rotation, shading within a few percent of the
+exact resample); background runs and renders use the exact resample.
+Only objects shaded before (their NBF_<object> image exists) are re-shaded.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+import bpy
+from bpy.app.handlers import persistent
+
+from ..nbf_addon import envmap, sphere
+from ..nbf_addon.errors import InputError
+from ..nbf_addon.shade import to_texture
+from . import common, extract
+
+_LAST_KEY: dict = {}  # scene pointer -> light key of the last re-shade
+_FAST: dict = {}  # (image key, n) -> FastRotation
+STATS = {"reshades": 0, "skipped": 0}
+
+
+def shaded_objects(scene) -> list:
+    return [o for o in scene.objects if o.type == 'MESH' and getattr(o, "nbf", None) is not None
+            and o.nbf.bake_file and common.result_image_name(o) in bpy.data.images]
+
+
+def light_key(scene):
+    s = scene.nbf
+    image = s.env_image
+    image_key = None if image is None else (image.name, image.filepath_raw, tuple(image.size))
+    return (image_key, tuple(round(float(a), 7) for a in s.rotation), s.method, int(s.budget))
+
+
+def _fast_light(scene, n: int) -> np.ndarray:
+    image = scene.nbf.env_image
+    key = (image.name, image.filepath_raw, tuple(image.size), n)
+    fast = _FAST.get(key)
+    if fast is None:
+        _FAST.clear()  # one environment at a time: the fine map is large
+        fast = _FAST[key] = envmap.FastRotation(envmap.sanitize(extract.environment_equirect(image)).radiance, n)
+    return fast.light(sphere.euler_xyz_matrix(scene.nbf.rotation))
+
+
+def reshade(scene, exact: bool) -> bool:
+    """Re-shade the scene's shaded objects if the light changed; True when it did work."""
+    from . import shade as shade_op
+
+    objects = shaded_objects(scene)
+    key = light_key(scene)
+    last = _LAST_KEY.get(scene.as_pointer())
+    # an exact result also satisfies an interactive request for the same light
+    if not objects or scene.nbf.env_image is None or last in ((key, exact), (key, True)):
+        STATS["skipped"] += 1
+        return False
+    for obj in objects:
+        shader = shade_op.shader_for(obj, scene.nbf.method, int(scene.nbf.budget))
+        light = shade_op.light_map(scene, shader.n)[0] if exact else _fast_light(scene, shader.n)
+        common.write_result_image(obj, to_texture(shader.bake, shader.shade(light)), pack=False)
+    _LAST_KEY[scene.as_pointer()] = (key, exact)
+    STATS["reshades"] += 1
+    return True
+
+
+def remember(scene) -> None:
+    """An explicit, exact shade happened: the live pass has nothing to redo for this light."""
+    _LAST_KEY[scene.as_pointer()] = (light_key(scene), True)
+
+
+def _safe_reshade(scene, exact):
+    try:
+        reshade(scene, exact)
+    except InputError as e:  # a handler must never raise into Blender: show it in the panel
+        scene.nbf.last_report = f"Live update skipped: {e}"
+
+
+def on_setting_change(self, context):
+    scene = getattr(context, "scene", None)
+    if scene is not None:
+        _safe_reshade(scene, exact=bpy.app.background)
+
+
+@persistent
+def on_frame_change(scene, depsgraph=None):
+    _safe_reshade(scene, exact=bpy.app.background or bool(bpy.app.is_job_running("RENDER")))
+
+
+@persistent
+def on_save(*_args):
+    """Pack the NBF textures that live updates changed, so the .blend holds what the viewport shows."""
+    for image in bpy.data.images:
+        if image.name.startswith("NBF_") and image.is_dirty:
+            image.pack()
+
+
+@persistent
+def on_load(*_args):
+    _LAST_KEY.clear()
+    _FAST.clear()
+
+
+HANDLERS = ((bpy.app.handlers.frame_change_post, on_frame_change), (bpy.app.handlers.save_pre, on_save),
+            (bpy.app.handlers.load_post, on_load))
+
+
+def register_handlers():
+    unregister_handlers()
+    for handlers, fn in HANDLERS:
+        handlers.append(fn)
+
+
+def unregister_handlers():
+    for handlers, fn in HANDLERS:
+        # by name, so handlers of a previous import of this module (reload scripts) go too
+        for h in [h for h in handlers if getattr(h, "__name__", "") == fn.__name__
+                  and getattr(h, "__module__", "").endswith("operators.live")]:
+            handlers.remove(h)

@@ -1,0 +1,116 @@
+"""The driver pass: re-shade on rotation, keyframe and environment changes, and only then."""
+import numpy as np
+import pytest
+
+from test_blender import pixels, setup_scene
+
+
+@pytest.fixture
+def live_scene(blender):
+    bpy = blender
+    import conftest
+
+    live = conftest.extension_module().operators.live
+    recv, _ = setup_scene(bpy, size=16, n=16, rotation=(0.0, 0.0, 0.0))
+    bpy.ops.nbf.bake_transport()
+    bpy.ops.nbf.shade()
+    return bpy, live
+
+
+def test_a_rotation_change_reshades_and_the_same_value_does_not(live_scene):
+    bpy, live = live_scene
+    before = pixels(bpy, "NBF_Plane").copy()
+    count = live.STATS["reshades"]
+    bpy.context.scene.nbf.rotation = (0.0, 0.0, 2.0)
+    assert live.STATS["reshades"] == count + 1
+    after = pixels(bpy, "NBF_Plane").copy()
+    assert not np.allclose(after, before)
+    bpy.context.scene.nbf.rotation = (0.0, 0.0, 2.0)  # unchanged
+    assert live.STATS["reshades"] == count + 1
+    assert np.array_equal(pixels(bpy, "NBF_Plane"), after)
+
+
+def test_live_result_equals_an_explicit_shade_in_background(live_scene):
+    bpy, live = live_scene
+    bpy.context.scene.nbf.rotation = (0.7, -0.2, 1.3)
+    driven = pixels(bpy, "NBF_Plane").copy()
+    bpy.ops.nbf.shade()
+    assert np.allclose(pixels(bpy, "NBF_Plane"), driven, rtol=1e-6, atol=1e-7)
+
+
+def test_keyframed_rotation_reshades_frame_by_frame(live_scene):
+    bpy, live = live_scene
+    scene = bpy.context.scene
+    scene.nbf.rotation = (0.0, 0.0, 0.0)
+    scene.keyframe_insert('nbf.rotation', frame=1)
+    scene.nbf.rotation = (0.0, 0.0, 3.0)
+    scene.keyframe_insert('nbf.rotation', frame=11)
+    scene.frame_set(1)
+    at_1 = pixels(bpy, "NBF_Plane").copy()
+    count = live.STATS["reshades"]
+    scene.frame_set(6)
+    assert live.STATS["reshades"] == count + 1
+    assert scene.nbf.rotation[2] == pytest.approx(1.5, abs=0.3)
+    at_6 = pixels(bpy, "NBF_Plane").copy()
+    assert not np.allclose(at_6, at_1)
+    bpy.ops.nbf.shade()  # the exact shade at frame 6's rotation matches what the handler made
+    assert np.allclose(pixels(bpy, "NBF_Plane"), at_6, rtol=1e-6, atol=1e-7)
+    scene.frame_set(1)
+    assert np.allclose(pixels(bpy, "NBF_Plane"), at_1, rtol=1e-6, atol=1e-7)
+
+
+def test_frame_change_without_animation_does_nothing(live_scene):
+    bpy, live = live_scene
+    count = live.STATS["reshades"]
+    for f in (2, 3, 4):
+        bpy.context.scene.frame_set(f)
+    assert live.STATS["reshades"] == count
+
+
+def test_an_environment_swap_reshades(live_scene):
+    bpy, live = live_scene
+    import blender_scene
+
+    before = pixels(bpy, "NBF_Plane").copy()
+    count = live.STATS["reshades"]
+    bpy.context.scene.nbf.env_image = blender_scene.load_env("studio")
+    assert live.STATS["reshades"] == count + 1
+    assert not np.allclose(pixels(bpy, "NBF_Plane"), before)
+
+
+def test_method_change_reshades(live_scene):
+    bpy, live = live_scene
+    count = live.STATS["reshades"]
+    bpy.context.scene.nbf.method = 'PCA'
+    assert live.STATS["reshades"] == count + 1
+
+
+def test_handlers_are_registered_once_and_removed(live_scene):
+    bpy, live = live_scene
+    import conftest
+
+    ext = conftest.extension_module()
+
+    def ours():
+        return [h for hs in (bpy.app.handlers.frame_change_post, bpy.app.handlers.save_pre,
+                             bpy.app.handlers.load_post) for h in hs if h.__module__.endswith("operators.live")]
+
+    for _ in range(3):
+        ext.register()
+    assert len(ours()) == 3
+    ext.unregister()
+    assert ours() == []
+    ext.register()
+    assert len(ours()) == 3
+
+
+def test_unshaded_objects_are_left_alone(blender):
+    bpy = blender
+    import conftest
+
+    live = conftest.extension_module().operators.live
+    setup_scene(bpy)
+    bpy.ops.nbf.bake_transport()  # baked but never shaded
+    count = live.STATS["reshades"]
+    bpy.context.scene.nbf.rotation = (0.1, 0.2, 0.3)
+    assert live.STATS["reshades"] == count and "NBF_Plane" not in bpy.data.images
