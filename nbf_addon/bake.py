@@ -157,6 +157,15 @@ class BakeResult:
             raise InputError(f"cannot read bake {os.path.basename(path)} ({e}): bake again") from e
 
 
+def stored_hash(path: str) -> str | None:
+    """The content hash inside a bake file, reading only that entry; None when unreadable."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            return str(z["content_hash"])
+    except Exception:
+        return None
+
+
 class BakeJob:
     """A visibility bake in bounded chunks, so a modal operator can step it and cancel between steps.
 

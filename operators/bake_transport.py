@@ -28,16 +28,28 @@ def scene_state(context, objects):
     return states, occluders
 
 
-def prepare_jobs(context) -> tuple[list, list[str]]:
-    """Extract the scene and set up one BakeJob per selected mesh. Raises InputError on bad input."""
+def unchanged(scene, obj, key: str) -> bool:
+    """The object's bake file exists and was made from exactly this geometry, materials and settings."""
+    path = common.resolve(obj.nbf.bake_file)
+    return (bool(path) and path == common.bake_path(scene, obj) and obj.nbf.content_hash == key
+            and core_bake.stored_hash(path) == key)
+
+
+def prepare_jobs(context, force: bool = False) -> tuple[list, list[str], list]:
+    """Extract the scene and set up one BakeJob per selected mesh that changed since its bake.
+
+    Returns (jobs, notes, skipped objects). Raises InputError on bad input."""
     settings = context.scene.nbf
     objects = common.selected_meshes(context)
     size, n = int(settings.texture_size), int(settings.direction_res)
     if n % 4:
         raise InputError(f"direction_res {n} is not a multiple of 4: use {max(4, n - n % 4)} or {n + 4 - n % 4}")
     states, occluders = scene_state(context, objects)
-    jobs, notes = [], []
+    jobs, notes, skipped = [], [], []
     for obj, arrays, key in states:
+        if not force and unchanged(context.scene, obj, key):
+            skipped.append(obj)
+            continue
         samples = rasterize(arrays["uv"], arrays["positions"], arrays["normals"], size)
         if not len(samples.texel_index):
             raise InputError(f"'{obj.name}' covers no texel of its UV map (all UV faces have zero area): "
@@ -49,13 +61,13 @@ def prepare_jobs(context) -> tuple[list, list[str]]:
         job = core_bake.BakeJob(samples, occluders, albedo, n, object_name=obj.name, content_hash=key)
         job.uv_name = arrays["uv_name"]
         jobs.append((obj, job))
-    return jobs, notes
+    return jobs, notes, skipped
 
 
-def finish_jobs(context, jobs) -> str:
+def finish_jobs(context, jobs, skipped=()) -> str:
     """Save each finished bake atomically and link it from the object; returns the summary line."""
     scene = context.scene
-    rays = texels = skipped = 0
+    rays = texels = skipped_texels = 0
     seconds = 0.0
     backend = threads = None
     for obj, job in jobs:
@@ -68,14 +80,19 @@ def finish_jobs(context, jobs) -> str:
         st = result.stats
         rays += st["rays"]
         texels += st["covered_texels"]
-        skipped += st["uncovered_texels"]
+        skipped_texels += st["uncovered_texels"]
         seconds += st["seconds"]
         backend, threads = st["backend"], st["threads"]
     n = jobs[0][1].n if jobs else 0
     rate = rays / seconds / 1e6 if seconds > 0 else 0.0
-    return (f"Baked {len(jobs)} object(s): {texels} texels x {n * n} directions, {rays / 1e6:.1f} M rays in "
-            f"{seconds:.2f} s ({rate:.1f} M rays/s, {backend}, {threads} threads); "
-            f"{skipped} uncovered texels skipped")
+    parts = []
+    if jobs:
+        parts.append(f"Baked {len(jobs)} object(s): {texels} texels x {n * n} directions, {rays / 1e6:.1f} M rays "
+                     f"in {seconds:.2f} s ({rate:.1f} M rays/s, {backend}, {threads} threads)")
+        parts.append(f"{skipped_texels} uncovered texels skipped")
+    if skipped:
+        parts.append(f"{len(skipped)} unchanged object(s) not re-baked: {', '.join(o.name for o in skipped[:4])}")
+    return "; ".join(parts)
 
 
 class NBF_OT_bake_transport(bpy.types.Operator):
@@ -84,6 +101,9 @@ class NBF_OT_bake_transport(bpy.types.Operator):
     bl_idname = "nbf.bake_transport"
     bl_label = "Bake Transport"
     bl_options = {'REGISTER', 'UNDO'}
+
+    force: bpy.props.BoolProperty(name="Force", default=False,
+                                  description="Bake again even when nothing changed since the last bake")
 
     @classmethod
     def poll(cls, context):
@@ -96,7 +116,7 @@ class NBF_OT_bake_transport(bpy.types.Operator):
     def execute(self, context):
         wm = context.window_manager
         try:
-            jobs, notes = prepare_jobs(context)
+            jobs, notes, skipped = prepare_jobs(context, self.force)
             self._report_notes(notes)
             total = sum(j.n_texels for _, j in jobs)
             done = 0
@@ -108,7 +128,7 @@ class NBF_OT_bake_transport(bpy.types.Operator):
                     done += job.n_texels
             finally:
                 wm.progress_end()
-            message = finish_jobs(context, jobs)
+            message = finish_jobs(context, jobs, skipped)
         except InputError as e:
             self.report({'ERROR'}, str(e))
             return {'CANCELLED'}
@@ -121,11 +141,13 @@ class NBF_OT_bake_transport(bpy.types.Operator):
         if bpy.app.background or context.window is None:
             return self.execute(context)
         try:
-            self._jobs, notes = prepare_jobs(context)
+            self._jobs, notes, self._skipped = prepare_jobs(context, self.force)
         except InputError as e:
             self.report({'ERROR'}, str(e))
             return {'CANCELLED'}
         self._report_notes(notes)
+        if not self._jobs:
+            return self.execute(context)
         self._index = 0
         self._total = sum(j.n_texels for _, j in self._jobs)
         wm = context.window_manager
@@ -167,7 +189,7 @@ class NBF_OT_bake_transport(bpy.types.Operator):
         if self._index < len(self._jobs):
             return {'RUNNING_MODAL'}
         try:
-            message = finish_jobs(context, self._jobs)
+            message = finish_jobs(context, self._jobs, self._skipped)
         except InputError as e:
             self._end(context)
             self.report({'ERROR'}, str(e))

@@ -5,6 +5,11 @@ from .live import on_setting_change
 from bpy.props import (EnumProperty, FloatProperty, FloatVectorProperty, IntProperty, PointerProperty,
                        StringProperty)
 
+# Blender 5 warns about '//' paths unless a property declares it supports them; older versions
+# have no such option (nor the warning).
+_RELATIVE = ({'PATH_SUPPORTS_BLEND_RELATIVE'}
+             if "is_path_supports_blend_relative" in bpy.types.Property.bl_rna.properties else set())
+
 METHODS = [
     ("REFERENCE", "Reference", "Exact discrete integral of light x transport (exact, the slowest)"),
     ("PCA", "PCA", "Principal components of this scene's transport (Sloan 2003), Budget coefficients a texel"),
@@ -31,7 +36,7 @@ class NBF_SceneSettings(bpy.types.PropertyGroup):
     budget: IntProperty(name="Budget", default=192, min=1, max=4096,
                         description="Floats per texel for the compressed methods (the paper's budget is 192)",
                         update=on_setting_change)
-    cache_dir: StringProperty(name="Cache", subtype='DIR_PATH', default="//nbf_cache/",
+    cache_dir: StringProperty(name="Cache", subtype='DIR_PATH', default="//nbf_cache/", options=_RELATIVE,
                               description="Where bakes are stored; '//' is beside the .blend "
                                           "(a temporary folder while the file is unsaved)")
     # status shown in the panel
@@ -41,7 +46,7 @@ class NBF_SceneSettings(bpy.types.PropertyGroup):
 
 
 class NBF_ObjectSettings(bpy.types.PropertyGroup):
-    bake_file: StringProperty(name="Bake file", subtype='FILE_PATH',
+    bake_file: StringProperty(name="Bake file", subtype='FILE_PATH', options=_RELATIVE,
                               description="Bake of this object's visibility and transport")
     content_hash: StringProperty(name="Content hash",
                                  description="Hash of geometry, materials and settings at bake time")

@@ -125,3 +125,23 @@ def test_bake_file_round_trip_and_bad_files(tmp_path):
     (tmp_path / "bad.npz").write_bytes(b"not a zip")
     with pytest.raises(InputError, match="bake again"):
         BakeResult.load(str(tmp_path / "bad.npz"))
+
+
+def test_a_write_that_fails_midway_leaves_the_old_bake_intact(tmp_path, monkeypatch):
+    receivers, occluders = scenes.default_scene()
+    s = receivers[0].rasterize(8)
+    r = bake(s, scenes.all_triangles(receivers + occluders), 8, object_name="Plane", content_hash="old")
+    path = str(tmp_path / "Plane.nbfbake.npz")
+    r.save(path)
+    before = open(path, "rb").read()
+
+    def broken_savez(f, **arrays):
+        f.write(b"PK\x03\x04 half a file")
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(np, "savez", broken_savez)
+    r.content_hash = "new"
+    with pytest.raises(OSError):
+        r.save(path)
+    assert open(path, "rb").read() == before
+    assert [p.name for p in tmp_path.iterdir()] == ["Plane.nbfbake.npz"]  # the temporary file is gone

@@ -365,3 +365,80 @@ def test_a_mesh_edited_after_baking_is_reported_stale(blender):
     assert bpy.ops.nbf.shade() == {'FINISHED'}  # still shades, with the warning
     bpy.ops.nbf.bake_transport()
     assert shade_op.stale_notes(bpy.context, recv) == []
+
+
+def test_an_unchanged_scene_is_not_baked_again(blender):
+    bpy = blender
+    recv, _ = setup_scene(bpy)
+    bpy.ops.nbf.bake_transport()
+    path = bpy.path.abspath(recv[0].nbf.bake_file)
+    stamp = os.stat(path).st_mtime_ns
+    assert bpy.ops.nbf.bake_transport() == {'FINISHED'}
+    assert "1 unchanged object(s) not re-baked: Plane" in bpy.context.scene.nbf.last_report
+    assert os.stat(path).st_mtime_ns == stamp
+    bpy.ops.nbf.bake_transport(force=True)
+    assert os.stat(path).st_mtime_ns != stamp and "Baked 1 object" in bpy.context.scene.nbf.last_report
+    # a material change is a change
+    stamp = os.stat(path).st_mtime_ns
+    recv[0].material_slots[0].material.node_tree.nodes["Diffuse BSDF"].inputs["Color"].default_value = (0.2, 0.4, 0.6, 1)
+    bpy.ops.nbf.bake_transport()
+    assert os.stat(path).st_mtime_ns != stamp
+    # and so is a setting
+    stamp = os.stat(path).st_mtime_ns
+    bpy.context.scene.nbf.texture_size = 8
+    bpy.ops.nbf.bake_transport()
+    assert os.stat(path).st_mtime_ns != stamp
+
+
+def test_an_unwritable_cache_folder_is_a_clear_error_and_keeps_earlier_bakes(blender, tmp_path):
+    bpy = blender
+    recv, _ = setup_scene(bpy)
+    bpy.ops.nbf.bake_transport()
+    good = recv[0].nbf.bake_file
+    blocker = tmp_path / "a_file"
+    blocker.write_text("not a folder")
+    bpy.context.scene.nbf.cache_dir = str(blocker / "cache") + "/"
+    with pytest.raises(RuntimeError, match="cannot write to"):
+        bpy.ops.nbf.bake_transport(force=True)
+    assert recv[0].nbf.bake_file == good and os.path.isfile(bpy.path.abspath(good))
+
+
+def test_saved_file_links_bakes_relatively_and_reopens(blender, tmp_path):
+    bpy = blender
+    recv, _ = setup_scene(bpy)
+    bpy.context.scene.nbf.cache_dir = "//nbf_cache/"
+    blend = str(tmp_path / "project" / "scene.blend")
+    os.makedirs(os.path.dirname(blend))
+    bpy.ops.wm.save_as_mainfile(filepath=blend)
+    bpy.ops.nbf.bake_transport()
+    bpy.ops.nbf.shade()
+    assert bpy.data.objects["Plane"].nbf.bake_file == "//nbf_cache/Plane.nbfbake.npz"
+    before = pixels(bpy, "NBF_Plane").copy()
+    bpy.ops.wm.save_mainfile()
+    # move the whole project: the relative link still resolves
+    moved = tmp_path / "moved"
+    os.rename(tmp_path / "project", moved)
+    bpy.ops.wm.open_mainfile(filepath=str(moved / "scene.blend"))
+    assert np.allclose(pixels(bpy, "NBF_Plane"), before)  # the packed texture came back
+    for o in bpy.context.scene.objects:
+        o.select_set(o.name == "Plane")
+    assert bpy.ops.nbf.shade() == {'FINISHED'}
+    assert np.allclose(pixels(bpy, "NBF_Plane"), before, rtol=1e-5, atol=1e-6)
+
+
+def test_a_renamed_object_keeps_its_bake(blender):
+    bpy = blender
+    recv, _ = setup_scene(bpy)
+    bpy.ops.nbf.bake_transport()
+    recv[0].name = "Floor"
+    assert bpy.ops.nbf.shade() == {'FINISHED'}
+    assert "NBF_Floor" in bpy.data.images
+
+
+def test_a_packed_environment_image_works(blender):
+    bpy = blender
+    setup_scene(bpy)
+    bpy.context.scene.nbf.env_image.pack()
+    bpy.ops.nbf.bake_transport()
+    assert bpy.ops.nbf.shade() == {'FINISHED'}
+    assert pixels(bpy, "NBF_Plane")[:, :3].max() > 0
