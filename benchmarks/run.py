@@ -38,6 +38,50 @@ def cycles_ao_seconds(size: int, samples: int) -> float:
     return time.perf_counter() - t0
 
 
+def cycles_rebake(size: int, samples_list, env: str = "night", rotation=(0.5, -0.4, 1.1), n: int = 64) -> dict:
+    """Cycles DIFFUSE {DIRECT, COLOR} rebakes at several sample counts against NBF relights.
+
+    Errors are against the Cycles bake at the highest sample count (the converged reference) and,
+    for NBF's methods, also against REFERENCE (the exact discrete integral at n^2 directions).
+    """
+    import blender_scene
+    import numpy as np
+
+    from nbf_addon import bases, envmap, sphere
+    from nbf_addon.bake import BakeJob
+    from nbf_addon.raster import erode
+    from nbf_addon.shade import ReferenceShader, relative_rmse
+
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    recv, _ = blender_scene.default_scene()
+    blender_scene.cycles_world(blender_scene.load_env(env), rotation)
+    scene = bpy.context.scene
+    scene.render.threads_mode = 'FIXED'
+    scene.render.threads = 2
+    rows, images = [], {}
+    for samples in samples_list:
+        t0 = time.perf_counter()
+        images[samples] = blender_scene.cycles_diffuse_bake(recv[0], size, samples)[:, :3]
+        rows.append({"method": f"Cycles {samples} spp", "seconds": time.perf_counter() - t0})
+    converged = images[max(samples_list)]
+    samples_, tris = bench.default_scene_samples(size)
+    bake = BakeJob(samples_, tris, np.full((len(samples_.texel_index), 3), 0.8, np.float32), n).run()
+    inner = erode(samples_.covered, 2).ravel()[samples_.texel_index]
+    conv = converged[samples_.texel_index]
+    for row, samples in zip(rows, samples_list):
+        row["rel_rmse_vs_converged"] = relative_rmse(images[samples][samples_.texel_index][inner], conv[inner])
+    img = envmap.sanitize(envmap.read_exr(envmap.bundled_hdri(env))).radiance
+    light = envmap.equirect_to_octahedral(img, n, sphere.euler_xyz_matrix(rotation))
+    reference = ReferenceShader(bake)
+    exact = reference.shade(light)
+    for name, shader in (("REFERENCE", reference), ("PCA 192", bases.PCAShader(bake, 192))):
+        out = shader.shade(light)
+        rows.append({"method": name, "seconds": bench.median_ms(lambda: shader.shade(light)) / 1e3,
+                     "rel_rmse_vs_converged": relative_rmse(out[inner], conv[inner]),
+                     "rel_rmse_vs_reference": relative_rmse(out, exact)})
+    return {"texture_size": size, "env": env, "rotation": list(rotation), "direction_res": n, "rows": rows}
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true")
@@ -52,6 +96,7 @@ def main():
     nbf_row = next(r for r in report["bake"] if r["threads"] == 2 and r["scene"] == "default")
     report["cycles_ao"] = {"texture_size": size, "samples": samples, "seconds": cycles_ao_seconds(size, samples),
                            "nbf_seconds": nbf_row["seconds"], "nbf_rays_per_texel": nbf_row["rays"] / size ** 2}
+    report["cycles_rebake"] = cycles_rebake(64 if a.quick else 128, (16, 64) if a.quick else (16, 64, 256, 1024, 4096))
     bench.write(report, a.out)
     print(bench.markdown(report))
 

@@ -181,6 +181,16 @@ def markdown(report: dict) -> str:
     for r in report["relight"]:
         lines.append(f"| {r['texture_size']}² | {r['direction_res']}² | {r['relight_ms']:.1f} | "
                      f"{r['env_resample_ms']:.0f} |")
+    if report.get("cycles_rebake"):
+        c = report["cycles_rebake"]
+        top = max(int(r["method"].split()[1]) for r in c["rows"] if r["method"].startswith("Cycles"))
+        lines += ["", f"## Relight against a Cycles rebake ({c['texture_size']}² texels, {c['env']}, "
+                      f"{c['direction_res']}² directions; converged = Cycles {top} spp)", "",
+                  "| method | seconds | rel. RMSE vs converged Cycles | rel. RMSE vs REFERENCE |",
+                  "| --- | --- | --- | --- |"]
+        for r in c["rows"]:
+            ref = f"{100 * r['rel_rmse_vs_reference']:.2f}%" if "rel_rmse_vs_reference" in r else ""
+            lines.append(f"| {r['method']} | {r['seconds']:.4g} | {100 * r['rel_rmse_vs_converged']:.2f}% | {ref} |")
     if report.get("live"):
         lines += ["", "## Live rotation (fast rotated light + PCA-192 relight, warm, median of 15)", "",
                   "| texels | directions | rotate ms | PCA-192 shade ms | total ms |", "| --- | --- | --- | --- | --- |"]
