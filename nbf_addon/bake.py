@@ -110,10 +110,26 @@ class BakeResult:
     visibility_bits: np.ndarray  # (n, N*N/8) uint8, np.packbits of V over directions
     content_hash: str = ""
     stats: dict = field(default_factory=dict)
+    glossy_tint: np.ndarray | None = None  # (n, 3) float32: Glossy BSDF colour, 0 on diffuse texels
+    roughness: np.ndarray | None = None  # (n,) float32
+
+    def __post_init__(self):
+        if self.glossy_tint is None:
+            self.glossy_tint = np.zeros((len(self.texel_index), 3), np.float32)
+        if self.roughness is None:
+            self.roughness = np.zeros(len(self.texel_index), np.float32)
 
     @property
     def n_texels(self) -> int:
         return len(self.texel_index)
+
+    @property
+    def has_glossy(self) -> bool:
+        return bool(np.any(self.glossy_tint > 0))
+
+    @property
+    def has_diffuse(self) -> bool:
+        return bool(np.any(self.albedo > 0))
 
     def visibility(self, start: int = 0, stop: int | None = None) -> np.ndarray:
         """(m, N*N) uint8 visibility of texels start:stop."""
@@ -134,7 +150,7 @@ class BakeResult:
         meta = np.array([FORMAT_VERSION, self.texture_size, self.direction_res], dtype=np.int64)
         io.atomic_savez(path, meta=meta, texel_index=self.texel_index.astype(np.int64),
                         position=self.position, normal=self.normal, albedo=self.albedo,
-                        visibility_bits=self.visibility_bits,
+                        visibility_bits=self.visibility_bits, glossy_tint=self.glossy_tint, roughness=self.roughness,
                         object_name=np.array(self.object_name), content_hash=np.array(self.content_hash))
 
     @classmethod
@@ -150,7 +166,9 @@ class BakeResult:
                 return cls(object_name=str(z["object_name"]), texture_size=int(meta[1]),
                            direction_res=int(meta[2]), texel_index=z["texel_index"], position=z["position"],
                            normal=z["normal"], albedo=z["albedo"], visibility_bits=z["visibility_bits"],
-                           content_hash=str(z["content_hash"]))
+                           content_hash=str(z["content_hash"]),
+                           glossy_tint=z["glossy_tint"] if "glossy_tint" in z.files else None,
+                           roughness=z["roughness"] if "roughness" in z.files else None)
         except InputError:
             raise
         except Exception as e:
@@ -175,7 +193,8 @@ class BakeJob:
 
     def __init__(self, samples: TexelSamples, occluder_triangles: np.ndarray, albedo: np.ndarray,
                  direction_res: int, object_name: str = "", backend: str = "auto",
-                 threads: int | None = None, chunk_rays: int = 1 << 21, content_hash: str = ""):
+                 threads: int | None = None, chunk_rays: int = 1 << 21, content_hash: str = "",
+                 glossy_tint: np.ndarray | None = None, roughness: np.ndarray | None = None):
         if direction_res < 4 or direction_res % 4:
             raise InputError(f"direction_res must be a multiple of 4 and at least 4, got {direction_res}")
         self.samples = samples
@@ -192,6 +211,7 @@ class BakeJob:
         self.bits = np.zeros((n_tex, (self.n * self.n + 7) // 8), dtype=np.uint8)
         self.origins = (samples.position + self.offset * samples.geometric_normal.astype(np.float64)).astype(np.float32)
         self.albedo = np.asarray(albedo, dtype=np.float32)
+        self.glossy_tint, self.roughness = glossy_tint, roughness
         self.object_name = object_name
         self.content_hash = content_hash
         self.cursor = 0
@@ -263,6 +283,7 @@ class BakeJob:
             object_name=self.object_name, texture_size=s.size, direction_res=self.n,
             texel_index=s.texel_index, position=s.position.astype(np.float32), normal=s.normal,
             albedo=self.albedo, visibility_bits=self.bits, content_hash=self.content_hash,
+            glossy_tint=self.glossy_tint, roughness=self.roughness,
             stats={"backend": self.occlusion.name, "threads": self.threads, "rays": self.rays,
                    "covered_texels": self.n_texels, "skipped_faces": s.skipped_faces,
                    "uncovered_texels": s.size * s.size - self.n_texels, "seconds": seconds,

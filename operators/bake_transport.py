@@ -54,11 +54,12 @@ def prepare_jobs(context, force: bool = False) -> tuple[list, list[str], list]:
         if not len(samples.texel_index):
             raise InputError(f"'{obj.name}' covers no texel of its UV map (all UV faces have zero area): "
                              "unwrap it again")
-        albedo, warnings = extract.texel_albedo(obj, arrays["material_index"], samples)
+        albedo, tint, roughness, warnings = extract.texel_materials(obj, arrays["material_index"], samples)
         notes += warnings
         if samples.skipped_faces:
             notes.append(f"'{obj.name}': {samples.skipped_faces} zero-area faces skipped")
-        job = core_bake.BakeJob(samples, occluders, albedo, n, object_name=obj.name, content_hash=key)
+        job = core_bake.BakeJob(samples, occluders, albedo, n, object_name=obj.name, content_hash=key,
+                                glossy_tint=tint, roughness=roughness)
         job.uv_name = arrays["uv_name"]
         jobs.append((obj, job))
     return jobs, notes, skipped

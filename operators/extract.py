@@ -131,14 +131,28 @@ def _sample_image(image, uv) -> np.ndarray:
             + (px[y1, x0] * (1 - fx) + px[y1, x1] * fx) * fy)
 
 
-def texel_albedo(obj, material_index: np.ndarray, samples) -> tuple[np.ndarray, list[str]]:
-    """(n, 3) linear albedo per covered texel from each slot's Diffuse/Principled colour or image.
+def _socket_color(material, socket, uv, warnings):
+    """(n, 3) colour of a colour socket at the texels' UVs: its image texture, else its value."""
+    linked = socket.links[0].from_node if socket.is_linked else None
+    if linked is not None and linked.type == 'TEX_IMAGE' and linked.image is not None:
+        return _sample_image(linked.image, uv.astype(np.float64))
+    if linked is not None:
+        warnings.append(f"material '{material.name}': {socket.name} is driven by a '{linked.type}' node; "
+                        "its unlinked value is used")
+    return np.broadcast_to(np.array(socket.default_value[:3], dtype=np.float32), (len(uv), 3))
 
-    Returns the albedo and a list of warnings for slots whose surface is not understood (those
-    texels get DEFAULT_ALBEDO).
+
+def texel_materials(obj, material_index: np.ndarray, samples):
+    """Per covered texel: diffuse albedo (n, 3), glossy tint (n, 3), roughness (n,), and warnings.
+
+    A Diffuse BSDF's Color or a Principled BSDF's Base Color gives the albedo (Principled is shaded
+    as diffuse for now); a Glossy BSDF gives a GGX glossy tint and roughness. Anything else is
+    diffuse DEFAULT_ALBEDO, with a warning.
     """
     n = len(samples.texel_index)
     albedo = np.tile(np.array(DEFAULT_ALBEDO, dtype=np.float32), (n, 1))
+    tint = np.zeros((n, 3), np.float32)
+    roughness = np.zeros(n, np.float32)
     warnings = []
     slot_of_texel = material_index[samples.triangle]
     slots = obj.material_slots
@@ -147,27 +161,34 @@ def texel_albedo(obj, material_index: np.ndarray, samples) -> tuple[np.ndarray, 
         sel = slot_of_texel == slot_index
         if material is None:
             continue
+        node = _surface_bsdf(material)
+        if node is not None and node.type == 'BSDF_GLOSSY':
+            if node.distribution != 'GGX':
+                warnings.append(f"material '{material.name}': {node.distribution} Glossy is shaded as "
+                                "single-scatter GGX")
+            if node.inputs["Roughness"].is_linked:
+                warnings.append(f"material '{material.name}': a linked Roughness uses its unlinked value")
+            albedo[sel] = 0.0
+            tint[sel] = _socket_color(material, node.inputs["Color"], samples.uv[sel], warnings)
+            roughness[sel] = float(node.inputs["Roughness"].default_value)
+            continue
         socket = _albedo_input(material)
         if socket is None:
-            warnings.append(f"material '{material.name}' has no Diffuse or Principled BSDF at its output: "
+            warnings.append(f"material '{material.name}' has no Diffuse, Principled or Glossy BSDF at its output: "
                             f"albedo {DEFAULT_ALBEDO[0]} assumed")
             continue
-        linked = socket.links[0].from_node if socket.is_linked else None
-        if linked is not None and linked.type == 'TEX_IMAGE' and linked.image is not None:
-            albedo[sel] = _sample_image(linked.image, samples.uv[sel].astype(np.float64))
-        elif linked is not None:
-            warnings.append(f"material '{material.name}': albedo input is driven by a '{linked.type}' node; "
-                            "its unlinked colour is used")
-            albedo[sel] = np.array(socket.default_value[:3], dtype=np.float32)
-        else:
-            albedo[sel] = np.array(socket.default_value[:3], dtype=np.float32)
-    return albedo.astype(np.float32), warnings
+        albedo[sel] = _socket_color(material, socket, samples.uv[sel], warnings)
+    return albedo.astype(np.float32), tint, roughness, warnings
 
 
 def material_signature(obj) -> np.ndarray:
     """Albedo-relevant material state as numbers, for the content hash."""
     vals = []
     for slot in obj.material_slots:
+        node = _surface_bsdf(slot.material)
+        if node is not None and node.type == 'BSDF_GLOSSY':
+            vals += [2.0, *node.inputs["Color"].default_value[:3], node.inputs["Roughness"].default_value]
+            continue
         socket = _albedo_input(slot.material)
         if socket is None:
             vals += [-1.0, -1.0, -1.0]

@@ -37,7 +37,10 @@ def light_key(scene):
     s = scene.nbf
     image = s.env_image
     image_key = None if image is None else (image.name, image.filepath_raw, tuple(image.size))
-    return (image_key, tuple(round(float(a), 7) for a in s.rotation), s.method, int(s.budget))
+    from .shade import camera_position
+
+    # the camera position matters to glossy highlights
+    return (image_key, tuple(round(float(a), 7) for a in s.rotation), s.method, int(s.budget), camera_position(scene))
 
 
 def _fast_light(scene, n: int) -> np.ndarray:
@@ -64,7 +67,8 @@ def reshade(scene, exact: bool) -> bool:
     for obj in objects:
         shader = shade_op.shader_for(obj, scene.nbf.method, int(scene.nbf.budget))
         light = shade_op.light_map(scene, shader.n)[0] if exact else _fast_light(scene, shader.n)
-        common.write_result_image(obj, to_texture(shader.bake, shader.shade(light)), pack=False)
+        radiance = shade_op.object_radiance(obj, scene, shader, light)
+        common.write_result_image(obj, to_texture(shader.bake, radiance), pack=False)
     _LAST_KEY[scene.as_pointer()] = (key, exact)
     STATS["reshades"] += 1
     return True

@@ -11,12 +11,14 @@ import bpy
 from ..nbf_addon import bases, envmap, sphere
 from ..nbf_addon.bake import BakeResult
 from ..nbf_addon.errors import InputError
+from ..nbf_addon.glossy import GlossyReferenceShader
 from ..nbf_addon.shade import ReferenceShader, to_texture
 from . import common, extract
 
 # Loaded bakes and their transport matrices, keyed by file path and modification time, so a
 # relight after a rotation change costs one matrix product, not a file read.
 _BAKES: dict = {}
+_GLOSSY: dict = {}
 _SHADERS: dict = {}
 _LIGHTS: dict = {}
 
@@ -37,6 +39,33 @@ def shader_for(obj, method: str = "REFERENCE", budget: int = 192):
         shader = _SHADERS[(path, method)] = (key, ReferenceShader(bake) if method == "REFERENCE"
                                              else bases.make_shader(method, bake, budget))
     return shader[1]
+
+
+def camera_position(scene):
+    return None if scene.camera is None else tuple(round(float(c), 6) for c in scene.camera.matrix_world.translation)
+
+
+def glossy_for(obj, scene, bake):
+    """The glossy TPI shader of obj toward the scene camera, or None for a diffuse-only bake."""
+    if not bake.has_glossy:
+        return None
+    cam = camera_position(scene)
+    if cam is None:
+        raise InputError(f"'{obj.name}' has glossy materials: add a scene camera, the highlights are shaded "
+                         "toward it")
+    key = (id(bake), cam)
+    cached = _GLOSSY.get(obj.name)
+    if cached is None or cached[0] != key:
+        cached = _GLOSSY[obj.name] = (key, GlossyReferenceShader(bake, cam))
+    return cached[1]
+
+
+def object_radiance(obj, scene, shader, light) -> np.ndarray:
+    """Diffuse (the chosen method; skipped for glossy-only objects) plus glossy (exact TPI) radiance."""
+    bake = shader.bake
+    out = shader.shade(light) if bake.has_diffuse else np.zeros((bake.n_texels, 3), np.float32)
+    glossy = glossy_for(obj, scene, bake)
+    return out if glossy is None else out + glossy.shade(light)
 
 
 def light_map(scene, n: int) -> tuple[np.ndarray, list[str]]:
@@ -81,7 +110,7 @@ def shade_objects(context, objects) -> tuple[str, list[str]]:
             notes.append(f"'{obj.name}': its bake file belongs to another bake; bake again")
         light, light_notes = light_map(scene, shader.n)
         notes += [n for n in light_notes if n not in notes]
-        results.append((obj, shader, shader.shade(light)))
+        results.append((obj, shader, object_radiance(obj, scene, shader, light)))
     for obj, shader, radiance in results:
         image = common.write_result_image(obj, to_texture(shader.bake, radiance))
         common.wire_material(obj, image, obj.nbf.uv_map or obj.data.uv_layers.active.name)

@@ -62,8 +62,8 @@ def cycles_world(image, rotation):
     return world
 
 
-def cycles_diffuse_bake(obj, size, samples):
-    """Cycles DIFFUSE {DIRECT, COLOR} bake of obj into a size x size float image -> (size*size, 4)."""
+def cycles_diffuse_bake(obj, size, samples, bake_type='DIFFUSE'):
+    """Cycles `bake_type` {DIRECT, COLOR} bake of obj into a size x size float image -> (size*size, 4)."""
     scene = bpy.context.scene
     scene.render.engine = 'CYCLES'
     scene.cycles.device = 'CPU'
@@ -82,7 +82,7 @@ def cycles_diffuse_bake(obj, size, samples):
     for o in scene.objects:
         o.select_set(o == obj)
     bpy.context.view_layer.objects.active = obj
-    bpy.ops.object.bake(type='DIFFUSE', pass_filter={'DIRECT', 'COLOR'})
+    bpy.ops.object.bake(type=bake_type, pass_filter={'DIRECT', 'COLOR'})
     px = np.empty(size * size * 4, dtype=np.float32)
     image.pixels.foreach_get(px)
     mat.node_tree.nodes.remove(node)

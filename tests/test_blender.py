@@ -442,3 +442,52 @@ def test_a_packed_environment_image_works(blender):
     bpy.ops.nbf.bake_transport()
     assert bpy.ops.nbf.shade() == {'FINISHED'}
     assert pixels(bpy, "NBF_Plane")[:, :3].max() > 0
+
+
+def test_glossy_and_diffuse_slots_on_one_mesh(blender):
+    bpy = blender
+    recv, _ = setup_scene(bpy)
+    import conftest
+
+    shade_op = conftest.extension_module().operators.shade
+    plane = recv[0]
+    cam = bpy.data.objects.new("Camera", bpy.data.cameras.new("Camera"))
+    bpy.context.scene.collection.objects.link(cam)
+    cam.location = (0.0, -5.0, 3.0)
+    bpy.context.scene.camera = cam
+    shiny = bpy.data.materials.new("shiny")
+    shiny.use_nodes = True
+    nt = shiny.node_tree
+    nt.nodes.remove(nt.nodes["Principled BSDF"])
+    glossy = nt.nodes.new("ShaderNodeBsdfGlossy")
+    glossy.distribution = 'GGX'
+    nt.links.new(glossy.outputs["BSDF"], nt.nodes["Material Output"].inputs["Surface"])
+    plane.data.materials.append(shiny)
+    plane.data.polygons[1].material_index = 1
+    shade_op._GLOSSY.clear()
+    assert bpy.ops.nbf.bake_transport() == {'FINISHED'}
+    assert bpy.ops.nbf.shade() == {'FINISHED'}
+    bake = shade_op.shader_for(plane).bake
+    assert bake.has_glossy and bake.has_diffuse
+    diffuse_texels = bake.albedo.sum(axis=1) > 0
+    assert np.all(bake.glossy_tint[diffuse_texels] == 0) and np.all(bake.glossy_tint[~diffuse_texels] > 0)
+    px = pixels(bpy, "NBF_Plane")[bake.texel_index, :3]
+    assert px[diffuse_texels].max() > 0 and px[~diffuse_texels].max() > 0
+    # moving the camera changes the glossy texels only
+    cam.location = (3.0, 2.0, 3.0)
+    bpy.ops.nbf.shade()
+    moved = pixels(bpy, "NBF_Plane")[bake.texel_index, :3]
+    assert np.allclose(moved[diffuse_texels], px[diffuse_texels])
+    assert not np.allclose(moved[~diffuse_texels], px[~diffuse_texels])
+
+
+def test_a_diffuse_scene_builds_no_glossy_shader(blender):
+    bpy = blender
+    import conftest
+
+    shade_op = conftest.extension_module().operators.shade
+    shade_op._GLOSSY.clear()
+    setup_scene(bpy)
+    bpy.ops.nbf.bake_transport()
+    bpy.ops.nbf.shade()
+    assert shade_op._GLOSSY == {}
