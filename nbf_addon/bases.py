@@ -147,12 +147,16 @@ class PCAShader(BasisShader):
     def __init__(self, bake, floats):
         super().__init__(bake, floats)
         k = min(floats, self.n * self.n, bake.n_texels)
-        gram = np.zeros((self.n * self.n,) * 2, dtype=np.float64)
-        for a, b in self._chunks():
-            t = bake.transport(a, b).astype(np.float64)
-            gram += t.T @ t
-        w, v = np.linalg.eigh(gram)
-        self.basis = np.ascontiguousarray(v[:, ::-1][:, :k], dtype=np.float32)  # (N^2, K) orthonormal
+        # the eigenvectors are kept on the bake, so other budgets of the same bake reuse them
+        v = getattr(bake, "_pca_eigenvectors", None)
+        if v is None:
+            gram = np.zeros((self.n * self.n,) * 2, dtype=np.float64)
+            for a, b in self._chunks():
+                t = bake.transport(a, b).astype(np.float64)
+                gram += t.T @ t
+            v = np.linalg.eigh(gram)[1][:, ::-1]
+            bake._pca_eigenvectors = v
+        self.basis = np.ascontiguousarray(v[:, :k], dtype=np.float32)  # (N^2, K) orthonormal
         self.floats_used = k
         self.coeffs = np.empty((bake.n_texels, k), np.float32)
         for a, b in self._chunks():

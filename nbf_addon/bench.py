@@ -34,7 +34,8 @@ def median_ms(fn, repeat: int = 15, warmup: int = 2) -> float:
 
 
 def default_scene_samples(size: int, scene: str = "default"):
-    receivers, occluders = scenes.cluttered_scene() if scene == "cluttered" else scenes.default_scene()
+    receivers, occluders = {"cluttered": scenes.cluttered_scene, "sphere": scenes.sphere_scene}.get(
+        scene, scenes.default_scene)()
     return receivers[0].rasterize(size), scenes.all_triangles(receivers + occluders)
 
 
@@ -75,11 +76,11 @@ def relight_bench(sizes, n: int, env: str = "courtyard") -> list[dict]:
 
 
 def methods_bench(texture_size: int = 64, n: int = 64, budgets=(16, 48, 192, 768), rotations: int = 3,
-                  seed: int = 2022) -> list[dict]:
+                  seed: int = 2022, receiver: str = "default") -> list[dict]:
     """Error and relight time of every basis against REFERENCE, on the evaluation HDRIs (measured only)."""
     from . import bases, datasets
 
-    samples, tris = default_scene_samples(texture_size)
+    samples, tris = default_scene_samples(texture_size, receiver)
     albedo = np.full((len(samples.texel_index), 3), 0.8, np.float32)
     bake = BakeJob(samples, tris, albedo, n).run()
     reference = ReferenceShader(bake)
@@ -90,7 +91,7 @@ def methods_bench(texture_size: int = 64, n: int = 64, budgets=(16, 48, 192, 768
         for k in range(rotations):
             lights.append((name, k, envmap.equirect_to_octahedral(img, n, datasets.random_rotation(rng))))
     refs = [reference.shade(light) for _, _, light in lights]
-    rows = [{"scene": "default", "env": name, "rotation": k, "method": "REFERENCE", "floats_per_texel": n * n // 32,
+    rows = [{"scene": receiver, "env": name, "rotation": k, "method": "REFERENCE", "floats_per_texel": n * n // 32,
              "relight_ms": median_ms(lambda: reference.shade(lights[0][2]), repeat=10), "precompute_s": 0.0,
              "rel_rmse": 0.0} for name, k, _ in lights[:1]]
     for method in ("SH", "HAAR", "PCA"):
@@ -100,9 +101,47 @@ def methods_bench(texture_size: int = 64, n: int = 64, budgets=(16, 48, 192, 768
             precompute = time.perf_counter() - t0
             ms = median_ms(lambda: shader.shade(lights[0][2]), repeat=10)
             for (name, k, light), ref in zip(lights, refs):
-                rows.append({"scene": "default", "env": name, "rotation": k, "method": method,
+                rows.append({"scene": receiver, "env": name, "rotation": k, "method": method,
                              "floats_per_texel": shader.floats_used, "relight_ms": ms, "precompute_s": precompute,
                              "rel_rmse": relative_rmse(shader.shade(light), ref)})
+    return rows
+
+
+def glossy_methods_bench(texture_size: int = 64, n: int = 64, roughness: float = 0.4, budgets=(16, 48, 192, 768),
+                         rotations: int = 3, seed: int = 2022, camera=(0.5, -6.0, 4.0),
+                         receiver: str = "default") -> list[dict]:
+    """A receiver (the plane, or the sphere) as a GGX Glossy BSDF seen from a camera: SH, Haar and
+    PCA of the glossy transport against the exact TPI, on the evaluation HDRIs (measured only)."""
+    from . import bases, datasets
+    from .glossy import GlossyReferenceShader, GlossyTransport
+
+    samples, tris = default_scene_samples(texture_size, receiver)
+    m = len(samples.texel_index)
+    bake = BakeJob(samples, tris, np.zeros((m, 3), np.float32), n, glossy_tint=np.ones((m, 3), np.float32),
+                   roughness=np.full(m, roughness, np.float32)).run()
+    exact = GlossyReferenceShader(bake, camera)
+    source = GlossyTransport(exact)
+    rng = np.random.default_rng(seed)
+    lights = []
+    for name in envmap.EVALUATION_HDRIS:
+        img = envmap.sanitize(envmap.read_exr(envmap.bundled_hdri(name))).radiance
+        for k in range(rotations):
+            lights.append((name, k, envmap.equirect_to_octahedral(img, n, datasets.random_rotation(rng))))
+    refs = [exact.shade(light) for _, _, light in lights]
+    scene = f"{receiver} glossy r={roughness}"
+    rows = [{"scene": scene, "env": lights[0][0], "rotation": 0, "method": "REFERENCE", "floats_per_texel": n * n // 32,
+             "relight_ms": median_ms(lambda: exact.shade(lights[0][2]), repeat=10), "precompute_s": 0.0,
+             "rel_rmse": 0.0}]
+    for method in ("SH", "HAAR", "PCA"):
+        for budget in budgets:
+            t0 = time.perf_counter()
+            shader = bases.make_shader(method, source, budget)
+            precompute = time.perf_counter() - t0
+            ms = median_ms(lambda: shader.shade(lights[0][2]), repeat=10)
+            for (name, k, light), ref in zip(lights, refs):
+                rows.append({"scene": scene, "env": name, "rotation": k, "method": method,
+                             "floats_per_texel": shader.floats_used, "relight_ms": ms, "precompute_s": precompute,
+                             "rel_rmse": relative_rmse(source.scatter(shader.shade(light)), ref)})
     return rows
 
 
@@ -152,13 +191,16 @@ def run_core(quick: bool = False) -> dict:
     if quick:
         return {"machine": machine(), "quick": True,
                 "bake": bake_bench(64, 32, repeat=1), "relight": relight_bench([64, 128], 32),
-                "methods": methods_bench(32, 32, budgets=(16, 192), rotations=1),
+                "methods": methods_bench(32, 32, budgets=(16, 192), rotations=1)
+                + glossy_methods_bench(32, 32, budgets=(16, 192), rotations=1, receiver="sphere"),
                 "live": live_bench(64, ns=(32,))}
     return {"machine": machine(), "quick": False,
             "bake": bake_bench(256, 32, repeat=3),
             "bake_large": bake_once(512, 64, threads=2)[0],
             "relight": relight_bench([128, 256], 32),
-            "methods": methods_bench(),
+            "methods": methods_bench() + methods_bench(receiver="sphere")
+            + glossy_methods_bench() + glossy_methods_bench(receiver="sphere")
+            + glossy_methods_bench(receiver="sphere", roughness=0.2),
             "live": live_bench()}
 
 
@@ -198,8 +240,9 @@ def markdown(report: dict) -> str:
             lines.append(f"| {r['texture_size']}² | {r['direction_res']}² | {r['rotate_ms']:.1f} | "
                          f"{r['pca192_shade_ms']:.1f} | {r['total_ms']:.1f} |")
     if report.get("methods"):
-        lines += ["", "## Bases against REFERENCE (evaluation HDRIs, mean relative RMSE over rotations)", "",
-                  methods_table(report["methods"])]
+        lines += ["", "## Bases against REFERENCE (evaluation HDRIs, mean relative RMSE over rotations)"]
+        for scene in dict.fromkeys(r["scene"] for r in report["methods"]):
+            lines += ["", f"### {scene}", "", methods_table([r for r in report["methods"] if r["scene"] == scene])]
     return "\n".join(lines) + "\n"
 
 

@@ -74,3 +74,30 @@ class GlossyReferenceShader:
             for a in range(0, len(self.active), self.chunk):
                 out[self.active[a:a + self.chunk]] = self._rows(a) @ weighted
         return out * self.tint
+
+
+class GlossyTransport:
+    """The glossy texels' V rho cos rows toward one camera, shaped like a BakeResult for the bases:
+    `bases.make_shader(method, GlossyTransport(shader), floats)` compresses glossy transport the
+    way the diffuse transport is compressed. Its results cover the glossy texels only; `scatter`
+    puts them back in the bake's texel order."""
+
+    def __init__(self, glossy: GlossyReferenceShader):
+        self.glossy = glossy
+        self.direction_res = glossy.n
+        self.n_texels = len(glossy.active)
+        self.albedo = glossy.tint[glossy.active]  # the tint plays the albedo's part
+        self.has_diffuse = True
+
+    def transport(self, start: int = 0, stop: int | None = None, dtype=np.float32) -> np.ndarray:
+        stop = self.n_texels if stop is None else stop
+        if self.glossy.matrix is not None:
+            return self.glossy.matrix[start:stop].astype(dtype, copy=False)
+        rows = [self.glossy._rows(a)[: min(stop, a + self.glossy.chunk) - a]
+                for a in range(start, stop, self.glossy.chunk)]
+        return np.concatenate(rows).astype(dtype, copy=False) if rows else np.zeros((0, self.direction_res ** 2), dtype)
+
+    def scatter(self, radiance: np.ndarray) -> np.ndarray:
+        out = np.zeros((self.glossy.bake.n_texels, 3), np.float32)
+        out[self.glossy.active] = radiance
+        return out

@@ -59,21 +59,27 @@ def box(name, center, size) -> MeshData:
 
 
 def uv_sphere(name, center, radius, segments=24, rings=12) -> MeshData:
+    """A smooth UV sphere; its UVs are the (longitude, latitude) square, so it can be baked too."""
     theta = np.linspace(0, np.pi, rings + 1)
     phi = np.linspace(0, 2 * np.pi, segments, endpoint=False)
     t, p = np.meshgrid(theta[1:-1], phi, indexing="ij")
     ring = np.stack([np.sin(t) * np.cos(p), np.sin(t) * np.sin(p), np.cos(t)], -1).reshape(-1, 3)
     v = np.vstack([[0, 0, 1], ring, [0, 0, -1]]) * radius + np.asarray(center, float)
-    f = []
+    f, uv = [], []
     for j in range(segments):
         k = (j + 1) % segments
+        u0, u1 = j / segments, (j + 1) / segments  # the seam's last column runs to u = 1
         f.append((0, 1 + j, 1 + k))
+        uv.append([(0.5 * (u0 + u1), 1.0), (u0, 1 - 1 / rings), (u1, 1 - 1 / rings)])
         for r in range(rings - 2):
             a, b = 1 + r * segments + j, 1 + r * segments + k
+            va, vb = 1 - (r + 1) / rings, 1 - (r + 2) / rings
             f += [(a, a + segments, b + segments), (a, b + segments, b)]
+            uv += [[(u0, va), (u0, vb), (u1, vb)], [(u0, va), (u1, vb), (u1, va)]]
         last = 1 + (rings - 2) * segments
         f.append((last + j, len(v) - 1, last + k))
-    return MeshData(name, v, np.array(f), albedo=(0.5, 0.5, 0.5), smooth=True)
+        uv.append([(u0, 1 / rings), (0.5 * (u0 + u1), 0.0), (u1, 1 / rings)])
+    return MeshData(name, v, np.array(f), uv=np.array(uv, float), albedo=(0.5, 0.5, 0.5), smooth=True)
 
 
 def default_scene() -> tuple[list[MeshData], list[MeshData]]:
@@ -85,6 +91,13 @@ def default_scene() -> tuple[list[MeshData], list[MeshData]]:
         box("Pillar", (0.2, -1.0, 0.7), (0.3, 0.3, 1.4)),
     ]
     return receivers, occluders
+
+
+def sphere_scene() -> tuple[list[MeshData], list[MeshData]]:
+    """The default scene with its sphere as the baked object: curved, smooth normals, contact shadow."""
+    receivers, occluders = default_scene()
+    sphere = next(m for m in occluders if m.name == "Sphere")
+    return [sphere], receivers + [m for m in occluders if m is not sphere]
 
 
 def cluttered_scene(count: int = 400, seed: int = 7) -> tuple[list[MeshData], list[MeshData]]:

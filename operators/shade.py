@@ -11,7 +11,7 @@ import bpy
 from ..nbf_addon import bases, envmap, sphere
 from ..nbf_addon.bake import BakeResult
 from ..nbf_addon.errors import InputError
-from ..nbf_addon.glossy import GlossyReferenceShader
+from ..nbf_addon.glossy import GlossyReferenceShader, GlossyTransport
 from ..nbf_addon.shade import ReferenceShader, to_texture
 from . import common, extract
 
@@ -46,22 +46,43 @@ def camera_position(scene):
 
 
 def glossy_for(obj, scene, bake):
-    """The glossy TPI shader of obj toward the scene camera, or None for a diffuse-only bake."""
+    """obj's glossy shader toward the scene camera with scene.nbf's method, or None (diffuse only).
+
+    REFERENCE is the exact TPI; the compressed methods compress the glossy transport toward this
+    camera like the diffuse one (a camera move rebuilds them)."""
     if not bake.has_glossy:
         return None
     cam = camera_position(scene)
     if cam is None:
         raise InputError(f"'{obj.name}' has glossy materials: add a scene camera, the highlights are shaded "
                          "toward it")
-    key = (id(bake), cam)
+    method, budget = scene.nbf.method, int(scene.nbf.budget)
+    key = (id(bake), cam, method, budget if method != "REFERENCE" else 0)
     cached = _GLOSSY.get(obj.name)
     if cached is None or cached[0] != key:
-        cached = _GLOSSY[obj.name] = (key, GlossyReferenceShader(bake, cam))
+        exact = GlossyReferenceShader(bake, cam)
+        if method == "REFERENCE":
+            shader = exact
+        else:
+            source = GlossyTransport(exact)
+            compressed = bases.make_shader(method, source, budget)
+            shader = _Scattered(compressed, source)
+        cached = _GLOSSY[obj.name] = (key, shader)
     return cached[1]
 
 
+class _Scattered:
+    """A compressed glossy shader whose output is put back in the bake's texel order."""
+
+    def __init__(self, shader, source):
+        self.shader, self.source = shader, source
+
+    def shade(self, light):
+        return self.source.scatter(self.shader.shade(light))
+
+
 def object_radiance(obj, scene, shader, light) -> np.ndarray:
-    """Diffuse (the chosen method; skipped for glossy-only objects) plus glossy (exact TPI) radiance."""
+    """Diffuse (the chosen method; skipped for glossy-only objects) plus glossy radiance."""
     bake = shader.bake
     out = shader.shade(light) if bake.has_diffuse else np.zeros((bake.n_texels, 3), np.float32)
     glossy = glossy_for(obj, scene, bake)

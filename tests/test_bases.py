@@ -76,3 +76,21 @@ def test_storage_is_counted_as_the_paper_counts(scene_bake):
 def test_unknown_method_is_a_clear_error(scene_bake):
     with pytest.raises(Exception, match="unknown method 'SG'"):
         bases.make_shader("SG", scene_bake)
+
+
+def test_bases_compress_glossy_transport_too(scene_bake, light):
+    from nbf_addon.glossy import GlossyReferenceShader, GlossyTransport
+
+    tint = np.zeros((scene_bake.n_texels, 3), np.float32)
+    tint[::2] = (0.9, 0.7, 0.5)
+    exact = GlossyReferenceShader(scene_bake, (0.5, -6.0, 4.0), roughness=np.full(scene_bake.n_texels, 0.4),
+                                  tint=tint)
+    source = GlossyTransport(exact)
+    assert source.n_texels == (scene_bake.n_texels + 1) // 2
+    ref = exact.shade(light)
+    full = source.scatter(bases.PCAShader(source, 256).shade(light))
+    assert relative_rmse(full, ref) < 1e-4
+    assert np.all(full[1::2] == 0)
+    errors = [relative_rmse(source.scatter(bases.make_shader(m, source, 48).shade(light)), ref)
+              for m in ("SH", "HAAR", "PCA")]
+    assert all(0 < e < 1.5 for e in errors)
