@@ -75,44 +75,80 @@ def relight_bench(sizes, n: int, env: str = "courtyard") -> list[dict]:
     return rows
 
 
-def methods_bench(texture_size: int = 64, n: int = 64, budgets=(16, 48, 192, 768), rotations: int = 3,
-                  seed: int = 2022, receiver: str = "default") -> list[dict]:
-    """Error and relight time of every basis against REFERENCE, on the evaluation HDRIs (measured only)."""
-    from . import bases, datasets
+def evaluation_lights(n: int, rotations: int, seed: int = 2022) -> list:
+    """(env, k, light) for the evaluation HDRIs at seeded random rotations: measured only, never fitted."""
+    from . import datasets
 
-    samples, tris = default_scene_samples(texture_size, receiver)
-    albedo = np.full((len(samples.texel_index), 3), 0.8, np.float32)
-    bake = BakeJob(samples, tris, albedo, n).run()
-    reference = ReferenceShader(bake)
     rng = np.random.default_rng(seed)
     lights = []
     for name in envmap.EVALUATION_HDRIS:
         img = envmap.sanitize(envmap.read_exr(envmap.bundled_hdri(name))).radiance
         for k in range(rotations):
             lights.append((name, k, envmap.equirect_to_octahedral(img, n, datasets.random_rotation(rng))))
-    refs = [reference.shade(light) for _, _, light in lights]
-    rows = [{"scene": receiver, "env": name, "rotation": k, "method": "REFERENCE", "floats_per_texel": n * n // 32,
-             "relight_ms": median_ms(lambda: reference.shade(lights[0][2]), repeat=10), "precompute_s": 0.0,
-             "rel_rmse": 0.0} for name, k, _ in lights[:1]]
+    return lights
+
+
+class _Full:
+    """A basis shader over glossy texels, returning radiance for every texel of the bake."""
+
+    def __init__(self, shader, source):
+        self.shader, self.source, self.floats_used = shader, source, shader.floats_used
+
+    def shade(self, light):
+        return self.source.scatter(self.shader.shade(light))
+
+
+def _method_rows(scene: str, bake, exact, make, lights, budgets, keep_images: dict | None = None) -> list[dict]:
+    from . import metrics
+    from .shade import to_texture
+
+    def texture(radiance):
+        return to_texture(bake, radiance)[..., :3]
+
+    refs = [exact.shade(light) for _, _, light in lights]
+    ref_tex = [texture(r) for r in refs]
+    n = bake.direction_res
+    rows = [{"scene": scene, "env": lights[0][0], "rotation": 0, "method": "REFERENCE",
+             "floats_per_texel": n * n // 32, "relight_ms": median_ms(lambda: exact.shade(lights[0][2]), repeat=10),
+             "precompute_s": 0.0, "rel_rmse": 0.0, "dssim": 0.0, "flip": 0.0}]
+    if keep_images is not None:
+        keep_images[(scene, "REFERENCE")] = ref_tex[0]
     for method in ("SH", "HAAR", "PCA"):
         for budget in budgets:
             t0 = time.perf_counter()
-            shader = bases.make_shader(method, bake, budget)
+            shader = make(method, budget)
             precompute = time.perf_counter() - t0
             ms = median_ms(lambda: shader.shade(lights[0][2]), repeat=10)
-            for (name, k, light), ref in zip(lights, refs):
-                rows.append({"scene": receiver, "env": name, "rotation": k, "method": method,
+            for i, ((name, k, light), ref) in enumerate(zip(lights, refs)):
+                est = shader.shade(light)
+                tex = texture(est)
+                rows.append({"scene": scene, "env": name, "rotation": k, "method": method,
                              "floats_per_texel": shader.floats_used, "relight_ms": ms, "precompute_s": precompute,
-                             "rel_rmse": relative_rmse(shader.shade(light), ref)})
+                             "rel_rmse": relative_rmse(est, ref), "dssim": metrics.dssim(tex, ref_tex[i]),
+                             "flip": metrics.flip(tex, ref_tex[i])})
+                if keep_images is not None and i == 0 and budget == 192:
+                    keep_images[(scene, method)] = tex
     return rows
+
+
+def methods_bench(texture_size: int = 64, n: int = 64, budgets=(16, 48, 192, 768), rotations: int = 3,
+                  seed: int = 2022, receiver: str = "default", keep_images: dict | None = None) -> list[dict]:
+    """Error and relight time of every basis against REFERENCE, on the evaluation HDRIs (measured only)."""
+    from . import bases
+
+    samples, tris = default_scene_samples(texture_size, receiver)
+    albedo = np.full((len(samples.texel_index), 3), 0.8, np.float32)
+    bake = BakeJob(samples, tris, albedo, n).run()
+    return _method_rows(receiver, bake, ReferenceShader(bake), lambda m, f: bases.make_shader(m, bake, f),
+                        evaluation_lights(n, rotations, seed), budgets, keep_images)
 
 
 def glossy_methods_bench(texture_size: int = 64, n: int = 64, roughness: float = 0.4, budgets=(16, 48, 192, 768),
                          rotations: int = 3, seed: int = 2022, camera=(0.5, -6.0, 4.0),
-                         receiver: str = "default") -> list[dict]:
+                         receiver: str = "default", keep_images: dict | None = None) -> list[dict]:
     """A receiver (the plane, or the sphere) as a GGX Glossy BSDF seen from a camera: SH, Haar and
     PCA of the glossy transport against the exact TPI, on the evaluation HDRIs (measured only)."""
-    from . import bases, datasets
+    from . import bases
     from .glossy import GlossyReferenceShader, GlossyTransport
 
     samples, tris = default_scene_samples(texture_size, receiver)
@@ -121,28 +157,63 @@ def glossy_methods_bench(texture_size: int = 64, n: int = 64, roughness: float =
                    roughness=np.full(m, roughness, np.float32)).run()
     exact = GlossyReferenceShader(bake, camera)
     source = GlossyTransport(exact)
-    rng = np.random.default_rng(seed)
-    lights = []
-    for name in envmap.EVALUATION_HDRIS:
-        img = envmap.sanitize(envmap.read_exr(envmap.bundled_hdri(name))).radiance
-        for k in range(rotations):
-            lights.append((name, k, envmap.equirect_to_octahedral(img, n, datasets.random_rotation(rng))))
-    refs = [exact.shade(light) for _, _, light in lights]
-    scene = f"{receiver} glossy r={roughness}"
-    rows = [{"scene": scene, "env": lights[0][0], "rotation": 0, "method": "REFERENCE", "floats_per_texel": n * n // 32,
-             "relight_ms": median_ms(lambda: exact.shade(lights[0][2]), repeat=10), "precompute_s": 0.0,
-             "rel_rmse": 0.0}]
-    for method in ("SH", "HAAR", "PCA"):
-        for budget in budgets:
-            t0 = time.perf_counter()
-            shader = bases.make_shader(method, source, budget)
-            precompute = time.perf_counter() - t0
-            ms = median_ms(lambda: shader.shade(lights[0][2]), repeat=10)
-            for (name, k, light), ref in zip(lights, refs):
-                rows.append({"scene": scene, "env": name, "rotation": k, "method": method,
-                             "floats_per_texel": shader.floats_used, "relight_ms": ms, "precompute_s": precompute,
-                             "rel_rmse": relative_rmse(source.scatter(shader.shade(light)), ref)})
-    return rows
+    return _method_rows(f"{receiver} glossy r={roughness}", bake, exact,
+                        lambda meth, f: _Full(bases.make_shader(meth, source, f), source),
+                        evaluation_lights(n, rotations, seed), budgets, keep_images)
+
+
+def write_figures(rows: list[dict], images: dict, out: str) -> None:
+    """pareto.png: relight time against error, log-log, a curve per method and scene;
+    grid.png: each scene's REFERENCE and 192-float textures with their error maps."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    scenes_ = list(dict.fromkeys(r["scene"] for r in rows))
+    fig, axes = plt.subplots(1, len(scenes_), figsize=(4.2 * len(scenes_), 3.8), squeeze=False)
+    for ax, scene in zip(axes[0], scenes_):
+        for method in ("SH", "HAAR", "PCA"):
+            sel = [r for r in rows if r["scene"] == scene and r["method"] == method]
+            pts = sorted({(r["floats_per_texel"], r["relight_ms"]) for r in sel})
+            err = [np.mean([r["rel_rmse"] for r in sel if r["floats_per_texel"] == f]) for f, _ in pts]
+            ax.plot([t for _, t in pts], err, "o-", label=method)
+        ref = [r for r in rows if r["scene"] == scene and r["method"] == "REFERENCE"]
+        ax.axvline(ref[0]["relight_ms"], color="k", ls=":", label="REFERENCE")
+        ax.set(xscale="log", yscale="log", xlabel="relight ms", ylabel="relative RMSE", title=scene)
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    with io.atomic_path(os.path.join(out, "pareto.png")) as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
+    plt.close(fig)
+
+    methods = ["REFERENCE", "SH", "HAAR", "PCA"]
+    fig, axes = plt.subplots(2 * len(scenes_), len(methods), figsize=(2.2 * len(methods), 2.2 * 2 * len(scenes_)),
+                             squeeze=False)
+    for i, scene in enumerate(scenes_):
+        ref = images.get((scene, "REFERENCE"))
+        if ref is None:
+            continue
+        p = np.percentile(ref, 99)
+        exposure = 1.0 / p if p > 0 else 1.0
+        for j, method in enumerate(methods):
+            tex = images.get((scene, method))
+            top, bottom = axes[2 * i, j], axes[2 * i + 1, j]
+            for ax in (top, bottom):
+                ax.set_xticks([])
+                ax.set_yticks([])
+            if tex is None:
+                continue
+            top.imshow(io.tonemap_srgb8(tex[::-1], exposure))
+            top.set_title(f"{method}" + ("" if method == "REFERENCE" else " 192"), fontsize=8)
+            err = np.abs(tex - ref).sum(axis=2) / max(float(ref.sum(axis=2).max()), 1e-12)
+            bottom.imshow(err[::-1], cmap="magma", vmin=0, vmax=0.25)
+        axes[2 * i, 0].set_ylabel(scene, fontsize=8)
+    fig.tight_layout()
+    with io.atomic_path(os.path.join(out, "grid.png")) as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
+    plt.close(fig)
 
 
 def methods_table(rows: list[dict]) -> str:
@@ -150,15 +221,17 @@ def methods_table(rows: list[dict]) -> str:
     envs = list(dict.fromkeys(r["env"] for r in rows))
     keys = list(dict.fromkeys((r["method"], r["floats_per_texel"]) for r in rows if r["method"] != "REFERENCE"))
     ref = [r for r in rows if r["method"] == "REFERENCE"]
-    lines = ["| method | floats/texel | " + " | ".join(envs) + " | relight ms |",
-             "| --- | --- | " + " | ".join("---" for _ in envs) + " | --- |"]
+    lines = ["| method | floats/texel | " + " | ".join(envs) + " | DSSIM | FLIP | relight ms |",
+             "| --- | --- | " + " | ".join("---" for _ in envs) + " | --- | --- | --- |"]
     if ref:
         lines.append(f"| REFERENCE | {ref[0]['floats_per_texel']} (bits) | " + " | ".join("0%" for _ in envs)
-                     + f" | {ref[0]['relight_ms']:.2f} |")
+                     + f" | 0 | 0 | {ref[0]['relight_ms']:.2f} |")
     for method, floats in keys:
         sel = [r for r in rows if r["method"] == method and r["floats_per_texel"] == floats]
         cells = [f"{100 * np.mean([r['rel_rmse'] for r in sel if r['env'] == e]):.1f}%" for e in envs]
-        lines.append(f"| {method} | {floats} | " + " | ".join(cells) + f" | {sel[0]['relight_ms']:.2f} |")
+        lines.append(f"| {method} | {floats} | " + " | ".join(cells)
+                     + f" | {np.mean([r['dssim'] for r in sel]):.4f} | {np.nanmean([r['flip'] for r in sel]):.3f}"
+                     + f" | {sel[0]['relight_ms']:.2f} |")
     return "\n".join(lines)
 
 
@@ -188,19 +261,27 @@ def live_bench(size: int = 256, ns=(32, 64), env: str = "city") -> list[dict]:
 
 
 def run_core(quick: bool = False) -> dict:
+    images: dict = {}
+    report = _run_core(quick, images)
+    report["_images"] = images
+    return report
+
+
+def _run_core(quick: bool, images: dict) -> dict:
     if quick:
         return {"machine": machine(), "quick": True,
                 "bake": bake_bench(64, 32, repeat=1), "relight": relight_bench([64, 128], 32),
-                "methods": methods_bench(32, 32, budgets=(16, 192), rotations=1)
-                + glossy_methods_bench(32, 32, budgets=(16, 192), rotations=1, receiver="sphere"),
+                "methods": methods_bench(32, 32, budgets=(16, 192), rotations=1, keep_images=images)
+                + glossy_methods_bench(32, 32, budgets=(16, 192), rotations=1, receiver="sphere",
+                                       keep_images=images),
                 "live": live_bench(64, ns=(32,))}
     return {"machine": machine(), "quick": False,
             "bake": bake_bench(256, 32, repeat=3),
             "bake_large": bake_once(512, 64, threads=2)[0],
             "relight": relight_bench([128, 256], 32),
-            "methods": methods_bench() + methods_bench(receiver="sphere")
-            + glossy_methods_bench() + glossy_methods_bench(receiver="sphere")
-            + glossy_methods_bench(receiver="sphere", roughness=0.2),
+            "methods": methods_bench(keep_images=images) + methods_bench(receiver="sphere", keep_images=images)
+            + glossy_methods_bench(keep_images=images) + glossy_methods_bench(receiver="sphere", keep_images=images)
+            + glossy_methods_bench(receiver="sphere", roughness=0.2, keep_images=images),
             "live": live_bench()}
 
 
@@ -248,6 +329,9 @@ def markdown(report: dict) -> str:
 
 def write(report: dict, out: str) -> None:
     os.makedirs(out, exist_ok=True)
+    images = report.pop("_images", {})
+    if report.get("methods"):
+        write_figures(report["methods"], images, out)
     io.atomic_write_json(os.path.join(out, "report.json"), report)
     with io.atomic_path(os.path.join(out, "report.md")) as tmp:
         with open(tmp, "w") as f:

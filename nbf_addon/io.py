@@ -11,6 +11,12 @@ import numpy as np
 from .errors import InputError
 
 
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
 @contextlib.contextmanager
 def atomic_path(path: str):
     """Yields a temporary path beside `path`; on success it replaces `path`, on failure it vanishes."""
@@ -19,6 +25,7 @@ def atomic_path(path: str):
         os.makedirs(folder, exist_ok=True)
         fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=os.path.splitext(path)[1], dir=folder)
         os.close(fd)
+        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; the result should read like any new file
     except OSError as e:
         raise InputError(f"cannot write to {folder}: {e.strerror or e}") from e
     try:

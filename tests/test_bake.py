@@ -145,3 +145,16 @@ def test_a_write_that_fails_midway_leaves_the_old_bake_intact(tmp_path, monkeypa
         r.save(path)
     assert open(path, "rb").read() == before
     assert [p.name for p in tmp_path.iterdir()] == ["Plane.nbfbake.npz"]  # the temporary file is gone
+
+
+def test_atomic_writes_get_ordinary_file_permissions(tmp_path):
+    import os
+    import stat
+
+    from nbf_addon import io
+
+    path = str(tmp_path / "x.json")
+    io.atomic_write_json(path, {"a": 1})
+    mask = os.umask(0)
+    os.umask(mask)
+    assert stat.S_IMODE(os.stat(path).st_mode) == 0o666 & ~mask
