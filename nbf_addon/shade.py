@@ -41,13 +41,45 @@ class ReferenceShader:
         return self.bake.albedo * irradiance
 
 
-def to_texture(bake: BakeResult, radiance: np.ndarray) -> np.ndarray:
-    """(S, S, 4) float32 RGBA, bpy row order (row 0 at the bottom); alpha 1 on covered texels."""
+def to_texture(bake: BakeResult, radiance: np.ndarray, margin: int = 2) -> np.ndarray:
+    """(S, S, 4) float32 RGBA, bpy row order (row 0 at the bottom); alpha 1 on covered texels.
+
+    The RGB of uncovered texels within `margin` texels of a covered one is dilated from their
+    covered neighbours (alpha stays 0), so filtered texture lookups show no black UV seams.
+    """
     s = bake.texture_size
     img = np.zeros((s * s, 4), dtype=np.float32)
     img[bake.texel_index, :3] = radiance
     img[bake.texel_index, 3] = 1.0
-    return img.reshape(s, s, 4)
+    img = img.reshape(s, s, 4)
+    return dilate(img, margin) if margin > 0 else img
+
+
+def dilate(img: np.ndarray, margin: int) -> np.ndarray:
+    """Fill uncovered (alpha 0) texels ring by ring with the mean of their filled 8-neighbours."""
+    rgb = img[..., :3].copy()
+    filled = img[..., 3] > 0
+    h, w = filled.shape
+    for _ in range(margin):
+        pad_rgb = np.pad(rgb, ((1, 1), (1, 1), (0, 0)))
+        pad_f = np.pad(filled, 1).astype(np.float32)
+        acc = np.zeros_like(rgb)
+        cnt = np.zeros((h, w), np.float32)
+        for dy in (0, 1, 2):
+            for dx in (0, 1, 2):
+                if dy == dx == 1:
+                    continue
+                f = pad_f[dy:dy + h, dx:dx + w]
+                acc += pad_rgb[dy:dy + h, dx:dx + w] * f[..., None]
+                cnt += f
+        ring = ~filled & (cnt > 0)
+        if not ring.any():
+            break
+        rgb[ring] = acc[ring] / cnt[ring][:, None]
+        filled = filled | ring
+    out = img.copy()
+    out[..., :3] = rgb
+    return out
 
 
 def relative_rmse(estimate: np.ndarray, reference: np.ndarray, mask=None) -> float:

@@ -63,3 +63,29 @@ def test_bright_sun_shading_stays_finite_and_linear(scene_bake):
     out = sh.shade(light)
     assert np.isfinite(out).all()
     assert relative_rmse(sh.shade(2 * light), 2 * out) < 1e-6
+
+
+def test_uv_borders_are_dilated_without_touching_covered_texels_or_alpha():
+    uv = np.array([[[0.2, 0.2], [0.8, 0.2], [0.2, 0.8]]])
+    pos = np.array([[[0, 0, 0], [1, 0, 0], [0, 1, 0]]], float)
+    nrm = np.zeros((1, 3, 3))
+    nrm[..., 2] = 1
+    from nbf_addon.raster import rasterize
+
+    s = rasterize(uv, pos, nrm, 16)
+    r = BakeJob(s, pos.astype(np.float32), np.full((len(s.texel_index), 3), 0.5, np.float32), 8).run()
+    rad = np.random.default_rng(0).uniform(1, 2, (r.n_texels, 3)).astype(np.float32)
+    plain = to_texture(r, rad, margin=0)
+    tex = to_texture(r, rad, margin=2)
+    covered = plain[..., 3] > 0
+    assert np.array_equal(tex[covered], plain[covered]) and np.array_equal(tex[..., 3], plain[..., 3])
+    def grow(mask, steps):
+        for _ in range(steps):
+            pad = np.pad(mask, 1)
+            mask = np.any([pad[dy:dy + 16, dx:dx + 16] for dy in range(3) for dx in range(3)], axis=0)
+        return mask
+
+    ring = grow(covered, 2) & ~covered  # uncovered texels within 2 of a covered one
+    assert ring.sum() > 0
+    assert np.all(tex[ring, :3] >= 1) and np.all(tex[ring, :3] <= 2)  # means of neighbours in [1, 2]
+    assert np.all(tex[~grow(covered, 2), :3] == 0)
