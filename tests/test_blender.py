@@ -491,3 +491,45 @@ def test_a_diffuse_scene_builds_no_glossy_shader(blender):
     bpy.ops.nbf.bake_transport()
     bpy.ops.nbf.shade()
     assert shade_op._GLOSSY == {}
+
+
+def test_undo_after_a_bake_and_redo(blender):
+    bpy = blender
+    recv, _ = setup_scene(bpy)
+    bpy.ops.ed.undo_push(message="before bake")
+    assert bpy.ops.nbf.bake_transport() == {'FINISHED'}
+    baked = bpy.data.objects["Plane"].nbf.bake_file
+    bpy.ops.ed.undo_push(message="after bake")
+    bpy.ops.ed.undo()
+    assert bpy.data.objects["Plane"].nbf.bake_file == ""  # the link goes with the undone step
+    for o in bpy.context.scene.objects:
+        o.select_set(o.name == "Plane")
+    with pytest.raises(RuntimeError, match="has no bake"):
+        bpy.ops.nbf.shade()
+    bpy.ops.ed.redo()
+    assert bpy.data.objects["Plane"].nbf.bake_file == baked
+    for o in bpy.context.scene.objects:
+        o.select_set(o.name == "Plane")
+    assert bpy.ops.nbf.shade() == {'FINISHED'}
+
+
+def test_two_scenes_in_one_file_keep_their_own_light(blender):
+    bpy = blender
+    import blender_scene
+
+    setup_scene(bpy, env="courtyard")
+    first = bpy.context.scene
+    bpy.ops.nbf.bake_transport()
+    bpy.ops.nbf.shade()
+    bpy.ops.scene.new(type='FULL_COPY')
+    second = bpy.context.scene
+    assert second != first
+    second.nbf.env_image = blender_scene.load_env("night")
+    plane2 = next(o for o in second.objects if o.name.startswith("Plane"))
+    for o in second.objects:
+        o.select_set(o == plane2)
+    bpy.ops.nbf.bake_transport()
+    bpy.ops.nbf.shade()
+    a = pixels(bpy, "NBF_Plane")[:, :3].mean()
+    b = pixels(bpy, f"NBF_{plane2.name}")[:, :3].mean()
+    assert first.nbf.env_image.name.startswith("courtyard") and a != pytest.approx(b, rel=0.05)
