@@ -82,6 +82,28 @@ def cycles_rebake(size: int, samples_list, env: str = "night", rotation=(0.5, -0
     return {"texture_size": size, "env": env, "rotation": list(rotation), "direction_res": n, "rows": rows}
 
 
+def unchanged_rebake_seconds(size: int = 256, n: int = 32) -> dict:
+    """Time of a second Bake Transport of an unchanged scene (it only extracts and hashes)."""
+    import tempfile
+
+    import blender_scene
+    import conftest
+
+    conftest.extension_module()
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    blender_scene.default_scene()
+    scene = bpy.context.scene
+    scene.nbf.texture_size, scene.nbf.direction_res = size, n
+    scene.nbf.cache_dir = tempfile.mkdtemp(prefix="nbf-bench-") + "/"
+    t0 = time.perf_counter()
+    bpy.ops.nbf.bake_transport()
+    first = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    bpy.ops.nbf.bake_transport()
+    return {"texture_size": size, "direction_res": n, "first_s": first, "unchanged_s": time.perf_counter() - t0,
+            "report": scene.nbf.last_report}
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true")
@@ -96,6 +118,7 @@ def main():
     nbf_row = next(r for r in report["bake"] if r["threads"] == 2 and r["scene"] == "default")
     report["cycles_ao"] = {"texture_size": size, "samples": samples, "seconds": cycles_ao_seconds(size, samples),
                            "nbf_seconds": nbf_row["seconds"], "nbf_rays_per_texel": nbf_row["rays"] / size ** 2}
+    report["unchanged_rebake"] = unchanged_rebake_seconds(64 if a.quick else 256)
     report["cycles_rebake"] = cycles_rebake(64 if a.quick else 128, (16, 64) if a.quick else (16, 64, 256, 1024, 4096))
     bench.write(report, a.out)
     print(bench.markdown(report))

@@ -304,6 +304,10 @@ def markdown(report: dict) -> str:
     for r in report["relight"]:
         lines.append(f"| {r['texture_size']}² | {r['direction_res']}² | {r['relight_ms']:.1f} | "
                      f"{r['env_resample_ms']:.0f} |")
+    if report.get("unchanged_rebake"):
+        u = report["unchanged_rebake"]
+        lines += ["", f"Bake Transport of the default scene at {u['texture_size']}² × {u['direction_res']}²: "
+                      f"{u['first_s']:.2f} s; again, unchanged: {u['unchanged_s']:.3f} s (nothing re-baked)"]
     if report.get("cycles_rebake"):
         c = report["cycles_rebake"]
         top = max(int(r["method"].split()[1]) for r in c["rows"] if r["method"].startswith("Cycles"))
