@@ -26,6 +26,7 @@ bench: setup
 	$(PY) benchmarks/run.py $(if $(QUICK),--quick,) --out out/bench
 
 package: setup
+	@test -n "$(BLENDER_EXT)" || { echo "cannot find Blender's blender_ext.py: does .venv/bin/python import bpy?"; exit 1; }
 	$(PY) $(BLENDER_EXT) validate .
 	mkdir -p dist
 	$(PY) $(BLENDER_EXT) build --source-dir . --output-dir dist

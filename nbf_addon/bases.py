@@ -173,6 +173,9 @@ class HaarShader(BasisShader):
 
     def __init__(self, bake, floats):
         super().__init__(bake, floats)
+        if self.n & (self.n - 1):
+            raise InputError(f"Haar wavelets need a power-of-two direction_res (16, 32, 64, 128), the bake has "
+                             f"{self.n}: bake again or pick another method")
         n2 = self.n * self.n
         self.k = max(1, min(n2, floats // 2))
         self.floats_used = 2 * self.k

@@ -30,10 +30,15 @@ def atomic_path(path: str):
         raise InputError(f"cannot write to {folder}: {e.strerror or e}") from e
     try:
         yield tmp
+        with open(tmp, "rb+") as f:  # on disk before it takes the old file's place
+            os.fsync(f.fileno())
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as e:
         with contextlib.suppress(OSError):
             os.unlink(tmp)
+        if isinstance(e, OSError):
+            raise InputError(f"cannot write {os.path.basename(path)}: {e.strerror or e}; "
+                             "the earlier file is intact") from e
         raise
 
 

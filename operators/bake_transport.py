@@ -21,7 +21,7 @@ def scene_state(context, objects):
     states = []
     for obj in objects:
         arrays = extract.receiver_arrays(obj, depsgraph)
-        key = core_bake.content_hash(arrays["positions"], arrays["uv"], arrays["normals"],
+        key = core_bake.content_hash(arrays["positions"], arrays["uv"], arrays["normals"], arrays["material_index"],
                                      extract.material_signature(obj), occluder=occluder_key,
                                      texture_size=size, direction_res=n)
         states.append((obj, arrays, key))
@@ -82,7 +82,7 @@ def finish_jobs(context, jobs, skipped=()) -> str:
         rays += st["rays"]
         texels += st["covered_texels"]
         skipped_texels += st["uncovered_texels"]
-        seconds += st["seconds"]
+        seconds += st["step_seconds"]  # traced time: jobs run one after another
         backend, threads = st["backend"], st["threads"]
     n = jobs[0][1].n if jobs else 0
     rate = rays / seconds / 1e6 if seconds > 0 else 0.0
@@ -133,6 +133,9 @@ class NBF_OT_bake_transport(bpy.types.Operator):
         except InputError as e:
             self.report({'ERROR'}, str(e))
             return {'CANCELLED'}
+        except Exception as e:  # noqa: BLE001 - one line for the user, never a traceback
+            self.report({'ERROR'}, f"Bake failed ({type(e).__name__}: {e}); earlier bakes are intact")
+            return {'CANCELLED'}
         context.scene.nbf.last_report = message
         self.report({'INFO'}, message)
         return {'FINISHED'}
@@ -167,6 +170,19 @@ class NBF_OT_bake_transport(bpy.types.Operator):
         common.redraw(context)
 
     def modal(self, context, event):
+        try:
+            return self._modal(context, event)
+        except Exception as e:  # noqa: BLE001 - e.g. the object was deleted mid-bake
+            for _, job in self._jobs:
+                job.close()
+            self._end(context)
+            message = str(e) if isinstance(e, InputError) else f"{type(e).__name__}: {e}"
+            self.report({'ERROR'}, f"Bake stopped ({message}); earlier bakes are intact")
+            return {'CANCELLED'}
+
+    def _modal(self, context, event):
+        if event.type == 'Z' and (event.ctrl or event.oskey):
+            return {'RUNNING_MODAL'}  # no undo under a running bake: its objects must stay
         if event.type == 'ESC':
             for _, job in self._jobs:
                 job.close()
@@ -189,12 +205,7 @@ class NBF_OT_bake_transport(bpy.types.Operator):
         common.redraw(context)
         if self._index < len(self._jobs):
             return {'RUNNING_MODAL'}
-        try:
-            message = finish_jobs(context, self._jobs, self._skipped)
-        except InputError as e:
-            self._end(context)
-            self.report({'ERROR'}, str(e))
-            return {'CANCELLED'}
+        message = finish_jobs(context, self._jobs, self._skipped)
         self._end(context)
         context.scene.nbf.last_report = message
         self.report({'INFO'}, message)

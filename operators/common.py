@@ -89,7 +89,7 @@ def _colorspaces():
 
 
 def _objects_using(material) -> int:
-    return sum(1 for o in bpy.data.objects for s in o.material_slots if s.material == material)
+    return sum(1 for o in bpy.data.objects if any(s.material == material for s in o.material_slots))
 
 
 def wire_material(obj, image, uv_name: str) -> None:

@@ -1,6 +1,7 @@
 """Scene extraction: bpy data -> numpy arrays, through foreach_get, with no per-vertex Python loops."""
 from __future__ import annotations
 
+import os
 import zlib
 
 import numpy as np
@@ -40,8 +41,14 @@ def _world_triangles(obj, depsgraph, need_uv: bool):
             # corner normals respect smooth/flat shading, sharp edges and custom normals
             cn = np.empty(nl * 3, dtype=np.float32)
             mesh.corner_normals.foreach_get("vector", cn)
-            normal_matrix = np.linalg.inv(m[:3, :3]).T
-            cn = cn.reshape(-1, 3).astype(np.float64) @ normal_matrix.T
+            # normals transform by |det M| M^-T: the cofactor matrix, defined even when a scale is 0,
+            # with its sign flipped for mirrored objects so normals stay outward
+            a = m[:3, :3]
+            cofactor = np.stack([np.cross(a[:, 1], a[:, 2]), np.cross(a[:, 2], a[:, 0]), np.cross(a[:, 0], a[:, 1])],
+                                axis=1)
+            if np.linalg.det(a) < 0:
+                cofactor = -cofactor
+            cn = cn.reshape(-1, 3).astype(np.float64) @ cofactor.T
             cn /= np.maximum(np.linalg.norm(cn, axis=1, keepdims=True), 1e-300)
             out["normals"] = cn[tri_loop.reshape(-1, 3)]
         return out
@@ -181,22 +188,33 @@ def texel_materials(obj, material_index: np.ndarray, samples):
     return albedo.astype(np.float32), tint, roughness, warnings
 
 
+def _image_fingerprint(socket) -> list[float]:
+    """Numbers that change when the image texture feeding a socket changes: path, size, file time, edits."""
+    if not (socket.is_linked and socket.links[0].from_node.type == 'TEX_IMAGE'):
+        return []
+    img = socket.links[0].from_node.image
+    if img is None:
+        return [0.0]
+    path = bpy.path.abspath(img.filepath_raw) if img.filepath_raw else ""
+    mtime = os.path.getmtime(path) if path and os.path.isfile(path) else 0.0
+    return [float(zlib.crc32(img.name.encode() + path.encode())), float(img.size[0]), float(img.size[1]), mtime,
+            float(img.is_dirty), float(img.packed_file.size if img.packed_file else 0)]
+
+
 def material_signature(obj) -> np.ndarray:
-    """Albedo-relevant material state as numbers, for the content hash."""
+    """The material state the bake depends on, as numbers, for the content hash."""
     vals = []
     for slot in obj.material_slots:
         node = _surface_bsdf(slot.material)
         if node is not None and node.type == 'BSDF_GLOSSY':
             vals += [2.0, *node.inputs["Color"].default_value[:3], node.inputs["Roughness"].default_value]
+            vals += _image_fingerprint(node.inputs["Color"])
             continue
         socket = _albedo_input(slot.material)
         if socket is None:
             vals += [-1.0, -1.0, -1.0]
         else:
-            vals += list(socket.default_value[:3])
-            if socket.is_linked and socket.links[0].from_node.type == 'TEX_IMAGE':
-                img = socket.links[0].from_node.image
-                vals += [float(zlib.crc32((img.filepath_raw if img else "").encode()))]
+            vals += list(socket.default_value[:3]) + _image_fingerprint(socket)
     return np.array(vals, dtype=np.float64)
 
 

@@ -45,11 +45,13 @@ def light_key(scene):
 
 def _fast_light(scene, n: int) -> np.ndarray:
     image = scene.nbf.env_image
-    key = (image.name, image.filepath_raw, tuple(image.size), n)
-    fast = _FAST.get(key)
+    image_key = (image.name, image.filepath_raw, tuple(image.size))
+    if any(k[0] != image_key for k in _FAST):
+        _FAST.clear()  # one environment at a time (one fine map per direction_res): they are large
+    fast = _FAST.get((image_key, n))
     if fast is None:
-        _FAST.clear()  # one environment at a time: the fine map is large
-        fast = _FAST[key] = envmap.FastRotation(envmap.sanitize(extract.environment_equirect(image)).radiance, n)
+        fast = _FAST[(image_key, n)] = envmap.FastRotation(
+            envmap.sanitize(extract.environment_equirect(image)).radiance, n)
     return fast.light(sphere.euler_xyz_matrix(scene.nbf.rotation))
 
 
@@ -80,15 +82,18 @@ def remember(scene) -> None:
 
 
 def _safe_reshade(scene, exact):
+    # a handler or update callback must never raise into Blender: the reason goes to the panel
     try:
         reshade(scene, exact)
-    except InputError as e:  # a handler must never raise into Blender: show it in the panel
+    except InputError as e:
         scene.nbf.last_report = f"Live update skipped: {e}"
+    except Exception as e:  # noqa: BLE001 - anything else, once, instead of a traceback every frame
+        scene.nbf.last_report = f"Live update failed ({type(e).__name__}: {e}); use Shade to see the error"
 
 
 def on_setting_change(self, context):
-    scene = getattr(context, "scene", None)
-    if scene is not None:
+    scene = self.id_data  # the scene that owns these settings, not necessarily the active one
+    if isinstance(scene, bpy.types.Scene):
         _safe_reshade(scene, exact=bpy.app.background)
 
 
@@ -107,8 +112,10 @@ def on_save(*_args):
 
 @persistent
 def on_load(*_args):
-    _LAST_KEY.clear()
-    _FAST.clear()
+    from . import shade
+
+    for cache in (_LAST_KEY, _FAST, shade._BAKES, shade._SHADERS, shade._GLOSSY, shade._LIGHTS):
+        cache.clear()
 
 
 HANDLERS = ((bpy.app.handlers.frame_change_post, on_frame_change), (bpy.app.handlers.save_pre, on_save),

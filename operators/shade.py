@@ -28,7 +28,8 @@ def shader_for(obj, method: str = "REFERENCE", budget: int = 192):
     path = common.resolve(obj.nbf.bake_file)
     if not path or not os.path.isfile(path):
         raise InputError(f"'{obj.name}' has no bake: run Bake Transport (nbf.bake_transport) first")
-    mtime = os.path.getmtime(path)
+    st = os.stat(path)
+    mtime = (st.st_mtime_ns, st.st_size)
     cached = _BAKES.get(path)
     if cached is None or cached[0] != mtime:
         cached = _BAKES[path] = (mtime, BakeResult.load(path))
@@ -161,6 +162,9 @@ class NBF_OT_shade(bpy.types.Operator):
             message, notes = shade_objects(context, objects)
         except InputError as e:
             self.report({'ERROR'}, str(e))
+            return {'CANCELLED'}
+        except Exception as e:  # noqa: BLE001 - one line for the user, never a traceback
+            self.report({'ERROR'}, f"Shade failed ({type(e).__name__}: {e}); earlier results are intact")
             return {'CANCELLED'}
         for note in notes:
             self.report({'WARNING'}, note)

@@ -41,6 +41,12 @@ def run(argv) -> int:
     missing = [n for n in a.objects if n not in bpy.data.objects]
     if missing:
         return fail(f"no object named {', '.join(missing)} in {bpy.data.filepath or 'this file'}")
+    not_mesh = [n for n in a.objects if bpy.data.objects[n].type != 'MESH']
+    if not_mesh:
+        return fail(f"not a mesh: {', '.join(not_mesh)}: name mesh objects to bake")
+    outside = [n for n in a.objects if n not in bpy.context.view_layer.objects]
+    if outside:
+        return fail(f"not in the active view layer: {', '.join(outside)}: include their collections")
     if not os.path.isfile(a.env):
         return fail(f"environment file not found: {a.env}")
     try:
@@ -64,17 +70,25 @@ def run(argv) -> int:
         except RuntimeError as e:  # the operator's ERROR report
             return fail(str(e).strip().removeprefix("Error: ").strip())
         timings[step] = round(time.perf_counter() - t0, 3)
-    os.makedirs(a.out, exist_ok=True)
-    for name in a.objects:
-        image = bpy.data.images[f"NBF_{name}"]
-        copy = image.copy()
-        copy.filepath_raw = os.path.join(os.path.abspath(a.out), f"NBF_{name}.exr")
-        copy.file_format = 'OPEN_EXR'
-        copy.save()
-        bpy.data.images.remove(copy)
-    with open(os.path.join(a.out, "summary.json"), "w") as f:
-        json.dump({"objects": a.objects, "env": a.env, "rotation": list(scene.nbf.rotation),
-                   "method": scene.nbf.method, "timings_s": timings, "report": scene.nbf.last_report}, f, indent=2)
+    try:
+        os.makedirs(a.out, exist_ok=True)
+        for name in a.objects:  # each file is written beside its target, then renamed into place
+            final = os.path.join(os.path.abspath(a.out), f"NBF_{name}.exr")
+            tmp = os.path.join(os.path.dirname(final), f".tmp-NBF_{name}.exr")
+            copy = bpy.data.images[f"NBF_{name}"].copy()
+            copy.filepath_raw = tmp
+            copy.file_format = 'OPEN_EXR'
+            copy.save()
+            bpy.data.images.remove(copy)
+            os.replace(tmp, final)
+        summary = os.path.join(a.out, "summary.json")
+        with open(summary + ".tmp", "w") as f:
+            json.dump({"objects": a.objects, "env": a.env, "rotation": list(scene.nbf.rotation),
+                       "method": scene.nbf.method, "timings_s": timings, "report": scene.nbf.last_report}, f,
+                      indent=2)
+        os.replace(summary + ".tmp", summary)
+    except (OSError, RuntimeError) as e:
+        return fail(f"cannot write to {a.out}: {e}")
     print(f"nbf: {len(a.objects)} object(s) -> {a.out}")
     return 0
 

@@ -141,7 +141,7 @@ def test_a_write_that_fails_midway_leaves_the_old_bake_intact(tmp_path, monkeypa
 
     monkeypatch.setattr(np, "savez", broken_savez)
     r.content_hash = "new"
-    with pytest.raises(OSError):
+    with pytest.raises(InputError, match="No space left on device; the earlier file is intact"):
         r.save(path)
     assert open(path, "rb").read() == before
     assert [p.name for p in tmp_path.iterdir()] == ["Plane.nbfbake.npz"]  # the temporary file is gone

@@ -318,9 +318,14 @@ def test_batch_script_bakes_shades_and_reports_bad_input(blender, tmp_path, caps
     assert (out / "NBF_Plane.exr").stat().st_size > 0 and (out / "summary.json").exists()
     assert batch.run(["--objects", "Nope", "--env", env, "--out", str(out)]) == 2
     assert batch.run(["--objects", "Plane", "--env", str(tmp_path / "x.exr"), "--out", str(out)]) == 2
+    cam = bpy.data.objects.new("Cam", bpy.data.cameras.new("Cam"))
+    bpy.context.scene.collection.objects.link(cam)
+    assert batch.run(["--objects", "Cam", "--env", env, "--out", str(out)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert err[-2] == "nbf: no object named Nope in this file"
-    assert err[-1].startswith("nbf: environment file not found")
+    assert "nbf: no object named Nope in this file" in err
+    assert any(e.startswith("nbf: environment file not found") for e in err)
+    assert err[-1] == "nbf: not a mesh: Cam: name mesh objects to bake"
+    assert not any(p.name.startswith(".tmp") for p in out.iterdir())
 
 
 def test_bvhtree_fallback_bakes_the_same_visibility(blender):
@@ -533,3 +538,52 @@ def test_two_scenes_in_one_file_keep_their_own_light(blender):
     a = pixels(bpy, "NBF_Plane")[:, :3].mean()
     b = pixels(bpy, f"NBF_{plane2.name}")[:, :3].mean()
     assert first.nbf.env_image.name.startswith("courtyard") and a != pytest.approx(b, rel=0.05)
+
+
+def test_haar_at_a_direction_res_that_is_not_a_power_of_two(blender):
+    bpy = blender
+    setup_scene(bpy, n=12)
+    bpy.ops.nbf.bake_transport()
+    bpy.context.scene.nbf.method = 'HAAR'
+    with pytest.raises(RuntimeError, match="power-of-two direction_res"):
+        bpy.ops.nbf.shade()
+
+
+def test_a_flattened_object_with_zero_scale_bakes(blender):
+    bpy = blender
+    recv, _ = setup_scene(bpy)
+    recv[0].scale = (1.0, 1.0, 0.0)  # flat already; a zero scale has no inverse
+    assert bpy.ops.nbf.bake_transport() == {'FINISHED'}
+    assert bpy.ops.nbf.shade() == {'FINISHED'}
+    assert np.isfinite(pixels(bpy, "NBF_Plane")).all()
+
+
+def test_moving_faces_to_another_slot_is_a_change(blender):
+    bpy = blender
+    recv, _ = setup_scene(bpy)
+    plane = recv[0]
+    plane.data.materials.append(bpy.data.materials.new("second"))
+    bpy.ops.nbf.bake_transport()
+    path = bpy.path.abspath(plane.nbf.bake_file)
+    stamp = os.stat(path).st_mtime_ns
+    plane.data.polygons[0].material_index = 1
+    bpy.ops.nbf.bake_transport()
+    assert os.stat(path).st_mtime_ns != stamp
+
+
+def test_setting_another_scenes_rotation_reshades_that_scene(blender):
+    bpy = blender
+    import conftest
+
+    live = conftest.extension_module().operators.live
+    setup_scene(bpy)
+    bpy.ops.nbf.bake_transport()
+    bpy.ops.nbf.shade()
+    first = bpy.context.scene
+    other = bpy.data.scenes.new("Other")
+    before = pixels(bpy, "NBF_Plane").copy()
+    other.nbf.rotation = (0.0, 0.0, 1.0)  # not the scene with the shaded plane: nothing to do
+    assert np.array_equal(pixels(bpy, "NBF_Plane"), before)
+    count = live.STATS["reshades"]
+    first.nbf.rotation = (0.0, 0.0, 1.0)
+    assert live.STATS["reshades"] == count + 1
