@@ -14,7 +14,7 @@ import numpy as np
 
 from . import envmap, io, scenes, sphere
 from .bake import BakeJob
-from .shade import ReferenceShader
+from .shade import ReferenceShader, relative_rmse
 
 
 def machine() -> dict:
@@ -233,12 +233,6 @@ def methods_table(rows: list[dict]) -> str:
                      + f" | {np.mean([r['dssim'] for r in sel]):.4f} | {np.nanmean([r['flip'] for r in sel]):.3f}"
                      + f" | {sel[0]['relight_ms']:.2f} |")
     return "\n".join(lines)
-
-
-def relative_rmse(a, b):
-    from .shade import relative_rmse as rel
-
-    return rel(a, b)
 
 
 def live_bench(size: int = 256, ns=(32, 64), env: str = "city") -> list[dict]:
