@@ -114,3 +114,39 @@ def test_unshaded_objects_are_left_alone(blender):
     count = live.STATS["reshades"]
     bpy.context.scene.nbf.rotation = (0.1, 0.2, 0.3)
     assert live.STATS["reshades"] == count and "NBF_Plane" not in bpy.data.images
+
+
+def test_an_animation_render_shades_each_frame_under_its_rotation(live_scene, tmp_path):
+    """bpy.ops.render.render(animation=True), as F12 animation and `blender -b -a` run it."""
+    bpy, live = live_scene
+    from nbf_addon import envmap
+
+    scene = bpy.context.scene
+    cam = bpy.data.objects.new("cam", bpy.data.cameras.new("cam"))
+    scene.collection.objects.link(cam)
+    cam.location = (0.0, 0.0, 8.0)
+    scene.camera = cam
+    scene.render.engine = 'CYCLES'
+    scene.cycles.samples = 4
+    scene.cycles.use_denoising = False
+    scene.render.resolution_x = scene.render.resolution_y = 24
+    scene.render.resolution_percentage = 100
+    scene.render.image_settings.file_format = 'OPEN_EXR'
+    scene.nbf.rotation = (0.0, 0.0, 0.0)
+    scene.keyframe_insert('nbf.rotation', frame=1)
+    scene.nbf.rotation = (1.2, 0.0, 3.0)
+    scene.keyframe_insert('nbf.rotation', frame=2)
+    scene.frame_start, scene.frame_end = 1, 2
+    scene.render.filepath = str(tmp_path / "f_")
+    bpy.ops.render.render(animation=True)
+    frame1 = envmap.read_exr(str(tmp_path / "f_0001.exr"))
+    frame2 = envmap.read_exr(str(tmp_path / "f_0002.exr"))
+    # a still render with the rotation set by hand and shaded explicitly
+    scene.animation_data_clear()
+    scene.nbf.rotation = (1.2, 0.0, 3.0)
+    bpy.ops.nbf.shade()
+    scene.render.filepath = str(tmp_path / "still.exr")
+    bpy.ops.render.render(write_still=True)
+    still = envmap.read_exr(str(tmp_path / "still.exr"))
+    assert np.abs(frame2 - still).mean() < 1e-3 * still.mean()
+    assert np.abs(frame1 - frame2).mean() > 0.1 * still.mean()
