@@ -205,8 +205,8 @@ def parser() -> argparse.ArgumentParser:
     s.add_argument("--env", default="courtyard", help="an .exr file or a bundled HDRI name (default courtyard)")
     s.add_argument("--rotation", type=float, nargs=3, default=(0.0, 0.0, 0.0), metavar=("X", "Y", "Z"),
                    help="Euler XYZ in radians")
-    s.add_argument("--method", choices=("REFERENCE", "PCA", "SH", "HAAR"), default="REFERENCE")
-    s.add_argument("--budget", type=int, default=192, help="floats per texel for PCA, SH and HAAR")
+    s.add_argument("--method", choices=("REFERENCE", "PCA", "SH", "HAAR", "SG"), default="REFERENCE")
+    s.add_argument("--budget", type=int, default=192, help="floats per texel for PCA, SH, HAAR and SG")
     s.add_argument("--out", default="out/shade", help="output folder")
     s.set_defaults(run=cmd_shade)
 

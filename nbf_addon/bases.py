@@ -1,11 +1,12 @@
-"""Classic bases for the double product integral (light x transport): SH, Haar wavelets, PCA.
+"""Classic bases for the double product integral (light x transport): SH, Haar, PCA, SG.
 
 Every method turns a bake into per-texel coefficients once (`prepare`) and relights with one
 small product per texel (`shade`). Storage is counted in floats per texel, as the paper counts:
 - SH of order l: (l + 1)^2 coefficients;
 - Haar top-k: 2 floats a kept coefficient (value and index), non-linear per texel;
 - PCA of the scene's transport (Sloan 2003, unclustered): K coefficients (the K basis maps are
-  shared by all texels and not counted per texel).
+  shared by all texels and not counted per texel);
+- spherical Gaussians: 4 floats a lobe (axis, sharpness, amplitude), isotropic.
 The light is projected in full each relight; rotation re-projects the rotated light, which is
 what `envmap.equirect_to_octahedral` produces.
 """
@@ -196,7 +197,75 @@ class HaarShader(BasisShader):
         return self.bake.albedo * out
 
 
-METHODS = {"SH": SHShader, "PCA": PCAShader, "HAAR": HaarShader}
+class SGShader(BasisShader):
+    """K isotropic spherical Gaussians per texel, G(w) = exp(lambda (mu.w - 1)), 4 floats each.
+
+    Fitted by matching pursuit over a dictionary of lobes (axes on a coarser octahedral grid, four
+    sharpnesses from 1.5 to 12 texels wide), then the K amplitudes are refitted by least squares.
+    Pursuit runs once per bake on correlations (C = T A^T, updated with the dictionary's Gram
+    matrix), so every budget reuses its greedy order.
+    """
+
+    method = "SG"
+
+    def __init__(self, bake, floats):
+        super().__init__(bake, floats)
+        self.k = max(1, floats // 4)
+        self.floats_used = 4 * self.k
+        atoms = self._dictionary(self.n)  # (A, N^2), unit norm
+        state = getattr(bake, "_sg_pursuit", None)
+        if state is None or state[0].shape[1] < self.k:
+            state = self._pursue(bake, atoms, max(self.k, 48))
+            bake._sg_pursuit = state
+        order, c0 = state
+        idx = order[:, :self.k]
+        gram = atoms @ atoms.T
+        self.index = idx.astype(np.int32)
+        self.amplitude = np.empty((bake.n_texels, self.k), np.float32)
+        ridge = 1e-6 * np.eye(self.k)  # the pursuit may pick a lobe twice
+        for a, b in self._chunks(max(1, (1 << 24) // (self.k * self.k))):
+            g = gram[idx[a:b, :, None], idx[a:b, None, :]] + ridge
+            rhs = np.take_along_axis(c0[a:b], idx[a:b], axis=1)
+            self.amplitude[a:b] = np.linalg.solve(g, rhs[..., None])[..., 0] * self.omega
+        self.atoms = atoms.astype(np.float32)
+
+    @staticmethod
+    def _dictionary(n: int) -> np.ndarray:
+        m = max(4, n // 4)
+        axes = sphere.texel_directions(m).astype(np.float64)
+        dirs = sphere.texel_directions(n).astype(np.float64)
+        texel = math.sqrt(sphere.texel_solid_angle(n))
+        rows = []
+        for width in (1.5, 3.0, 6.0, 12.0):
+            lam = 1.0 / (width * texel) ** 2
+            rows.append(np.exp(lam * (axes @ dirs.T - 1.0)))
+        a = np.concatenate(rows)
+        return a / np.linalg.norm(a, axis=1, keepdims=True)
+
+    def _pursue(self, bake, atoms, steps):
+        order = np.empty((bake.n_texels, steps), np.int64)
+        c0 = np.empty((bake.n_texels, len(atoms)), np.float64)
+        gram = atoms @ atoms.T
+        for a, b in self._chunks(1024):
+            c = bake.transport(a, b).astype(np.float64) @ atoms.T
+            c0[a:b] = c
+            rows = np.arange(b - a)
+            for step in range(steps):
+                pick = np.argmax(np.abs(c), axis=1)
+                amp = c[rows, pick]
+                c -= amp[:, None] * gram[pick]
+                order[a:b, step] = pick
+        return order, c0
+
+    def shade(self, light):
+        projected = self.atoms @ self._check(light)  # (A, 3): each lobe against the light
+        out = np.empty((self.bake.n_texels, 3), np.float32)
+        for a, b in self._chunks(4096):
+            out[a:b] = np.einsum("tk,tkc->tc", self.amplitude[a:b], projected[self.index[a:b]])
+        return self.bake.albedo * out
+
+
+METHODS = {"SH": SHShader, "PCA": PCAShader, "HAAR": HaarShader, "SG": SGShader}
 
 
 def make_shader(method: str, bake: BakeResult, floats: int = 192):

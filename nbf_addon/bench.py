@@ -113,7 +113,7 @@ def _method_rows(scene: str, bake, exact, make, lights, budgets, keep_images: di
              "precompute_s": 0.0, "rel_rmse": 0.0, "dssim": 0.0, "flip": 0.0}]
     if keep_images is not None:
         keep_images[(scene, "REFERENCE")] = ref_tex[0]
-    for method in ("SH", "HAAR", "PCA"):
+    for method in ("SH", "HAAR", "PCA", "SG"):
         for budget in budgets:
             t0 = time.perf_counter()
             shader = make(method, budget)
@@ -173,7 +173,7 @@ def write_figures(rows: list[dict], images: dict, out: str) -> None:
     scenes_ = list(dict.fromkeys(r["scene"] for r in rows))
     fig, axes = plt.subplots(1, len(scenes_), figsize=(4.2 * len(scenes_), 3.8), squeeze=False)
     for ax, scene in zip(axes[0], scenes_):
-        for method in ("SH", "HAAR", "PCA"):
+        for method in ("SH", "HAAR", "PCA", "SG"):
             sel = [r for r in rows if r["scene"] == scene and r["method"] == method]
             pts = sorted({(r["floats_per_texel"], r["relight_ms"]) for r in sel})
             err = [np.mean([r["rel_rmse"] for r in sel if r["floats_per_texel"] == f]) for f, _ in pts]
@@ -188,7 +188,7 @@ def write_figures(rows: list[dict], images: dict, out: str) -> None:
         fig.savefig(tmp, dpi=110, format="png")
     plt.close(fig)
 
-    methods = ["REFERENCE", "SH", "HAAR", "PCA"]
+    methods = ["REFERENCE", "SH", "HAAR", "PCA", "SG"]
     fig, axes = plt.subplots(2 * len(scenes_), len(methods), figsize=(2.2 * len(methods), 2.2 * 2 * len(scenes_)),
                              squeeze=False)
     for i, scene in enumerate(scenes_):

@@ -60,7 +60,7 @@ def test_full_budget_equals_reference(scene_bake, light, method):
     assert relative_rmse(shader.shade(light), ReferenceShader(scene_bake).shade(light)) < 1e-4
 
 
-@pytest.mark.parametrize("method", ["SH", "HAAR", "PCA"])
+@pytest.mark.parametrize("method", ["SH", "HAAR", "PCA", "SG"])
 def test_error_falls_with_budget(scene_bake, light, method):
     ref = ReferenceShader(scene_bake).shade(light)
     errors = [relative_rmse(bases.make_shader(method, scene_bake, f).shade(light), ref) for f in (16, 48, 192)]
@@ -71,11 +71,33 @@ def test_storage_is_counted_as_the_paper_counts(scene_bake):
     assert bases.SHShader(scene_bake, 192).floats_used == 169  # order 12: 13^2 <= 192 < 14^2
     assert bases.HaarShader(scene_bake, 192).floats_used == 192  # 96 kept coefficients, value + index
     assert bases.PCAShader(scene_bake, 192).floats_used == 192
+    assert bases.SGShader(scene_bake, 192).floats_used == 192  # 48 lobes of 4 floats
 
 
 def test_unknown_method_is_a_clear_error(scene_bake):
-    with pytest.raises(Exception, match="unknown method 'SG'"):
-        bases.make_shader("SG", scene_bake)
+    with pytest.raises(Exception, match="unknown method 'WAVELET'"):
+        bases.make_shader("WAVELET", scene_bake)
+
+
+def test_sg_reproduces_a_transport_made_of_its_own_lobes(scene_bake, light):
+    """Transport rows that are single dictionary lobes are fitted exactly with one lobe each."""
+    atoms = bases.SGShader._dictionary(16)
+    rng = np.random.default_rng(0)
+    pick = rng.integers(len(atoms), size=scene_bake.n_texels)
+    rows = (rng.uniform(0.5, 3.0, (scene_bake.n_texels, 1)) * atoms[pick]).astype(np.float32)
+
+    class Synthetic:
+        direction_res = 16
+        n_texels = scene_bake.n_texels
+        albedo = scene_bake.albedo
+
+        def transport(self, a=0, b=None):
+            return rows[a:b]
+
+    sg = bases.SGShader(Synthetic(), 4)  # one lobe
+    assert np.array_equal(sg.index[:, 0], pick)
+    ref = scene_bake.albedo * (rows @ light * np.float32(4 * np.pi / 256))
+    assert relative_rmse(sg.shade(light), ref) < 1e-3
 
 
 def test_bases_compress_glossy_transport_too(scene_bake, light):

@@ -339,7 +339,7 @@ def test_bvhtree_fallback_bakes_the_same_visibility(blender):
     assert (a.visibility() != b.visibility()).mean() < 2e-3  # edge-grazing rays may differ between tracers
 
 
-@pytest.mark.parametrize("method", ["PCA", "SH", "HAAR"])
+@pytest.mark.parametrize("method", ["PCA", "SH", "HAAR", "SG"])
 def test_compressed_methods_shade_close_to_reference(blender, method):
     bpy = blender
     setup_scene(bpy, size=16, n=16)
