@@ -60,7 +60,8 @@ def sh_order_for(floats: int) -> int:
 
 # ---------------------------------------------------------------- Haar wavelets on the octahedral map
 def haar2d(maps: np.ndarray) -> np.ndarray:
-    """Orthonormal 2D Haar transform (standard decomposition) of (B, N, N) maps, N a power of two."""
+    """Orthonormal 2D Haar transform (pyramid, non-standard decomposition) of (B, N, N) maps, N a
+    power of two."""
     a = np.array(maps, dtype=np.float64, copy=True)
     n = a.shape[-1]
     size = n
@@ -150,18 +151,41 @@ class PCAShader(BasisShader):
         k = min(floats, self.n * self.n, bake.n_texels)
         # the eigenvectors are kept on the bake, so other budgets of the same bake reuse them
         v = getattr(bake, "_pca_eigenvectors", None)
-        if v is None:
-            gram = np.zeros((self.n * self.n,) * 2, dtype=np.float64)
-            for a, b in self._chunks():
-                t = bake.transport(a, b).astype(np.float64)
-                gram += t.T @ t
-            v = np.linalg.eigh(gram)[1][:, ::-1]
+        if v is None or v.shape[1] < k:
+            v = self._exact(bake) if self.n * self.n <= 4096 else self._randomized(bake, max(k, 192))
             bake._pca_eigenvectors = v
         self.basis = np.ascontiguousarray(v[:, :k], dtype=np.float32)  # (N^2, K) orthonormal
         self.floats_used = k
         self.coeffs = np.empty((bake.n_texels, k), np.float32)
         for a, b in self._chunks():
             self.coeffs[a:b] = bake.transport(a, b) @ self.basis * np.float32(self.omega)
+
+    def _exact(self, bake) -> np.ndarray:
+        """All eigenvectors of the N^2 x N^2 Gram matrix, largest first (N^2 <= 4096: seconds)."""
+        gram = np.zeros((self.n * self.n,) * 2, dtype=np.float64)
+        for a, b in self._chunks():
+            t = bake.transport(a, b).astype(np.float64)
+            gram += t.T @ t
+        return np.linalg.eigh(gram)[1][:, ::-1]
+
+    def _randomized(self, bake, k: int, oversample: int = 16, power: int = 2) -> np.ndarray:
+        """The k leading right singular vectors by randomized range finding (Halko et al. 2011),
+        streaming the transport rows: memory O(N^2 k), not O(N^4)."""
+        rng = np.random.default_rng(0)
+        d = self.n * self.n
+        q = np.linalg.qr(rng.standard_normal((d, min(d, k + oversample))))[0]
+        for _ in range(power + 1):
+            z = np.zeros_like(q)
+            for a, b in self._chunks():
+                t = bake.transport(a, b).astype(np.float64)
+                z += t.T @ (t @ q)
+            q = np.linalg.qr(z)[0]
+        small = np.zeros((q.shape[1],) * 2)
+        for a, b in self._chunks():
+            tq = bake.transport(a, b).astype(np.float64) @ q
+            small += tq.T @ tq
+        w, u = np.linalg.eigh(small)
+        return (q @ u[:, ::-1])[:, :k]
 
     def shade(self, light):
         return self.bake.albedo * (self.coeffs @ (self.basis.T @ self._check(light)))

@@ -1,6 +1,7 @@
 """Glossy reflection toward a camera: the triple product of light, visibility and a GGX BRDF slice.
 
-Radiance toward the camera of a texel x with normal n, view direction wo = normalize(camera - x):
+Radiance toward the camera of a texel x with normal n, view direction wo = normalize(camera - x)
+(a perspective camera's position; orthographic cameras are not handled yet):
     L_o = tint * sum_w L(w) V(x, w) rho(w, wo) max(0, n.w) dOmega,
     rho = D(h) G2(w, wo) / (4 (n.w) (n.wo)), GGX with alpha = roughness^2, height-correlated Smith G2,
 and no Fresnel term (the tint is the reflectance), as Cycles' Glossy BSDF with the GGX distribution.
@@ -13,6 +14,13 @@ import numpy as np
 from . import sphere
 from .bake import BakeResult
 from .errors import InputError
+
+
+def roughness_floor(n: int) -> float:
+    """The lowest roughness an n x n direction map resolves: alpha = roughness^2 of about one texel's
+    angular width, so the lobe spans a few texels. Below it a lobe falls between texel centres and
+    its energy is lost or multiplied (a mirror would shade black)."""
+    return float(np.sqrt(np.sqrt(sphere.texel_solid_angle(n))))
 
 
 def smith_lambda(cos_theta, alpha2):
@@ -42,7 +50,9 @@ class GlossyReferenceShader:
         self.bake = bake
         self.n = bake.direction_res
         self.tint = np.asarray(bake.glossy_tint if tint is None else tint, np.float32)
-        self.roughness = np.asarray(bake.roughness if roughness is None else roughness, np.float64)
+        # roughness below what the map resolves is shaded at the floor (the bake warns about it)
+        self.roughness = np.maximum(np.asarray(bake.roughness if roughness is None else roughness, np.float64),
+                                    roughness_floor(self.n))
         self.active = np.nonzero(np.any(self.tint > 0, axis=1))[0]  # diffuse-only texels are skipped
         self.camera_position = tuple(float(c) for c in camera_position)
         views = np.asarray(self.camera_position) - bake.position[self.active].astype(np.float64)

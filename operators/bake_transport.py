@@ -1,10 +1,13 @@
 """nbf.bake_transport: per-texel visibility and diffuse transport of the selected meshes."""
 from __future__ import annotations
 
+import numpy as np
+
 import bpy
 
 from ..nbf_addon import bake as core_bake
 from ..nbf_addon.errors import InputError
+from ..nbf_addon.glossy import roughness_floor
 from ..nbf_addon.raster import rasterize
 from . import common, extract
 
@@ -56,6 +59,11 @@ def prepare_jobs(context, force: bool = False) -> tuple[list, list[str], list]:
                              "unwrap it again")
         albedo, tint, roughness, warnings = extract.texel_materials(obj, arrays["material_index"], samples)
         notes += warnings
+        floor = roughness_floor(n)
+        glossy = np.any(tint > 0, axis=1)
+        if np.any(roughness[glossy] < floor):
+            notes.append(f"'{obj.name}': glossy roughness below {floor:.2f} is shaded as {floor:.2f} at "
+                         f"{n}x{n} directions; raise Direction Resolution for sharper highlights")
         if samples.skipped_faces:
             notes.append(f"'{obj.name}': {samples.skipped_faces} zero-area faces skipped")
         job = core_bake.BakeJob(samples, occluders, albedo, n, object_name=obj.name, content_hash=key,

@@ -13,6 +13,8 @@ Only objects shaded before (their NBF_<object> image exists) are re-shaded.
 """
 from __future__ import annotations
 
+import os
+
 import numpy as np
 
 import bpy
@@ -33,10 +35,19 @@ def shaded_objects(scene) -> list:
             and o.nbf.bake_file and common.result_image_name(o) in bpy.data.images]
 
 
+def image_state(image) -> tuple:
+    """What identifies an environment image's pixels cheaply: a reload of an edited file changes
+    its time, a paint stroke makes it dirty, a colour-space change is a change."""
+    path = bpy.path.abspath(image.filepath_raw) if image.filepath_raw else ""
+    mtime = os.path.getmtime(path) if path and os.path.isfile(path) else 0.0
+    return (image.name, path, mtime, tuple(image.size), image.is_dirty, image.colorspace_settings.name,
+            image.packed_file.size if image.packed_file else 0)
+
+
 def light_key(scene):
     s = scene.nbf
     image = s.env_image
-    image_key = None if image is None else (image.name, image.filepath_raw, tuple(image.size))
+    image_key = None if image is None else image_state(image)
     from .shade import camera_position
 
     # the camera position matters to glossy highlights
@@ -45,7 +56,7 @@ def light_key(scene):
 
 def _fast_light(scene, n: int) -> np.ndarray:
     image = scene.nbf.env_image
-    image_key = (image.name, image.filepath_raw, tuple(image.size))
+    image_key = image_state(image)
     if any(k[0] != image_key for k in _FAST):
         _FAST.clear()  # one environment at a time (one fine map per direction_res): they are large
     fast = _FAST.get((image_key, n))
@@ -74,6 +85,10 @@ def reshade(scene, exact: bool) -> bool:
     _LAST_KEY[scene.as_pointer()] = (key, exact)
     STATS["reshades"] += 1
     return True
+
+
+def forget(scene) -> None:
+    _LAST_KEY.pop(scene.as_pointer(), None)
 
 
 def remember(scene) -> None:

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import os
 import time
+import zlib
 
 import numpy as np
 
@@ -29,7 +30,7 @@ def shader_for(obj, method: str = "REFERENCE", budget: int = 192):
     if not path or not os.path.isfile(path):
         raise InputError(f"'{obj.name}' has no bake: run Bake Transport (nbf.bake_transport) first")
     st = os.stat(path)
-    mtime = (st.st_mtime_ns, st.st_size)
+    mtime = (st.st_mtime_ns, st.st_size, st.st_ino)  # an atomic re-bake is a new inode
     cached = _BAKES.get(path)
     if cached is None or cached[0] != mtime:
         cached = _BAKES[path] = (mtime, BakeResult.load(path))
@@ -96,7 +97,7 @@ def light_map(scene, n: int) -> tuple[np.ndarray, list[str]]:
     image = settings.env_image
     equirect = extract.environment_equirect(image)
     rotation = tuple(round(float(a), 9) for a in settings.rotation)
-    key = (image.name, image.filepath_raw, equirect.shape, float(equirect.sum()), rotation, n)
+    key = (image.name, image.filepath_raw, equirect.shape, zlib.crc32(equirect.tobytes()), rotation, n)
     cached = _LIGHTS.get("last")
     if cached is not None and cached[0] == key:
         return cached[1], cached[2]
@@ -138,7 +139,10 @@ def shade_objects(context, objects) -> tuple[str, list[str]]:
         common.wire_material(obj, image, obj.nbf.uv_map or obj.data.uv_layers.active.name)
     from . import live
 
-    live.remember(scene)
+    if set(live.shaded_objects(scene)) <= set(objects):
+        live.remember(scene)  # every shaded object now has the exact light
+    else:
+        live.forget(scene)  # the others still hold an interactive approximation
     ms = (time.perf_counter() - t0) * 1e3
     texels = sum(s.bake.n_texels for _, s in shaders)
     budget = "" if method == "REFERENCE" else f" ({shaders[0][1].floats_used} floats a texel)"

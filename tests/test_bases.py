@@ -116,3 +116,15 @@ def test_bases_compress_glossy_transport_too(scene_bake, light):
     errors = [relative_rmse(source.scatter(bases.make_shader(m, source, 48).shade(light)), ref)
               for m in ("SH", "HAAR", "PCA")]
     assert all(0 < e < 1.5 for e in errors)
+
+
+def test_randomized_pca_matches_the_exact_basis():
+    receivers, occluders = scenes.default_scene()
+    s = receivers[0].rasterize(16)
+    b = BakeJob(s, scenes.all_triangles(receivers + occluders), np.full((len(s.texel_index), 3), 0.8, np.float32),
+                16).run()
+    pca = bases.PCAShader(b, 32)
+    exact = pca._exact(b)[:, :32]
+    approx = pca._randomized(b, 32)
+    # the same subspace: projecting one basis on the other keeps (almost) all of it
+    assert np.linalg.norm(exact.T @ approx) ** 2 > 0.99 * 32

@@ -587,3 +587,24 @@ def test_setting_another_scenes_rotation_reshades_that_scene(blender):
     count = live.STATS["reshades"]
     first.nbf.rotation = (0.0, 0.0, 1.0)
     assert live.STATS["reshades"] == count + 1
+
+
+def test_a_glossy_roughness_below_the_direction_maps_reach_is_floored_with_a_warning(blender):
+    bpy = blender
+    from nbf_addon.glossy import roughness_floor
+
+    recv, _ = setup_scene(bpy, n=16)
+    cam = bpy.data.objects.new("Camera", bpy.data.cameras.new("Camera"))
+    bpy.context.scene.collection.objects.link(cam)
+    cam.location = (0.0, -5.0, 3.0)
+    bpy.context.scene.camera = cam
+    nt = recv[0].material_slots[0].material.node_tree
+    nt.nodes.remove(nt.nodes["Diffuse BSDF"])
+    mirror = nt.nodes.new("ShaderNodeBsdfGlossy")
+    mirror.distribution = 'GGX'
+    mirror.inputs["Roughness"].default_value = 0.0
+    nt.links.new(mirror.outputs["BSDF"], nt.nodes["Material Output"].inputs["Surface"])
+    assert bpy.ops.nbf.bake_transport() == {'FINISHED'}
+    assert bpy.ops.nbf.shade() == {'FINISHED'}
+    assert roughness_floor(16) > 0.3
+    assert pixels(bpy, "NBF_Plane")[:, :3].max() > 0.05  # a mirror is not black
