@@ -311,7 +311,8 @@ def markdown(report: dict) -> str:
                   "| --- | --- | --- | --- |"]
         for r in c["rows"]:
             ref = f"{100 * r['rel_rmse_vs_reference']:.2f}%" if "rel_rmse_vs_reference" in r else ""
-            lines.append(f"| {r['method']} | {r['seconds']:.4g} | {100 * r['rel_rmse_vs_converged']:.2f}% | {ref} |")
+            name = r["method"] + (" (the converged reference)" if r["method"] == f"Cycles {top} spp" else "")
+            lines.append(f"| {name} | {r['seconds']:.4g} | {100 * r['rel_rmse_vs_converged']:.2f}% | {ref} |")
     if report.get("live"):
         lines += ["", "## Live rotation (fast rotated light + PCA-192 relight, warm, median of 15)", "",
                   "| texels | directions | rotate ms | PCA-192 shade ms | total ms |", "| --- | --- | --- | --- | --- |"]

@@ -1,6 +1,7 @@
 """Image error metrics of shaded textures: relative RMSE, DSSIM and HDR-FLIP.
 
-Textures are (S, S, 3) linear radiance; uncovered texels are 0 in both images.
+Textures are (S, S, 3) linear radiance as written (dilated 2 texels past UV borders, 0 beyond),
+the same layout in both images; DSSIM and FLIP are over the whole texture.
 """
 from __future__ import annotations
 
