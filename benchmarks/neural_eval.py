@@ -17,7 +17,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import torch  # noqa: E402
 
-from nbf_addon import datasets, envmap, scenes, shade, sphere, train  # noqa: E402
+from nbf_addon import datasets, envmap, scenes, shade, train  # noqa: E402
 from nbf_addon.bake import BakeJob  # noqa: E402
 from nbf_addon.networks import normalise  # noqa: E402
 
