@@ -82,11 +82,16 @@ def cmd_bake(a) -> int:
 
 
 def shade_bake(bake: BakeResult, equirect: np.ndarray, rotation, method: str = "REFERENCE",
-               budget: int = 192) -> np.ndarray:
-    from . import bases
+               budget: int = 192, model=None, latents=None) -> np.ndarray:
+    from . import bases, neural
 
     light = envmap.equirect_to_octahedral(equirect, bake.direction_res, sphere.euler_xyz_matrix(rotation))
-    shader = ReferenceShader(bake) if method == "REFERENCE" else bases.make_shader(method, bake, budget)
+    if method == "NEURAL":
+        if model is None:
+            raise InputError("--method NEURAL needs --model (a model from `python -m nbf_addon train`)")
+        shader = neural.NeuralShader(bake, model, latents)
+    else:
+        shader = ReferenceShader(bake) if method == "REFERENCE" else bases.make_shader(method, bake, budget)
     return shader.shade(light)
 
 
@@ -97,10 +102,16 @@ def write_outputs(folder: str, stem: str, bake: BakeResult, radiance: np.ndarray
 
 
 def cmd_shade(a) -> int:
+    from . import neural
+
     bake = BakeResult.load(a.bake)
     equirect = _load_env(a.env)
+    model = neural.SceneModel.load(a.model) if a.model else None
+    if model is not None and model.kind != "diffuse":
+        raise InputError(f"{os.path.basename(a.model)} is a {model.kind} model: shade takes a diffuse one")
+    latents = neural.read_latents(a.latents, bake, model) if a.latents and model is not None else None
     t0 = time.perf_counter()
-    radiance = shade_bake(bake, equirect, a.rotation, a.method, a.budget)
+    radiance = shade_bake(bake, equirect, a.rotation, a.method, a.budget, model, latents)
     ms = (time.perf_counter() - t0) * 1e3
     stem = f"{bake.object_name}_shaded"
     write_outputs(a.out, stem, bake, radiance)
@@ -110,30 +121,50 @@ def cmd_shade(a) -> int:
 
 
 def cmd_demo(a) -> int:
-    """bake -> shade on the embedded scene; train and encode join when the neural networks land."""
+    """bake -> train -> encode -> shade (NEURAL) on the embedded scene, the one-click path."""
+    from . import neural
+
     equirect = _load_env(a.env)  # bad input fails before any work
+    os.makedirs(a.out, exist_ok=True)
     t0 = time.perf_counter()
     bake = bake_default_scene(a.texture_size, a.direction_res, a.threads)[0]
+    bake.save(os.path.join(a.out, f"{bake.object_name}.nbfbake.npz"))
     t_bake = time.perf_counter() - t0
     t1 = time.perf_counter()
-    radiance = shade_bake(bake, equirect, a.rotation)
-    t_shade = time.perf_counter() - t1
+    config = neural.FitConfig(epochs=a.epochs)
+    model = _fit(bake, "diffuse", None, config, os.path.join(a.out, "model.safetensors"), quiet=False)
+    t_train = time.perf_counter() - t1
+    t2 = time.perf_counter()
+    latents = neural.encode_source(bake, model)
+    latent_path = os.path.join(a.out, f"{bake.object_name}.latents.exr")
+    neural.write_latents(latent_path, bake, latents, model)
+    t_encode = time.perf_counter() - t2
+    t3 = time.perf_counter()
+    radiance = shade_bake(bake, equirect, a.rotation, "NEURAL", model=model,
+                          latents=neural.read_latents(latent_path, bake, model))
+    t_shade = time.perf_counter() - t3
     write_outputs(a.out, "shaded", bake, radiance)
+    reference = shade_bake(bake, equirect, a.rotation)
+    pca_radiance = shade_bake(bake, equirect, a.rotation, "PCA", 192)
     # discretisation error of the directions: against the same scene at twice the direction_res
     fine = bake_default_scene(a.texture_size, 2 * a.direction_res, a.threads, quiet=True)[0]
-    fine_radiance = shade_bake(fine, equirect, a.rotation)
-    pca_radiance = shade_bake(bake, equirect, a.rotation, "PCA", 192)
     summary = {
-        "scene": "default", "env": a.env, "rotation": list(a.rotation), "method": "REFERENCE",
+        "scene": "default", "env": a.env, "rotation": list(a.rotation), "method": "NEURAL",
         "texture_size": a.texture_size, "direction_res": a.direction_res,
-        "steps": ["bake", "shade"], "not_yet_available": ["train", "encode"],
-        "timings_s": {"bake": round(t_bake, 3), "shade": round(t_shade, 4)},
+        "steps": ["bake", "train", "encode", "shade"],
+        "timings_s": {"bake": round(t_bake, 3), "train": round(t_train, 2), "encode": round(t_encode, 3),
+                      "shade": round(t_shade, 4)},
         "bake": {k: v for k, v in bake.stats.items()},
-        "errors": {f"rel_rmse_vs_direction_res_{2 * a.direction_res}": relative_rmse(radiance, fine_radiance),
-                   "rel_rmse_pca192_vs_reference": relative_rmse(pca_radiance, radiance)},
+        "skipped": {"uncovered_texels": int(bake.stats.get("uncovered_texels", 0)),
+                    "glossy": "no glossy texels: DPI only, no BRDF slices, no TPI"},
+        "model": {"hash": model.hash, **{k: v for k, v in model.info.items() if k != "config"}},
+        "errors": {"rel_rmse_neural_vs_reference": relative_rmse(radiance, reference),
+                   "rel_rmse_pca192_vs_reference": relative_rmse(pca_radiance, reference),
+                   f"rel_rmse_reference_vs_direction_res_{2 * a.direction_res}":
+                       relative_rmse(reference, shade_bake(fine, equirect, a.rotation))},
     }
     io.atomic_write_json(os.path.join(a.out, "summary.json"), summary)
-    print(json.dumps(summary["timings_s"]), "->", a.out)
+    print(json.dumps(summary["timings_s"]), json.dumps(summary["errors"]), "->", a.out)
     return 0
 
 
@@ -143,8 +174,79 @@ def cmd_bench(a) -> int:
     return bench.main(quick=a.quick, out=a.out)
 
 
+def _fit(bake, kind, camera, config, out, checkpoint=None, json_lines=False, cancel_file=None, quiet=True):
+    """Fit (or reuse) the scene model of `bake` and save it to `out` atomically."""
+    try:
+        from . import neural
+        import torch  # noqa: F401
+    except ImportError as e:
+        raise InputError(f"training needs torch and safetensors ({e.name} is missing): make setup") from e
+    key = neural.source_key(bake, kind, camera, config)
+    if os.path.isfile(out) and neural.stored_source_key(out) == key:
+        model = neural.SceneModel.load(out)
+        if json_lines:
+            print(json.dumps({"skipped": True, "reason": "unchanged", "out": out}), flush=True)
+        return model
+    source = neural.transport_source(bake, kind, camera)
+    if source.n_texels == 0:
+        raise InputError(f"'{bake.object_name}' has no {kind} texels: nothing to train")
+    if json_lines:
+        def report(d):
+            print(json.dumps(d), flush=True)
+        close = lambda: None  # noqa: E731
+    elif quiet:
+        report, close = None, lambda: None
+    else:
+        update, close = _progress(f"train {kind}")
+
+        def report(d):
+            update(d["fraction"])
+    cancelled = (lambda: os.path.exists(cancel_file)) if cancel_file else None
+    checkpoint = checkpoint or out + ".checkpoint"
+    try:
+        model = neural.fit(source, kind, config, checkpoint, progress=report, cancelled=cancelled, source_hash=key)
+    except neural.TrainingDiverged as e:
+        raise InputError(str(e)) from e
+    finally:
+        close()
+    model.save(out)
+    if os.path.exists(checkpoint):
+        os.unlink(checkpoint)  # the model holds everything now
+    return model
+
+
 def cmd_train(a) -> int:
-    """Train the networks on procedural data (training-list HDRIs only); resumes from --out."""
+    """Fit the scene model to a bake (the per-scene fine-tune); the training worker of nbf.train."""
+    from . import neural
+
+    bake = BakeResult.load(a.bake)
+    config = neural.FitConfig(epochs=a.epochs, seed=a.seed)
+    t0 = time.perf_counter()
+    model = _fit(bake, a.kind, a.camera, config, a.out, a.checkpoint, a.json, a.cancel_file, quiet=False)
+    print(json.dumps({"done": True, "out": a.out, "model_hash": model.hash, "seconds": round(time.perf_counter() - t0, 2),
+                      **{k: v for k, v in model.info.items() if k != "config"}}), flush=True)
+    return 0
+
+
+def cmd_encode(a) -> int:
+    """Write the latent texture of a bake under a scene model."""
+    from . import neural
+
+    bake = BakeResult.load(a.bake)
+    model = neural.SceneModel.load(a.model)
+    if model.kind != "diffuse":
+        raise InputError(f"{os.path.basename(a.model)} is a {model.kind} model: the command line encodes diffuse "
+                         "models; glossy latents are written by nbf.encode in Blender")
+    t0 = time.perf_counter()
+    latents = neural.encode_source(bake, model)
+    neural.write_latents(a.out, bake, latents, model)
+    print(f"{a.out}: {bake.n_texels} texels x {neural.LATENT_SIZE} floats in {time.perf_counter() - t0:.2f} s "
+          f"(model {model.hash})")
+    return 0
+
+
+def cmd_pretrain(a) -> int:
+    """Pretrain the paper-form networks on procedural data (training-list HDRIs only); resumes from --out."""
     import numpy as np
 
     try:
@@ -164,7 +266,7 @@ def cmd_train(a) -> int:
             print(json.dumps(d), flush=True)
         close = lambda: None  # noqa: E731
     else:
-        update, close = _progress(f"train {a.mode}")
+        update, close = _progress(f"pretrain {a.mode}")
 
         def report(d):
             update(d["fraction"])
@@ -180,9 +282,10 @@ def cmd_train(a) -> int:
     return 0
 
 
-def cmd_unavailable(a) -> int:
-    raise InputError(f"'{a.command}' is not in this version yet: the neural networks have not landed "
-                     "(use bake and shade, method REFERENCE)")
+def neural_epochs() -> int:
+    from .neural import FitConfig
+
+    return FitConfig.epochs
 
 
 def parser() -> argparse.ArgumentParser:
@@ -205,13 +308,16 @@ def parser() -> argparse.ArgumentParser:
     s.add_argument("--env", default="courtyard", help="an .exr file or a bundled HDRI name (default courtyard)")
     s.add_argument("--rotation", type=float, nargs=3, default=(0.0, 0.0, 0.0), metavar=("X", "Y", "Z"),
                    help="Euler XYZ in radians")
-    s.add_argument("--method", choices=("REFERENCE", "PCA", "SH", "HAAR", "SG"), default="REFERENCE")
+    s.add_argument("--method", choices=("REFERENCE", "NEURAL", "PCA", "SH", "HAAR", "SG"), default="REFERENCE")
     s.add_argument("--budget", type=int, default=192, help="floats per texel for PCA, SH, HAAR and SG")
+    s.add_argument("--model", help="NEURAL: the scene model (from train)")
+    s.add_argument("--latents", help="NEURAL: the latent texture (from encode); encoded on the fly when omitted")
     s.add_argument("--out", default="out/shade", help="output folder")
     s.set_defaults(run=cmd_shade)
 
-    d = sub.add_parser("demo", help="bake and shade the embedded scene into out/demo")
+    d = sub.add_parser("demo", help="bake, train, encode and shade (NEURAL) the embedded scene into out/demo")
     d.add_argument("--env", default="courtyard", help="an .exr file or a training HDRI name (default courtyard)")
+    d.add_argument("--epochs", type=int, default=neural_epochs(), help="training epochs")
     d.add_argument("--rotation", type=float, nargs=3, default=(0.4, -0.3, 1.2), metavar=("X", "Y", "Z"))
     common(d, "out/demo")
     d.set_defaults(run=cmd_demo)
@@ -221,7 +327,19 @@ def parser() -> argparse.ArgumentParser:
     e.add_argument("--out", default="out/bench")
     e.set_defaults(run=cmd_bench)
 
-    t = sub.add_parser("train", help="train the networks on procedural maps (training HDRIs only); resumes")
+    f = sub.add_parser("train", help="fit the scene model to a bake (per-scene fine-tune); resumes")
+    f.add_argument("bake", help="a .nbfbake.npz file")
+    f.add_argument("--kind", choices=("diffuse", "glossy"), default="diffuse")
+    f.add_argument("--camera", type=float, nargs=3, metavar=("X", "Y", "Z"), help="glossy: the camera position")
+    f.add_argument("--epochs", type=int, default=neural_epochs())
+    f.add_argument("--seed", type=int, default=0)
+    f.add_argument("--json", action="store_true", help="progress as JSON lines on stdout")
+    f.add_argument("--cancel-file", help="stop (keeping a checkpoint) as soon as this file exists")
+    f.add_argument("--checkpoint", help="checkpoint path (default: OUT.checkpoint); resumed when present")
+    f.add_argument("--out", default="out/train/scene.safetensors", help="the model file")
+    f.set_defaults(run=cmd_train)
+
+    t = sub.add_parser("pretrain", help="train the paper-form networks on procedural maps (training HDRIs only)")
     t.add_argument("--mode", choices=("dpi", "tpi", "rotation"), default="dpi")
     t.add_argument("--n", type=int, default=32, help="octahedral map side (16, 32, 64, 128)")
     t.add_argument("--steps", type=int, default=2000)
@@ -232,10 +350,13 @@ def parser() -> argparse.ArgumentParser:
     t.add_argument("--maps", type=int, default=512, help="visibility/transport/BRDF maps in the pool")
     t.add_argument("--json", action="store_true", help="progress as JSON lines on stdout")
     t.add_argument("--out", default="out/train/model.safetensors", help="checkpoint (resumed when present)")
-    t.set_defaults(run=cmd_train)
+    t.set_defaults(run=cmd_pretrain)
 
-    u = sub.add_parser("encode", help="not in this version yet")
-    u.set_defaults(run=cmd_unavailable)
+    u = sub.add_parser("encode", help="write the latent texture of a bake under a scene model")
+    u.add_argument("bake", help="a .nbfbake.npz file")
+    u.add_argument("--model", required=True, help="the scene model (from train)")
+    u.add_argument("--out", default="out/encode/latents.exr", help="the latent texture (.exr)")
+    u.set_defaults(run=cmd_encode)
     return p
 
 

@@ -13,17 +13,20 @@ def run(*args):
     return subprocess.run([sys.executable, "-m", "nbf_addon", *args], cwd=ROOT, capture_output=True, text=True)
 
 
-@pytest.mark.parametrize("cmd", ["bake", "shade", "demo", "bench", "train", "encode"])
+@pytest.mark.parametrize("cmd", ["bake", "shade", "demo", "bench", "train", "pretrain", "encode"])
 def test_every_command_has_help(cmd):
     r = run(cmd, "--help")
     assert r.returncode == 0 and "usage" in r.stdout
 
 
 def test_demo_writes_shaded_exr_png_and_summary(tmp_path):
-    r = run("demo", "--texture-size", "16", "--direction-res", "8", "--out", str(tmp_path))
+    r = run("demo", "--texture-size", "16", "--direction-res", "16", "--epochs", "3", "--out", str(tmp_path))
     assert r.returncode == 0, r.stderr
     summary = json.loads((tmp_path / "summary.json").read_text())
-    assert summary["method"] == "REFERENCE" and summary["bake"]["covered_texels"] == 256
+    assert summary["method"] == "NEURAL" and summary["bake"]["covered_texels"] == 256
+    assert summary["steps"] == ["bake", "train", "encode", "shade"]
+    assert summary["errors"]["rel_rmse_neural_vs_reference"] < 0.05
+    assert (tmp_path / "Plane.latents.exr").exists() and (tmp_path / "model.safetensors").exists()
     assert (tmp_path / "shaded.exr").stat().st_size > 0 and (tmp_path / "shaded.png").read_bytes()[:4] == b"\x89PNG"
 
 
@@ -42,20 +45,30 @@ def test_bake_then_shade(tmp_path):
     (["demo", "--env", "/nonexistent/env.exr", "--texture-size", "8", "--direction-res", "8"], "not found"),
     (["demo", "--direction-res", "10", "--texture-size", "8"], "multiple of 4"),
     (["bake", "--scene", "elsewhere"], "unknown scene"),
-    (["encode"], "not in this version yet"),
-    (["train", "--n", "24"], "must be 16, 32, 64 or 128"),
+    (["encode", "missing.nbfbake.npz", "--model", "missing.safetensors"], "run Bake Transport first"),
+    (["train", "missing.nbfbake.npz"], "run Bake Transport first"),
+    (["shade", "BAKE", "--method", "NEURAL"], "needs --model"),
+    (["shade", "BAKE", "--method", "NEURAL", "--model", "BAKE"], "cannot read neural model"),
+    (["train", "BAKE", "--kind", "glossy"], "has no glossy texels"),
+    (["pretrain", "--n", "24"], "must be 16, 32, 64 or 128"),
 ])
 def test_bad_input_exits_2_with_one_line(tmp_path, args, message):
-    out = {"encode": [], "train": ["--out", str(tmp_path / "m.safetensors")]}.get(args[0], ["--out", str(tmp_path)])
+    if "BAKE" in args:
+        assert run("bake", "--texture-size", "8", "--direction-res", "8", "--out", str(tmp_path)).returncode == 0
+        args = [str(tmp_path / "Plane.nbfbake.npz") if a == "BAKE" else a for a in args]
+    if args[0] == "train" and "--kind" in args:
+        args = args + ["--camera", "0", "-5", "3"]
+    out = {"encode": ["--out", str(tmp_path / "z.exr")], "pretrain": ["--out", str(tmp_path / "m.safetensors")],
+           "train": ["--out", str(tmp_path / "m.safetensors")]}.get(args[0], ["--out", str(tmp_path)])
     r = run(*args, *out)
     assert r.returncode == 2
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and message in lines[0] and "Traceback" not in r.stderr
 
 
-def test_train_streams_json_progress_and_resumes(tmp_path):
+def test_pretrain_streams_json_progress_and_resumes(tmp_path):
     out = str(tmp_path / "m.safetensors")
-    args = ["train", "--n", "16", "--steps", "100", "--batch", "4", "--lights", "4", "--maps", "8", "--json",
+    args = ["pretrain", "--n", "16", "--steps", "100", "--batch", "4", "--lights", "4", "--maps", "8", "--json",
             "--out", out]
     r = run(*args)
     assert r.returncode == 0, r.stderr
@@ -64,3 +77,19 @@ def test_train_streams_json_progress_and_resumes(tmp_path):
     r = run(*args[:4], "200", *args[5:])  # 200 steps: resumes at 100
     lines = [json.loads(line) for line in r.stdout.splitlines()]
     assert r.returncode == 0 and [d["step"] for d in lines[:-1]] == [150, 200]
+
+
+def test_train_encode_shade_neural(tmp_path):
+    assert run("bake", "--texture-size", "16", "--direction-res", "16", "--out", str(tmp_path)).returncode == 0
+    bake, model, latents = str(tmp_path / "Plane.nbfbake.npz"), str(tmp_path / "m.safetensors"), str(tmp_path / "z.exr")
+    r = run("train", bake, "--epochs", "4", "--json", "--out", model)
+    assert r.returncode == 0, r.stderr
+    lines = [json.loads(line) for line in r.stdout.splitlines()]
+    assert [d["epoch"] for d in lines[:-1]] == [1, 2, 3, 4] and lines[-1]["done"]
+    assert not os.path.exists(model + ".checkpoint")
+    r = run("train", bake, "--epochs", "4", "--json", "--out", model)  # unchanged: nothing is trained
+    assert r.returncode == 0 and json.loads(r.stdout.splitlines()[0])["skipped"]
+    r = run("encode", bake, "--model", model, "--out", latents)
+    assert r.returncode == 0, r.stderr
+    r = run("shade", bake, "--method", "NEURAL", "--model", model, "--latents", latents, "--out", str(tmp_path))
+    assert r.returncode == 0 and "NEURAL" in r.stdout, r.stderr

@@ -1,0 +1,455 @@
+"""NEURAL: the scene's transport in a 3 x 8 x 8 latent per texel, decoded by a linear path (the
+scene's PCA basis) plus a learned non-linear residual, with the light entering last.
+
+Per texel function T (diffuse transport V max(0, n.w) / pi, or glossy V rho cos toward the camera):
+- latent   z = U^T T, 192 floats (the LATENT_SHAPE texture written by `write_latents`), U the scene's
+  192 leading principal directions;
+- decoder  D(z) = U z + Phi h(z), h a SIREN MLP (sine activations, w0 = 3) to K features and Phi
+  K learned basis maps: an encoder/decoder with no skip connection around the latent;
+- DPI      <L, D(z)> = [z, h(z)] . [U, Phi]^T L. The texel part [z, h(z)] is computed once at
+  encode time and cached; a relight projects the light on the 192 + K basis maps (one small
+  matrix product) and takes one dot product per texel, as PCA does.
+- TPI      for glossy texels the texel-only product V rho (visibility times the GGX slice toward
+  the scene camera) is formed at encode time, so TPI(L, V, rho) = DPI(L, V rho) with the same
+  model form, fitted to the glossy rows.
+
+Why this form and not the paper's (docs/neural-status.md): a DPI non-linear in both latents re-runs
+the network per texel per relight (about 0.5 s at 256^2 here); a separable form with a *linear*
+texel code cannot beat PCA; a non-linear decoder of a 192-float code can, because the scene's
+transport lies near a low-dimensional curved manifold that no linear subspace holds. The linear
+path makes the result start exactly at PCA, and the residual only improves it.
+
+Inference is numpy only (the UI process never imports torch); `fit` needs torch and runs in the
+training worker. Models are safetensors (numpy), never pickle.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import time
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from . import io, sphere
+from .errors import Cancelled, InputError
+
+FORMAT = "nbf-scene-model-1"
+LATENT_FORMAT = 1
+LATENT_SHAPE = (3, 8, 8)
+LATENT_SIZE = 192
+
+
+class TrainingDiverged(Exception):
+    """The loss became NaN/Inf or exploded; the last good checkpoint is kept."""
+
+
+@dataclass
+class FitConfig:
+    """Per-scene fit (the paper's per-scene fine-tuning). Adam with betas (0.5, 0.999) and a x0.95
+    decay every 20 epochs as in the supplement; lr 1e-3, because this small MLP, unlike the
+    paper's convolutions, trains stably there and the CPU budget is minutes."""
+
+    features: int = 64
+    hidden: int = 256
+    layers: int = 3
+    w0: float = 3.0
+    epochs: int = 120
+    batch: int = 512
+    lr: float = 1e-3
+    betas: tuple = (0.5, 0.999)
+    decay_epochs: int = 20
+    decay: float = 0.95
+    max_rows: int = 16384
+    seed: int = 0
+    checkpoint_every: int = 10
+    explode_factor: float = 1e4
+
+
+@dataclass
+class SceneModel:
+    direction_res: int
+    kind: str  # 'diffuse' or 'glossy'
+    basis: np.ndarray  # (N^2, 192) orthonormal columns
+    zscale: np.ndarray  # (192,) the MLP sees z / zscale
+    layers: list  # [(W (out, in), b (out,))...]: sine layers, then the linear output
+    phi: np.ndarray  # (N^2, K) learned residual basis maps
+    w0: float = 3.0
+    source_hash: str = ""
+    info: dict = field(default_factory=dict)
+
+    @property
+    def features(self) -> int:
+        return self.phi.shape[1]
+
+    @property
+    def hash(self) -> str:
+        h = hashlib.sha256(f"{FORMAT}:{self.direction_res}:{self.kind}:{self.w0}".encode())
+        for a in [self.basis, self.zscale, self.phi] + [x for wb in self.layers for x in wb]:
+            h.update(np.ascontiguousarray(a, np.float32).tobytes())
+        return h.hexdigest()[:16]
+
+    def latents(self, rows: np.ndarray) -> np.ndarray:
+        """(m, N^2) functions -> (m, 192) latents."""
+        return np.asarray(rows, np.float32) @ self.basis
+
+    def residual_features(self, z: np.ndarray, chunk: int = 8192) -> np.ndarray:
+        """(m, 192) latents -> (m, K) h(z), the non-linear half of the decoder, in float32."""
+        out = np.empty((len(z), self.features), np.float32)
+        for a in range(0, len(z), chunk):
+            x = np.asarray(z[a:a + chunk], np.float32) / self.zscale
+            for w, b in self.layers[:-1]:
+                x = np.sin(np.float32(self.w0) * (x @ w.T + b))
+            w, b = self.layers[-1]
+            out[a:a + chunk] = x @ w.T + b
+        return out
+
+    def decode(self, z: np.ndarray) -> np.ndarray:
+        """(m, 192) latents -> (m, N^2) reconstructed functions."""
+        return z @ self.basis.T + self.residual_features(z) @ self.phi.T
+
+    # -- file: safetensors (numpy), metadata strings
+    def save(self, path: str) -> None:
+        from safetensors.numpy import save_file
+
+        tensors = {"basis": self.basis, "zscale": self.zscale, "phi": self.phi}
+        for i, (w, b) in enumerate(self.layers):
+            tensors[f"layer{i}.weight"], tensors[f"layer{i}.bias"] = w, b
+        tensors = {k: np.ascontiguousarray(v, np.float32) for k, v in tensors.items()}
+        meta = {"format": FORMAT, "direction_res": str(self.direction_res), "kind": self.kind,
+                "w0": repr(self.w0), "layers": str(len(self.layers)), "source_hash": self.source_hash,
+                "model_hash": self.hash, "info": json.dumps(self.info)}
+        with io.atomic_path(path) as tmp:
+            save_file(tensors, tmp, metadata=meta)
+
+    @classmethod
+    def load(cls, path: str) -> "SceneModel":
+        try:
+            from safetensors import safe_open
+        except ImportError as e:  # pragma: no cover - depends on the install
+            raise InputError("the safetensors module is missing: install it from the NBF preferences") from e
+        if not os.path.isfile(path):
+            raise InputError(f"no neural model at {path}: run Train first")
+        try:
+            with safe_open(path, framework="numpy") as f:
+                meta = f.metadata() or {}
+                if meta.get("format") != FORMAT:
+                    raise InputError(f"{os.path.basename(path)} is not an NBF scene model "
+                                     f"(format {meta.get('format')!r}, this version reads {FORMAT!r}): train again")
+                t = {k: f.get_tensor(k) for k in f.keys()}
+            layers = [(t[f"layer{i}.weight"], t[f"layer{i}.bias"]) for i in range(int(meta["layers"]))]
+            model = cls(int(meta["direction_res"]), meta["kind"], t["basis"], t["zscale"], layers, t["phi"],
+                        float(meta["w0"]), meta.get("source_hash", ""), json.loads(meta.get("info", "{}")))
+        except InputError:
+            raise
+        except Exception as e:
+            raise InputError(f"cannot read neural model {os.path.basename(path)}: {e}; train again") from e
+        if meta.get("model_hash") != model.hash:
+            raise InputError(f"{os.path.basename(path)} is corrupted (its weights do not match its hash): train again")
+        return model
+
+
+# ---------------------------------------------------------------- shading (numpy)
+class NeuralShader:
+    """shade(light (N^2, 3)) -> (n_texels, 3): one projection of the light on [U, Phi] and one dot
+    product per texel with the cached [z, h(z)]. `source` is a BakeResult or a GlossyTransport."""
+
+    method = "NEURAL"
+
+    def __init__(self, source, model: SceneModel, latents: np.ndarray | None = None):
+        if model.direction_res != source.direction_res:
+            raise InputError(f"the neural model works at direction_res {model.direction_res}, the bake at "
+                             f"{source.direction_res}: train again")
+        self.source = source
+        self.model = model
+        self.n = source.direction_res
+        self.floats_used = LATENT_SIZE
+        if latents is None:
+            latents = encode_source(source, model)
+        if latents.shape != (source.n_texels, LATENT_SIZE):
+            raise InputError(f"latents have shape {latents.shape}, the bake needs ({source.n_texels}, {LATENT_SIZE})")
+        self.latents = np.asarray(latents, np.float32)
+        omega = np.float32(sphere.texel_solid_angle(self.n))
+        self.coeffs = np.concatenate([self.latents, model.residual_features(self.latents)], axis=1) * omega
+        self.basis = np.ascontiguousarray(np.concatenate([model.basis, model.phi], axis=1), np.float32)
+
+    def shade(self, light):
+        light = np.asarray(light, np.float32)
+        if light.shape != (self.n * self.n, 3):
+            raise InputError(f"light map has shape {light.shape}, the bake needs ({self.n * self.n}, 3)")
+        return self.source.albedo * (self.coeffs @ (self.basis.T @ light))
+
+
+def encode_source(source, model: SceneModel, chunk: int = 2048) -> np.ndarray:
+    """Every texel's function -> its latent (n_texels, 192)."""
+    z = np.empty((source.n_texels, LATENT_SIZE), np.float32)
+    for a in range(0, source.n_texels, chunk):
+        b = min(source.n_texels, a + chunk)
+        z[a:b] = model.latents(source.transport(a, b))
+    return z
+
+
+# ---------------------------------------------------------------- latent textures (OpenEXR)
+def latent_channels() -> list[str]:
+    return [f"z{i:03d}" for i in range(LATENT_SIZE)]
+
+
+def write_latents(path: str, bake, latents: np.ndarray, model: SceneModel) -> None:
+    """(n_texels, 192) latents -> a texture_size^2 float EXR, one channel per latent entry plus A
+    (coverage), row 0 at the top; header: format version, model hash, direction_res, latent shape."""
+    import OpenEXR
+
+    s = bake.texture_size
+    img = np.zeros((s * s, LATENT_SIZE + 1), np.float32)
+    img[bake.texel_index, :LATENT_SIZE] = latents
+    img[bake.texel_index, LATENT_SIZE] = 1.0
+    img = img.reshape(s, s, -1)[::-1]
+    channels = {name: np.ascontiguousarray(img[..., i]) for i, name in enumerate(latent_channels())}
+    channels["A"] = np.ascontiguousarray(img[..., LATENT_SIZE])
+    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage,
+              "nbf_format_version": LATENT_FORMAT, "nbf_model_hash": model.hash, "nbf_kind": model.kind,
+              "nbf_direction_res": int(model.direction_res),
+              "nbf_latent_shape": "x".join(map(str, LATENT_SHAPE)), "nbf_object": bake.object_name,
+              "nbf_source_hash": model.source_hash}
+    with io.atomic_path(path) as tmp:
+        with OpenEXR.File(header, channels) as f:
+            f.write(tmp)
+
+
+def read_latents(path: str, bake, model: SceneModel) -> np.ndarray:
+    """The latents of `bake`'s texels from a file written by `write_latents`; refuses files of
+    another format version, model, direction_res or latent shape with a one-line error."""
+    try:
+        import OpenEXR
+    except ImportError as e:  # pragma: no cover - depends on the install
+        raise InputError("the OpenEXR module is missing: install it from the NBF preferences") from e
+    name = os.path.basename(path)
+    if not os.path.isfile(path):
+        raise InputError(f"no latent texture at {path}: run Encode first")
+    try:
+        with OpenEXR.File(path) as f:
+            h = f.header()
+            channels = f.channels()
+            version = h.get("nbf_format_version")
+            if version != LATENT_FORMAT:
+                raise InputError(f"{name} has latent format {version!r}, this version reads {LATENT_FORMAT}: encode again")
+            if h.get("nbf_latent_shape") != "x".join(map(str, LATENT_SHAPE)):
+                raise InputError(f"{name} holds latents of shape {h.get('nbf_latent_shape')!r}, not 3x8x8: encode again")
+            if h.get("nbf_model_hash") != model.hash:
+                raise InputError(f"{name} was encoded by another model ({h.get('nbf_model_hash')}, the current one is "
+                                 f"{model.hash}): encode again")
+            if h.get("nbf_direction_res") != model.direction_res:
+                raise InputError(f"{name} is at direction_res {h.get('nbf_direction_res')}, the model at "
+                                 f"{model.direction_res}: encode again")
+            missing = [c for c in latent_channels() if c not in channels]
+            if missing:
+                raise InputError(f"{name} lacks {len(missing)} latent channels: encode again")
+            stack = np.stack([channels[c].pixels for c in latent_channels()], axis=-1)
+    except InputError:
+        raise
+    except Exception as e:
+        raise InputError(f"cannot read {name} as OpenEXR: {e}; encode again") from e
+    s = bake.texture_size
+    if stack.shape[:2] != (s, s):
+        raise InputError(f"{name} is {stack.shape[1]}x{stack.shape[0]}, the bake {s}x{s}: encode again")
+    return np.ascontiguousarray(stack[::-1].reshape(s * s, LATENT_SIZE)[bake.texel_index], np.float32)
+
+
+# ---------------------------------------------------------------- fitting (torch; the training worker)
+def _sample_rows(source, count: int, rng, chunk: int = 2048) -> np.ndarray:
+    n = source.n_texels
+    keep = np.sort(rng.choice(n, size=min(count, n), replace=False))
+    rows = []
+    for a in range(0, n, chunk):
+        b = min(n, a + chunk)
+        sel = keep[(keep >= a) & (keep < b)]
+        if len(sel):
+            rows.append(source.transport(a, b)[sel - a])
+    return np.concatenate(rows)
+
+
+def fit(source, kind: str = "diffuse", config: FitConfig | None = None, checkpoint: str | None = None,
+        progress=None, cancelled=None, source_hash: str = "") -> SceneModel:
+    """Fit the scene model to `source`'s functions; resumes from `checkpoint` when it holds the same
+    run (same config and source), saves it every `checkpoint_every` epochs and on cancel.
+
+    progress(dict) is called once an epoch; cancelled() is checked between batches.
+    """
+    import torch
+
+    from . import bases
+
+    config = config or FitConfig()
+    torch.set_num_threads(max(1, os.cpu_count() or 1))
+    torch.manual_seed(config.seed)
+    t0 = time.perf_counter()
+    n = source.direction_res
+    pca = bases.PCAShader(source, LATENT_SIZE)
+    basis = np.zeros((n * n, LATENT_SIZE), np.float32)
+    basis[:, :pca.basis.shape[1]] = pca.basis  # fewer texels or directions than 192: zero columns
+    rows = _sample_rows(source, config.max_rows, np.random.default_rng(config.seed))
+    z = rows @ basis
+    resid = rows - z @ basis.T
+    zscale = np.maximum(z.std(axis=0), 1e-6 * max(float(z.std(axis=0).max()), 1e-30)).astype(np.float32)
+    rscale = float(np.sqrt(np.mean(resid.astype(np.float64) ** 2))) or 1.0
+    zt = torch.from_numpy(z / zscale)
+    rt = torch.from_numpy(resid / np.float32(rscale))
+
+    width = [LATENT_SIZE] + [config.hidden] * config.layers
+    mlp = []
+    for i in range(config.layers):
+        lin = torch.nn.Linear(width[i], width[i + 1])
+        bound = 1.0 / width[i] if i == 0 else math.sqrt(6.0 / width[i]) / config.w0  # SIREN
+        torch.nn.init.uniform_(lin.weight, -bound, bound)
+        torch.nn.init.uniform_(lin.bias, -bound, bound)
+        mlp.append(lin)
+    head = torch.nn.Linear(config.hidden, config.features)
+    phi = torch.nn.Parameter(torch.zeros(n * n, config.features))  # starts exactly at PCA
+    params = [p for m in mlp + [head] for p in m.parameters()] + [phi]
+    opt = torch.optim.Adam(params, lr=config.lr, betas=config.betas)
+
+    def forward(x):
+        for lin in mlp:
+            x = torch.sin(config.w0 * lin(x))
+        return head(x) @ phi.T
+
+    run_key = hashlib.sha256(json.dumps([asdict(config), source_hash, kind, n]).encode()).hexdigest()[:16]
+    epoch, history = 0, []
+    if checkpoint and os.path.isfile(checkpoint):
+        epoch, history = _load_fit_checkpoint(checkpoint, run_key, params, opt)
+
+    def save():
+        if checkpoint:
+            _save_fit_checkpoint(checkpoint, run_key, params, opt, epoch, history)
+
+    good = [p.detach().clone() for p in params]
+    rows_n = len(zt)
+    norm = max(float(np.linalg.norm(rows)), 1e-30)
+
+    def left(mse):  # the residual's norm left after the fit, relative to the functions' norm
+        return math.sqrt(mse * resid.size) * rscale / norm
+    while epoch < config.epochs:
+        for g in opt.param_groups:
+            g["lr"] = config.lr * config.decay ** (epoch // config.decay_epochs)
+        perm = torch.randperm(rows_n, generator=torch.Generator().manual_seed(config.seed * 100_003 + epoch))
+        total = 0.0
+        for a in range(0, rows_n, config.batch):
+            if cancelled is not None and cancelled():
+                save()
+                raise Cancelled(f"training cancelled at epoch {epoch}" + (f"; it resumes from {checkpoint}" if checkpoint else ""))
+            idx = perm[a:a + config.batch]
+            loss = torch.mean((forward(zt[idx]) - rt[idx]) ** 2)
+            value = float(loss.detach())
+            if not math.isfinite(value) or (history and value > config.explode_factor * max(history[0], 1e-12)):
+                with torch.no_grad():
+                    for p, q in zip(params, good):
+                        p.copy_(q)
+                raise TrainingDiverged(f"training diverged at epoch {epoch} (loss {value:.3g}); the last good "
+                                       "checkpoint is kept")
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            total += value * len(idx)
+        epoch += 1
+        history.append(total / rows_n)
+        if epoch % config.checkpoint_every == 0 or epoch == config.epochs:
+            save()
+            good = [p.detach().clone() for p in params]
+        if progress is not None:
+            progress({"epoch": epoch, "epochs": config.epochs, "fraction": epoch / config.epochs,
+                      "loss": history[-1], "relative_residual": left(history[-1]),
+                      "seconds": round(time.perf_counter() - t0, 2)})
+    layers = [(m.weight.detach().numpy().copy(), m.bias.detach().numpy().copy()) for m in mlp]
+    layers.append((head.weight.detach().numpy().copy(), head.bias.detach().numpy().copy()))
+    info = {"epochs": epoch, "rows": int(rows_n), "pca_relative_residual": left(1.0),
+            "relative_residual": left(history[-1]) if history else None,
+            "fit_seconds": round(time.perf_counter() - t0, 2), "config": asdict(config)}
+    return SceneModel(n, kind, basis, zscale, layers, (phi.detach().numpy() * np.float32(rscale)).copy(), config.w0,
+                      source_hash, info)
+
+
+def _save_fit_checkpoint(path, run_key, params, opt, epoch, history) -> None:
+    from safetensors.torch import save_file
+
+    tensors = {f"param{i}": p.detach().contiguous().clone() for i, p in enumerate(params)}
+    for i, p in enumerate(params):
+        st = opt.state.get(p, {})
+        for k in ("exp_avg", "exp_avg_sq", "step"):
+            if k in st:
+                tensors[f"opt{i}.{k}"] = st[k].detach().contiguous().clone().reshape(st[k].shape)
+    meta = {"format": "nbf-fit-checkpoint-1", "run": run_key, "epoch": str(epoch), "history": json.dumps(history)}
+    with io.atomic_path(path) as tmp:
+        save_file(tensors, tmp, metadata=meta)
+
+
+def _load_fit_checkpoint(path, run_key, params, opt):
+    """-> (epoch, history); a checkpoint of another run or an unreadable one starts afresh."""
+    import torch
+    from safetensors import safe_open
+
+    try:
+        with safe_open(path, framework="pt") as f:
+            meta = f.metadata() or {}
+            if meta.get("format") != "nbf-fit-checkpoint-1" or meta.get("run") != run_key:
+                return 0, []
+            t = {k: f.get_tensor(k) for k in f.keys()}
+    except Exception:
+        return 0, []
+    with torch.no_grad():
+        for i, p in enumerate(params):
+            p.copy_(t[f"param{i}"])
+            if f"opt{i}.exp_avg" in t:
+                opt.state[p] = {"step": t[f"opt{i}.step"], "exp_avg": t[f"opt{i}.exp_avg"],
+                                "exp_avg_sq": t[f"opt{i}.exp_avg_sq"]}
+    return int(meta["epoch"]), json.loads(meta["history"])
+
+
+# ---------------------------------------------------------------- what a model was fitted to
+def source_key(bake, kind: str, camera=None, config: FitConfig | None = None) -> str:
+    """The key of a fit: the bake's content, the kind, the camera (glossy) and the fit settings.
+    An existing model with this key is reused; anything else is fitted again."""
+    cfg = asdict(config or FitConfig())
+    cam = None if camera is None else [round(float(c), 6) for c in camera]
+    text = json.dumps([bake.content_hash, int(bake.direction_res), kind, cam if kind == "glossy" else None, cfg],
+                      sort_keys=True)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def stored_source_key(path: str) -> str | None:
+    """The source key in a model file's metadata without loading its weights (None: no usable file)."""
+    try:
+        from safetensors import safe_open
+
+        with safe_open(path, framework="numpy") as f:
+            meta = f.metadata() or {}
+        return meta.get("source_hash") if meta.get("format") == FORMAT else None
+    except Exception:
+        return None
+
+
+def stored_latent_key(path: str) -> tuple | None:
+    """(model hash, source key) in a latent texture's header, or None."""
+    try:
+        import OpenEXR
+
+        with OpenEXR.File(path, header_only=True) as f:  # the header is only valid while open
+            h = f.header()
+            return h.get("nbf_model_hash"), h.get("nbf_source_hash")
+    except Exception:
+        return None
+
+
+def transport_source(bake, kind: str, camera=None):
+    """The rows a model of `kind` compresses: the bake itself (diffuse) or its glossy V rho cos
+    rows toward `camera` (glossy, the glossy texels only; `.scatter` puts them back)."""
+    if kind == "diffuse":
+        return bake
+    if kind != "glossy":
+        raise InputError(f"unknown model kind {kind!r}: 'diffuse' or 'glossy'")
+    if camera is None:
+        raise InputError("glossy texels are shaded toward a camera: give its position (--camera X Y Z)")
+    from .glossy import GlossyReferenceShader, GlossyTransport
+
+    return GlossyTransport(GlossyReferenceShader(bake, camera))

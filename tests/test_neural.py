@@ -1,0 +1,145 @@
+"""NEURAL: the scene model (PCA latent + learned residual), its files and its shading."""
+import os
+
+import numpy as np
+import pytest
+
+pytest.importorskip("torch")
+
+from nbf_addon import bases, datasets, envmap, io, neural, scenes, shade  # noqa: E402
+from nbf_addon.bake import BakeJob  # noqa: E402
+from nbf_addon.errors import Cancelled, InputError  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def bake():
+    rec, occ = scenes.default_scene()
+    s = rec[0].rasterize(32)
+    return BakeJob(s, scenes.all_triangles(rec + occ), np.full((len(s.texel_index), 3), 0.8, np.float32), 32,
+                   content_hash="test-bake").run()
+
+
+@pytest.fixture(scope="module")
+def model(bake):
+    return neural.fit(bake, config=neural.FitConfig(epochs=30, batch=64, hidden=128, features=32), source_hash="k")
+
+
+def _light(name, n, seed):
+    return envmap.equirect_to_octahedral(datasets._small_equirect(name), n,
+                                         datasets.random_rotation(np.random.default_rng(seed)))
+
+
+def test_fit_learns_a_residual_pca_cannot_hold(model):
+    # the linear path alone is PCA (the residual at epoch 0); 30 epochs remove at least 8% of it (12% measured)
+    assert model.info["relative_residual"] < 0.92 * model.info["pca_relative_residual"]
+
+
+def test_neural_shading_beats_pca_at_the_same_budget_on_training_lights(bake, model):
+    ref, pca, nn = shade.ReferenceShader(bake), bases.PCAShader(bake, 192), neural.NeuralShader(bake, model)
+    assert nn.floats_used == pca.floats_used == 192
+    for i, name in enumerate(envmap.TRAINING_HDRIS):
+        light = _light(name, 32, i)
+        r = ref.shade(light)
+        assert shade.relative_rmse(nn.shade(light), r) < shade.relative_rmse(pca.shade(light), r)
+
+
+def test_fit_is_deterministic_and_resumes_after_cancel(bake, tmp_path):
+    cfg = neural.FitConfig(epochs=6, hidden=32, features=8, checkpoint_every=1)
+    a = neural.fit(bake, config=cfg)
+    ck = str(tmp_path / "ck.safetensors")
+    calls = {"n": 0}
+
+    def cancel_after_three_epochs():
+        calls["n"] += 1
+        return calls["n"] > 3 * (-(-min(bake.n_texels, cfg.max_rows) // cfg.batch))
+
+    with pytest.raises(Cancelled, match="resumes from"):
+        neural.fit(bake, config=cfg, checkpoint=ck, cancelled=cancel_after_three_epochs)
+    seen = []
+    b = neural.fit(bake, config=cfg, checkpoint=ck, progress=lambda d: seen.append(d["epoch"]))
+    assert seen == [4, 5, 6]  # resumed after the third epoch
+    assert a.hash == b.hash
+
+
+def test_nan_rows_stop_training_with_a_clear_message(bake):
+    class Poisoned:
+        direction_res, n_texels = bake.direction_res, bake.n_texels
+
+        def transport(self, a=0, b=None, dtype=np.float32):
+            t = bake.transport(a, b).copy()
+            t[:, 3] = np.nan
+            return t
+
+    with pytest.raises(neural.TrainingDiverged, match="diverged"):
+        neural.fit(Poisoned(), config=neural.FitConfig(epochs=2, hidden=16, features=4))
+
+
+def test_model_file_round_trip_and_corruption(model, tmp_path):
+    path = str(tmp_path / "m.safetensors")
+    model.save(path)
+    back = neural.SceneModel.load(path)
+    assert back.hash == model.hash and neural.stored_source_key(path) == "k"
+    data = bytearray(open(path, "rb").read())
+    data[-100] ^= 0xFF  # flip a weight byte: the stored hash no longer matches
+    open(path, "wb").write(bytes(data))
+    with pytest.raises(InputError, match="corrupted"):
+        neural.SceneModel.load(path)
+    open(path, "wb").write(bytes(data[:50]))  # truncated
+    with pytest.raises(InputError, match="cannot read neural model"):
+        neural.SceneModel.load(path)
+
+
+def test_latent_texture_round_trip_gives_identical_shading(bake, model, tmp_path):
+    path = str(tmp_path / "z.exr")
+    direct = neural.NeuralShader(bake, model)
+    neural.write_latents(path, bake, direct.latents, model)
+    read = neural.NeuralShader(bake, model, neural.read_latents(path, bake, model))
+    light = _light("city", 32, 3)
+    assert np.array_equal(read.shade(light), direct.shade(light))
+    assert neural.stored_latent_key(path) == (model.hash, "k")
+
+
+def test_latents_from_another_model_version_or_a_broken_file_are_refused(bake, model, tmp_path):
+    import OpenEXR
+
+    path = str(tmp_path / "z.exr")
+    neural.write_latents(path, bake, neural.encode_source(bake, model), model)
+    other = neural.fit(bake, config=neural.FitConfig(epochs=1, hidden=16, features=4, seed=1))
+    with pytest.raises(InputError, match="another model"):
+        neural.read_latents(path, bake, other)
+    with OpenEXR.File(path) as f:
+        header, channels = dict(f.header()), {k: v.pixels for k, v in f.channels().items()}
+    header["nbf_format_version"] = 99
+    with OpenEXR.File(header, channels) as f:
+        f.write(path)
+    with pytest.raises(InputError, match="latent format 99"):
+        neural.read_latents(path, bake, model)
+    data = open(path, "rb").read()
+    open(path, "wb").write(data[: len(data) // 3])
+    with pytest.raises(InputError, match="cannot read"):
+        neural.read_latents(path, bake, model)
+
+
+def test_failed_latent_write_keeps_the_earlier_file(bake, model, tmp_path, monkeypatch):
+    path = str(tmp_path / "z.exr")
+    z = neural.encode_source(bake, model)
+    neural.write_latents(path, bake, z, model)
+    before = open(path, "rb").read()
+    import OpenEXR
+
+    def fail(*a, **k):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(OpenEXR.File, "write", fail)
+    with pytest.raises(InputError, match="earlier file is intact"):
+        neural.write_latents(path, bake, z * 2, model)
+    assert open(path, "rb").read() == before
+    assert [f for f in os.listdir(tmp_path) if f.startswith(".tmp-")] == []
+
+
+def test_model_of_another_direction_res_is_refused(bake, model):
+    rec, occ = scenes.default_scene()
+    s = rec[0].rasterize(8)
+    other = BakeJob(s, scenes.all_triangles(rec + occ), np.full((len(s.texel_index), 3), 0.8, np.float32), 8).run()
+    with pytest.raises(InputError, match="direction_res 32"):
+        neural.NeuralShader(other, model)
