@@ -1,68 +1,75 @@
-"""Held-out accuracy of a trained DPI model: the default scene under the evaluation HDRIs.
+"""Held-out accuracy of NEURAL (issue #3's targets): fit the scene model to a 128^2 bake at 64^2
+directions, time the fit, and shade under the evaluation HDRIs at seeded random rotations.
 
-    .venv/bin/python benchmarks/neural_eval.py out/train/dpi32.safetensors [--texture-size 64]
+    .venv/bin/python benchmarks/neural_eval.py [--texture-size 128] [--direction-res 64] [--out out/bench/neural.json]
 
-The evaluation HDRIs (sunrise, sunset, night) are only measured here, never trained or tuned on.
-Error: relative RMSE of the shaded texture against REFERENCE (the exact discrete integral) at the
-model's map resolution, each HDRI at three seeded random rotations.
+Scenes: the default plane (diffuse, contact shadows), the sphere (diffuse, curved) and the sphere
+as a GGX Glossy BSDF (roughness 0.4) seen from the benchmark camera (the TPI path). The evaluation
+HDRIs (sunrise, sunset, night) are only measured here, never fitted or tuned on. Error: relative
+RMSE of the shaded texture against REFERENCE (the exact discrete integral), beside PCA at the same
+192 floats a texel.
 """
 import argparse
 import json
 import os
 import sys
+import time
 
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-import torch  # noqa: E402
-
-from nbf_addon import datasets, envmap, scenes, shade, train  # noqa: E402
+from nbf_addon import bases, bench, io, neural  # noqa: E402
 from nbf_addon.bake import BakeJob  # noqa: E402
-from nbf_addon.networks import normalise  # noqa: E402
+from nbf_addon.glossy import GlossyReferenceShader, GlossyTransport  # noqa: E402
+from nbf_addon.shade import ReferenceShader, relative_rmse  # noqa: E402
+
+CAMERA = (0.5, -6.0, 4.0)
 
 
-@torch.no_grad()
-def neural_shade(model, bake, light):
-    t, st = normalise(torch.as_tensor(bake.transport()))
-    zt = model.encoder(t)
-    out = np.empty((bake.n_texels, 3), np.float32)
-    for c in range(3):
-        fl, sl = normalise(torch.as_tensor(light[None, :, c]))
-        zl = model.encoder(fl).expand(len(zt), -1, -1, -1)
-        out[:, c] = (model.dpi(zl, zt) * st * sl).numpy()
-    return bake.albedo * out
+def scene(name, size, n):
+    receiver = "sphere" if name.startswith("sphere") else "default"
+    samples, tris = bench.default_scene_samples(size, receiver)
+    m = len(samples.texel_index)
+    if "glossy" not in name:
+        bake = BakeJob(samples, tris, np.full((m, 3), 0.8, np.float32), n).run()
+        return bake, bake, ReferenceShader(bake)
+    bake = BakeJob(samples, tris, np.zeros((m, 3), np.float32), n, glossy_tint=np.ones((m, 3), np.float32),
+                   roughness=np.full(m, 0.4, np.float32)).run()
+    exact = GlossyReferenceShader(bake, CAMERA)
+    return bake, GlossyTransport(exact), exact
 
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("model")
-    ap.add_argument("--texture-size", type=int, default=64)
+    ap.add_argument("--texture-size", type=int, default=128)
+    ap.add_argument("--direction-res", type=int, default=64)
+    ap.add_argument("--rotations", type=int, default=3)
+    ap.add_argument("--epochs", type=int, default=neural.FitConfig.epochs)
+    ap.add_argument("--scenes", nargs="+", default=["default", "sphere", "sphere glossy r=0.4"])
     ap.add_argument("--out", default="out/bench/neural.json")
     a = ap.parse_args()
-    model = train.load_checkpoint(a.model)[0].eval()
-    n = model.n
-    receivers, occluders = scenes.default_scene()
-    s = receivers[0].rasterize(a.texture_size)
-    bake = BakeJob(s, scenes.all_triangles(receivers + occluders), np.full((len(s.texel_index), 3), 0.8, np.float32),
-                   n).run()
-    ref = shade.ReferenceShader(bake)
-    rng = np.random.default_rng(2022)
+    lights = bench.evaluation_lights(a.direction_res, a.rotations)
     rows = []
-    for name in envmap.EVALUATION_HDRIS:
-        img = envmap.sanitize(envmap.read_exr(envmap.bundled_hdri(name))).radiance
-        for _ in range(3):
-            r = datasets.random_rotation(rng)
-            light = envmap.equirect_to_octahedral(img, n, r)
-            err = shade.relative_rmse(neural_shade(model, bake, light), ref.shade(light))
-            rows.append({"env": name, "rotation_6d": r[:, :2].T.ravel().round(4).tolist(), "rel_rmse": err})
-            print(f"{name}: relative RMSE {err:.4f}")
-    summary = {"model": a.model, "n": n, "texture_size": a.texture_size, "rows": rows,
-               "mean_rel_rmse": float(np.mean([r["rel_rmse"] for r in rows]))}
-    os.makedirs(os.path.dirname(a.out), exist_ok=True)
-    with open(a.out, "w") as f:
-        json.dump(summary, f, indent=2)
-    print(f"mean relative RMSE {summary['mean_rel_rmse']:.4f} -> {a.out}")
+    for name in a.scenes:
+        bake, source, exact = scene(name, a.texture_size, a.direction_res)
+        t0 = time.perf_counter()
+        model = neural.fit(source, "glossy" if "glossy" in name else "diffuse", neural.FitConfig(epochs=a.epochs))
+        fit_s = time.perf_counter() - t0
+        shader = neural.NeuralShader(source, model)
+        pca = bases.PCAShader(source, 192)
+        scatter = getattr(source, "scatter", lambda r: r)
+        for env, k, light in lights:
+            ref = exact.shade(light)
+            row = {"scene": name, "env": env, "rotation": k, "fit_s": round(fit_s, 1),
+                   "neural": relative_rmse(scatter(shader.shade(light)), ref),
+                   "pca192": relative_rmse(scatter(pca.shade(light)), ref)}
+            rows.append(row)
+            print(json.dumps(row), flush=True)
+    summary = {"texture_size": a.texture_size, "direction_res": a.direction_res, "epochs": a.epochs,
+               "machine": bench.machine(), "rows": rows}
+    io.atomic_write_json(a.out, summary)
+    print(f"-> {a.out}")
 
 
 if __name__ == "__main__":

@@ -209,6 +209,7 @@ def _fit(bake, kind, camera, config, out, checkpoint=None, json_lines=False, can
         raise InputError(str(e)) from e
     finally:
         close()
+    model.info["camera"] = None if camera is None else [float(c) for c in camera]
     model.save(out)
     if os.path.exists(checkpoint):
         os.unlink(checkpoint)  # the model holds everything now

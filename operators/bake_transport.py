@@ -43,12 +43,13 @@ def prepare_jobs(context, force: bool = False) -> tuple[list, list[str], list]:
 
     Returns (jobs, notes, skipped objects). Raises InputError on bad input."""
     settings = context.scene.nbf
-    objects = common.selected_meshes(context)
+    objects, hidden = common.split_hidden(context, common.selected_meshes(context))
     size, n = int(settings.texture_size), int(settings.direction_res)
     if n % 4:
         raise InputError(f"direction_res {n} is not a multiple of 4: use {max(4, n - n % 4)} or {n + 4 - n % 4}")
     states, occluders = scene_state(context, objects)
-    jobs, notes, skipped = [], [], []
+    jobs, skipped = [], []
+    notes = [f"not baked, hidden or disabled for rendering: {', '.join(o.name for o in hidden)}"] if hidden else []
     for obj, arrays, key in states:
         if not force and unchanged(context.scene, obj, key):
             skipped.append(obj)

@@ -25,6 +25,17 @@ def selected_meshes(context) -> list:
     return meshes
 
 
+def split_hidden(context, objects) -> tuple[list, list]:
+    """(bakeable, hidden): objects hidden in the view layer or disabled for rendering are not baked."""
+    keep, hidden = [], []
+    for o in objects:
+        (hidden if o.hide_render or not o.visible_get(view_layer=context.view_layer) else keep).append(o)
+    if objects and not keep:
+        raise InputError(f"every selected mesh is hidden or disabled for rendering ({', '.join(o.name for o in hidden[:3])}): "
+                         "show them or enable them for rendering")
+    return keep, hidden
+
+
 def cache_dir(scene) -> str:
     """Absolute cache folder: scene.nbf.cache_dir, '//' beside the .blend or in a temp folder."""
     raw = scene.nbf.cache_dir or "//nbf_cache/"

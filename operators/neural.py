@@ -1,47 +1,575 @@
-"""nbf.train, nbf.encode and nbf.bake_neural_basis: registered for the public API, not yet usable.
+"""nbf.train, nbf.encode and nbf.bake_neural_basis: the NEURAL path (nbf_addon/neural.py).
 
-The neural networks (issue #3) and the latent textures (issue #4) have not landed. Until they do
-these operators are greyed out with the reason as their tooltip, and calling them from Python
-raises bpy's usual "poll() failed" RuntimeError carrying the same message. They never pretend to
-have run.
+- Train fits each baked object's scene model in a worker process (`python -m nbf_addon train
+  --json`), never in Blender's UI thread: this module never imports torch. The worker streams JSON
+  progress lines and stops, keeping a checkpoint, when its cancel file appears; a later Train
+  resumes from that checkpoint. execute() blocks; invoke() runs modal with a progress bar and Esc.
+- Encode writes each object's latent texture (numpy only, seconds).
+- Bake Neural Basis runs bake -> train -> encode -> shade, skipping every step whose inputs did not
+  change (content hashes of the bake, the fit settings and the camera), and writes summary.json
+  with what ran, what was skipped and why.
+
+Diffuse texels get a diffuse model (DPI); objects with Glossy BSDF texels also get a glossy model
+of the V rho cos rows toward the scene camera (TPI). Objects without glossy texels get no BRDF
+slices, no glossy model and no TPI.
 """
+from __future__ import annotations
+
+import json
+import os
+import queue
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+
 import bpy
 
-UNAVAILABLE = "Neural training and encoding are not in this version yet: use Bake Transport, then Shade (REFERENCE)"
+from ..nbf_addon import io, neural
+from ..nbf_addon.bake import BakeResult
+from ..nbf_addon.errors import Cancelled, InputError
+from . import common
+
+ADDON_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))  # holds nbf_addon/
+KINDS = ("diffuse", "glossy")
 
 
-class _Unavailable:
-    bl_options = {'REGISTER'}
-
-    @classmethod
-    def poll(cls, context):
-        cls.poll_message_set(UNAVAILABLE)
-        return False
-
-    def execute(self, context):  # pragma: no cover - poll() is False
-        self.report({'ERROR'}, UNAVAILABLE)
-        return {'CANCELLED'}
+# ---------------------------------------------------------------- paths and what is up to date
+def model_path(scene, obj, kind: str) -> str:
+    return os.path.join(common.cache_dir(scene), f"{common._safe(obj.name)}.{kind}.nbfmodel.safetensors")
 
 
-class NBF_OT_train(_Unavailable, bpy.types.Operator):
-    """Train or fine-tune the neural networks on the baked functions (not in this version yet)"""
+def latent_path(scene, obj, kind: str) -> str:
+    return os.path.join(common.cache_dir(scene), f"{common._safe(obj.name)}.{kind}.latents.exr")
+
+
+def _model_prop(kind):
+    return "model_file" if kind == "diffuse" else "glossy_model_file"
+
+
+def _latent_prop(kind):
+    return "latent_file" if kind == "diffuse" else "glossy_latent_file"
+
+
+def load_bake(obj) -> tuple[str, BakeResult]:
+    from .shade import bake_of
+
+    return bake_of(obj)
+
+
+def kinds_of(bake) -> list[str]:
+    """The models a bake needs: diffuse for albedo texels, glossy for Glossy BSDF texels."""
+    return [k for k, need in zip(KINDS, (bake.has_diffuse, bake.has_glossy)) if need]
+
+
+def fit_config(scene) -> neural.FitConfig:
+    return neural.FitConfig(epochs=int(scene.nbf.train_epochs))
+
+
+def camera_for(scene, obj, kind):
+    from .shade import camera_position
+
+    if kind != "glossy":
+        return None
+    cam = camera_position(scene)
+    if cam is None:
+        raise InputError(f"'{obj.name}' has glossy materials: add a scene camera, the highlights are shaded toward it")
+    return cam
+
+
+# ---------------------------------------------------------------- the training worker
+def python_executable() -> str:
+    """The Python that runs Blender's scripts (Blender's own, or the venv's under the bpy module)."""
+    return sys.executable
+
+
+class Worker:
+    """One `python -m nbf_addon train` child process; progress from its JSON lines."""
+
+    def __init__(self, bake_path: str, kind: str, camera, out: str, config: neural.FitConfig):
+        self.out, self.kind = out, kind
+        self.cancel_file = out + ".cancel"
+        if os.path.exists(self.cancel_file):
+            os.unlink(self.cancel_file)
+        os.makedirs(os.path.dirname(out), exist_ok=True)
+        cmd = [python_executable(), "-m", "nbf_addon", "train", bake_path, "--kind", kind, "--out", out, "--json",
+               "--cancel-file", self.cancel_file, "--epochs", str(config.epochs), "--seed", str(config.seed)]
+        if camera is not None:
+            cmd += ["--camera", *map(repr, camera)]
+        env = dict(os.environ)
+        # the child imports nbf_addon as a top-level package (never this extension's bpy parts),
+        # and finds what Blender's Python finds (the extension's site-packages included)
+        env["PYTHONPATH"] = os.pathsep.join([ADDON_ROOT] + [p for p in sys.path if p and os.path.isdir(p)])
+        try:
+            self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+                                         cwd=ADDON_ROOT)
+        except OSError as e:
+            raise InputError(f"cannot start the training worker ({python_executable()}): {e.strerror or e}") from e
+        self.lines: queue.Queue = queue.Queue()
+        self.stderr: list[str] = []
+        self.last: dict = {}
+        threading.Thread(target=self._read, args=(self.proc.stdout, True), daemon=True).start()
+        threading.Thread(target=self._read, args=(self.proc.stderr, False), daemon=True).start()
+
+    def _read(self, stream, is_stdout):
+        for line in stream:
+            if is_stdout:
+                self.lines.put(line)
+            else:
+                self.stderr.append(line.rstrip("\n"))
+
+    def poll(self) -> float:
+        """Read what arrived; the fraction done so far."""
+        while True:
+            try:
+                line = self.lines.get_nowait()
+            except queue.Empty:
+                break
+            try:
+                self.last = json.loads(line)
+            except ValueError:
+                continue
+        return float(self.last.get("fraction", 1.0 if self.last.get("done") or self.last.get("skipped") else 0.0))
+
+    @property
+    def running(self) -> bool:
+        return self.proc.poll() is None
+
+    def result(self, progress=None, cancelled=None) -> dict:
+        """Wait for the end; the final JSON line. Raises InputError or Cancelled with the worker's reason."""
+        while self.running:
+            if cancelled is not None and cancelled():
+                self.cancel()
+                break
+            fraction = self.poll()
+            if progress is not None:
+                progress(fraction)
+            time.sleep(0.05)
+        self.proc.wait()
+        time.sleep(0.01)
+        self.poll()
+        rc = self.proc.returncode
+        if rc == 0:
+            return self.last
+        message = next((line for line in reversed(self.stderr) if line.startswith("nbf: ")), None)
+        if rc == 130:
+            raise Cancelled(f"training of the {self.kind} model cancelled; Train resumes from its checkpoint")
+        if message:
+            raise InputError(message[5:])
+        tail = self.stderr[-1] if self.stderr else "no message"
+        raise InputError(f"the training worker failed (exit {rc}: {tail}); earlier models are intact")
+
+    def cancel(self, timeout: float = 30.0) -> None:
+        with open(self.cancel_file, "w"):
+            pass
+        try:
+            self.proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait()
+        finally:
+            if os.path.exists(self.cancel_file):
+                os.unlink(self.cancel_file)
+
+
+# ---------------------------------------------------------------- plans
+def train_plan(context, objects) -> tuple[list, list[str]]:
+    """[(obj, kind, bake path, camera, out)] still to fit, and the skipped ones with their reason."""
+    scene = context.scene
+    config = fit_config(scene)
+    todo, skipped = [], []
+    for obj in objects:
+        path, bake = load_bake(obj)
+        for kind in kinds_of(bake):
+            camera = camera_for(scene, obj, kind)
+            out = model_path(scene, obj, kind)
+            if os.path.isfile(out) and neural.stored_source_key(out) == neural.source_key(bake, kind, camera, config):
+                setattr(obj.nbf, _model_prop(kind), common.stored_path(out))
+                skipped.append(f"{obj.name} {kind} model unchanged")
+                continue
+            todo.append((obj, kind, path, camera, out))
+        if not bake.has_glossy:
+            skipped.append(f"{obj.name}: no glossy texels, so no BRDF slices, no glossy model and no TPI")
+    return todo, skipped
+
+
+def finish_training(obj, kind, out) -> None:
+    setattr(obj.nbf, _model_prop(kind), common.stored_path(out))
+
+
+def encode_objects(context, objects) -> tuple[list[str], list[str]]:
+    """Write every object's latent textures; (done, skipped) descriptions."""
+    scene = context.scene
+    done, skipped = [], []
+    for obj in objects:
+        _, bake = load_bake(obj)
+        for kind in kinds_of(bake):
+            path = common.resolve(getattr(obj.nbf, _model_prop(kind)))
+            if not path or not os.path.isfile(path):
+                raise InputError(f"'{obj.name}' has no {kind} model: run Train (nbf.train) first")
+            model = neural.SceneModel.load(path)
+            camera = camera_for(scene, obj, kind)
+            expected = neural.source_key(bake, kind, camera, neural.FitConfig(**_config_dict(model)))
+            if model.source_hash != expected:
+                raise InputError(f"'{obj.name}': its {kind} model was trained on another bake or camera: "
+                                 "run Train again")
+            out = latent_path(scene, obj, kind)
+            if os.path.isfile(out) and neural.stored_latent_key(out) == (model.hash, model.source_hash):
+                setattr(obj.nbf, _latent_prop(kind), common.stored_path(out))
+                skipped.append(f"{obj.name} {kind} latents unchanged")
+                continue
+            latents = neural.encode_source(neural.transport_source(bake, kind, camera), model)
+            target = GlossyTexels(bake) if kind == "glossy" else bake
+            neural.write_latents(out, target, latents, model)
+            setattr(obj.nbf, _latent_prop(kind), common.stored_path(out))
+            done.append(f"{obj.name} {kind}")
+    return done, skipped
+
+
+def _config_dict(model) -> dict:
+    cfg = dict(model.info.get("config", {}))
+    if "betas" in cfg:
+        cfg["betas"] = tuple(cfg["betas"])
+    return cfg
+
+
+class GlossyTexels:
+    """The glossy texels of a bake (GlossyReferenceShader.active), shaped like a bake for the
+    latent texture's layout."""
+
+    def __init__(self, bake):
+        self.texture_size, self.object_name = bake.texture_size, bake.object_name
+        self.texel_index = bake.texel_index[np.nonzero(np.any(bake.glossy_tint > 0, axis=1))[0]]
+
+
+def write_summary(scene, summary: dict) -> str:
+    path = os.path.join(common.cache_dir(scene), "summary.json")
+    io.atomic_write_json(path, summary)
+    return path
+
+
+# ---------------------------------------------------------------- operators
+class _Modal:
+    """Shared modal plumbing: a timer, the progress bar, Esc and no undo while running."""
+
+    def _start(self, context, label):
+        wm = context.window_manager
+        self._timer = wm.event_timer_add(0.1, window=context.window)
+        wm.modal_handler_add(self)
+        wm.progress_begin(0, 1)
+        context.scene.nbf.busy = f"{label} (Esc to cancel)"
+        return {'RUNNING_MODAL'}
+
+    def _end(self, context):
+        wm = context.window_manager
+        wm.event_timer_remove(self._timer)
+        wm.progress_end()
+        context.scene.nbf.busy = ""
+        context.scene.nbf.progress = 0.0
+        common.redraw(context)
+
+    def _progress(self, context, fraction):
+        context.window_manager.progress_update(fraction)
+        context.scene.nbf.progress = fraction
+        common.redraw(context)
+
+
+def _run_training(context, todo, progress=None, cancelled=None) -> list[str]:
+    config = fit_config(context.scene)
+    done = []
+    for i, (obj, kind, path, camera, out) in enumerate(todo):
+        worker = Worker(path, kind, camera, out, config)
+        final = worker.result(progress=None if progress is None else
+                              (lambda f, i=i: progress((i + f) / max(1, len(todo)))), cancelled=cancelled)
+        finish_training(obj, kind, out)
+        done.append(f"{obj.name} {kind} in {final.get('seconds', 0):.0f} s")
+    return done
+
+
+class NBF_OT_train(_Modal, bpy.types.Operator):
+    """Fit the neural scene model of each selected baked mesh in a worker process (Esc cancels; Train resumes)"""
 
     bl_idname = "nbf.train"
     bl_label = "Train"
+    bl_options = {'REGISTER', 'UNDO'}
+
+    @classmethod
+    def poll(cls, context):
+        return context.scene is not None
+
+    def execute(self, context):
+        wm = context.window_manager
+        try:
+            todo, skipped = train_plan(context, common.selected_meshes(context))
+            t0 = time.perf_counter()
+            wm.progress_begin(0, 1)
+            try:
+                done = _run_training(context, todo, progress=wm.progress_update)
+            finally:
+                wm.progress_end()
+        except (InputError, Cancelled) as e:
+            self.report({'ERROR'}, str(e))
+            return {'CANCELLED'}
+        except Exception as e:  # noqa: BLE001 - one line for the user, never a traceback
+            self.report({'ERROR'}, f"Train failed ({type(e).__name__}: {e}); earlier models are intact")
+            return {'CANCELLED'}
+        message = _message("Trained", done, skipped, time.perf_counter() - t0)
+        context.scene.nbf.last_report = message
+        self.report({'INFO'}, message)
+        return {'FINISHED'}
+
+    def invoke(self, context, event):
+        if bpy.app.background or context.window is None:
+            return self.execute(context)
+        try:
+            self._todo, self._skipped = train_plan(context, common.selected_meshes(context))
+        except InputError as e:
+            self.report({'ERROR'}, str(e))
+            return {'CANCELLED'}
+        if not self._todo:
+            return self.execute(context)
+        self._index, self._worker, self._done, self._t0 = 0, None, [], time.perf_counter()
+        return self._start(context, "Training")
+
+    def modal(self, context, event):
+        if event.type == 'Z' and (event.ctrl or event.oskey):
+            return {'RUNNING_MODAL'}
+        try:
+            return self._modal(context, event)
+        except (InputError, Cancelled) as e:
+            self._end(context)
+            self.report({'ERROR'} if isinstance(e, InputError) else {'WARNING'}, str(e))
+            return {'CANCELLED'}
+
+    def _modal(self, context, event):
+        if event.type == 'ESC':
+            if self._worker is not None:
+                self._worker.cancel()
+            raise Cancelled("Train cancelled; the next Train resumes from the checkpoint")
+        if event.type != 'TIMER':
+            return {'PASS_THROUGH'}
+        obj, kind, path, camera, out = self._todo[self._index]
+        if self._worker is None:
+            self._worker = Worker(path, kind, camera, out, fit_config(context.scene))
+        fraction = self._worker.poll()
+        self._progress(context, (self._index + fraction) / len(self._todo))
+        if self._worker.running:
+            return {'RUNNING_MODAL'}
+        final = self._worker.result()
+        finish_training(obj, kind, out)
+        self._done.append(f"{obj.name} {kind} in {final.get('seconds', 0):.0f} s")
+        self._index, self._worker = self._index + 1, None
+        if self._index < len(self._todo):
+            return {'RUNNING_MODAL'}
+        self._end(context)
+        message = _message("Trained", self._done, self._skipped, time.perf_counter() - self._t0)
+        context.scene.nbf.last_report = message
+        self.report({'INFO'}, message)
+        return {'FINISHED'}
 
 
-class NBF_OT_encode(_Unavailable, bpy.types.Operator):
-    """Write the latent textures (not in this version yet)"""
+def _message(verb, done, skipped, seconds) -> str:
+    parts = [f"{verb} {len(done)}: {', '.join(done)}" if done else f"{verb} nothing"]
+    if skipped:
+        parts.append("skipped: " + ", ".join(skipped))
+    parts.append(f"{seconds:.1f} s")
+    return "; ".join(parts)
+
+
+class NBF_OT_encode(bpy.types.Operator):
+    """Write the latent textures (3x8x8 floats a texel, OpenEXR) of each selected trained mesh"""
 
     bl_idname = "nbf.encode"
     bl_label = "Encode"
+    bl_options = {'REGISTER', 'UNDO'}
+
+    @classmethod
+    def poll(cls, context):
+        return context.scene is not None
+
+    def execute(self, context):
+        t0 = time.perf_counter()
+        try:
+            done, skipped = encode_objects(context, common.selected_meshes(context))
+        except InputError as e:
+            self.report({'ERROR'}, str(e))
+            return {'CANCELLED'}
+        except Exception as e:  # noqa: BLE001
+            self.report({'ERROR'}, f"Encode failed ({type(e).__name__}: {e}); earlier latents are intact")
+            return {'CANCELLED'}
+        message = _message("Encoded", done, skipped, time.perf_counter() - t0)
+        context.scene.nbf.last_report = message
+        self.report({'INFO'}, message)
+        return {'FINISHED'}
 
 
-class NBF_OT_bake_neural_basis(_Unavailable, bpy.types.Operator):
-    """Bake, train, encode and shade in one click (not in this version yet)"""
+class NBF_OT_bake_neural_basis(_Modal, bpy.types.Operator):
+    """Bake, train, encode and shade (NEURAL) the selected meshes in one click; unchanged steps are skipped (Esc cancels)"""
 
     bl_idname = "nbf.bake_neural_basis"
     bl_label = "Bake Neural Basis"
+    bl_options = {'REGISTER', 'UNDO'}
+
+    @classmethod
+    def poll(cls, context):
+        return context.scene is not None
+
+    # -- the steps, shared by execute() and modal()
+    def _setup(self, context):
+        from .bake_transport import prepare_jobs
+
+        self._t0 = time.perf_counter()
+        self._timings = {}
+        self._objects, self._hidden = common.split_hidden(context, common.selected_meshes(context))
+        self._jobs, self._notes, self._bake_skipped = prepare_jobs(context)
+        self._bake_index = 0
+
+    def _after_bake(self, context):
+        from .bake_transport import finish_jobs
+
+        self._bake_message = finish_jobs(context, self._jobs, self._bake_skipped) if self._jobs else ""
+        self._timings["bake"] = round(time.perf_counter() - self._t0, 3)
+        self._t1 = time.perf_counter()
+        self._todo, self._train_skipped = train_plan(context, self._objects)
+        self._train_index, self._worker, self._trained = 0, None, []
+
+    def _finish(self, context) -> str:
+        from .shade import shade_objects
+
+        self._timings["train"] = round(time.perf_counter() - self._t1, 2)
+        t2 = time.perf_counter()
+        encoded, encode_skipped = encode_objects(context, self._objects)
+        self._timings["encode"] = round(time.perf_counter() - t2, 3)
+        t3 = time.perf_counter()
+        scene = context.scene
+        if scene.nbf.method != 'NEURAL':
+            scene.nbf.method = 'NEURAL'
+        if scene.nbf.env_image is None:
+            raise InputError("no environment image: pick one in the NBF panel (scene.nbf.env_image), then Shade")
+        shade_message, notes = shade_objects(context, self._objects)
+        self._notes += notes
+        self._timings["shade"] = round(time.perf_counter() - t3, 3)
+        self._timings["total"] = round(time.perf_counter() - self._t0, 2)
+        bakes = [load_bake(o)[1] for o in self._objects]
+        summary = {
+            "objects": [o.name for o in self._objects], "method": "NEURAL",
+            "texture_size": int(scene.nbf.texture_size), "direction_res": int(scene.nbf.direction_res),
+            "steps": {
+                "bake": {"baked": [o.name for o, _ in self._jobs], "unchanged": [o.name for o in self._bake_skipped]},
+                "train": {"trained": self._trained, "skipped": self._train_skipped},
+                "encode": {"encoded": encoded, "skipped": encode_skipped},
+                "shade": shade_message,
+            },
+            "skipped": {
+                "uncovered_texels": int(sum(b.texture_size ** 2 - b.n_texels for b in bakes)),
+                "no_tpi": [o.name for o, b in zip(self._objects, bakes) if not b.has_glossy],
+                "no_dpi": [o.name for o, b in zip(self._objects, bakes) if not b.has_diffuse],
+                "not_baked_hidden_or_render_disabled": [o.name for o in self._hidden],
+            },
+            "timings_s": self._timings,
+            "notes": self._notes,
+        }
+        path = write_summary(scene, summary)
+        nothing = not self._jobs and not self._trained and not encoded
+        head = "Nothing changed: re-baked, re-trained and re-encoded nothing" if nothing else \
+            f"Bake Neural Basis: baked {len(self._jobs)}, trained {len(self._trained)}, encoded {len(encoded)}"
+        return f"{head}; {shade_message}; {self._timings['total']:.1f} s in all; summary: {path}"
+
+    def _report(self, context, message):
+        for note in self._notes:
+            self.report({'WARNING'}, note)
+        context.scene.nbf.last_report = message
+        self.report({'INFO'}, message)
+
+    def execute(self, context):
+        wm = context.window_manager
+        try:
+            self._setup(context)
+            wm.progress_begin(0, 1)
+            try:
+                for _, job in self._jobs:
+                    job.run(progress=lambda f: wm.progress_update(0.2 * f))
+                self._after_bake(context)
+                self._trained = _run_training(context, self._todo, progress=lambda f: wm.progress_update(0.2 + 0.7 * f))
+                message = self._finish(context)
+            finally:
+                wm.progress_end()
+        except (InputError, Cancelled) as e:
+            self.report({'ERROR'}, str(e))
+            return {'CANCELLED'}
+        except Exception as e:  # noqa: BLE001 - one line for the user, never a traceback
+            self.report({'ERROR'}, f"Bake Neural Basis failed ({type(e).__name__}: {e}); earlier results are intact")
+            return {'CANCELLED'}
+        self._report(context, message)
+        return {'FINISHED'}
+
+    def invoke(self, context, event):
+        if bpy.app.background or context.window is None:
+            return self.execute(context)
+        try:
+            self._setup(context)
+        except InputError as e:
+            self.report({'ERROR'}, str(e))
+            return {'CANCELLED'}
+        self._stage = "bake"
+        return self._start(context, "Bake Neural Basis")
+
+    def modal(self, context, event):
+        if event.type == 'Z' and (event.ctrl or event.oskey):
+            return {'RUNNING_MODAL'}
+        try:
+            return self._modal(context, event)
+        except (InputError, Cancelled) as e:
+            for _, job in self._jobs:
+                job.close()
+            if getattr(self, "_worker", None) is not None and self._worker.running:
+                self._worker.cancel()
+            self._end(context)
+            self.report({'ERROR'} if isinstance(e, InputError) else {'WARNING'}, str(e))
+            return {'CANCELLED'}
+        except Exception as e:  # noqa: BLE001
+            self._end(context)
+            self.report({'ERROR'}, f"Bake Neural Basis stopped ({type(e).__name__}: {e}); earlier results are intact")
+            return {'CANCELLED'}
+
+    def _modal(self, context, event):
+        if event.type == 'ESC':
+            raise Cancelled("Bake Neural Basis cancelled; finished steps are kept and the next run resumes")
+        if event.type != 'TIMER':
+            return {'PASS_THROUGH'}
+        if self._stage == "bake":
+            if self._bake_index < len(self._jobs):
+                job = self._jobs[self._bake_index][1]
+                job.step()
+                if job.done:
+                    self._bake_index += 1
+                self._progress(context, 0.2 * (self._bake_index + job.progress) / max(1, len(self._jobs)))
+                return {'RUNNING_MODAL'}
+            self._after_bake(context)
+            self._stage = "train"
+        if self._stage == "train":
+            if self._train_index < len(self._todo):
+                obj, kind, path, camera, out = self._todo[self._train_index]
+                if self._worker is None:
+                    self._worker = Worker(path, kind, camera, out, fit_config(context.scene))
+                fraction = self._worker.poll()
+                self._progress(context, 0.2 + 0.7 * (self._train_index + fraction) / len(self._todo))
+                if self._worker.running:
+                    return {'RUNNING_MODAL'}
+                final = self._worker.result()
+                finish_training(obj, kind, out)
+                self._trained.append(f"{obj.name} {kind} in {final.get('seconds', 0):.0f} s")
+                self._train_index, self._worker = self._train_index + 1, None
+                return {'RUNNING_MODAL'}
+            self._stage = "finish"
+            self._progress(context, 0.95)
+            return {'RUNNING_MODAL'}
+        message = self._finish(context)
+        self._end(context)
+        self._report(context, message)
+        return {'FINISHED'}
 
 
 CLASSES = (NBF_OT_train, NBF_OT_encode, NBF_OT_bake_neural_basis)

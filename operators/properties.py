@@ -11,6 +11,8 @@ _RELATIVE = ({'PATH_SUPPORTS_BLEND_RELATIVE'}
              if "is_path_supports_blend_relative" in bpy.types.Property.bl_rna.properties else set())
 
 METHODS = [
+    ("NEURAL", "Neural", "Neural basis: a 3x8x8 latent a texel, decoded by the scene's PCA basis plus a learned "
+                         "residual (run Bake Neural Basis first)"),
     ("REFERENCE", "Reference", "Exact discrete integral of light x transport (exact, the slowest)"),
     ("PCA", "PCA", "Principal components of this scene's transport (Sloan 2003), Budget coefficients a texel"),
     ("SH", "Spherical Harmonics", "Spherical harmonics up to the order that fits the budget (low frequency)"),
@@ -37,6 +39,9 @@ class NBF_SceneSettings(bpy.types.PropertyGroup):
     budget: IntProperty(name="Budget", default=192, min=1, max=4096,
                         description="Floats per texel for the compressed methods (the paper's budget is 192)",
                         update=on_setting_change)
+    train_epochs: IntProperty(name="Training Epochs", default=120, min=1, max=10000,
+                              description="Epochs of the per-scene fit (Train); more is slower and a little more "
+                                          "accurate")
     cache_dir: StringProperty(name="Cache", subtype='DIR_PATH', default="//nbf_cache/", options=_RELATIVE,
                               description="Where bakes are stored; '//' is beside the .blend "
                                           "(a temporary folder while the file is unsaved)")
@@ -52,6 +57,14 @@ class NBF_ObjectSettings(bpy.types.PropertyGroup):
     content_hash: StringProperty(name="Content hash",
                                  description="Hash of geometry, materials and settings at bake time")
     uv_map: StringProperty(name="UV map", description="UV map the bake was rasterised in")
+    model_file: StringProperty(name="Model", subtype='FILE_PATH', options=_RELATIVE,
+                               description="Neural scene model of the diffuse texels (safetensors)")
+    latent_file: StringProperty(name="Latents", subtype='FILE_PATH', options=_RELATIVE,
+                                description="Latent texture of the diffuse texels (OpenEXR)")
+    glossy_model_file: StringProperty(name="Glossy model", subtype='FILE_PATH', options=_RELATIVE,
+                                      description="Neural scene model of the glossy texels (safetensors)")
+    glossy_latent_file: StringProperty(name="Glossy latents", subtype='FILE_PATH', options=_RELATIVE,
+                                       description="Latent texture of the glossy texels (OpenEXR)")
 
 
 CLASSES = (NBF_SceneSettings, NBF_ObjectSettings)

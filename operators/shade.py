@@ -9,12 +9,13 @@ import numpy as np
 
 import bpy
 
-from ..nbf_addon import bases, envmap, sphere
+from ..nbf_addon import bases, envmap, neural, sphere
 from ..nbf_addon.bake import BakeResult
 from ..nbf_addon.errors import InputError
 from ..nbf_addon.glossy import GlossyReferenceShader, GlossyTransport
 from ..nbf_addon.shade import ReferenceShader, to_texture
 from . import common, extract
+from .neural import GlossyTexels
 
 # Loaded bakes and their transport matrices, keyed by file path and modification time, so a
 # relight after a rotation change costs one matrix product, not a file read.
@@ -24,22 +25,72 @@ _SHADERS: dict = {}
 _LIGHTS: dict = {}
 
 
-def shader_for(obj, method: str = "REFERENCE", budget: int = 192):
-    """The shader of obj's bake for a method, cached until the bake file or the settings change."""
+def _file_key(path: str):
+    st = os.stat(path)
+    return (st.st_mtime_ns, st.st_size, st.st_ino)  # an atomic rewrite is a new inode
+
+
+def bake_of(obj) -> tuple[str, BakeResult]:
+    """(path, BakeResult) of obj's bake file, cached until the file changes."""
     path = common.resolve(obj.nbf.bake_file)
     if not path or not os.path.isfile(path):
         raise InputError(f"'{obj.name}' has no bake: run Bake Transport (nbf.bake_transport) first")
-    st = os.stat(path)
-    mtime = (st.st_mtime_ns, st.st_size, st.st_ino)  # an atomic re-bake is a new inode
+    mtime = _file_key(path)
     cached = _BAKES.get(path)
     if cached is None or cached[0] != mtime:
         cached = _BAKES[path] = (mtime, BakeResult.load(path))
-    key = (mtime, budget if method != "REFERENCE" else 0)
+    return path, cached[1]
+
+
+def _neural_files(obj, kind: str) -> tuple[str, str]:
+    model_prop, latent_prop = ("model_file", "latent_file") if kind == "diffuse" else \
+        ("glossy_model_file", "glossy_latent_file")
+    model, latents = common.resolve(getattr(obj.nbf, model_prop)), common.resolve(getattr(obj.nbf, latent_prop))
+    if not model or not os.path.isfile(model):
+        raise InputError(f"'{obj.name}' has no {kind} neural model: run Bake Neural Basis (or Train, then Encode)")
+    if not latents or not os.path.isfile(latents):
+        raise InputError(f"'{obj.name}' has no {kind} latent texture: run Encode (nbf.encode)")
+    return model, latents
+
+
+class _NoDiffuse:
+    """The diffuse part of an object without diffuse texels: nothing to compute."""
+
+    floats_used = 0
+
+    def __init__(self, bake):
+        self.bake, self.n = bake, bake.direction_res
+
+    def shade(self, light):
+        return np.zeros((self.bake.n_texels, 3), np.float32)
+
+
+def _neural_shader(obj, bake):
+    if not bake.has_diffuse:
+        return _NoDiffuse(bake)
+    model_path, latent_path = _neural_files(obj, "diffuse")
+    model = neural.SceneModel.load(model_path)
+    shader = neural.NeuralShader(bake, model, neural.read_latents(latent_path, bake, model))
+    shader.bake = bake
+    return shader
+
+
+def shader_for(obj, method: str = "REFERENCE", budget: int = 192):
+    """The shader of obj's bake for a method, cached until the bake file, the model or latent files
+    (NEURAL) or the settings change."""
+    path, bake = bake_of(obj)
+    mtime = _BAKES[path][0]
+    if method == "NEURAL":
+        key = (mtime,) + tuple(_file_key(p) for p in _neural_files(obj, "diffuse")) if bake.has_diffuse else (mtime,)
+    else:
+        key = (mtime, budget if method != "REFERENCE" else 0)
     shader = _SHADERS.get((path, method))
     if shader is None or shader[0] != key:
-        bake = cached[1]
-        shader = _SHADERS[(path, method)] = (key, ReferenceShader(bake) if method == "REFERENCE"
-                                             else bases.make_shader(method, bake, budget))
+        if method == "NEURAL":
+            made = _neural_shader(obj, bake)
+        else:
+            made = ReferenceShader(bake) if method == "REFERENCE" else bases.make_shader(method, bake, budget)
+        shader = _SHADERS[(path, method)] = (key, made)
     return shader[1]
 
 
@@ -60,11 +111,22 @@ def glossy_for(obj, scene, bake):
                          "toward it")
     method, budget = scene.nbf.method, int(scene.nbf.budget)
     key = (id(bake), cam, method, budget if method != "REFERENCE" else 0)
+    if method == "NEURAL":
+        key += tuple(_file_key(p) for p in _neural_files(obj, "glossy"))
     cached = _GLOSSY.get(obj.name)
     if cached is None or cached[0] != key:
         exact = GlossyReferenceShader(bake, cam)
         if method == "REFERENCE":
             shader = exact
+        elif method == "NEURAL":
+            source = GlossyTransport(exact)
+            model_path, latent_path = _neural_files(obj, "glossy")
+            model = neural.SceneModel.load(model_path)
+            if model.info.get("camera") is not None and tuple(model.info["camera"]) == tuple(cam):
+                latents = neural.read_latents(latent_path, GlossyTexels(bake), model)
+            else:  # the camera moved since Train: the same model, re-encoded toward the new view
+                latents = None
+            shader = _Scattered(neural.NeuralShader(source, model, latents), source)
         else:
             source = GlossyTransport(exact)
             compressed = bases.make_shader(method, source, budget)

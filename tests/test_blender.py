@@ -245,12 +245,136 @@ def test_hidden_objects_do_not_occlude(blender):
     assert px.std(axis=0).max() < 1e-3 * px.mean()  # no shadows left: uniform plane
 
 
-def test_neural_operators_are_disabled_with_a_reason(blender):
+def _neural_setup(bpy, glossy=False):
+    recv, occ = setup_scene(bpy, size=16, n=16)
+    bpy.context.scene.nbf.train_epochs = 3
+    if glossy:  # half the plane a GGX Glossy BSDF seen from a camera: the TPI path
+        cam = bpy.data.objects.new("Camera", bpy.data.cameras.new("Camera"))
+        bpy.context.scene.collection.objects.link(cam)
+        cam.location = (0.0, -5.0, 3.0)
+        bpy.context.scene.camera = cam
+        shiny = bpy.data.materials.new("shiny")
+        shiny.use_nodes = True
+        nt = shiny.node_tree
+        nt.nodes.remove(nt.nodes["Principled BSDF"])
+        node = nt.nodes.new("ShaderNodeBsdfGlossy")
+        node.distribution = 'GGX'
+        node.inputs["Roughness"].default_value = 0.5
+        nt.links.new(node.outputs["BSDF"], nt.nodes["Material Output"].inputs["Surface"])
+        recv[0].data.materials.append(shiny)
+        recv[0].data.polygons[1].material_index = 1
+    return recv, occ
+
+
+def _summary(bpy):
+    import conftest
+
+    common = conftest.extension_module().operators.common
+    import json
+
+    with open(os.path.join(common.cache_dir(bpy.context.scene), "summary.json")) as f:
+        return json.load(f)
+
+
+def test_bake_neural_basis_end_to_end_then_skips_everything(blender):
     bpy = blender
-    for op in (bpy.ops.nbf.train, bpy.ops.nbf.encode, bpy.ops.nbf.bake_neural_basis):
-        assert not op.poll()
-        with pytest.raises(RuntimeError, match="not in this version yet"):
-            op()
+    recv, _ = _neural_setup(bpy)
+    assert bpy.ops.nbf.bake_neural_basis() == {'FINISHED'}
+    sc = bpy.context.scene
+    assert sc.nbf.method == 'NEURAL'
+    plane = recv[0]
+    for prop in ("bake_file", "model_file", "latent_file"):
+        assert os.path.isfile(bpy.path.abspath(getattr(plane.nbf, prop))), prop
+    assert not plane.nbf.glossy_model_file  # a diffuse object: no BRDF slices, no glossy model, no TPI
+    summary = _summary(bpy)
+    assert summary["steps"]["bake"]["baked"] == ["Plane"] and len(summary["steps"]["train"]["trained"]) == 1
+    assert summary["skipped"]["no_tpi"] == ["Plane"]
+    neural_px = pixels(bpy, "NBF_Plane")[:, :3].copy()
+    sc.nbf.method = 'REFERENCE'  # the live pass re-shades with the exact integral
+    ref_px = pixels(bpy, "NBF_Plane")[:, :3]
+    assert np.sqrt(np.mean((neural_px - ref_px) ** 2) / np.mean(ref_px ** 2)) < 0.05
+    # a second click on the unchanged scene re-bakes, re-trains and re-encodes nothing
+    assert bpy.ops.nbf.bake_neural_basis() == {'FINISHED'}
+    assert sc.nbf.last_report.startswith("Nothing changed")
+    summary = _summary(bpy)
+    assert summary["steps"]["bake"] == {"baked": [], "unchanged": ["Plane"]}
+    assert summary["steps"]["train"]["trained"] == [] and summary["steps"]["encode"]["encoded"] == []
+
+
+def test_bake_neural_basis_glossy_trains_a_tpi_model_toward_the_camera(blender):
+    bpy = blender
+    recv, _ = _neural_setup(bpy, glossy=True)
+    assert bpy.ops.nbf.bake_neural_basis() == {'FINISHED'}
+    plane = recv[0]
+    for prop in ("model_file", "latent_file", "glossy_model_file", "glossy_latent_file"):
+        assert os.path.isfile(bpy.path.abspath(getattr(plane.nbf, prop))), prop
+    neural_px = pixels(bpy, "NBF_Plane")[:, :3].copy()
+    bpy.context.scene.nbf.method = 'REFERENCE'
+    ref_px = pixels(bpy, "NBF_Plane")[:, :3]
+    assert np.sqrt(np.mean((neural_px - ref_px) ** 2) / np.mean(ref_px ** 2)) < 0.05
+    # moving the camera: NEURAL re-encodes the glossy rows toward the new view with the same model
+    bpy.context.scene.nbf.method = 'NEURAL'
+    bpy.context.scene.camera.location = (1.0, -4.0, 3.5)
+    assert bpy.ops.nbf.shade() == {'FINISHED'}
+
+
+def test_neural_shade_refuses_latents_of_another_model(blender):
+    import shutil
+
+    bpy = blender
+    recv, _ = _neural_setup(bpy)
+    assert bpy.ops.nbf.bake_neural_basis() == {'FINISHED'}
+    plane = recv[0]
+    before = pixels(bpy, "NBF_Plane").copy()
+    latents = bpy.path.abspath(plane.nbf.latent_file)
+    bpy.context.scene.nbf.train_epochs = 4  # another fit: another model
+    assert bpy.ops.nbf.train() == {'FINISHED'}
+    shutil.copy(latents + "", latents + ".old")
+    with pytest.raises(RuntimeError, match="encoded by another model"):
+        bpy.ops.nbf.shade()
+    assert np.array_equal(pixels(bpy, "NBF_Plane"), before)  # the earlier result is intact
+    assert bpy.ops.nbf.encode() == {'FINISHED'} and bpy.ops.nbf.shade() == {'FINISHED'}
+
+
+def test_neural_steps_explain_what_is_missing(blender):
+    bpy = blender
+    _neural_setup(bpy)
+    with pytest.raises(RuntimeError, match="run Bake Transport"):
+        bpy.ops.nbf.train()
+    bpy.context.scene.nbf.method = 'NEURAL'
+    assert bpy.ops.nbf.bake_transport() == {'FINISHED'}
+    with pytest.raises(RuntimeError, match="run Train"):
+        bpy.ops.nbf.encode()
+    with pytest.raises(RuntimeError, match="no diffuse neural model"):
+        bpy.ops.nbf.shade()
+
+
+def test_training_worker_cancels_keeping_a_checkpoint_and_resumes(blender, tmp_path):
+    import conftest
+
+    bpy = blender
+    recv, _ = _neural_setup(bpy)
+    assert bpy.ops.nbf.bake_transport() == {'FINISHED'}
+    ops = conftest.extension_module().operators
+    from nbf_addon import neural
+
+    Cancelled = ops.neural.Cancelled  # the extension's own class (it imports nbf_addon as a subpackage)
+    bake_path = bpy.path.abspath(recv[0].nbf.bake_file)
+    out = str(tmp_path / "m.safetensors")
+    config = neural.FitConfig(epochs=400, checkpoint_every=1)
+    worker = ops.neural.Worker(bake_path, "diffuse", None, out, config)
+    while worker.poll() < 0.01:  # the first epochs have run
+        assert worker.running, worker.stderr
+    worker.cancel()
+    with pytest.raises(Cancelled, match="resumes"):
+        worker.result()
+    assert os.path.isfile(out + ".checkpoint") and not os.path.exists(out)
+    stopped = worker.last["epoch"]
+    worker = ops.neural.Worker(bake_path, "diffuse", None, out, neural.FitConfig(epochs=400, checkpoint_every=1))
+    while not worker.last:
+        worker.poll()
+    assert worker.last["epoch"] > stopped  # resumed, not restarted
+    worker.cancel()
 
 
 # ---------------------------------------------------------------- UI and registration
