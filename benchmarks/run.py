@@ -38,7 +38,8 @@ def cycles_ao_seconds(size: int, samples: int) -> float:
     return time.perf_counter() - t0
 
 
-def cycles_rebake(size: int, samples_list, env: str = "night", rotation=(0.5, -0.4, 1.1), n: int = 64) -> dict:
+def cycles_rebake(size: int, samples_list, env: str = "night", rotation=(0.5, -0.4, 1.1), n: int = 64,
+                  neural_epochs: int = 120) -> dict:
     """Cycles DIFFUSE {DIRECT, COLOR} rebakes at several sample counts against NBF relights.
 
     Errors are against the Cycles bake at the highest sample count (the converged reference) and,
@@ -74,11 +75,21 @@ def cycles_rebake(size: int, samples_list, env: str = "night", rotation=(0.5, -0
     light = envmap.equirect_to_octahedral(img, n, sphere.euler_xyz_matrix(rotation))
     reference = ReferenceShader(bake)
     exact = reference.shade(light)
-    for name, shader in (("REFERENCE", reference), ("PCA 192", bases.PCAShader(bake, 192))):
+    shaders = [("REFERENCE", reference), ("PCA 192", bases.PCAShader(bake, 192))]
+    if bench._have_torch():
+        from nbf_addon import neural
+
+        t0 = time.perf_counter()
+        model = neural.fit(bake, config=neural.FitConfig(epochs=neural_epochs))
+        shaders.append(("NEURAL 192", neural.NeuralShader(bake, model)))
+        fit_s = time.perf_counter() - t0
+    for name, shader in shaders:
         out = shader.shade(light)
         rows.append({"method": name, "seconds": bench.median_ms(lambda: shader.shade(light)) / 1e3,
                      "rel_rmse_vs_converged": relative_rmse(out[inner], conv[inner]),
                      "rel_rmse_vs_reference": relative_rmse(out, exact)})
+        if name.startswith("NEURAL"):
+            rows[-1]["precompute_s"] = fit_s
     return {"texture_size": size, "env": env, "rotation": list(rotation), "direction_res": n, "rows": rows}
 
 
@@ -119,7 +130,8 @@ def main():
     report["cycles_ao"] = {"texture_size": size, "samples": samples, "seconds": cycles_ao_seconds(size, samples),
                            "nbf_seconds": nbf_row["seconds"], "nbf_rays_per_texel": nbf_row["rays"] / size ** 2}
     report["unchanged_rebake"] = unchanged_rebake_seconds(64 if a.quick else 256)
-    report["cycles_rebake"] = cycles_rebake(64 if a.quick else 128, (16, 64) if a.quick else (16, 64, 256, 1024, 4096))
+    report["cycles_rebake"] = cycles_rebake(64 if a.quick else 128, (16, 64) if a.quick else (16, 64, 256, 1024, 4096),
+                                            neural_epochs=5 if a.quick else 120)
     bench.write(report, a.out)
     print(bench.markdown(report))
 

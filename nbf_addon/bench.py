@@ -98,7 +98,27 @@ class _Full:
         return self.source.scatter(self.shader.shade(light))
 
 
-def _method_rows(scene: str, bake, exact, make, lights, budgets, keep_images: dict | None = None) -> list[dict]:
+def _have_torch() -> bool:
+    import importlib.util
+
+    return importlib.util.find_spec("torch") is not None
+
+
+def _neural_maker(source, kind: str, epochs: int):
+    """NEURAL at its fixed 192 floats: fit the scene model (the per-scene fine-tune), then encode."""
+    if not _have_torch():
+        return None
+    from . import neural
+
+    def make():
+        shader = neural.NeuralShader(source, neural.fit(source, kind, neural.FitConfig(epochs=epochs)))
+        return _Full(shader, source) if kind == "glossy" else shader
+
+    return make
+
+
+def _method_rows(scene: str, bake, exact, make, lights, budgets, keep_images: dict | None = None,
+                 neural_make=None) -> list[dict]:
     from . import metrics
     from .shade import to_texture
 
@@ -113,26 +133,29 @@ def _method_rows(scene: str, bake, exact, make, lights, budgets, keep_images: di
              "precompute_s": 0.0, "rel_rmse": 0.0, "dssim": 0.0, "flip": 0.0}]
     if keep_images is not None:
         keep_images[(scene, "REFERENCE")] = ref_tex[0]
-    for method in ("SH", "HAAR", "PCA", "SG"):
-        for budget in budgets:
-            t0 = time.perf_counter()
-            shader = make(method, budget)
-            precompute = time.perf_counter() - t0
-            ms = median_ms(lambda: shader.shade(lights[0][2]), repeat=10)
-            for i, ((name, k, light), ref) in enumerate(zip(lights, refs)):
-                est = shader.shade(light)
-                tex = texture(est)
-                rows.append({"scene": scene, "env": name, "rotation": k, "method": method,
-                             "floats_per_texel": shader.floats_used, "relight_ms": ms, "precompute_s": precompute,
-                             "rel_rmse": relative_rmse(est, ref), "dssim": metrics.dssim(tex, ref_tex[i]),
-                             "flip": metrics.flip(tex, ref_tex[i])})
-                if keep_images is not None and i == 0 and budget == 192:
-                    keep_images[(scene, method)] = tex
+    runs = [(m, b) for m in ("SH", "HAAR", "PCA", "SG") for b in budgets]
+    if neural_make is not None:
+        runs.append(("NEURAL", 192))
+    for method, budget in runs:
+        t0 = time.perf_counter()
+        shader = neural_make() if method == "NEURAL" else make(method, budget)
+        precompute = time.perf_counter() - t0
+        ms = median_ms(lambda: shader.shade(lights[0][2]), repeat=10)
+        for i, ((name, k, light), ref) in enumerate(zip(lights, refs)):
+            est = shader.shade(light)
+            tex = texture(est)
+            rows.append({"scene": scene, "env": name, "rotation": k, "method": method,
+                         "floats_per_texel": shader.floats_used, "relight_ms": ms, "precompute_s": precompute,
+                         "rel_rmse": relative_rmse(est, ref), "dssim": metrics.dssim(tex, ref_tex[i]),
+                         "flip": metrics.flip(tex, ref_tex[i])})
+            if keep_images is not None and i == 0 and budget == 192:
+                keep_images[(scene, method)] = tex
     return rows
 
 
 def methods_bench(texture_size: int = 64, n: int = 64, budgets=(16, 48, 192, 768), rotations: int = 3,
-                  seed: int = 2022, receiver: str = "default", keep_images: dict | None = None) -> list[dict]:
+                  seed: int = 2022, receiver: str = "default", keep_images: dict | None = None,
+                  neural_epochs: int = 120) -> list[dict]:
     """Error and relight time of every basis against REFERENCE, on the evaluation HDRIs (measured only)."""
     from . import bases
 
@@ -140,12 +163,14 @@ def methods_bench(texture_size: int = 64, n: int = 64, budgets=(16, 48, 192, 768
     albedo = np.full((len(samples.texel_index), 3), 0.8, np.float32)
     bake = BakeJob(samples, tris, albedo, n).run()
     return _method_rows(receiver, bake, ReferenceShader(bake), lambda m, f: bases.make_shader(m, bake, f),
-                        evaluation_lights(n, rotations, seed), budgets, keep_images)
+                        evaluation_lights(n, rotations, seed), budgets, keep_images,
+                        _neural_maker(bake, "diffuse", neural_epochs))
 
 
 def glossy_methods_bench(texture_size: int = 64, n: int = 64, roughness: float = 0.4, budgets=(16, 48, 192, 768),
                          rotations: int = 3, seed: int = 2022, camera=(0.5, -6.0, 4.0),
-                         receiver: str = "default", keep_images: dict | None = None) -> list[dict]:
+                         receiver: str = "default", keep_images: dict | None = None,
+                         neural_epochs: int = 120) -> list[dict]:
     """A receiver (the plane, or the sphere) as a GGX Glossy BSDF seen from a camera: SH, Haar and
     PCA of the glossy transport against the exact TPI, on the evaluation HDRIs (measured only)."""
     from . import bases
@@ -159,7 +184,8 @@ def glossy_methods_bench(texture_size: int = 64, n: int = 64, roughness: float =
     source = GlossyTransport(exact)
     return _method_rows(f"{receiver} glossy r={roughness}", bake, exact,
                         lambda meth, f: _Full(bases.make_shader(meth, source, f), source),
-                        evaluation_lights(n, rotations, seed), budgets, keep_images)
+                        evaluation_lights(n, rotations, seed), budgets, keep_images,
+                        _neural_maker(source, "glossy", neural_epochs))
 
 
 def write_figures(rows: list[dict], images: dict, out: str) -> None:
@@ -173,11 +199,14 @@ def write_figures(rows: list[dict], images: dict, out: str) -> None:
     scenes_ = list(dict.fromkeys(r["scene"] for r in rows))
     fig, axes = plt.subplots(1, len(scenes_), figsize=(4.2 * len(scenes_), 3.8), squeeze=False)
     for ax, scene in zip(axes[0], scenes_):
-        for method in ("SH", "HAAR", "PCA", "SG"):
+        for method in ("SH", "HAAR", "PCA", "SG", "NEURAL"):
             sel = [r for r in rows if r["scene"] == scene and r["method"] == method]
+            if not sel:
+                continue
             pts = sorted({(r["floats_per_texel"], r["relight_ms"]) for r in sel})
             err = [np.mean([r["rel_rmse"] for r in sel if r["floats_per_texel"] == f]) for f, _ in pts]
-            ax.plot([t for _, t in pts], err, "o-", label=method)
+            ax.plot([t for _, t in pts], err, "*" if method == "NEURAL" else "o-", ms=10 if method == "NEURAL" else 6,
+                    label=method + (" (192)" if method == "NEURAL" else ""))
         ref = [r for r in rows if r["scene"] == scene and r["method"] == "REFERENCE"]
         ax.axvline(ref[0]["relight_ms"], color="k", ls=":", label="REFERENCE")
         ax.set(xscale="log", yscale="log", xlabel="relight ms", ylabel="relative RMSE", title=scene)
@@ -188,7 +217,7 @@ def write_figures(rows: list[dict], images: dict, out: str) -> None:
         fig.savefig(tmp, dpi=110, format="png")
     plt.close(fig)
 
-    methods = ["REFERENCE", "SH", "HAAR", "PCA", "SG"]
+    methods = ["REFERENCE", "SH", "HAAR", "PCA", "SG"] + (["NEURAL"] if any(r["method"] == "NEURAL" for r in rows) else [])
     fig, axes = plt.subplots(2 * len(scenes_), len(methods), figsize=(2.2 * len(methods), 2.2 * 2 * len(scenes_)),
                              squeeze=False)
     for i, scene in enumerate(scenes_):
@@ -236,7 +265,9 @@ def methods_table(rows: list[dict]) -> str:
 
 
 def live_bench(size: int = 256, ns=(32, 64), env: str = "city") -> list[dict]:
-    """What a rotation drag costs: the fast rotated light plus a PCA-192 relight, warm medians."""
+    """What a rotation drag costs: the fast rotated light plus a PCA-192 or NEURAL relight, warm
+    medians. The NEURAL model here is fitted for one epoch only: its relight cost (192 + K floats a
+    texel) does not depend on the weights, and its accuracy is measured in the methods tables."""
     from . import bases
 
     equirect = envmap.sanitize(envmap.read_exr(envmap.bundled_hdri(env))).radiance
@@ -249,8 +280,17 @@ def live_bench(size: int = 256, ns=(32, 64), env: str = "city") -> list[dict]:
         light = fast.light(rot)
         rotate_ms = median_ms(lambda: fast.light(rot))
         shade_ms = median_ms(lambda: pca.shade(light))
-        rows.append({"texture_size": size, "direction_res": n, "rotate_ms": rotate_ms, "pca192_shade_ms": shade_ms,
-                     "total_ms": rotate_ms + shade_ms})
+        row = {"texture_size": size, "direction_res": n, "rotate_ms": rotate_ms, "pca192_shade_ms": shade_ms,
+               "total_ms": rotate_ms + shade_ms}
+        if _have_torch():
+            from . import neural
+
+            model = neural.fit(result, config=neural.FitConfig(epochs=1, max_rows=4096))
+            nn = neural.NeuralShader(result, model)
+            row["neural_shade_ms"] = median_ms(lambda: nn.shade(light))
+            row["neural_total_ms"] = rotate_ms + row["neural_shade_ms"]
+            row["neural_cached_floats"] = int(nn.coeffs.shape[1])
+        rows.append(row)
     return rows
 
 
@@ -265,9 +305,9 @@ def _run_core(quick: bool, images: dict) -> dict:
     if quick:
         return {"machine": machine(), "quick": True,
                 "bake": bake_bench(64, 32, repeat=1), "relight": relight_bench([64, 128], 32),
-                "methods": methods_bench(32, 32, budgets=(16, 192), rotations=1, keep_images=images)
+                "methods": methods_bench(32, 32, budgets=(16, 192), rotations=1, keep_images=images, neural_epochs=5)
                 + glossy_methods_bench(32, 32, budgets=(16, 192), rotations=1, receiver="sphere",
-                                       keep_images=images),
+                                       keep_images=images, neural_epochs=5),
                 "live": live_bench(64, ns=(32,))}
     return {"machine": machine(), "quick": False,
             "bake": bake_bench(256, 32, repeat=3),
@@ -314,11 +354,13 @@ def markdown(report: dict) -> str:
             name = r["method"] + (" (the converged reference)" if r["method"] == f"Cycles {top} spp" else "")
             lines.append(f"| {name} | {r['seconds']:.4g} | {100 * r['rel_rmse_vs_converged']:.2f}% | {ref} |")
     if report.get("live"):
-        lines += ["", "## Live rotation (fast rotated light + PCA-192 relight, warm, median of 15)", "",
-                  "| texels | directions | rotate ms | PCA-192 shade ms | total ms |", "| --- | --- | --- | --- | --- |"]
+        lines += ["", "## Live rotation (fast rotated light + relight, warm, median of 15)", "",
+                  "| texels | directions | rotate ms | PCA-192 shade ms | PCA total ms | NEURAL shade ms | NEURAL total ms |",
+                  "| --- | --- | --- | --- | --- | --- | --- |"]
         for r in report["live"]:
+            nn = (f"{r['neural_shade_ms']:.1f} | {r['neural_total_ms']:.1f}" if "neural_shade_ms" in r else "— | —")
             lines.append(f"| {r['texture_size']}² | {r['direction_res']}² | {r['rotate_ms']:.1f} | "
-                         f"{r['pca192_shade_ms']:.1f} | {r['total_ms']:.1f} |")
+                         f"{r['pca192_shade_ms']:.1f} | {r['total_ms']:.1f} | {nn} |")
     if report.get("methods"):
         lines += ["", "## Bases against REFERENCE (evaluation HDRIs, mean relative RMSE over rotations)"]
         for scene in dict.fromkeys(r["scene"] for r in report["methods"]):

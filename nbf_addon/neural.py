@@ -174,12 +174,44 @@ class NeuralShader:
         omega = np.float32(sphere.texel_solid_angle(self.n))
         self.coeffs = np.concatenate([self.latents, model.residual_features(self.latents)], axis=1) * omega
         self.basis = np.ascontiguousarray(np.concatenate([model.basis, model.phi], axis=1), np.float32)
+        self._half = None
 
-    def shade(self, light):
+    def shade(self, light, dtype=np.float32):
+        """dtype float16 runs the two products in half precision, as fp16 inference would: the light
+        is divided by its largest value first (a scale kept outside, like the latents' own), so a
+        3.5e4 sun or 1e6 radiance never overflows and 1e-6 never flushes to zero."""
         light = np.asarray(light, np.float32)
         if light.shape != (self.n * self.n, 3):
             raise InputError(f"light map has shape {light.shape}, the bake needs ({self.n * self.n}, 3)")
-        return self.source.albedo * (self.coeffs @ (self.basis.T @ light))
+        if dtype == np.float32:
+            return self.source.albedo * (self.coeffs @ (self.basis.T @ light))
+        if dtype == "bfloat16":
+            return self._shade_bf16(light)
+        scale = np.float32(np.max(np.abs(light))) or np.float32(1.0)
+        if self._half is None or self._half[0] != np.dtype(dtype):
+            c = np.abs(self.coeffs).max() or 1.0
+            b = np.abs(self.basis).max() or 1.0
+            self._half = (np.dtype(dtype), (self.coeffs / c).astype(dtype), (self.basis / b).astype(dtype), c * b)
+        _, coeffs, basis, cb = self._half
+        # every factor is at most 1 in magnitude, so the sums stay below N^2 (fp16's limit is 65504);
+        # the projected light is renormalised before the second product
+        proj = basis.T @ (light / scale).astype(dtype)
+        ps = np.float32(np.max(np.abs(proj.astype(np.float32)))) or np.float32(1.0)
+        out = (coeffs @ (proj.astype(np.float32) / ps).astype(dtype)).astype(np.float32)
+        return self.source.albedo * out * (scale * ps * np.float32(cb))
+
+    def _shade_bf16(self, light):
+        """The same normalised products in bfloat16 (torch; numpy has no bfloat16)."""
+        import torch
+
+        bf = torch.bfloat16
+        scale = float(np.max(np.abs(light))) or 1.0
+        c = float(np.abs(self.coeffs).max()) or 1.0
+        b = float(np.abs(self.basis).max()) or 1.0
+        proj = torch.from_numpy(self.basis / b).to(bf).T @ torch.from_numpy(light / scale).to(bf)
+        ps = float(proj.float().abs().max()) or 1.0
+        out = (torch.from_numpy(self.coeffs / c).to(bf) @ (proj.float() / ps).to(bf)).float().numpy()
+        return self.source.albedo * out * np.float32(scale * ps * c * b)
 
 
 def encode_source(source, model: SceneModel, chunk: int = 2048) -> np.ndarray:

@@ -21,6 +21,7 @@ class NBF_PT_main(bpy.types.Panel):
         col.separator()
         col.prop(settings, "texture_size")
         col.prop(settings, "direction_res")
+        col.prop(settings, "train_epochs")
         col.prop(settings, "cache_dir")
         col.separator()
         col.operator("nbf.bake_neural_basis", icon='RENDER_STILL')
@@ -41,8 +42,11 @@ class NBF_PT_main(bpy.types.Panel):
         obj = context.active_object
         if obj is not None and obj.type == 'MESH' and hasattr(obj, "nbf"):
             col.separator()
-            col.label(text=f"{obj.name}: " + ("baked" if obj.nbf.bake_file else "not baked"),
-                      icon='CHECKMARK' if obj.nbf.bake_file else 'INFO')
+            steps = [name for name, done in (("baked", obj.nbf.bake_file), ("trained", obj.nbf.model_file
+                                                                               or obj.nbf.glossy_model_file),
+                                             ("encoded", obj.nbf.latent_file or obj.nbf.glossy_latent_file)) if done]
+            col.label(text=f"{obj.name}: " + (", ".join(steps) if steps else "not baked"),
+                      icon='CHECKMARK' if steps else 'INFO')
 
 
 CLASSES = (NBF_PT_main,)

@@ -2,8 +2,10 @@
 
     blender -b scene.blend --python scripts/nbf_batch.py -- --objects Plane Floor --env sky.exr --out DIR
 
-Bakes visibility and transport of the named objects (every visible mesh occludes), shades them
-under the environment and rotation, and writes DIR/NBF_<object>.exr and DIR/summary.json.
+Runs "Bake Neural Basis" on the named objects (every visible mesh occludes): bake, train, encode
+and shade with NEURAL under the environment and rotation, skipping what did not change; or, with
+--method REFERENCE/PCA/SH/HAAR/SG, bakes and shades with that method. Writes DIR/NBF_<object>.exr
+and DIR/summary.json (with the one-click summary: what ran, what was skipped, timings).
 Exit code 0 on success, 2 on bad input with a one-line message. Needs the NBF extension enabled.
 """
 import argparse
@@ -25,6 +27,8 @@ def parse(argv):
                     help="Euler XYZ radians (default: the scene's scene.nbf.rotation)")
     ap.add_argument("--texture-size", type=int, default=None)
     ap.add_argument("--direction-res", type=int, default=None)
+    ap.add_argument("--method", default="NEURAL", choices=("NEURAL", "REFERENCE", "PCA", "SH", "HAAR", "SG"))
+    ap.add_argument("--epochs", type=int, default=None, help="NEURAL: training epochs (default: the scene's)")
     return ap.parse_args(argv)
 
 
@@ -59,11 +63,17 @@ def run(argv) -> int:
         scene.nbf.texture_size = a.texture_size
     if a.direction_res:
         scene.nbf.direction_res = a.direction_res
+    if a.epochs:
+        scene.nbf.train_epochs = a.epochs
     for o in scene.objects:
         o.select_set(o.name in a.objects)
     bpy.context.view_layer.objects.active = bpy.data.objects[a.objects[0]]
     timings = {}
-    for step, op in (("bake", bpy.ops.nbf.bake_transport), ("shade", bpy.ops.nbf.shade)):
+    steps = ((("bake_neural_basis", bpy.ops.nbf.bake_neural_basis),) if a.method == "NEURAL" else
+             (("bake", bpy.ops.nbf.bake_transport), ("shade", bpy.ops.nbf.shade)))
+    if a.method != "NEURAL":
+        scene.nbf.method = a.method
+    for step, op in steps:
         t0 = time.perf_counter()
         try:
             op()
@@ -82,10 +92,14 @@ def run(argv) -> int:
             bpy.data.images.remove(copy)
             os.replace(tmp, final)
         summary = os.path.join(a.out, "summary.json")
+        record = {"objects": a.objects, "env": a.env, "rotation": list(scene.nbf.rotation),
+                  "method": scene.nbf.method, "timings_s": timings, "report": scene.nbf.last_report}
+        one_click = scene.nbf.last_report.rsplit("summary: ", 1)[-1]  # Bake Neural Basis names its summary
+        if a.method == "NEURAL" and os.path.isfile(one_click):
+            with open(one_click) as f:
+                record["bake_neural_basis"] = json.load(f)
         with open(summary + ".tmp", "w") as f:
-            json.dump({"objects": a.objects, "env": a.env, "rotation": list(scene.nbf.rotation),
-                       "method": scene.nbf.method, "timings_s": timings, "report": scene.nbf.last_report}, f,
-                      indent=2)
+            json.dump(record, f, indent=2)
         os.replace(summary + ".tmp", summary)
     except (OSError, RuntimeError) as e:
         return fail(f"cannot write to {a.out}: {e}")

@@ -438,8 +438,13 @@ def test_batch_script_bakes_shades_and_reports_bad_input(blender, tmp_path, caps
     out = tmp_path / "out"
     env = envmap.bundled_hdri("studio")
     assert batch.run(["--objects", "Plane", "--env", env, "--out", str(out), "--texture-size", "8",
-                      "--direction-res", "8"]) == 0
-    assert (out / "NBF_Plane.exr").stat().st_size > 0 and (out / "summary.json").exists()
+                      "--direction-res", "8", "--epochs", "2"]) == 0
+    assert (out / "NBF_Plane.exr").stat().st_size > 0
+    import json
+
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["method"] == "NEURAL" and summary["bake_neural_basis"]["steps"]["bake"]["baked"] == ["Plane"]
+    assert batch.run(["--objects", "Plane", "--env", env, "--out", str(out), "--method", "PCA"]) == 0
     assert batch.run(["--objects", "Nope", "--env", env, "--out", str(out)]) == 2
     assert batch.run(["--objects", "Plane", "--env", str(tmp_path / "x.exr"), "--out", str(out)]) == 2
     cam = bpy.data.objects.new("Cam", bpy.data.cameras.new("Cam"))

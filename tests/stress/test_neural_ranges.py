@@ -1,0 +1,64 @@
+"""NEURAL inference across the HDR range, in fp32, fp16 and bf16 (docs/robustness.md)."""
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+
+pytest.importorskip("torch")
+
+from nbf_addon import datasets, envmap, neural, scenes, shade  # noqa: E402
+from nbf_addon.bake import BakeJob  # noqa: E402
+
+_CACHE = {}
+
+
+def _shader():
+    if "shader" not in _CACHE:
+        rec, occ = scenes.default_scene()
+        s = rec[0].rasterize(24)
+        bake = BakeJob(s, scenes.all_triangles(rec + occ), np.full((len(s.texel_index), 3), 0.8, np.float32), 32).run()
+        model = neural.fit(bake, config=neural.FitConfig(epochs=3, hidden=64, features=16))
+        _CACHE["shader"] = neural.NeuralShader(bake, model)
+        # a bundled HDRI with a real sun (sunrise: 3.5e4 in its texels), at a fixed rotation; the
+        # 32^2 resample spreads the sun over one texel, so its peak is put back at full strength
+        img = envmap.sanitize(envmap.read_exr(envmap.bundled_hdri("sunrise"))).radiance
+        light = envmap.equirect_to_octahedral(img, 32, datasets.random_rotation(np.random.default_rng(4)))
+        light[np.unravel_index(np.argmax(light), light.shape)[0]] = img.reshape(-1, 3)[np.argmax(img.max(axis=2))]
+        _CACHE["light"] = light
+    return _CACHE["shader"], _CACHE["light"]
+
+
+@settings(max_examples=25, deadline=None)
+@given(exponent=st.floats(-6.0, 6.0), precision=st.sampled_from(["float16", "bfloat16"]))
+def test_half_precision_inference_is_finite_and_bounded_from_1e_minus6_to_1e6(exponent, precision):
+    shader, light = _shader()
+    scaled = light / np.float32(light.max()) * np.float32(10.0 ** exponent)  # peak radiance 10^exponent
+    exact = shader.shade(scaled)
+    half = shader.shade(scaled, np.float16 if precision == "float16" else "bfloat16")
+    assert np.all(np.isfinite(exact)) and np.all(np.isfinite(half))
+    # fp16 keeps 11 significant bits, bf16 8: measured 0.04% and 0.3%, bounded here at 10x that
+    assert shade.relative_rmse(half, exact) < (0.005 if precision == "float16" else 0.03)
+
+
+def test_the_bundled_sun_at_full_strength_in_every_precision():
+    shader, light = _shader()
+    assert light.max() > 3e4  # sunrise's sun at full strength
+    exact = shader.shade(light)
+    for precision in (np.float16, "bfloat16"):
+        out = shader.shade(light, precision)
+        assert np.all(np.isfinite(out)) and shade.relative_rmse(out, exact) < 0.03
+
+
+def test_denormal_texels_neither_poison_nor_shift_the_result():
+    shader, light = _shader()
+    mixed = light.copy()
+    dark = mixed < np.median(mixed)
+    mixed[dark] = np.float32(1e-41)  # fp32 subnormals beside a 3.5e4 sun
+    zeroed = np.where(dark, np.float32(0), mixed)
+    for precision in (np.float32, np.float16, "bfloat16"):
+        out, ref = shader.shade(mixed, precision), shader.shade(zeroed, precision)
+        assert np.all(np.isfinite(out)) and shade.relative_rmse(out, ref) < 1e-4
+    # a light made only of subnormals shades to (near) black, never to NaN or Inf
+    tiny = (light / light.max() * np.float32(1e-40)).astype(np.float32)
+    for precision in (np.float32, np.float16, "bfloat16"):
+        out = shader.shade(tiny, precision)
+        assert np.all(np.isfinite(out)) and np.abs(out).max() < 1e-36
