@@ -152,9 +152,10 @@ def _socket_color(material, socket, uv, warnings):
 def texel_materials(obj, material_index: np.ndarray, samples):
     """Per covered texel: diffuse albedo (n, 3), glossy tint (n, 3), roughness (n,), and warnings.
 
-    A Diffuse BSDF's Color or a Principled BSDF's Base Color gives the albedo (Principled is shaded
-    as diffuse for now); a Glossy BSDF gives a GGX glossy tint and roughness. Anything else is
-    diffuse DEFAULT_ALBEDO, with a warning.
+    A Diffuse BSDF's Color gives the albedo; a Glossy BSDF gives a GGX glossy tint and roughness.
+    A Principled BSDF is split by its Metallic m: albedo (1 - m) Base Color, and a GGX lobe of tint
+    m Base Color at its Roughness (the metal's reflection; the dielectric specular layer, about 4%
+    at normal incidence, is not shaded). Anything else is diffuse DEFAULT_ALBEDO, with a warning.
     """
     n = len(samples.texel_index)
     albedo = np.tile(np.array(DEFAULT_ALBEDO, dtype=np.float32), (n, 1))
@@ -184,8 +185,25 @@ def texel_materials(obj, material_index: np.ndarray, samples):
             warnings.append(f"material '{material.name}' has no Diffuse, Principled or Glossy BSDF at its output: "
                             f"albedo {DEFAULT_ALBEDO[0]} assumed")
             continue
-        albedo[sel] = _socket_color(material, socket, samples.uv[sel], warnings)
+        color = _socket_color(material, socket, samples.uv[sel], warnings)
+        metallic = _principled_value(node, "Metallic", material, warnings)
+        if metallic > 0.0:
+            albedo[sel] = color * (1.0 - metallic)
+            tint[sel] = color * metallic
+            roughness[sel] = _principled_value(node, "Roughness", material, warnings)
+        else:
+            albedo[sel] = color
     return albedo.astype(np.float32), tint, roughness, warnings
+
+
+def _principled_value(node, name, material, warnings) -> float:
+    """A Principled BSDF's scalar input (0 for other nodes); a linked input uses its unlinked value."""
+    if node is None or node.type != 'BSDF_PRINCIPLED' or name not in node.inputs:
+        return 0.0
+    socket = node.inputs[name]
+    if socket.is_linked:
+        warnings.append(f"material '{material.name}': a linked {name} uses its unlinked value")
+    return float(np.clip(socket.default_value, 0.0, 1.0))
 
 
 def _image_fingerprint(socket) -> list[float]:
@@ -215,6 +233,8 @@ def material_signature(obj) -> np.ndarray:
             vals += [-1.0, -1.0, -1.0]
         else:
             vals += list(socket.default_value[:3]) + _image_fingerprint(socket)
+            vals += [_principled_value(node, "Metallic", slot.material, []),
+                     _principled_value(node, "Roughness", slot.material, [])]
     return np.array(vals, dtype=np.float64)
 
 

@@ -737,3 +737,33 @@ def test_a_glossy_roughness_below_the_direction_maps_reach_is_floored_with_a_war
     assert bpy.ops.nbf.shade() == {'FINISHED'}
     assert roughness_floor(16) > 0.3
     assert pixels(bpy, "NBF_Plane")[:, :3].max() > 0.05  # a mirror is not black
+
+
+def test_principled_metallic_and_roughness_give_a_ggx_lobe(blender):
+    import conftest
+
+    bpy = blender
+    recv, _ = setup_scene(bpy)
+    shade_op = conftest.extension_module().operators.shade
+    cam = bpy.data.objects.new("Camera", bpy.data.cameras.new("Camera"))
+    bpy.context.scene.collection.objects.link(cam)
+    cam.location = (0.0, -5.0, 3.0)
+    bpy.context.scene.camera = cam
+    mat = bpy.data.materials.new("metal")
+    mat.use_nodes = True
+    p = mat.node_tree.nodes["Principled BSDF"]
+    p.inputs["Base Color"].default_value = (0.9, 0.6, 0.3, 1.0)
+    p.inputs["Metallic"].default_value = 0.75
+    p.inputs["Roughness"].default_value = 0.45
+    recv[0].data.materials[0] = mat
+    shade_op._GLOSSY.clear()
+    assert bpy.ops.nbf.bake_transport() == {'FINISHED'}
+    bake = shade_op.shader_for(recv[0]).bake
+    assert np.allclose(bake.albedo, np.array([0.9, 0.6, 0.3]) * 0.25, atol=1e-6)
+    assert np.allclose(bake.glossy_tint, np.array([0.9, 0.6, 0.3]) * 0.75, atol=1e-6)
+    assert np.allclose(bake.roughness, 0.45)
+    # editing Metallic makes the bake stale
+    key = recv[0].nbf.content_hash
+    p.inputs["Metallic"].default_value = 0.5
+    states, _ = conftest.extension_module().operators.bake_transport.scene_state(bpy.context, [recv[0]])
+    assert states[0][2] != key
