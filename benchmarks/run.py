@@ -90,7 +90,10 @@ def cycles_rebake(size: int, samples_list, env: str = "night", rotation=(0.5, -0
                      "rel_rmse_vs_reference": relative_rmse(out, exact)})
         if name.startswith("NEURAL"):
             rows[-1]["precompute_s"] = fit_s
-    return {"texture_size": size, "env": env, "rotation": list(rotation), "direction_res": n, "rows": rows}
+    out = {"texture_size": size, "env": env, "rotation": list(rotation), "direction_res": n, "rows": rows}
+    if bench._have_torch():
+        out["one_click"] = one_click_against_cycles(converged, env, rotation, size, neural_epochs)
+    return out
 
 
 def unchanged_rebake_seconds(size: int = 256, n: int = 32) -> dict:
@@ -113,6 +116,51 @@ def unchanged_rebake_seconds(size: int = 256, n: int = 32) -> dict:
     bpy.ops.nbf.bake_transport()
     return {"texture_size": size, "direction_res": n, "first_s": first, "unchanged_s": time.perf_counter() - t0,
             "report": scene.nbf.last_report}
+
+
+def one_click_against_cycles(converged, env: str, rotation, size: int, epochs: int) -> dict:
+    """Bake Neural Basis at the default settings (direction_res 32) in the scene the Cycles bakes
+    just used, against the converged Cycles bake; then again, unchanged (it re-bakes, re-trains and
+    re-encodes nothing and only shades)."""
+    import json
+    import tempfile
+
+    import blender_scene
+    import conftest
+    import numpy as np
+
+    from nbf_addon.raster import erode
+    from nbf_addon.shade import relative_rmse
+
+    conftest.extension_module()
+    scene = bpy.context.scene
+    plane = bpy.data.objects["Plane"]
+    for o in scene.objects:
+        o.select_set(o == plane)
+    bpy.context.view_layer.objects.active = plane
+    scene.nbf.texture_size, scene.nbf.train_epochs = size, epochs
+    scene.nbf.env_image = blender_scene.load_env(env)
+    scene.nbf.rotation = rotation
+    scene.nbf.cache_dir = tempfile.mkdtemp(prefix="nbf-bench-") + "/"
+    t0 = time.perf_counter()
+    bpy.ops.nbf.bake_neural_basis()
+    first = time.perf_counter() - t0
+    img = bpy.data.images[f"NBF_{plane.name}"]
+    px = np.empty(size * size * 4, np.float32)
+    img.pixels.foreach_get(px)
+    px = px.reshape(-1, 4)
+    samples, _ = bench.default_scene_samples(size)
+    inner = erode(samples.covered, 2).ravel()[samples.texel_index]
+    idx = samples.texel_index[inner]
+    err = relative_rmse(px[idx, :3], converged[idx])
+    t0 = time.perf_counter()
+    bpy.ops.nbf.bake_neural_basis()
+    again = time.perf_counter() - t0
+    with open(scene.nbf.last_report.rsplit("summary: ", 1)[-1]) as f:
+        summary = json.load(f)
+    return {"texture_size": size, "direction_res": int(scene.nbf.direction_res), "epochs": epochs, "env": env,
+            "first_s": first, "rel_rmse_vs_converged": err, "unchanged_s": again, "report": scene.nbf.last_report,
+            "steps": summary["steps"]}
 
 
 def main():

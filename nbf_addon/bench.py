@@ -353,6 +353,14 @@ def markdown(report: dict) -> str:
             ref = f"{100 * r['rel_rmse_vs_reference']:.2f}%" if "rel_rmse_vs_reference" in r else ""
             name = r["method"] + (" (the converged reference)" if r["method"] == f"Cycles {top} spp" else "")
             lines.append(f"| {name} | {r['seconds']:.4g} | {100 * r['rel_rmse_vs_converged']:.2f}% | {ref} |")
+        if c.get("one_click"):
+            u = c["one_click"]
+            lines += ["", f"One-click Bake Neural Basis at the default settings ({u['texture_size']}² texels, "
+                          f"{u['direction_res']}² directions, {u['epochs']} epochs; bake, train, encode, shade): "
+                          f"{u['first_s']:.1f} s, {100 * u['rel_rmse_vs_converged']:.2f}% relative RMSE against the "
+                          f"converged Cycles bake. Again, unchanged: {u['unchanged_s']:.2f} s (re-baked "
+                          f"{len(u['steps']['bake']['baked'])}, re-trained {len(u['steps']['train']['trained'])}, "
+                          f"re-encoded {len(u['steps']['encode']['encoded'])})."]
     if report.get("live"):
         lines += ["", "## Live rotation (fast rotated light + relight, warm, median of 15)", "",
                   "| texels | directions | rotate ms | PCA-192 shade ms | PCA total ms | NEURAL shade ms | NEURAL total ms |",

@@ -52,8 +52,8 @@ class FitConfig:
     decay every 20 epochs as in the supplement; lr 1e-3, because this small MLP, unlike the
     paper's convolutions, trains stably there and the CPU budget is minutes."""
 
-    features: int = 64
-    hidden: int = 256
+    features: int = 128
+    hidden: int = 512
     layers: int = 3
     w0: float = 3.0
     epochs: int = 120

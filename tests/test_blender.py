@@ -319,17 +319,12 @@ def test_bake_neural_basis_glossy_trains_a_tpi_model_toward_the_camera(blender):
 
 
 def test_neural_shade_refuses_latents_of_another_model(blender):
-    import shutil
-
     bpy = blender
-    recv, _ = _neural_setup(bpy)
+    _neural_setup(bpy)
     assert bpy.ops.nbf.bake_neural_basis() == {'FINISHED'}
-    plane = recv[0]
     before = pixels(bpy, "NBF_Plane").copy()
-    latents = bpy.path.abspath(plane.nbf.latent_file)
-    bpy.context.scene.nbf.train_epochs = 4  # another fit: another model
+    bpy.context.scene.nbf.train_epochs = 4  # another fit: another model, the latents not re-encoded
     assert bpy.ops.nbf.train() == {'FINISHED'}
-    shutil.copy(latents + "", latents + ".old")
     with pytest.raises(RuntimeError, match="encoded by another model"):
         bpy.ops.nbf.shade()
     assert np.array_equal(pixels(bpy, "NBF_Plane"), before)  # the earlier result is intact
