@@ -2,7 +2,7 @@
 import bpy
 
 from . import operators, panels
-from .operators import live, properties
+from .operators import live, neural, properties
 
 _CLASSES = operators.CLASSES + panels.CLASSES
 
@@ -19,6 +19,7 @@ def register():
 
 
 def unregister():
+    neural.stop_workers()  # a training worker never outlives the extension
     live.unregister_handlers()
     properties.unregister_properties()
     for cls in reversed(_CLASSES):

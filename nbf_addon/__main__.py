@@ -1,4 +1,4 @@
-"""Command line: python -m nbf_addon {bake,shade,demo,bench,train,encode} --help.
+"""Command line: python -m nbf_addon {bake,train,encode,shade,demo,bench,pretrain} --help.
 
 Exit codes: 0 success, 2 bad input (one line on stderr), 130 cancelled with Ctrl-C.
 """
@@ -222,6 +222,13 @@ def cmd_train(a) -> int:
 
     bake = BakeResult.load(a.bake)
     config = neural.FitConfig(epochs=a.epochs, seed=a.seed)
+    if a.config:  # the whole fit configuration, as nbf.train passes it
+        try:
+            fields = json.loads(a.config)
+            fields["betas"] = tuple(fields.get("betas", config.betas))
+            config = neural.FitConfig(**fields)
+        except (ValueError, TypeError) as e:
+            raise InputError(f"--config is not a fit configuration: {e}") from e
     t0 = time.perf_counter()
     model = _fit(bake, a.kind, a.camera, config, a.out, a.checkpoint, a.json, a.cancel_file, quiet=False)
     print(json.dumps({"done": True, "out": a.out, "model_hash": model.hash, "seconds": round(time.perf_counter() - t0, 2),
@@ -337,6 +344,7 @@ def parser() -> argparse.ArgumentParser:
     f.add_argument("--json", action="store_true", help="progress as JSON lines on stdout")
     f.add_argument("--cancel-file", help="stop (keeping a checkpoint) as soon as this file exists")
     f.add_argument("--checkpoint", help="checkpoint path (default: OUT.checkpoint); resumed when present")
+    f.add_argument("--config", help="the fit configuration as JSON (neural.FitConfig fields); overrides --epochs/--seed")
     f.add_argument("--out", default="out/train/scene.safetensors", help="the model file")
     f.set_defaults(run=cmd_train)
 

@@ -272,6 +272,8 @@ def read_latents(path: str, bake, model: SceneModel) -> np.ndarray:
             if h.get("nbf_model_hash") != model.hash:
                 raise InputError(f"{name} was encoded by another model ({h.get('nbf_model_hash')}, the current one is "
                                  f"{model.hash}): encode again")
+            if h.get("nbf_source_hash") != model.source_hash:
+                raise InputError(f"{name} was encoded for another bake or camera: encode again")
             if h.get("nbf_direction_res") != model.direction_res:
                 raise InputError(f"{name} is at direction_res {h.get('nbf_direction_res')}, the model at "
                                  f"{model.direction_res}: encode again")
@@ -352,11 +354,18 @@ def fit(source, kind: str = "diffuse", config: FitConfig | None = None, checkpoi
     if checkpoint and os.path.isfile(checkpoint):
         epoch, history = _load_fit_checkpoint(checkpoint, run_key, params, opt)
 
-    def save():
-        if checkpoint:
-            _save_fit_checkpoint(checkpoint, run_key, params, opt, epoch, history)
+    def snapshot():
+        """Weights, Adam moments, epoch and history at an epoch boundary (what a checkpoint holds:
+        a cancel mid-epoch saves the last boundary, so a resumed run replays no batch)."""
+        moments = {i: {k: v.detach().clone() for k, v in opt.state[p].items()} for i, p in enumerate(params)
+                   if p in opt.state}
+        return [p.detach().clone() for p in params], moments, epoch, list(history)
 
-    good = [p.detach().clone() for p in params]
+    def save(state):
+        if checkpoint:
+            _save_fit_checkpoint(checkpoint, run_key, *state)
+
+    boundary = snapshot()
     rows_n = len(zt)
     norm = max(float(np.linalg.norm(rows)), 1e-30)
 
@@ -369,26 +378,26 @@ def fit(source, kind: str = "diffuse", config: FitConfig | None = None, checkpoi
         total = 0.0
         for a in range(0, rows_n, config.batch):
             if cancelled is not None and cancelled():
-                save()
+                save(boundary)
                 raise Cancelled(f"training cancelled at epoch {epoch}" + (f"; it resumes from {checkpoint}" if checkpoint else ""))
             idx = perm[a:a + config.batch]
             loss = torch.mean((forward(zt[idx]) - rt[idx]) ** 2)
             value = float(loss.detach())
             if not math.isfinite(value) or (history and value > config.explode_factor * max(history[0], 1e-12)):
                 with torch.no_grad():
-                    for p, q in zip(params, good):
+                    for p, q in zip(params, boundary[0]):
                         p.copy_(q)
-                raise TrainingDiverged(f"training diverged at epoch {epoch} (loss {value:.3g}); the last good "
-                                       "checkpoint is kept")
+                raise TrainingDiverged(f"training diverged at epoch {epoch} (loss {value:.3g}); nothing is saved "
+                                       "from it, the last checkpoint and earlier models are kept")
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
             total += value * len(idx)
         epoch += 1
         history.append(total / rows_n)
+        boundary = snapshot()
         if epoch % config.checkpoint_every == 0 or epoch == config.epochs:
-            save()
-            good = [p.detach().clone() for p in params]
+            save(boundary)
         if progress is not None:
             progress({"epoch": epoch, "epochs": config.epochs, "fraction": epoch / config.epochs,
                       "loss": history[-1], "relative_residual": left(history[-1]),
@@ -402,15 +411,14 @@ def fit(source, kind: str = "diffuse", config: FitConfig | None = None, checkpoi
                       source_hash, info)
 
 
-def _save_fit_checkpoint(path, run_key, params, opt, epoch, history) -> None:
+def _save_fit_checkpoint(path, run_key, weights, moments, epoch, history) -> None:
     from safetensors.torch import save_file
 
-    tensors = {f"param{i}": p.detach().contiguous().clone() for i, p in enumerate(params)}
-    for i, p in enumerate(params):
-        st = opt.state.get(p, {})
+    tensors = {f"param{i}": w.contiguous() for i, w in enumerate(weights)}
+    for i, st in moments.items():
         for k in ("exp_avg", "exp_avg_sq", "step"):
             if k in st:
-                tensors[f"opt{i}.{k}"] = st[k].detach().contiguous().clone().reshape(st[k].shape)
+                tensors[f"opt{i}.{k}"] = st[k].contiguous()
     meta = {"format": "nbf-fit-checkpoint-1", "run": run_key, "epoch": str(epoch), "history": json.dumps(history)}
     with io.atomic_path(path) as tmp:
         save_file(tensors, tmp, metadata=meta)
@@ -439,13 +447,25 @@ def _load_fit_checkpoint(path, run_key, params, opt):
 
 
 # ---------------------------------------------------------------- what a model was fitted to
+def transport_key(bake, kind: str) -> str:
+    """A hash of what the functions of `kind` depend on, and nothing else: visibility and normals
+    (and for glossy, positions, roughness and which texels are glossy). Albedo and glossy tint
+    multiply outside the integral, so a colour change needs no new model."""
+    h = hashlib.sha256(f"{kind}:{bake.direction_res}:{bake.texture_size}".encode())
+    arrays = [bake.texel_index, bake.visibility_bits, bake.normal]
+    if kind == "glossy":
+        arrays += [bake.position, bake.roughness, np.any(bake.glossy_tint > 0, axis=1)]
+    for a in arrays:
+        h.update(np.ascontiguousarray(a).tobytes())
+    return h.hexdigest()[:16]
+
+
 def source_key(bake, kind: str, camera=None, config: FitConfig | None = None) -> str:
-    """The key of a fit: the bake's content, the kind, the camera (glossy) and the fit settings.
-    An existing model with this key is reused; anything else is fitted again."""
+    """The key of a fit: the transport it compresses, the kind, the camera (glossy) and the fit
+    settings. An existing model with this key is reused; anything else is fitted again."""
     cfg = asdict(config or FitConfig())
     cam = None if camera is None else [round(float(c), 6) for c in camera]
-    text = json.dumps([bake.content_hash, int(bake.direction_res), kind, cam if kind == "glossy" else None, cfg],
-                      sort_keys=True)
+    text = json.dumps([transport_key(bake, kind), kind, cam if kind == "glossy" else None, cfg], sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
 
 

@@ -117,7 +117,9 @@ class NBF_OT_bake_transport(bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        return context.scene is not None
+        from .neural import idle
+
+        return idle(cls, context)
 
     def _report_notes(self, notes):
         for note in notes:

@@ -86,16 +86,27 @@ def python_executable() -> str:
 
 
 class Worker:
-    """One `python -m nbf_addon train` child process; progress from its JSON lines."""
+    """One `python -m nbf_addon train` child process; progress from its JSON lines.
+
+    poll() never blocks: the modal operators call it on every timer tick. request_cancel() writes
+    the cancel file, which the worker checks between batches; it then saves a checkpoint at the
+    last epoch boundary and exits with 130.
+    """
 
     def __init__(self, bake_path: str, kind: str, camera, out: str, config: neural.FitConfig):
+        from dataclasses import asdict
+
         self.out, self.kind = out, kind
         self.cancel_file = out + ".cancel"
-        if os.path.exists(self.cancel_file):
-            os.unlink(self.cancel_file)
-        os.makedirs(os.path.dirname(out), exist_ok=True)
+        self.cancel_requested = 0.0
+        try:
+            os.makedirs(os.path.dirname(out), exist_ok=True)
+            if os.path.exists(self.cancel_file):
+                os.unlink(self.cancel_file)
+        except OSError as e:
+            raise InputError(f"cannot write to {os.path.dirname(out)}: {e.strerror or e}") from e
         cmd = [python_executable(), "-m", "nbf_addon", "train", bake_path, "--kind", kind, "--out", out, "--json",
-               "--cancel-file", self.cancel_file, "--epochs", str(config.epochs), "--seed", str(config.seed)]
+               "--cancel-file", self.cancel_file, "--config", json.dumps(asdict(config))]
         if camera is not None:
             cmd += ["--camera", *map(repr, camera)]
         env = dict(os.environ)
@@ -110,8 +121,11 @@ class Worker:
         self.lines: queue.Queue = queue.Queue()
         self.stderr: list[str] = []
         self.last: dict = {}
-        threading.Thread(target=self._read, args=(self.proc.stdout, True), daemon=True).start()
-        threading.Thread(target=self._read, args=(self.proc.stderr, False), daemon=True).start()
+        self._readers = [threading.Thread(target=self._read, args=(self.proc.stdout, True), daemon=True),
+                         threading.Thread(target=self._read, args=(self.proc.stderr, False), daemon=True)]
+        for t in self._readers:
+            t.start()
+        _LIVE.add(self)
 
     def _read(self, stream, is_stdout):
         for line in stream:
@@ -137,46 +151,74 @@ class Worker:
     def running(self) -> bool:
         return self.proc.poll() is None
 
-    def result(self, progress=None, cancelled=None) -> dict:
-        """Wait for the end; the final JSON line. Raises InputError or Cancelled with the worker's reason."""
-        while self.running:
-            if cancelled is not None and cancelled():
-                self.cancel()
-                break
-            fraction = self.poll()
-            if progress is not None:
-                progress(fraction)
-            time.sleep(0.05)
+    def request_cancel(self) -> None:
+        if not self.cancel_requested:
+            self.cancel_requested = time.monotonic()
+            with open(self.cancel_file, "w"):
+                pass
+
+    def kill_if_overdue(self, grace: float = 15.0) -> None:
+        """After a cancel request, a worker that has not stopped within `grace` seconds (it checks
+        the cancel file between batches only, not while it loads or runs PCA) is killed."""
+        if self.cancel_requested and self.running and time.monotonic() - self.cancel_requested > grace:
+            self.proc.kill()
+
+    def finished(self) -> dict:
+        """The final JSON line of a worker that has exited; raises InputError or Cancelled with its reason."""
         self.proc.wait()
-        time.sleep(0.01)
+        for t in self._readers:  # every line the worker wrote is read before it is judged
+            t.join(timeout=5.0)
         self.poll()
+        _LIVE.discard(self)
+        if os.path.exists(self.cancel_file):
+            os.unlink(self.cancel_file)
         rc = self.proc.returncode
         if rc == 0:
             return self.last
-        message = next((line for line in reversed(self.stderr) if line.startswith("nbf: ")), None)
-        if rc == 130:
+        if rc == 130 or self.cancel_requested:
             raise Cancelled(f"training of the {self.kind} model cancelled; Train resumes from its checkpoint")
+        message = next((line for line in reversed(self.stderr) if line.startswith("nbf: ")), None)
         if message:
             raise InputError(message[5:])
         tail = self.stderr[-1] if self.stderr else "no message"
         raise InputError(f"the training worker failed (exit {rc}: {tail}); earlier models are intact")
 
-    def cancel(self, timeout: float = 30.0) -> None:
-        with open(self.cancel_file, "w"):
-            pass
+    def result(self, progress=None) -> dict:
+        """Block until the end (execute(), batch); Ctrl-C cancels the worker cleanly."""
+        try:
+            while self.running:
+                fraction = self.poll()
+                if progress is not None:
+                    progress(fraction)
+                time.sleep(0.05)
+        except KeyboardInterrupt:
+            self.cancel()
+        return self.finished()
+
+    def cancel(self, timeout: float = 15.0) -> None:
+        """Request a cancel and wait for it (killing after `timeout`)."""
+        self.request_cancel()
         try:
             self.proc.wait(timeout)
         except subprocess.TimeoutExpired:
             self.proc.kill()
             self.proc.wait()
-        finally:
-            if os.path.exists(self.cancel_file):
-                os.unlink(self.cancel_file)
+
+
+_LIVE: set = set()  # running workers, stopped when the extension unregisters
+
+
+def stop_workers() -> None:
+    for worker in list(_LIVE):
+        if worker.running:
+            worker.cancel(timeout=5.0)
+        _LIVE.discard(worker)
 
 
 # ---------------------------------------------------------------- plans
 def train_plan(context, objects) -> tuple[list, list[str]]:
-    """[(obj, kind, bake path, camera, out)] still to fit, and the skipped ones with their reason."""
+    """[(object name, kind, bake path, camera, out)] still to fit (names, not bpy objects: a long
+    modal run must survive an object being deleted), and the skipped ones with their reason."""
     scene = context.scene
     config = fit_config(scene)
     todo, skipped = [], []
@@ -189,13 +231,16 @@ def train_plan(context, objects) -> tuple[list, list[str]]:
                 setattr(obj.nbf, _model_prop(kind), common.stored_path(out))
                 skipped.append(f"{obj.name} {kind} model unchanged")
                 continue
-            todo.append((obj, kind, path, camera, out))
+            todo.append((obj.name, kind, path, camera, out))
         if not bake.has_glossy:
             skipped.append(f"{obj.name}: no glossy texels, so no BRDF slices, no glossy model and no TPI")
     return todo, skipped
 
 
-def finish_training(obj, kind, out) -> None:
+def finish_training(name, kind, out) -> None:
+    obj = bpy.data.objects.get(name)
+    if obj is None:
+        raise InputError(f"'{name}' was deleted or renamed during training; its model is at {out}")
     setattr(obj.nbf, _model_prop(kind), common.stored_path(out))
 
 
@@ -251,8 +296,22 @@ def write_summary(scene, summary: dict) -> str:
 
 
 # ---------------------------------------------------------------- operators
+def idle(cls, context) -> bool:
+    """poll(): one long NBF job at a time (a second Train or Bake under a running one would write
+    the same files)."""
+    if context.scene is None:
+        return False
+    if context.scene.nbf.busy:
+        cls.poll_message_set(f"NBF is busy: {context.scene.nbf.busy}")
+        return False
+    return True
+
+
 class _Modal:
     """Shared modal plumbing: a timer, the progress bar, Esc and no undo while running."""
+
+    _timer = None
+    _worker = None
 
     def _start(self, context, label):
         wm = context.window_manager
@@ -264,11 +323,29 @@ class _Modal:
 
     def _end(self, context):
         wm = context.window_manager
-        wm.event_timer_remove(self._timer)
+        if self._timer is not None:
+            wm.event_timer_remove(self._timer)
+            self._timer = None
+        if self._worker is not None and self._worker.running:
+            self._worker.cancel(timeout=5.0)
+        self._worker = None
         wm.progress_end()
         context.scene.nbf.busy = ""
         context.scene.nbf.progress = 0.0
         common.redraw(context)
+
+    def cancel(self, context):
+        """Blender drops the modal (a file load, quit): stop the worker, remove the timer."""
+        self._end(context)
+
+    def _cancelling(self, context) -> bool:
+        """Esc was pressed: True while the worker is still stopping (the UI stays responsive)."""
+        self._worker.kill_if_overdue()
+        if self._worker.running:
+            context.scene.nbf.busy = "Cancelling: the worker saves a checkpoint"
+            common.redraw(context)
+            return True
+        return False
 
     def _progress(self, context, fraction):
         context.window_manager.progress_update(fraction)
@@ -276,15 +353,15 @@ class _Modal:
         common.redraw(context)
 
 
-def _run_training(context, todo, progress=None, cancelled=None) -> list[str]:
+def _run_training(context, todo, progress=None) -> list[str]:
     config = fit_config(context.scene)
     done = []
-    for i, (obj, kind, path, camera, out) in enumerate(todo):
+    for i, (name, kind, path, camera, out) in enumerate(todo):
         worker = Worker(path, kind, camera, out, config)
         final = worker.result(progress=None if progress is None else
-                              (lambda f, i=i: progress((i + f) / max(1, len(todo)))), cancelled=cancelled)
-        finish_training(obj, kind, out)
-        done.append(f"{obj.name} {kind} in {final.get('seconds', 0):.0f} s")
+                              (lambda f, i=i: progress((i + f) / max(1, len(todo)))))
+        finish_training(name, kind, out)
+        done.append(f"{name} {kind} in {final.get('seconds', 0):.0f} s")
     return done
 
 
@@ -297,7 +374,7 @@ class NBF_OT_train(_Modal, bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        return context.scene is not None
+        return idle(cls, context)
 
     def execute(self, context):
         wm = context.window_manager
@@ -342,24 +419,31 @@ class NBF_OT_train(_Modal, bpy.types.Operator):
             self._end(context)
             self.report({'ERROR'} if isinstance(e, InputError) else {'WARNING'}, str(e))
             return {'CANCELLED'}
+        except Exception as e:  # noqa: BLE001 - the timer and the worker must never be left behind
+            self._end(context)
+            self.report({'ERROR'}, f"Train stopped ({type(e).__name__}: {e}); earlier models are intact")
+            return {'CANCELLED'}
 
     def _modal(self, context, event):
-        if event.type == 'ESC':
-            if self._worker is not None:
-                self._worker.cancel()
+        if event.type == 'ESC' and self._worker is not None:
+            self._worker.request_cancel()
+        if self._worker is not None and self._worker.cancel_requested:
+            if self._cancelling(context):
+                return {'RUNNING_MODAL'}
+            self._worker = None
             raise Cancelled("Train cancelled; the next Train resumes from the checkpoint")
         if event.type != 'TIMER':
             return {'PASS_THROUGH'}
-        obj, kind, path, camera, out = self._todo[self._index]
+        name, kind, path, camera, out = self._todo[self._index]
         if self._worker is None:
             self._worker = Worker(path, kind, camera, out, fit_config(context.scene))
         fraction = self._worker.poll()
         self._progress(context, (self._index + fraction) / len(self._todo))
         if self._worker.running:
             return {'RUNNING_MODAL'}
-        final = self._worker.result()
-        finish_training(obj, kind, out)
-        self._done.append(f"{obj.name} {kind} in {final.get('seconds', 0):.0f} s")
+        final = self._worker.finished()
+        finish_training(name, kind, out)
+        self._done.append(f"{name} {kind} in {final.get('seconds', 0):.0f} s")
         self._index, self._worker = self._index + 1, None
         if self._index < len(self._todo):
             return {'RUNNING_MODAL'}
@@ -387,7 +471,7 @@ class NBF_OT_encode(bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        return context.scene is not None
+        return idle(cls, context)
 
     def execute(self, context):
         t0 = time.perf_counter()
@@ -414,67 +498,81 @@ class NBF_OT_bake_neural_basis(_Modal, bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        return context.scene is not None
+        return idle(cls, context)
 
     # -- the steps, shared by execute() and modal()
     def _setup(self, context):
         from .bake_transport import prepare_jobs
 
+        if context.scene.nbf.env_image is None:  # before minutes of work, not after
+            raise InputError("no environment image: pick one in the NBF panel (scene.nbf.env_image)")
         self._t0 = time.perf_counter()
         self._timings = {}
-        self._objects, self._hidden = common.split_hidden(context, common.selected_meshes(context))
+        objects, hidden = common.split_hidden(context, common.selected_meshes(context))
+        self._names, self._hidden = [o.name for o in objects], [o.name for o in hidden]
         self._jobs, self._notes, self._bake_skipped = prepare_jobs(context)
         self._bake_index = 0
+        self._baked, self._todo, self._trained = [], [], []
 
-    def _after_bake(self, context):
+    def _objects(self) -> list:
+        """The objects by name: one deleted during a long run is a clear error, not a crash."""
+        missing = [n for n in self._names if n not in bpy.data.objects]
+        if missing:
+            raise InputError(f"{', '.join(missing)} was deleted or renamed during Bake Neural Basis: run it again")
+        return [bpy.data.objects[n] for n in self._names]
+
+    def _save_bakes(self, context, jobs):
         from .bake_transport import finish_jobs
 
-        self._bake_message = finish_jobs(context, self._jobs, self._bake_skipped) if self._jobs else ""
+        self._bake_message = finish_jobs(context, jobs, self._bake_skipped) if jobs else ""
+        self._baked = [o.name for o, _ in jobs]
+
+    def _after_bake(self, context):
+        self._save_bakes(context, self._jobs)
         self._timings["bake"] = round(time.perf_counter() - self._t0, 3)
         self._t1 = time.perf_counter()
-        self._todo, self._train_skipped = train_plan(context, self._objects)
-        self._train_index, self._worker, self._trained = 0, None, []
+        self._todo, self._train_skipped = train_plan(context, self._objects())
+        self._train_index, self._worker = 0, None
 
     def _finish(self, context) -> str:
         from .shade import shade_objects
 
+        objects = self._objects()
         self._timings["train"] = round(time.perf_counter() - self._t1, 2)
         t2 = time.perf_counter()
-        encoded, encode_skipped = encode_objects(context, self._objects)
+        encoded, encode_skipped = encode_objects(context, objects)
         self._timings["encode"] = round(time.perf_counter() - t2, 3)
         t3 = time.perf_counter()
         scene = context.scene
         if scene.nbf.method != 'NEURAL':
             scene.nbf.method = 'NEURAL'
-        if scene.nbf.env_image is None:
-            raise InputError("no environment image: pick one in the NBF panel (scene.nbf.env_image), then Shade")
-        shade_message, notes = shade_objects(context, self._objects)
+        shade_message, notes = shade_objects(context, objects)
         self._notes += notes
         self._timings["shade"] = round(time.perf_counter() - t3, 3)
         self._timings["total"] = round(time.perf_counter() - self._t0, 2)
-        bakes = [load_bake(o)[1] for o in self._objects]
+        bakes = [load_bake(o)[1] for o in objects]
         summary = {
-            "objects": [o.name for o in self._objects], "method": "NEURAL",
+            "objects": self._names, "method": "NEURAL",
             "texture_size": int(scene.nbf.texture_size), "direction_res": int(scene.nbf.direction_res),
             "steps": {
-                "bake": {"baked": [o.name for o, _ in self._jobs], "unchanged": [o.name for o in self._bake_skipped]},
+                "bake": {"baked": self._baked, "unchanged": [o.name for o in self._bake_skipped]},
                 "train": {"trained": self._trained, "skipped": self._train_skipped},
                 "encode": {"encoded": encoded, "skipped": encode_skipped},
                 "shade": shade_message,
             },
             "skipped": {
                 "uncovered_texels": int(sum(b.texture_size ** 2 - b.n_texels for b in bakes)),
-                "no_tpi": [o.name for o, b in zip(self._objects, bakes) if not b.has_glossy],
-                "no_dpi": [o.name for o, b in zip(self._objects, bakes) if not b.has_diffuse],
-                "not_baked_hidden_or_render_disabled": [o.name for o in self._hidden],
+                "no_tpi": [o.name for o, b in zip(objects, bakes) if not b.has_glossy],
+                "no_dpi": [o.name for o, b in zip(objects, bakes) if not b.has_diffuse],
+                "not_baked_hidden_or_render_disabled": self._hidden,
             },
             "timings_s": self._timings,
             "notes": self._notes,
         }
         path = write_summary(scene, summary)
-        nothing = not self._jobs and not self._trained and not encoded
+        nothing = not self._baked and not self._trained and not encoded
         head = "Nothing changed: re-baked, re-trained and re-encoded nothing" if nothing else \
-            f"Bake Neural Basis: baked {len(self._jobs)}, trained {len(self._trained)}, encoded {len(encoded)}"
+            f"Bake Neural Basis: baked {len(self._baked)}, trained {len(self._trained)}, encoded {len(encoded)}"
         return f"{head}; {shade_message}; {self._timings['total']:.1f} s in all; summary: {path}"
 
     def _report(self, context, message):
@@ -516,27 +614,42 @@ class NBF_OT_bake_neural_basis(_Modal, bpy.types.Operator):
         self._stage = "bake"
         return self._start(context, "Bake Neural Basis")
 
+    def _stop(self, context):
+        for _, job in self._jobs:
+            job.close()
+        self._end(context)
+
     def modal(self, context, event):
         if event.type == 'Z' and (event.ctrl or event.oskey):
             return {'RUNNING_MODAL'}
         try:
             return self._modal(context, event)
         except (InputError, Cancelled) as e:
-            for _, job in self._jobs:
-                job.close()
-            if getattr(self, "_worker", None) is not None and self._worker.running:
-                self._worker.cancel()
-            self._end(context)
+            self._stop(context)
             self.report({'ERROR'} if isinstance(e, InputError) else {'WARNING'}, str(e))
             return {'CANCELLED'}
-        except Exception as e:  # noqa: BLE001
-            self._end(context)
+        except Exception as e:  # noqa: BLE001 - the timer, the bake threads and the worker never stay behind
+            self._stop(context)
             self.report({'ERROR'}, f"Bake Neural Basis stopped ({type(e).__name__}: {e}); earlier results are intact")
             return {'CANCELLED'}
 
+    def cancel(self, context):
+        self._stop(context)
+
     def _modal(self, context, event):
+        cancelled = "Bake Neural Basis cancelled; finished steps are kept and the next run resumes"
         if event.type == 'ESC':
-            raise Cancelled("Bake Neural Basis cancelled; finished steps are kept and the next run resumes")
+            if self._stage == "bake":  # the objects already baked keep their bakes
+                self._save_bakes(context, [(o, j) for o, j in self._jobs if j.done])
+                raise Cancelled(cancelled)
+            if self._worker is None:
+                raise Cancelled(cancelled)
+            self._worker.request_cancel()
+        if self._worker is not None and self._worker.cancel_requested:
+            if self._cancelling(context):
+                return {'RUNNING_MODAL'}
+            self._worker = None
+            raise Cancelled(cancelled)
         if event.type != 'TIMER':
             return {'PASS_THROUGH'}
         if self._stage == "bake":
@@ -551,16 +664,16 @@ class NBF_OT_bake_neural_basis(_Modal, bpy.types.Operator):
             self._stage = "train"
         if self._stage == "train":
             if self._train_index < len(self._todo):
-                obj, kind, path, camera, out = self._todo[self._train_index]
+                name, kind, path, camera, out = self._todo[self._train_index]
                 if self._worker is None:
                     self._worker = Worker(path, kind, camera, out, fit_config(context.scene))
                 fraction = self._worker.poll()
                 self._progress(context, 0.2 + 0.7 * (self._train_index + fraction) / len(self._todo))
                 if self._worker.running:
                     return {'RUNNING_MODAL'}
-                final = self._worker.result()
-                finish_training(obj, kind, out)
-                self._trained.append(f"{obj.name} {kind} in {final.get('seconds', 0):.0f} s")
+                final = self._worker.finished()
+                finish_training(name, kind, out)
+                self._trained.append(f"{name} {kind} in {final.get('seconds', 0):.0f} s")
                 self._train_index, self._worker = self._train_index + 1, None
                 return {'RUNNING_MODAL'}
             self._stage = "finish"

@@ -65,11 +65,22 @@ class _NoDiffuse:
         return np.zeros((self.bake.n_texels, 3), np.float32)
 
 
+def _check_model(obj, bake, model, camera=None):
+    """The model was fitted to this very bake (and, for glossy, the camera it recorded): a re-bake
+    after an edit makes the model and its latents stale, which must not shade silently."""
+    from .neural import _config_dict
+
+    if model.source_hash != neural.source_key(bake, model.kind, camera, neural.FitConfig(**_config_dict(model))):
+        raise InputError(f"'{obj.name}': its {model.kind} neural model was trained on an earlier bake: "
+                         "run Bake Neural Basis (or Train, then Encode) again")
+
+
 def _neural_shader(obj, bake):
     if not bake.has_diffuse:
         return _NoDiffuse(bake)
     model_path, latent_path = _neural_files(obj, "diffuse")
     model = neural.SceneModel.load(model_path)
+    _check_model(obj, bake, model)
     shader = neural.NeuralShader(bake, model, neural.read_latents(latent_path, bake, model))
     shader.bake = bake
     return shader
@@ -122,6 +133,7 @@ def glossy_for(obj, scene, bake):
             source = GlossyTransport(exact)
             model_path, latent_path = _neural_files(obj, "glossy")
             model = neural.SceneModel.load(model_path)
+            _check_model(obj, bake, model, model.info.get("camera"))
             if model.info.get("camera") is not None and tuple(model.info["camera"]) == tuple(cam):
                 latents = neural.read_latents(latent_path, GlossyTexels(bake), model)
             else:  # the camera moved since Train: the same model, re-encoded toward the new view

@@ -290,8 +290,10 @@ def test_bake_neural_basis_end_to_end_then_skips_everything(blender):
     assert summary["steps"]["bake"]["baked"] == ["Plane"] and len(summary["steps"]["train"]["trained"]) == 1
     assert summary["skipped"]["no_tpi"] == ["Plane"]
     neural_px = pixels(bpy, "NBF_Plane")[:, :3].copy()
-    sc.nbf.method = 'REFERENCE'  # the live pass re-shades with the exact integral
+    sc.nbf.method = 'REFERENCE'
+    assert bpy.ops.nbf.shade() == {'FINISHED'} and "REFERENCE" in sc.nbf.last_report
     ref_px = pixels(bpy, "NBF_Plane")[:, :3]
+    assert not np.array_equal(neural_px, ref_px)
     assert np.sqrt(np.mean((neural_px - ref_px) ** 2) / np.mean(ref_px ** 2)) < 0.05
     # a second click on the unchanged scene re-bakes, re-trains and re-encodes nothing
     assert bpy.ops.nbf.bake_neural_basis() == {'FINISHED'}
@@ -308,14 +310,24 @@ def test_bake_neural_basis_glossy_trains_a_tpi_model_toward_the_camera(blender):
     plane = recv[0]
     for prop in ("model_file", "latent_file", "glossy_model_file", "glossy_latent_file"):
         assert os.path.isfile(bpy.path.abspath(getattr(plane.nbf, prop))), prop
-    neural_px = pixels(bpy, "NBF_Plane")[:, :3].copy()
-    bpy.context.scene.nbf.method = 'REFERENCE'
-    ref_px = pixels(bpy, "NBF_Plane")[:, :3]
-    assert np.sqrt(np.mean((neural_px - ref_px) ** 2) / np.mean(ref_px ** 2)) < 0.05
+    sc = bpy.context.scene
+
+    def rel(a, b):
+        return np.sqrt(np.mean((a - b) ** 2) / np.mean(b ** 2))
+
+    def shaded(method):
+        sc.nbf.method = method
+        assert bpy.ops.nbf.shade() == {'FINISHED'} and method in sc.nbf.last_report
+        return pixels(bpy, "NBF_Plane")[:, :3].copy()
+
+    neural_px, ref_px = shaded('NEURAL'), shaded('REFERENCE')
+    assert not np.array_equal(neural_px, ref_px) and rel(neural_px, ref_px) < 0.05
     # moving the camera: NEURAL re-encodes the glossy rows toward the new view with the same model
-    bpy.context.scene.nbf.method = 'NEURAL'
-    bpy.context.scene.camera.location = (1.0, -4.0, 3.5)
-    assert bpy.ops.nbf.shade() == {'FINISHED'}
+    sc.camera.location = (1.0, -4.0, 3.5)
+    bpy.context.view_layer.update()
+    moved_neural, moved_ref = shaded('NEURAL'), shaded('REFERENCE')
+    assert not np.allclose(moved_ref, ref_px)  # the highlights moved
+    assert rel(moved_neural, moved_ref) < 0.05
 
 
 def test_neural_shade_refuses_latents_of_another_model(blender):
@@ -357,19 +369,28 @@ def test_training_worker_cancels_keeping_a_checkpoint_and_resumes(blender, tmp_p
     bake_path = bpy.path.abspath(recv[0].nbf.bake_file)
     out = str(tmp_path / "m.safetensors")
     config = neural.FitConfig(epochs=400, checkpoint_every=1)
+    import time
+
+    def wait_for(condition, seconds=120):
+        end = time.monotonic() + seconds
+        while not condition():
+            assert time.monotonic() < end and worker.running, worker.stderr
+            time.sleep(0.05)
+
     worker = ops.neural.Worker(bake_path, "diffuse", None, out, config)
-    while worker.poll() < 0.01:  # the first epochs have run
-        assert worker.running, worker.stderr
+    wait_for(lambda: worker.poll() >= 0.01)  # the first epochs have run
     worker.cancel()
     with pytest.raises(Cancelled, match="resumes"):
-        worker.result()
+        worker.finished()
     assert os.path.isfile(out + ".checkpoint") and not os.path.exists(out)
+    assert not os.path.exists(worker.cancel_file)
     stopped = worker.last["epoch"]
-    worker = ops.neural.Worker(bake_path, "diffuse", None, out, neural.FitConfig(epochs=400, checkpoint_every=1))
-    while not worker.last:
-        worker.poll()
-    assert worker.last["epoch"] > stopped  # resumed, not restarted
+    worker = ops.neural.Worker(bake_path, "diffuse", None, out, config)
+    wait_for(lambda: worker.poll() > 0)
+    assert worker.last["epoch"] == stopped + 1  # resumed after the last whole epoch, not restarted
     worker.cancel()
+    with pytest.raises(Cancelled):
+        worker.finished()
 
 
 # ---------------------------------------------------------------- UI and registration
@@ -762,3 +783,33 @@ def test_principled_metallic_and_roughness_give_a_ggx_lobe(blender):
     p.inputs["Metallic"].default_value = 0.5
     states, _ = conftest.extension_module().operators.bake_transport.scene_state(bpy.context, [recv[0]])
     assert states[0][2] != key
+
+
+def test_neural_after_a_rebake_says_the_model_is_stale(blender):
+    bpy = blender
+    recv, occ = _neural_setup(bpy)
+    assert bpy.ops.nbf.bake_neural_basis() == {'FINISHED'}
+    before = pixels(bpy, "NBF_Plane").copy()
+    occ[0].location.x += 0.5  # an occluder moves: the bake changes, the model and latents do not
+    bpy.context.view_layer.update()
+    assert bpy.ops.nbf.bake_transport() == {'FINISHED'}
+    with pytest.raises(RuntimeError, match="trained on an earlier bake"):
+        bpy.ops.nbf.shade()
+    assert np.array_equal(pixels(bpy, "NBF_Plane"), before)
+    assert bpy.ops.nbf.bake_neural_basis() == {'FINISHED'}  # retrains, re-encodes, shades
+    assert len(_summary(bpy)["steps"]["train"]["trained"]) == 1
+
+
+def test_a_colour_change_rebakes_but_does_not_retrain(blender):
+    bpy = blender
+    recv, _ = _neural_setup(bpy)
+    assert bpy.ops.nbf.bake_neural_basis() == {'FINISHED'}
+    before = pixels(bpy, "NBF_Plane")[:, :3].copy()
+    diffuse = recv[0].material_slots[0].material.node_tree.nodes["Diffuse BSDF"]
+    diffuse.inputs["Color"].default_value = (0.4, 0.4, 0.4, 1.0)  # half the albedo
+    assert bpy.ops.nbf.bake_neural_basis() == {'FINISHED'}
+    steps = _summary(bpy)["steps"]
+    assert steps["bake"]["baked"] == ["Plane"]  # the albedo lives in the bake
+    assert steps["train"]["trained"] == [] and steps["encode"]["encoded"] == []  # the transport did not change
+    after = pixels(bpy, "NBF_Plane")[:, :3]
+    assert np.allclose(after, before * 0.5, rtol=1e-4, atol=1e-6)

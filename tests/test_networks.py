@@ -121,11 +121,27 @@ def test_representation_network_learns_to_reconstruct(pools, tmp_path):
     assert after < 0.6 * before
 
 
-def test_rotation_network_learns(pools, tmp_path):
+def test_rotation_network_learns_and_its_output_is_continuous_across_0_and_2pi(pools, tmp_path):
     cfg = tiny_config("rotation", steps=300)
     cfg.lr = 3e-4
     model, state = train.train(pools, cfg, str(tmp_path / "r.safetensors"))
     assert state.losses[-1][1] < state.losses[0][1] / 1.1, state.losses
+    # the trained R, swept about an axis through 0 = 2 pi: no jump where the angle wraps
+    with torch.no_grad():
+        f, _ = networks.normalise(pools.pools["light"][:1])
+        z = model.encoder(f)
+        axis = np.array([0.3, -0.5, 0.81]) / np.linalg.norm([0.3, -0.5, 0.81])
+        angles = np.concatenate([np.linspace(2 * np.pi - 0.2, 2 * np.pi, 11), np.linspace(0.0, 0.2, 11)])
+        mats = [_rodrigues(axis, a) for a in angles]
+        out = torch.stack([model.rotation(z, networks.rotation_6d(m[None]))[0] for m in mats]).flatten(1)
+        steps = (out[1:] - out[:-1]).norm(dim=1)
+        assert torch.allclose(out[10], out[11], atol=1e-5)  # 2 pi and 0: the same rotation, the same latent
+        assert float(steps.max()) < 3.0 * float(steps.median()) + 1e-6  # the wrap is no bigger than any step
+
+
+def _rodrigues(axis, angle):
+    k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    return np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * k @ k
 
 
 def test_same_seed_same_weights(pools, tmp_path):

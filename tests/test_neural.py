@@ -44,21 +44,23 @@ def test_neural_shading_beats_pca_at_the_same_budget_on_training_lights(bake, mo
 
 
 def test_fit_is_deterministic_and_resumes_after_cancel(bake, tmp_path):
-    cfg = neural.FitConfig(epochs=6, hidden=32, features=8, checkpoint_every=1)
+    cfg = neural.FitConfig(epochs=6, batch=256, hidden=32, features=8, checkpoint_every=10)
     a = neural.fit(bake, config=cfg)
     ck = str(tmp_path / "ck.safetensors")
     calls = {"n": 0}
+    batches = -(-min(bake.n_texels, cfg.max_rows) // cfg.batch)
+    assert batches >= 3
 
-    def cancel_after_three_epochs():
+    def cancel_in_the_fourth_epoch():  # mid-epoch, after two of its batches
         calls["n"] += 1
-        return calls["n"] > 3 * (-(-min(bake.n_texels, cfg.max_rows) // cfg.batch))
+        return calls["n"] > 3 * batches + 2
 
     with pytest.raises(Cancelled, match="resumes from"):
-        neural.fit(bake, config=cfg, checkpoint=ck, cancelled=cancel_after_three_epochs)
+        neural.fit(bake, config=cfg, checkpoint=ck, cancelled=cancel_in_the_fourth_epoch)
     seen = []
     b = neural.fit(bake, config=cfg, checkpoint=ck, progress=lambda d: seen.append(d["epoch"]))
-    assert seen == [4, 5, 6]  # resumed after the third epoch
-    assert a.hash == b.hash
+    assert seen == [4, 5, 6]  # resumed at the last whole epoch: the two batches are not applied twice
+    assert a.hash == b.hash  # the same weights as the uninterrupted run
 
 
 def test_nan_rows_stop_training_with_a_clear_message(bake):
