@@ -294,6 +294,89 @@ def live_bench(size: int = 256, ns=(32, 64), env: str = "city") -> list[dict]:
     return rows
 
 
+def equal_error_bench(texture_size: int = 64, n: int = 64, rotations: int = 3, neural_epochs: int = 120,
+                      budgets=(16, 48, 96, 192, 256, 384, 512, 768, 1024, 1536)) -> list[dict]:
+    """NEURAL against Haar at equal error: the smallest Haar budget whose mean error over the
+    evaluation HDRIs is at most NEURAL's, and the relight times of both (warm medians)."""
+    from . import bases, neural
+    from .glossy import GlossyReferenceShader, GlossyTransport
+
+    lights = evaluation_lights(n, rotations)
+    rows = []
+    for receiver, glossy, roughness in (("default", False, 0), ("default", True, 0.4), ("sphere", True, 0.4),
+                                        ("sphere", True, 0.2)):
+        samples, tris = default_scene_samples(texture_size, receiver)
+        m = len(samples.texel_index)
+        if glossy:
+            bake = BakeJob(samples, tris, np.zeros((m, 3), np.float32), n, glossy_tint=np.ones((m, 3), np.float32),
+                           roughness=np.full(m, roughness, np.float32)).run()
+            exact = GlossyReferenceShader(bake, (0.5, -6.0, 4.0))
+            source = GlossyTransport(exact)
+        else:
+            bake = BakeJob(samples, tris, np.full((m, 3), 0.8, np.float32), n).run()
+            exact, source = ReferenceShader(bake), bake
+        scatter = getattr(source, "scatter", lambda r: r)
+        refs = [exact.shade(light) for _, _, light in lights]
+
+        def mean_error(shader):
+            return float(np.mean([relative_rmse(scatter(shader.shade(light)), ref)
+                                  for (_, _, light), ref in zip(lights, refs)]))
+
+        nn = neural.NeuralShader(source, neural.fit(source, "glossy" if glossy else "diffuse",
+                                                    neural.FitConfig(epochs=neural_epochs)))
+        target = mean_error(nn)
+        row = {"scene": f"{receiver}{f' glossy r={roughness}' if glossy else ''}", "neural_rel_rmse": target,
+               "neural_relight_ms": median_ms(lambda: nn.shade(lights[0][2])), "haar": []}
+        for budget in budgets:
+            haar = bases.HaarShader(source, budget)
+            err = mean_error(haar)
+            row["haar"].append({"floats_per_texel": haar.floats_used, "rel_rmse": err,
+                                "relight_ms": median_ms(lambda: haar.shade(lights[0][2]), repeat=10)})
+            if err <= target:
+                break
+        hit = row["haar"][-1]
+        row["haar_equal_error_floats"] = hit["floats_per_texel"] if hit["rel_rmse"] <= target else None
+        row["speedup_at_equal_error"] = (hit["relight_ms"] / row["neural_relight_ms"]
+                                         if hit["rel_rmse"] <= target else None)
+        rows.append(row)
+    return rows
+
+
+def view_change_bench(size: int = 256, n: int = 32) -> dict:
+    """A full re-shade after a camera move, glossy texels (GGX r = 0.4) at size^2: the V rho cos
+    rows toward the new view, their latents and features (NEURAL) or projections (PCA), and the
+    shade. The models are fitted for one epoch: the cost does not depend on the weights."""
+    from . import bases, neural
+    from .glossy import GlossyReferenceShader, GlossyTransport
+
+    samples, tris = default_scene_samples(size)
+    m = len(samples.texel_index)
+    bake = BakeJob(samples, tris, np.zeros((m, 3), np.float32), n, glossy_tint=np.ones((m, 3), np.float32),
+                   roughness=np.full(m, 0.4, np.float32)).run()
+    light = evaluation_lights(n, 1)[0][2]
+    model = neural.fit(GlossyTransport(GlossyReferenceShader(bake, (0.5, -6.0, 4.0))), "glossy",
+                       neural.FitConfig(epochs=1, max_rows=4096))
+    cams = iter([(0.5 + 0.01 * i, -6.0, 4.0) for i in range(1000)])
+    out = {"texture_size": size, "direction_res": n, "texels": m}
+
+    def reference():
+        GlossyReferenceShader(bake, next(cams)).shade(light)
+
+    def neural_reshade():
+        neural.NeuralShader(GlossyTransport(GlossyReferenceShader(bake, next(cams))), model).shade(light)
+
+    def pca_reshade():  # the basis kept, the new rows projected on it
+        src = GlossyTransport(GlossyReferenceShader(bake, next(cams)))
+        coeffs = np.concatenate([src.transport(a, min(src.n_texels, a + 4096)) @ pca.basis
+                                 for a in range(0, src.n_texels, 4096)])
+        coeffs @ (pca.basis.T @ light)
+
+    pca = bases.PCAShader(GlossyTransport(GlossyReferenceShader(bake, (0.5, -6.0, 4.0))), 192)
+    for name, fn in (("REFERENCE", reference), ("NEURAL", neural_reshade), ("PCA 192", pca_reshade)):
+        out[f"{name}_ms"] = median_ms(fn, repeat=5, warmup=1)
+    return out
+
+
 def run_core(quick: bool = False) -> dict:
     images: dict = {}
     report = _run_core(quick, images)
@@ -308,7 +391,10 @@ def _run_core(quick: bool, images: dict) -> dict:
                 "methods": methods_bench(32, 32, budgets=(16, 192), rotations=1, keep_images=images, neural_epochs=5)
                 + glossy_methods_bench(32, 32, budgets=(16, 192), rotations=1, receiver="sphere",
                                        keep_images=images, neural_epochs=5),
-                "live": live_bench(64, ns=(32,))}
+                "live": live_bench(64, ns=(32,)),
+                "equal_error": equal_error_bench(32, 32, rotations=1, neural_epochs=5, budgets=(96, 192, 384))
+                if _have_torch() else [],
+                "view_change": view_change_bench(64, 32) if _have_torch() else {}}
     return {"machine": machine(), "quick": False,
             "bake": bake_bench(256, 32, repeat=3),
             "bake_large": bake_once(512, 64, threads=2)[0],
@@ -316,7 +402,9 @@ def _run_core(quick: bool, images: dict) -> dict:
             "methods": methods_bench(keep_images=images) + methods_bench(receiver="sphere", keep_images=images)
             + glossy_methods_bench(keep_images=images) + glossy_methods_bench(receiver="sphere", keep_images=images)
             + glossy_methods_bench(receiver="sphere", roughness=0.2, keep_images=images),
-            "live": live_bench()}
+            "live": live_bench(),
+            "equal_error": equal_error_bench() if _have_torch() else [],
+            "view_change": view_change_bench() if _have_torch() else {}}
 
 
 def markdown(report: dict) -> str:
@@ -369,6 +457,27 @@ def markdown(report: dict) -> str:
             nn = (f"{r['neural_shade_ms']:.1f} | {r['neural_total_ms']:.1f}" if "neural_shade_ms" in r else "— | —")
             lines.append(f"| {r['texture_size']}² | {r['direction_res']}² | {r['rotate_ms']:.1f} | "
                          f"{r['pca192_shade_ms']:.1f} | {r['total_ms']:.1f} | {nn} |")
+    if report.get("view_change"):
+        v = report["view_change"]
+        lines += ["", f"## Full re-shade after a camera move ({v['texture_size']}² glossy texels, {v['direction_res']}² "
+                      "directions, warm, median of 5)", "",
+                  "| method | ms |", "| --- | --- |"]
+        for name in ("REFERENCE", "NEURAL", "PCA 192"):
+            lines.append(f"| {name} | {v[f'{name}_ms']:.0f} |")
+    if report.get("equal_error"):
+        lines += ["", "## NEURAL against Haar at equal error (evaluation HDRIs, mean relative RMSE)", "",
+                  "| scene | NEURAL error | NEURAL relight ms | Haar floats at that error | Haar relight ms | speed-up |",
+                  "| --- | --- | --- | --- | --- | --- |"]
+        for r in report["equal_error"]:
+            hit = r["haar"][-1]
+            if r["haar_equal_error_floats"] is None:
+                haar = f"none up to {hit['floats_per_texel']} ({100 * hit['rel_rmse']:.2f}%)"
+                lines.append(f"| {r['scene']} | {100 * r['neural_rel_rmse']:.2f}% | {r['neural_relight_ms']:.2f} | "
+                             f"{haar} | {hit['relight_ms']:.2f} | more than {hit['relight_ms'] / r['neural_relight_ms']:.0f}× |")
+            else:
+                lines.append(f"| {r['scene']} | {100 * r['neural_rel_rmse']:.2f}% | {r['neural_relight_ms']:.2f} | "
+                             f"{r['haar_equal_error_floats']} ({100 * hit['rel_rmse']:.2f}%) | {hit['relight_ms']:.2f} | "
+                             f"{r['speedup_at_equal_error']:.1f}× |")
     if report.get("methods"):
         lines += ["", "## Bases against REFERENCE (evaluation HDRIs, mean relative RMSE over rotations)"]
         for scene in dict.fromkeys(r["scene"] for r in report["methods"]):
