@@ -813,3 +813,15 @@ def test_a_colour_change_rebakes_but_does_not_retrain(blender):
     assert steps["train"]["trained"] == [] and steps["encode"]["encoded"] == []  # the transport did not change
     after = pixels(bpy, "NBF_Plane")[:, :3]
     assert np.allclose(after, before * 0.5, rtol=1e-4, atol=1e-6)
+
+
+def test_one_nbf_job_at_a_time(blender):
+    bpy = blender
+    _neural_setup(bpy)
+    bpy.context.scene.nbf.busy = "Training (Esc to cancel)"  # what a running modal Train shows
+    for op in (bpy.ops.nbf.train, bpy.ops.nbf.bake_neural_basis, bpy.ops.nbf.bake_transport, bpy.ops.nbf.encode):
+        assert not op.poll()
+        with pytest.raises(RuntimeError, match="NBF is busy"):
+            op()
+    bpy.context.scene.nbf.busy = ""
+    assert bpy.ops.nbf.bake_transport.poll()
