@@ -121,6 +121,7 @@ class Worker:
         self.lines: queue.Queue = queue.Queue()
         self.stderr: list[str] = []
         self.last: dict = {}
+        self.seen: list = []  # every JSON line so far
         self._readers = [threading.Thread(target=self._read, args=(self.proc.stdout, True), daemon=True),
                          threading.Thread(target=self._read, args=(self.proc.stderr, False), daemon=True)]
         for t in self._readers:
@@ -145,6 +146,7 @@ class Worker:
                 self.last = json.loads(line)
             except ValueError:
                 continue
+            self.seen.append(self.last)
         return float(self.last.get("fraction", 1.0 if self.last.get("done") or self.last.get("skipped") else 0.0))
 
     @property

@@ -387,7 +387,7 @@ def test_training_worker_cancels_keeping_a_checkpoint_and_resumes(blender, tmp_p
     stopped = worker.last["epoch"]
     worker = ops.neural.Worker(bake_path, "diffuse", None, out, config)
     wait_for(lambda: worker.poll() > 0)
-    assert worker.last["epoch"] == stopped + 1  # resumed after the last whole epoch, not restarted
+    assert worker.seen[0]["epoch"] == stopped + 1  # resumed after the last whole epoch, not restarted
     worker.cancel()
     with pytest.raises(Cancelled):
         worker.finished()
