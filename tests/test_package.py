@@ -32,8 +32,29 @@ def test_validate_build_and_install_into_a_clean_blender(tmp_path):
         assert r == {{'FINISHED'}}, r
         assert "torch" not in sys.modules, "registration imported torch"
         assert hasattr(bpy.context.scene, "nbf") and bpy.ops.nbf.bake_transport.poll() in (True, False)
+        # Reload Scripts: the extension comes back registered once, its handlers once
+        assert bpy.ops.script.reload() == {{'FINISHED'}}
+        ours = [h for h in bpy.app.handlers.frame_change_post if h.__module__.endswith("operators.live")]
+        assert len(ours) == 1 and hasattr(bpy.context.scene, "nbf"), ours
+        # the installed one-click path, its training worker started from the extension's own folder
+        import os
+        bpy.ops.mesh.primitive_plane_add(size=4)
+        plane = bpy.context.active_object
+        bpy.ops.mesh.primitive_cube_add(size=1, location=(0, 0, 0.6))
+        for o in bpy.context.scene.objects:
+            o.select_set(o == plane)
+        bpy.context.view_layer.objects.active = plane
+        sc = bpy.context.scene
+        sc.nbf.texture_size, sc.nbf.direction_res, sc.nbf.train_epochs = 8, 16, 2
+        sc.nbf.cache_dir = {str(tmp_path / "cache")!r} + os.sep
+        hdri = os.path.join(bpy.utils.system_resource('DATAFILES'), "studiolights", "world", "forest.exr")
+        sc.nbf.env_image = bpy.data.images.load(hdri)
+        assert bpy.ops.nbf.bake_neural_basis() == {{'FINISHED'}}, sc.nbf.last_report
+        assert "NBF_" + plane.name in bpy.data.images and sc.nbf.method == 'NEURAL'
         print("installed-ok")
     """)
     env = dict(os.environ, BLENDER_USER_RESOURCES=str(tmp_path / "user"))
-    r = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env)
+    env.pop("PYTHONPATH", None)
+    # run outside the repository, so only the installed copy of nbf_addon can be found
+    r = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, env=env, cwd=str(tmp_path))
     assert "installed-ok" in r.stdout, r.stdout + r.stderr
