@@ -825,3 +825,27 @@ def test_one_nbf_job_at_a_time(blender):
             op()
     bpy.context.scene.nbf.busy = ""
     assert bpy.ops.nbf.bake_transport.poll()
+
+
+def test_unregister_stops_a_running_training_worker(blender, tmp_path):
+    import time
+
+    import conftest
+
+    bpy = blender
+    recv, _ = _neural_setup(bpy)
+    assert bpy.ops.nbf.bake_transport() == {'FINISHED'}
+    ext = conftest.extension_module()
+    from nbf_addon import neural
+
+    worker = ext.operators.neural.Worker(bpy.path.abspath(recv[0].nbf.bake_file), "diffuse", None,
+                                         str(tmp_path / "m.safetensors"), neural.FitConfig(epochs=10000))
+    end = time.monotonic() + 120
+    while worker.poll() <= 0:  # training has started
+        assert worker.running and time.monotonic() < end, worker.stderr
+        time.sleep(0.05)
+    ext.unregister()
+    try:
+        assert not worker.running and worker.proc.returncode in (130, -9)
+    finally:
+        ext.register()
