@@ -86,7 +86,7 @@ def equirect_to_octahedral(equirect, n: int, rotation_matrix=None, supersample: 
     u = (np.arange(cols) + 0.5) / cols
     v = 1.0 - (np.arange(rows) + 0.5) / rows
     out = np.zeros((n * n, 3), dtype=np.float64)
-    r_t = None if rotation_matrix is None else np.asarray(rotation_matrix, dtype=np.float64).T
+    r_t = None if rotation_matrix is None else sphere.nearest_rotation(rotation_matrix).T
     # one source row band at a time keeps memory at O(cols * s)
     band = max(1, 262144 // cols)
     # Stratified jitter inside each sub-pixel turns the aliasing of the sub-pixel grid against the
@@ -182,7 +182,7 @@ class FastRotation:
         self.k2 = k * k
 
     def light(self, rotation_matrix) -> np.ndarray:
-        r = np.asarray(rotation_matrix, dtype=np.float64)
+        r = sphere.nearest_rotation(rotation_matrix)
         q = self.sub.reshape(-1, 3) @ r.T  # R d for every sub-direction
         idx = sphere.direction_to_texel(q, self.fine_n)
         light = self.fine[idx].reshape(self.n * self.n, self.k2, 3).mean(axis=1)

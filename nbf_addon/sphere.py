@@ -107,6 +107,24 @@ def euler_xyz_matrix(rotation) -> np.ndarray:
     return rz @ ry @ rx
 
 
+def nearest_rotation(matrix) -> np.ndarray:
+    """The rotation closest to a 3x3 matrix (polar decomposition by SVD): a scaled, slightly sheared
+    or drifting matrix (accumulated float error, a 6D network output) is used as the rotation it
+    approximates. A matrix that is not near any rotation (singular, a reflection, NaN, or far from
+    orthonormal beyond a common scale) is refused."""
+    from .errors import InputError
+
+    m = np.asarray(matrix, dtype=np.float64)
+    if m.shape != (3, 3) or not np.all(np.isfinite(m)):
+        raise InputError(f"the rotation must be a finite 3x3 matrix, got {np.array2string(m, precision=3)}")
+    u, sv, vt = np.linalg.svd(m)
+    if sv[-1] <= 1e-9 * max(sv[0], 1e-300) or np.linalg.det(u @ vt) < 0:
+        raise InputError("the rotation matrix is singular or a reflection: give a rotation (Euler angles)")
+    if sv[0] / sv[-1] > 1.0 + 0.5:
+        raise InputError(f"the matrix is far from a rotation (singular values {np.round(sv, 3).tolist()})")
+    return u @ vt
+
+
 def direction_to_equirect(d):
     """Direction(s) -> equirect (u, v), CONTRACT.md: u = 0.5 - atan2(y, x)/2pi, v = 0.5 + asin(z)/pi."""
     d = np.asarray(d, dtype=np.float64)

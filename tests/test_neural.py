@@ -145,3 +145,20 @@ def test_model_of_another_direction_res_is_refused(bake, model):
     other = BakeJob(s, scenes.all_triangles(rec + occ), np.full((len(s.texel_index), 3), 0.8, np.float32), 8).run()
     with pytest.raises(InputError, match="direction_res 32"):
         neural.NeuralShader(other, model)
+
+
+def test_a_pickle_disguised_as_a_model_is_refused_without_running_it(tmp_path):
+    import pickle
+
+    marker = tmp_path / "executed"
+
+    class Payload:  # what a hostile cache made elsewhere could hold
+        def __reduce__(self):
+            return (open, (str(marker), "w"))
+
+    path = tmp_path / "Plane.diffuse.nbfmodel.safetensors"
+    path.write_bytes(pickle.dumps(Payload()))
+    with pytest.raises(InputError, match="cannot read neural model"):
+        neural.SceneModel.load(str(path))
+    assert neural.stored_source_key(str(path)) is None
+    assert not marker.exists()  # safetensors parses a header, it never unpickles

@@ -51,6 +51,10 @@ def test_validate_build_and_install_into_a_clean_blender(tmp_path):
         sc.nbf.env_image = bpy.data.images.load(hdri)
         assert bpy.ops.nbf.bake_neural_basis() == {{'FINISHED'}}, sc.nbf.last_report
         assert "NBF_" + plane.name in bpy.data.images and sc.nbf.method == 'NEURAL'
+        sc.nbf.rotation = (0.0, 0.0, 0.0)  # the identity, then any other rotation: the live pass re-shades
+        sc.nbf.rotation = (0.3, 0.1, 2.0)
+        # training ran in the worker; shading is numpy only: no network (no R-net) runs in Blender
+        assert "torch" not in sys.modules, "Blender's process imported torch"
         print("installed-ok")
     """)
     env = dict(os.environ, BLENDER_USER_RESOURCES=str(tmp_path / "user"))
