@@ -177,41 +177,48 @@ class NeuralShader:
         self._half = None
 
     def shade(self, light, dtype=np.float32):
-        """dtype float16 runs the two products in half precision, as fp16 inference would: the light
-        is divided by its largest value first (a scale kept outside, like the latents' own), so a
-        3.5e4 sun or 1e6 radiance never overflows and 1e-6 never flushes to zero."""
+        """dtype float16 or "bfloat16" runs inference as half-precision hardware does: the cached
+        terms, the basis and the light are stored in that precision, and the products accumulate
+        in fp32 (tensor cores, AVX512-BF16). The cached terms are divided by their peak, and the
+        light's bright texels and the rest by theirs (the scales kept outside, like the latents'
+        own), so a 3.5e4 sun or 1e6 radiance never overflows and a dim sky beside it never flushes
+        to zero."""
         light = np.asarray(light, np.float32)
         if light.shape != (self.n * self.n, 3):
             raise InputError(f"light map has shape {light.shape}, the bake needs ({self.n * self.n}, 3)")
         if dtype == np.float32:
             return self.source.albedo * (self.coeffs @ (self.basis.T @ light))
-        if dtype == "bfloat16":
-            return self._shade_bf16(light)
-        scale = np.float32(np.max(np.abs(light))) or np.float32(1.0)
-        if self._half is None or self._half[0] != np.dtype(dtype):
-            c = np.abs(self.coeffs).max() or 1.0
-            b = np.abs(self.basis).max() or 1.0
-            self._half = (np.dtype(dtype), (self.coeffs / c).astype(dtype), (self.basis / b).astype(dtype), c * b)
+        key = "bfloat16" if dtype == "bfloat16" else np.dtype(dtype).name
+        if self._half is None or self._half[0] != key:
+            c = float(np.abs(self.coeffs).max()) or 1.0
+            b = float(np.abs(self.basis).max()) or 1.0
+            self._half = (key, _quantise(self.coeffs / c, key), _quantise(self.basis / b, key), c * b)
         _, coeffs, basis, cb = self._half
-        # every factor is at most 1 in magnitude, so the sums stay below N^2 (fp16's limit is 65504);
-        # the projected light is renormalised before the second product
-        proj = basis.T @ (light / scale).astype(dtype)
-        ps = np.float32(np.max(np.abs(proj.astype(np.float32)))) or np.float32(1.0)
-        out = (coeffs @ (proj.astype(np.float32) / ps).astype(dtype)).astype(np.float32)
-        return self.source.albedo * out * (scale * ps * np.float32(cb))
+        # the light in two parts, each with its own scale: the bright texels (a sun) and the rest.
+        # One scale for both would push a dim sky under half precision's smallest values whenever
+        # a sun 1e4 brighter shares the map (and a sun below the horizon leaves only the sky).
+        peak = float(np.max(np.abs(light))) or 1.0
+        bright = np.where(np.abs(light) > peak * 2.0 ** -8, light, np.float32(0))
+        proj = np.zeros((basis.shape[1], 3), np.float32)
+        for part in (bright, light - bright):
+            scale = float(np.max(np.abs(part)))
+            if scale > 0:  # products in fp32 (the accumulator), inputs in half
+                proj += (basis.T @ _quantise(part / np.float32(scale), key)) * np.float32(scale)
+        ps = float(np.max(np.abs(proj))) or 1.0
+        out = coeffs @ _quantise(proj / np.float32(ps), key)  # the layer's output, stored in half
+        return self.source.albedo * out * np.float32(ps * cb)
 
-    def _shade_bf16(self, light):
-        """The same normalised products in bfloat16 (torch; numpy has no bfloat16)."""
-        import torch
 
-        bf = torch.bfloat16
-        scale = float(np.max(np.abs(light))) or 1.0
-        c = float(np.abs(self.coeffs).max()) or 1.0
-        b = float(np.abs(self.basis).max()) or 1.0
-        proj = torch.from_numpy(self.basis / b).to(bf).T @ torch.from_numpy(light / scale).to(bf)
-        ps = float(proj.float().abs().max()) or 1.0
-        out = (torch.from_numpy(self.coeffs / c).to(bf) @ (proj.float() / ps).to(bf)).float().numpy()
-        return self.source.albedo * out * np.float32(scale * ps * c * b)
+def _quantise(x: np.ndarray, precision: str) -> np.ndarray:
+    """Round float32 values to float16 or bfloat16 and back (fp32 arrays holding half values)."""
+    x = np.ascontiguousarray(x, np.float32)
+    if precision == "float16":
+        return x.astype(np.float16).astype(np.float32)
+    if precision == "bfloat16":  # round to nearest even on the top 16 bits of the fp32 pattern
+        bits = x.view(np.uint32)
+        rounded = (bits + np.uint32(0x7FFF) + ((bits >> np.uint32(16)) & np.uint32(1))) & np.uint32(0xFFFF0000)
+        return rounded.view(np.float32)
+    raise InputError(f"unknown precision {precision!r}: float32, float16 or bfloat16")
 
 
 def encode_source(source, model: SceneModel, chunk: int = 2048) -> np.ndarray:

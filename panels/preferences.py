@@ -14,7 +14,7 @@ DEPENDENCIES = {
     "safetensors": "safetensors",
 }
 WHY = {
-    "embreex": "fast ray tracing for the bake (else mathutils BVHTree, ~10x slower)",
+    "embreex": "fast ray tracing for the bake (else mathutils BVHTree, about 30x slower)",
     "OpenEXR": "reading and writing EXR files",
     "torch": "training and neural inference",
     "safetensors": "model weights",

@@ -62,3 +62,26 @@ def test_denormal_texels_neither_poison_nor_shift_the_result():
     for precision in (np.float32, np.float16, "bfloat16"):
         out = shader.shade(tiny, precision)
         assert np.all(np.isfinite(out)) and np.abs(out).max() < 1e-36
+
+
+@settings(max_examples=25, deadline=None)
+@given(sun=st.floats(0.0, 6.0), sky=st.floats(-6.0, 0.0), up=st.booleans(),
+       precision=st.sampled_from(["float16", "bfloat16"]))
+def test_a_sun_and_a_sky_up_to_twelve_decades_apart(sun, sky, up, precision):
+    """A one-texel sun of 10^sun over a sky whose peak is 10^sky. With the sun overhead, up to
+    twelve decades apart; with the sun below the plane's horizon only the sky lights it, and the
+    sun is kept within four decades of it (beyond that, fp32's own cancellation of the invisible
+    sun exceeds the sky's light and there is nothing left to compare)."""
+    from nbf_addon import sphere
+
+    shader, light = _shader()
+    if not up:
+        sun = min(sun, sky + 4.0)
+    n = int(round(np.sqrt(len(light))))
+    texel = sphere.direction_to_texel(np.array([[0.0, 0.0, 1.0 if up else -1.0]]), n)[0]
+    mixed = light / np.float32(light.max()) * np.float32(10.0 ** sky)
+    mixed[texel] = np.float32(10.0 ** sun)
+    exact = shader.shade(mixed)
+    half = shader.shade(mixed, np.float16 if precision == "float16" else "bfloat16")
+    assert np.all(np.isfinite(half))
+    assert shade.relative_rmse(half, exact) < (0.01 if precision == "float16" else 0.03)
