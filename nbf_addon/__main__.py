@@ -68,10 +68,22 @@ def bake_default_scene(texture_size: int, direction_res: int, threads: int | Non
     return results
 
 
+def _output_folder(path: str) -> str:
+    """Create the output folder before any work, so a bad one fails at once with one line."""
+    try:
+        os.makedirs(path, exist_ok=True)
+    except OSError as e:
+        raise InputError(f"cannot write to {path}: {e.strerror or e}") from e
+    if not os.access(path, os.W_OK):
+        raise InputError(f"cannot write to {path}: permission denied")
+    return path
+
+
 def cmd_bake(a) -> int:
     if a.scene != "default":
         raise InputError(f"unknown scene {a.scene!r}: the command line bakes the embedded 'default' scene; "
                          "bake your own scenes in Blender (nbf.bake_transport)")
+    _output_folder(a.out)
     for result in bake_default_scene(a.texture_size, a.direction_res, a.threads):
         path = os.path.join(a.out, f"{result.object_name}.nbfbake.npz")
         result.save(path)
@@ -125,7 +137,7 @@ def cmd_demo(a) -> int:
     from . import neural
 
     equirect = _load_env(a.env)  # bad input fails before any work
-    os.makedirs(a.out, exist_ok=True)
+    _output_folder(a.out)
     t0 = time.perf_counter()
     bake = bake_default_scene(a.texture_size, a.direction_res, a.threads)[0]
     bake.save(os.path.join(a.out, f"{bake.object_name}.nbfbake.npz"))

@@ -341,6 +341,16 @@ def test_neural_shade_refuses_latents_of_another_model(blender):
         bpy.ops.nbf.shade()
     assert np.array_equal(pixels(bpy, "NBF_Plane"), before)  # the earlier result is intact
     assert bpy.ops.nbf.encode() == {'FINISHED'} and bpy.ops.nbf.shade() == {'FINISHED'}
+    # a truncated latent texture: a one-line error, the texture as it was
+    shaded = pixels(bpy, "NBF_Plane").copy()
+    latents = bpy.path.abspath(bpy.data.objects["Plane"].nbf.latent_file)
+    with open(latents, "rb") as f:
+        head = f.read(300)
+    with open(latents, "wb") as f:
+        f.write(head)
+    with pytest.raises(RuntimeError, match="cannot read"):
+        bpy.ops.nbf.shade()
+    assert np.array_equal(pixels(bpy, "NBF_Plane"), shaded)
 
 
 def test_neural_steps_explain_what_is_missing(blender):

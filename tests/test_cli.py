@@ -93,3 +93,29 @@ def test_train_encode_shade_neural(tmp_path):
     assert r.returncode == 0, r.stderr
     r = run("shade", bake, "--method", "NEURAL", "--model", model, "--latents", latents, "--out", str(tmp_path))
     assert r.returncode == 0 and "NEURAL" in r.stdout, r.stderr
+
+
+def test_neural_files_that_do_not_belong_are_refused_by_the_command_line(tmp_path):
+    assert run("bake", "--texture-size", "16", "--direction-res", "16", "--out", str(tmp_path)).returncode == 0
+    bake = str(tmp_path / "Plane.nbfbake.npz")
+    m1, m2, z = str(tmp_path / "m1.safetensors"), str(tmp_path / "m2.safetensors"), str(tmp_path / "z.exr")
+    assert run("train", bake, "--epochs", "2", "--out", m1).returncode == 0
+    assert run("train", bake, "--epochs", "3", "--out", m2).returncode == 0
+    assert run("encode", bake, "--model", m1, "--out", z).returncode == 0
+    cases = [(["--model", m2, "--latents", z], "encoded by another model")]
+    truncated = str(tmp_path / "t.exr")
+    with open(z, "rb") as f, open(truncated, "wb") as g:
+        g.write(f.read()[:200])
+    cases.append((["--model", m1, "--latents", truncated], "cannot read"))
+    for args, message in cases:
+        r = run("shade", bake, "--method", "NEURAL", *args, "--out", str(tmp_path))
+        lines = r.stderr.strip().splitlines()
+        assert r.returncode == 2 and len(lines) == 1 and message in lines[0], r.stderr
+
+
+def test_an_unwritable_output_folder_is_a_one_line_error(tmp_path):
+    blocker = tmp_path / "a-file"  # a file where a folder should be: unwritable even for root
+    blocker.write_text("")
+    r = run("bake", "--texture-size", "8", "--direction-res", "8", "--out", str(blocker / "sub"))
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 2 and len(lines) == 1 and "cannot write" in lines[0], r.stderr
