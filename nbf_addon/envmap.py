@@ -45,8 +45,10 @@ def read_exr(path: str) -> np.ndarray:
         raise InputError("the OpenEXR module is missing: install it from the NBF preferences") from e
     if not os.path.isfile(path):
         raise InputError(f"environment file not found: {path}")
+    from .io import quiet_stderr
+
     try:
-        with OpenEXR.File(path) as f:
+        with quiet_stderr(), OpenEXR.File(path) as f:
             channels = f.channels()
             if "RGB" in channels:
                 px = channels["RGB"].pixels

@@ -42,6 +42,24 @@ def atomic_path(path: str):
         raise
 
 
+@contextlib.contextmanager
+def quiet_stderr():
+    """Silence the C libraries' own messages on file descriptor 2 (OpenEXR prints its parse
+    errors there before Python sees them); the caller turns the failure into one line."""
+    try:
+        saved = os.dup(2)
+    except OSError:  # no descriptor 2 (some embedded hosts): nothing to silence
+        yield
+        return
+    try:
+        with open(os.devnull, "w") as null:
+            os.dup2(null.fileno(), 2)
+            yield
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+
+
 def atomic_savez(path: str, **arrays) -> None:
     with atomic_path(path) as tmp:
         with open(tmp, "wb") as f:

@@ -859,3 +859,16 @@ def test_unregister_stops_a_running_training_worker(blender, tmp_path):
         assert not worker.running and worker.proc.returncode in (130, -9)
     finally:
         ext.register()
+
+
+def test_a_truncated_environment_exr_is_a_clear_error_and_keeps_the_texture(blender, tmp_path):
+    bpy = blender
+    setup_scene(bpy)
+    assert bpy.ops.nbf.bake_transport() == {'FINISHED'} and bpy.ops.nbf.shade() == {'FINISHED'}
+    before = pixels(bpy, "NBF_Plane").copy()
+    broken = tmp_path / "sky.exr"
+    broken.write_bytes(open(envmap.bundled_hdri("forest"), "rb").read()[:4096])
+    bpy.context.scene.nbf.env_image = bpy.data.images.load(str(broken))
+    with pytest.raises(RuntimeError, match="sky.exr"):
+        bpy.ops.nbf.shade()
+    assert np.array_equal(pixels(bpy, "NBF_Plane"), before)

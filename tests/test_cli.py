@@ -119,3 +119,14 @@ def test_an_unwritable_output_folder_is_a_one_line_error(tmp_path):
     r = run("bake", "--texture-size", "8", "--direction-res", "8", "--out", str(blocker / "sub"))
     lines = r.stderr.strip().splitlines()
     assert r.returncode == 2 and len(lines) == 1 and "cannot write" in lines[0], r.stderr
+
+
+def test_a_truncated_environment_exr_is_a_one_line_error(tmp_path):
+    from nbf_addon import envmap
+
+    assert run("bake", "--texture-size", "8", "--direction-res", "8", "--out", str(tmp_path)).returncode == 0
+    broken = tmp_path / "sky.exr"
+    broken.write_bytes(open(envmap.bundled_hdri("forest"), "rb").read()[:4096])
+    r = run("shade", str(tmp_path / "Plane.nbfbake.npz"), "--env", str(broken), "--out", str(tmp_path))
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 2 and len(lines) == 1 and "cannot read sky.exr as OpenEXR" in lines[0], r.stderr
