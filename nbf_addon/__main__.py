@@ -121,6 +121,11 @@ def cmd_shade(a) -> int:
     model = neural.SceneModel.load(a.model) if a.model else None
     if model is not None and model.kind != "diffuse":
         raise InputError(f"{os.path.basename(a.model)} is a {model.kind} model: shade takes a diffuse one")
+    if model is not None:
+        cfg = dict(model.info.get("config", {}))
+        cfg["betas"] = tuple(cfg.get("betas", (0.5, 0.999)))
+        if model.source_hash != neural.source_key(bake, "diffuse", None, neural.FitConfig(**cfg)):
+            raise InputError(f"{os.path.basename(a.model)} was trained on another bake: train it again on this one")
     latents = neural.read_latents(a.latents, bake, model) if a.latents and model is not None else None
     t0 = time.perf_counter()
     radiance = shade_bake(bake, equirect, a.rotation, a.method, a.budget, model, latents)

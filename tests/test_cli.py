@@ -107,6 +107,14 @@ def test_neural_files_that_do_not_belong_are_refused_by_the_command_line(tmp_pat
     with open(z, "rb") as f, open(truncated, "wb") as g:
         g.write(f.read()[:200])
     cases.append((["--model", m1, "--latents", truncated], "cannot read"))
+    other = tmp_path / "other"
+    assert run("bake", "--texture-size", "16", "--direction-res", "16", "--threads", "1", "--out", str(other)).returncode == 0
+    r = run("shade", str(other / "Plane.nbfbake.npz"), "--method", "NEURAL", "--model", m1, "--out", str(tmp_path))
+    # the same scene baked again is the same transport: the model still fits it
+    assert r.returncode == 0, r.stderr
+    r = run("bake", "--texture-size", "24", "--direction-res", "16", "--out", str(other))
+    r = run("shade", str(other / "Plane.nbfbake.npz"), "--method", "NEURAL", "--model", m1, "--out", str(tmp_path))
+    assert r.returncode == 2 and "trained on another bake" in r.stderr, r.stderr
     for args, message in cases:
         r = run("shade", bake, "--method", "NEURAL", *args, "--out", str(tmp_path))
         lines = r.stderr.strip().splitlines()
