@@ -872,3 +872,18 @@ def test_a_truncated_environment_exr_is_a_clear_error_and_keeps_the_texture(blen
     with pytest.raises(RuntimeError, match="sky.exr"):
         bpy.ops.nbf.shade()
     assert np.array_equal(pixels(bpy, "NBF_Plane"), before)
+
+
+def test_selected_hidden_or_render_disabled_meshes_are_not_baked(blender):
+    bpy = blender
+    recv, occ = _neural_setup(bpy)
+    cube = occ[0]
+    cube.select_set(True)
+    cube.hide_render = True
+    assert bpy.ops.nbf.bake_neural_basis() == {'FINISHED'}
+    assert not cube.nbf.bake_file and recv[0].nbf.bake_file
+    assert _summary(bpy)["skipped"]["not_baked_hidden_or_render_disabled"] == [cube.name]
+    for o in bpy.context.scene.objects:
+        o.select_set(o == cube)
+    with pytest.raises(RuntimeError, match="hidden or disabled for rendering"):
+        bpy.ops.nbf.bake_transport()

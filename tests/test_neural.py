@@ -162,3 +162,15 @@ def test_a_pickle_disguised_as_a_model_is_refused_without_running_it(tmp_path):
         neural.SceneModel.load(str(path))
     assert neural.stored_source_key(str(path)) is None
     assert not marker.exists()  # safetensors parses a header, it never unpickles
+
+
+def test_an_exploding_loss_stops_and_keeps_the_last_checkpoint(bake, tmp_path):
+    ck = str(tmp_path / "ck.safetensors")
+    cfg = neural.FitConfig(epochs=5, hidden=32, features=8, checkpoint_every=1, explode_factor=1e-9)
+    # with this factor any loss after the first epoch counts as exploding: the mechanism, not the data
+    with pytest.raises(neural.TrainingDiverged, match="diverged at epoch 1"):
+        neural.fit(bake, config=cfg, checkpoint=ck)
+    from safetensors import safe_open
+
+    with safe_open(ck, framework="numpy") as f:
+        assert f.metadata()["epoch"] == "1"  # the last good checkpoint, from the epoch before
