@@ -335,8 +335,9 @@ def fit(source, kind: str = "diffuse", config: FitConfig | None = None, checkpoi
     resid = rows - z @ basis.T
     zscale = np.maximum(z.std(axis=0), 1e-6 * max(float(z.std(axis=0).max()), 1e-30)).astype(np.float32)
     rscale = float(np.sqrt(np.mean(resid.astype(np.float64) ** 2))) or 1.0
-    zt = torch.from_numpy(z / zscale)
-    rt = torch.from_numpy(resid / np.float32(rscale))
+    dev = torch.device("cuda" if torch.cuda.is_available() else "cpu")  # CUDA when there is one
+    zt = torch.from_numpy(z / zscale).to(dev)
+    rt = torch.from_numpy(resid / np.float32(rscale)).to(dev)
 
     width = [LATENT_SIZE] + [config.hidden] * config.layers
     mlp = []
@@ -345,9 +346,9 @@ def fit(source, kind: str = "diffuse", config: FitConfig | None = None, checkpoi
         bound = 1.0 / width[i] if i == 0 else math.sqrt(6.0 / width[i]) / config.w0  # SIREN
         torch.nn.init.uniform_(lin.weight, -bound, bound)
         torch.nn.init.uniform_(lin.bias, -bound, bound)
-        mlp.append(lin)
-    head = torch.nn.Linear(config.hidden, config.features)
-    phi = torch.nn.Parameter(torch.zeros(n * n, config.features))  # starts exactly at PCA
+        mlp.append(lin.to(dev))
+    head = torch.nn.Linear(config.hidden, config.features).to(dev)
+    phi = torch.nn.Parameter(torch.zeros(n * n, config.features, device=dev))  # starts exactly at PCA
     params = [p for m in mlp + [head] for p in m.parameters()] + [phi]
     opt = torch.optim.Adam(params, lr=config.lr, betas=config.betas)
 
@@ -364,9 +365,9 @@ def fit(source, kind: str = "diffuse", config: FitConfig | None = None, checkpoi
     def snapshot():
         """Weights, Adam moments, epoch and history at an epoch boundary (what a checkpoint holds:
         a cancel mid-epoch saves the last boundary, so a resumed run replays no batch)."""
-        moments = {i: {k: v.detach().clone() for k, v in opt.state[p].items()} for i, p in enumerate(params)
+        moments = {i: {k: v.detach().cpu().clone() for k, v in opt.state[p].items()} for i, p in enumerate(params)
                    if p in opt.state}
-        return [p.detach().clone() for p in params], moments, epoch, list(history)
+        return [p.detach().cpu().clone() for p in params], moments, epoch, list(history)
 
     def save(state):
         if checkpoint:
@@ -387,7 +388,7 @@ def fit(source, kind: str = "diffuse", config: FitConfig | None = None, checkpoi
             if cancelled is not None and cancelled():
                 save(boundary)
                 raise Cancelled(f"training cancelled at epoch {epoch}" + (f"; it resumes from {checkpoint}" if checkpoint else ""))
-            idx = perm[a:a + config.batch]
+            idx = perm[a:a + config.batch].to(dev)
             loss = torch.mean((forward(zt[idx]) - rt[idx]) ** 2)
             value = float(loss.detach())
             if not math.isfinite(value) or (history and value > config.explode_factor * max(history[0], 1e-12)):
@@ -409,12 +410,12 @@ def fit(source, kind: str = "diffuse", config: FitConfig | None = None, checkpoi
             progress({"epoch": epoch, "epochs": config.epochs, "fraction": epoch / config.epochs,
                       "loss": history[-1], "relative_residual": left(history[-1]),
                       "seconds": round(time.perf_counter() - t0, 2)})
-    layers = [(m.weight.detach().numpy().copy(), m.bias.detach().numpy().copy()) for m in mlp]
-    layers.append((head.weight.detach().numpy().copy(), head.bias.detach().numpy().copy()))
+    layers = [(m.weight.detach().cpu().numpy().copy(), m.bias.detach().cpu().numpy().copy()) for m in mlp]
+    layers.append((head.weight.detach().cpu().numpy().copy(), head.bias.detach().cpu().numpy().copy()))
     info = {"epochs": epoch, "rows": int(rows_n), "pca_relative_residual": left(1.0),
             "relative_residual": left(history[-1]) if history else None,
             "fit_seconds": round(time.perf_counter() - t0, 2), "config": asdict(config)}
-    return SceneModel(n, kind, basis, zscale, layers, (phi.detach().numpy() * np.float32(rscale)).copy(), config.w0,
+    return SceneModel(n, kind, basis, zscale, layers, (phi.detach().cpu().numpy() * np.float32(rscale)).copy(), config.w0,
                       source_hash, info)
 
 
@@ -446,10 +447,10 @@ def _load_fit_checkpoint(path, run_key, params, opt):
         return 0, []
     with torch.no_grad():
         for i, p in enumerate(params):
-            p.copy_(t[f"param{i}"])
+            p.copy_(t[f"param{i}"].to(p.device))
             if f"opt{i}.exp_avg" in t:
-                opt.state[p] = {"step": t[f"opt{i}.step"], "exp_avg": t[f"opt{i}.exp_avg"],
-                                "exp_avg_sq": t[f"opt{i}.exp_avg_sq"]}
+                opt.state[p] = {"step": t[f"opt{i}.step"], "exp_avg": t[f"opt{i}.exp_avg"].to(p.device),
+                                "exp_avg_sq": t[f"opt{i}.exp_avg_sq"].to(p.device)}
     return int(meta["epoch"]), json.loads(meta["history"])
 
 
