@@ -90,6 +90,14 @@ def cycles_rebake(size: int, samples_list, env: str = "night", rotation=(0.5, -0
                      "rel_rmse_vs_reference": relative_rmse(out, exact)})
         if name.startswith("NEURAL"):
             rows[-1]["precompute_s"] = fit_s
+            # what a rotation drag costs: the fast rotated light (the live pass) and the relight
+            fast = envmap.FastRotation(img, n)
+            rot = sphere.euler_xyz_matrix(rotation)
+            fast_out = shader.shade(fast.light(rot))
+            rows.append({"method": f"{name} + fast rotation",
+                         "seconds": bench.median_ms(lambda: shader.shade(fast.light(rot))) / 1e3,
+                         "rel_rmse_vs_converged": relative_rmse(fast_out[inner], conv[inner]),
+                         "rel_rmse_vs_reference": relative_rmse(fast_out, exact)})
     out = {"texture_size": size, "env": env, "rotation": list(rotation), "direction_res": n, "rows": rows}
     if bench._have_torch():
         out["one_click"] = one_click_against_cycles(converged, env, rotation, size, neural_epochs)

@@ -164,7 +164,12 @@ class FastRotation:
     nbf.shade use the exact `equirect_to_octahedral`.
     """
 
-    def __init__(self, equirect, n: int, oversample: int = 4, bright_fraction: float = 1 / 256):
+    def __init__(self, equirect, n: int, oversample: int | None = None, bright_fraction: float = 1 / 256):
+        # 4x4 lookups a texel up to 32^2, 2x2 from 64^2 on: at 64^2 that is 1 ms a rotation
+        # instead of 3.5, for a shading error against the exact resample of about 1% instead of
+        # 0.4% on the training HDRIs (the render and Shade still use the exact resample)
+        if oversample is None:
+            oversample = 4 if n <= 32 else 2
         self.n = n
         self.fine_n = n * oversample
         fine = equirect_to_octahedral(equirect, self.fine_n)
