@@ -336,9 +336,27 @@ class _Modal:
         context.scene.nbf.progress = 0.0
         common.redraw(context)
 
+    def _stop(self, context):
+        """Everything a stopped run must release (the timer, the worker; subclasses add theirs)."""
+        self._end(context)
+
     def cancel(self, context):
         """Blender drops the modal (a file load, quit): stop the worker, remove the timer."""
-        self._end(context)
+        self._stop(context)
+
+    def modal(self, context, event):
+        if event.type == 'Z' and (event.ctrl or event.oskey):
+            return {'RUNNING_MODAL'}  # no undo under a running job: its objects must stay
+        try:
+            return self._modal(context, event)
+        except (InputError, Cancelled) as e:
+            self._stop(context)
+            self.report({'ERROR'} if isinstance(e, InputError) else {'WARNING'}, str(e))
+            return {'CANCELLED'}
+        except Exception as e:  # noqa: BLE001 - the timer, bake threads and the worker never stay behind
+            self._stop(context)
+            self.report({'ERROR'}, f"{self.bl_label} stopped ({type(e).__name__}: {e}); earlier results are intact")
+            return {'CANCELLED'}
 
     def _cancelling(self, context) -> bool:
         """Esc was pressed: True while the worker is still stopping (the UI stays responsive)."""
@@ -411,20 +429,6 @@ class NBF_OT_train(_Modal, bpy.types.Operator):
             return self.execute(context)
         self._index, self._worker, self._done, self._t0 = 0, None, [], time.perf_counter()
         return self._start(context, "Training")
-
-    def modal(self, context, event):
-        if event.type == 'Z' and (event.ctrl or event.oskey):
-            return {'RUNNING_MODAL'}
-        try:
-            return self._modal(context, event)
-        except (InputError, Cancelled) as e:
-            self._end(context)
-            self.report({'ERROR'} if isinstance(e, InputError) else {'WARNING'}, str(e))
-            return {'CANCELLED'}
-        except Exception as e:  # noqa: BLE001 - the timer and the worker must never be left behind
-            self._end(context)
-            self.report({'ERROR'}, f"Train stopped ({type(e).__name__}: {e}); earlier models are intact")
-            return {'CANCELLED'}
 
     def _modal(self, context, event):
         if event.type == 'ESC' and self._worker is not None:
@@ -620,23 +624,6 @@ class NBF_OT_bake_neural_basis(_Modal, bpy.types.Operator):
         for _, job in self._jobs:
             job.close()
         self._end(context)
-
-    def modal(self, context, event):
-        if event.type == 'Z' and (event.ctrl or event.oskey):
-            return {'RUNNING_MODAL'}
-        try:
-            return self._modal(context, event)
-        except (InputError, Cancelled) as e:
-            self._stop(context)
-            self.report({'ERROR'} if isinstance(e, InputError) else {'WARNING'}, str(e))
-            return {'CANCELLED'}
-        except Exception as e:  # noqa: BLE001 - the timer, the bake threads and the worker never stay behind
-            self._stop(context)
-            self.report({'ERROR'}, f"Bake Neural Basis stopped ({type(e).__name__}: {e}); earlier results are intact")
-            return {'CANCELLED'}
-
-    def cancel(self, context):
-        self._stop(context)
 
     def _modal(self, context, event):
         cancelled = "Bake Neural Basis cancelled; finished steps are kept and the next run resumes"

@@ -16,9 +16,10 @@ def point_samples(points, normals):
                         uv=np.zeros((n, 2), np.float32), skipped_faces=0)
 
 
-def quad(half, z):
+def quad(half, z, flip=False):
     v = np.array([[-half, -half, z], [half, -half, z], [half, half, z], [-half, half, z]], float)
-    return v[[[0, 1, 2], [0, 2, 3]]]
+    tris = v[[[0, 1, 2], [0, 2, 3]]]
+    return tris[:, ::-1] if flip else tris
 
 
 def bake(samples, tris, n, **kw):

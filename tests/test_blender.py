@@ -245,24 +245,31 @@ def test_hidden_objects_do_not_occlude(blender):
     assert px.std(axis=0).max() < 1e-3 * px.mean()  # no shadows left: uniform plane
 
 
+def glossy_half(bpy, plane, roughness=None):
+    """A scene camera, and the plane's second triangle a GGX Glossy BSDF seen from it."""
+    cam = bpy.data.objects.new("Camera", bpy.data.cameras.new("Camera"))
+    bpy.context.scene.collection.objects.link(cam)
+    cam.location = (0.0, -5.0, 3.0)
+    bpy.context.scene.camera = cam
+    shiny = bpy.data.materials.new("shiny")
+    shiny.use_nodes = True
+    nt = shiny.node_tree
+    nt.nodes.remove(nt.nodes["Principled BSDF"])
+    node = nt.nodes.new("ShaderNodeBsdfGlossy")
+    node.distribution = 'GGX'
+    if roughness is not None:
+        node.inputs["Roughness"].default_value = roughness
+    nt.links.new(node.outputs["BSDF"], nt.nodes["Material Output"].inputs["Surface"])
+    plane.data.materials.append(shiny)
+    plane.data.polygons[1].material_index = 1
+    return node
+
+
 def _neural_setup(bpy, glossy=False):
     recv, occ = setup_scene(bpy, size=16, n=16)
     bpy.context.scene.nbf.train_epochs = 3
     if glossy:  # half the plane a GGX Glossy BSDF seen from a camera: the TPI path
-        cam = bpy.data.objects.new("Camera", bpy.data.cameras.new("Camera"))
-        bpy.context.scene.collection.objects.link(cam)
-        cam.location = (0.0, -5.0, 3.0)
-        bpy.context.scene.camera = cam
-        shiny = bpy.data.materials.new("shiny")
-        shiny.use_nodes = True
-        nt = shiny.node_tree
-        nt.nodes.remove(nt.nodes["Principled BSDF"])
-        node = nt.nodes.new("ShaderNodeBsdfGlossy")
-        node.distribution = 'GGX'
-        node.inputs["Roughness"].default_value = 0.5
-        nt.links.new(node.outputs["BSDF"], nt.nodes["Material Output"].inputs["Surface"])
-        recv[0].data.materials.append(shiny)
-        recv[0].data.polygons[1].material_index = 1
+        glossy_half(bpy, recv[0], roughness=0.5)
     return recv, occ
 
 
@@ -611,19 +618,7 @@ def test_glossy_and_diffuse_slots_on_one_mesh(blender):
 
     shade_op = conftest.extension_module().operators.shade
     plane = recv[0]
-    cam = bpy.data.objects.new("Camera", bpy.data.cameras.new("Camera"))
-    bpy.context.scene.collection.objects.link(cam)
-    cam.location = (0.0, -5.0, 3.0)
-    bpy.context.scene.camera = cam
-    shiny = bpy.data.materials.new("shiny")
-    shiny.use_nodes = True
-    nt = shiny.node_tree
-    nt.nodes.remove(nt.nodes["Principled BSDF"])
-    glossy = nt.nodes.new("ShaderNodeBsdfGlossy")
-    glossy.distribution = 'GGX'
-    nt.links.new(glossy.outputs["BSDF"], nt.nodes["Material Output"].inputs["Surface"])
-    plane.data.materials.append(shiny)
-    plane.data.polygons[1].material_index = 1
+    glossy_half(bpy, plane)
     shade_op._GLOSSY.clear()
     assert bpy.ops.nbf.bake_transport() == {'FINISHED'}
     assert bpy.ops.nbf.shade() == {'FINISHED'}
@@ -634,7 +629,7 @@ def test_glossy_and_diffuse_slots_on_one_mesh(blender):
     px = pixels(bpy, "NBF_Plane")[bake.texel_index, :3]
     assert px[diffuse_texels].max() > 0 and px[~diffuse_texels].max() > 0
     # moving the camera changes the glossy texels only
-    cam.location = (3.0, 2.0, 3.0)
+    bpy.context.scene.camera.location = (3.0, 2.0, 3.0)
     bpy.ops.nbf.shade()
     moved = pixels(bpy, "NBF_Plane")[bake.texel_index, :3]
     assert np.allclose(moved[diffuse_texels], px[diffuse_texels])

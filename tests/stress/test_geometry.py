@@ -1,29 +1,14 @@
 """Thin geometry, back faces and grazing angles (docs/robustness.md)."""
 import numpy as np
 
-from nbf_addon import envmap, sphere
-from nbf_addon.bake import BakeJob, ray_offset
-from nbf_addon.raster import TexelSamples
+from nbf_addon import sphere
+from nbf_addon.bake import ray_offset
 from nbf_addon.shade import ReferenceShader
-
-
-def point_samples(points, normals):
-    n = len(points)
-    return TexelSamples(size=max(1, int(np.ceil(np.sqrt(n)))), texel_index=np.arange(n), triangle=np.zeros(n, int),
-                        barycentric=np.zeros((n, 3)), position=np.asarray(points, float),
-                        normal=np.asarray(normals, np.float32), geometric_normal=np.asarray(normals, np.float32),
-                        uv=np.zeros((n, 2), np.float32), skipped_faces=0)
-
-
-def quad(half, z, flip=False):
-    v = np.array([[-half, -half, z], [half, -half, z], [half, half, z], [-half, half, z]], float)
-    tris = v[[[0, 1, 2], [0, 2, 3]]]
-    return tris[:, ::-1] if flip else tris
+from tests.test_bake import bake as _bake, point_samples, quad  # the bake tests' own helpers
 
 
 def bake(samples, tris, n=16):
-    albedo = np.full((len(samples.texel_index), 3), 0.8, np.float32)
-    return BakeJob(samples, np.asarray(tris, np.float32), albedo, n).run()
+    return _bake(samples, tris, n)
 
 
 def test_a_thin_slab_neither_leaks_nor_shadows_itself():
