@@ -23,23 +23,48 @@ def roughness_floor(n: int) -> float:
     return float(np.sqrt(np.sqrt(sphere.texel_solid_angle(n))))
 
 
-def smith_lambda(cos_theta, alpha2):
-    c2 = np.clip(cos_theta, 1e-7, 1.0) ** 2
-    return 0.5 * (-1.0 + np.sqrt(1.0 + alpha2 * (1.0 - c2) / c2))
-
-
 def ggx_slice_cos(dirs, normals, views, roughness):
-    """rho(w, wo) max(0, n.w) for every direction w (D,3) and texel (normals, views (m,3); roughness (m,))."""
-    alpha2 = (np.maximum(np.asarray(roughness, np.float64), 1e-3) ** 4)[:, None]
-    cos_i = normals @ dirs.T  # (m, D)
+    """rho(w, wo) max(0, n.w) for every direction w (D,3) and texel (normals, views (m,3); roughness (m,)),
+    (m, D) float32.
+
+    The half vector is never formed: n.h = (n.w + n.wo) / |w + wo| with |w + wo|^2 = |w|^2 + |wo|^2
+    + 2 w.wo, so the cosines come from matrix products and the rest is elementwise on (m, D), in
+    place and in float32. Only |w + wo|^2 is summed in float64: it cancels when a grazing light
+    faces a grazing view."""
+    f32 = np.float32
+    dirs64, views64 = np.asarray(dirs, np.float64), np.asarray(views, np.float64)
+    dirs, normals, views = dirs64.astype(f32), np.asarray(normals, f32), views64.astype(f32)
+    a2 = (np.maximum(np.asarray(roughness, f32), f32(1e-3)) ** 4)[:, None]
     cos_o = np.einsum("mc,mc->m", normals, views)[:, None]
-    h = dirs[None, :, :] + views[:, None, :]
-    h /= np.maximum(np.linalg.norm(h, axis=2, keepdims=True), 1e-12)
-    cos_h = np.einsum("mdc,mc->md", h, normals)
-    d = alpha2 / (np.pi * (cos_h ** 2 * (alpha2 - 1.0) + 1.0) ** 2)
-    g2 = 1.0 / (1.0 + smith_lambda(cos_i, alpha2) + smith_lambda(np.broadcast_to(cos_o, cos_i.shape), alpha2))
-    rho_cos = d * g2 / (4.0 * np.maximum(cos_o, 1e-6))  # the (n.w) of rho's denominator cancels the cosine
-    return np.where((cos_i > 0) & (cos_o > 0), rho_cos, 0.0)
+    cos_i = normals @ dirs.T  # (m, D)
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        s = views64 @ dirs64.T
+        s *= 2.0
+        s += np.einsum("dc,dc->d", dirs64, dirs64)[None, :] + np.einsum("mc,mc->m", views64, views64)[:, None]
+        h = s.astype(f32)
+        np.sqrt(h, out=h)
+        np.divide(cos_i + cos_o, h, out=h)  # n.h
+        h *= h
+        h *= a2 - f32(1.0)
+        h += f32(1.0)  # D's denominator 1 - (n.h)^2 (1 - alpha^2)
+        h *= h
+        # G2's 1 + Lambda_i + Lambda_o, times 2, with Lambda(x) = (sqrt(1 + alpha^2 (1/x^2 - 1)) - 1) / 2
+        co2 = np.maximum(cos_o, f32(1e-7)) ** 2
+        lam_o = np.sqrt(f32(1.0) + a2 * (f32(1.0) / co2 - f32(1.0)))
+        lam = np.maximum(cos_i, f32(1e-7))
+        lam *= lam
+        np.divide(f32(1.0), lam, out=lam)
+        lam -= f32(1.0)
+        lam *= a2
+        lam += f32(1.0)
+        np.sqrt(lam, out=lam)
+        lam += lam_o
+        # rho cos = D G2 / (4 n.wo) = alpha^2 / (2 pi den^2 lam n.wo): rho's (n.w) cancels the cosine
+        lam *= h
+        lam *= f32(2.0 * np.pi) * np.maximum(cos_o, f32(1e-6))
+        out = np.divide(a2, lam, out=lam)
+    out[(cos_i <= 0) | (cos_o <= 0)] = 0.0
+    return out
 
 
 class GlossyReferenceShader:
@@ -57,20 +82,25 @@ class GlossyReferenceShader:
         self.camera_position = tuple(float(c) for c in camera_position)
         views = np.asarray(self.camera_position) - bake.position[self.active].astype(np.float64)
         self.views = views / np.maximum(np.linalg.norm(views, axis=1, keepdims=True), 1e-12)
-        self.dirs = sphere.texel_directions(self.n).astype(np.float64)
+        self.dirs = sphere.texel_directions(self.n)
         self.chunk = chunk
-        # for a fixed camera the product V rho cos is a matrix: held when it fits, so a relight is one product
+        # for a fixed camera the product V rho cos is a matrix: held when it fits, so a relight is one
+        # product. Built at the first shade(): a one-pass user (an encode toward a new view) streams
+        # the rows instead and never pays for the 4 bytes per entry.
         self.matrix = None
-        if len(self.active) * self.n ** 2 <= max_entries:
-            self.matrix = np.concatenate([self._rows(a) for a in range(0, len(self.active), chunk)]
-                                         or [np.zeros((0, self.n ** 2), np.float32)])
+        self._fits = len(self.active) * self.n ** 2 <= max_entries
 
-    def _rows(self, a: int) -> np.ndarray:
-        idx = self.active[a:a + self.chunk]
-        b = ggx_slice_cos(self.dirs, self.bake.normal[idx].astype(np.float64), self.views[a:a + self.chunk],
-                          self.roughness[idx])
-        vis = np.unpackbits(self.bake.visibility_bits[idx], axis=1, count=self.n * self.n)
-        return (vis * b).astype(np.float32)
+    def rows(self, start: int = 0, stop: int | None = None) -> np.ndarray:
+        """V rho cos of the active texels start..stop, (stop - start, N^2) float32."""
+        stop = len(self.active) if stop is None else min(stop, len(self.active))
+        out = np.empty((max(0, stop - start), self.n ** 2), np.float32)
+        for a in range(start, stop, self.chunk):
+            b = min(stop, a + self.chunk)
+            idx = self.active[a:b]
+            rows = ggx_slice_cos(self.dirs, self.bake.normal[idx], self.views[a:b], self.roughness[idx])
+            rows *= np.unpackbits(self.bake.visibility_bits[idx], axis=1, count=self.n * self.n)
+            out[a - start:b - start] = rows
+        return out
 
     def shade(self, light: np.ndarray) -> np.ndarray:
         light = np.asarray(light, np.float64)
@@ -78,11 +108,14 @@ class GlossyReferenceShader:
             raise InputError(f"light map has shape {light.shape}, the bake needs ({self.n * self.n}, 3)")
         out = np.zeros((self.bake.n_texels, 3), np.float32)
         weighted = (light * sphere.texel_solid_angle(self.n)).astype(np.float32)
+        if self.matrix is None and self._fits:
+            self.matrix = self.rows()
         if self.matrix is not None:
             out[self.active] = self.matrix @ weighted
         else:
-            for a in range(0, len(self.active), self.chunk):
-                out[self.active[a:a + self.chunk]] = self._rows(a) @ weighted
+            step = 16 * self.chunk
+            for a in range(0, len(self.active), step):
+                out[self.active[a:a + step]] = self.rows(a, a + step) @ weighted
         return out * self.tint
 
 
@@ -103,9 +136,7 @@ class GlossyTransport:
         stop = self.n_texels if stop is None else stop
         if self.glossy.matrix is not None:
             return self.glossy.matrix[start:stop].astype(dtype, copy=False)
-        rows = [self.glossy._rows(a)[: min(stop, a + self.glossy.chunk) - a]
-                for a in range(start, stop, self.glossy.chunk)]
-        return np.concatenate(rows).astype(dtype, copy=False) if rows else np.zeros((0, self.direction_res ** 2), dtype)
+        return self.glossy.rows(start, stop).astype(dtype, copy=False)
 
     def scatter(self, radiance: np.ndarray) -> np.ndarray:
         out = np.zeros((self.glossy.bake.n_texels, 3), np.float32)

@@ -89,3 +89,38 @@ def test_uv_borders_are_dilated_without_touching_covered_texels_or_alpha():
     assert ring.sum() > 0
     assert np.all(tex[ring, :3] >= 1) and np.all(tex[ring, :3] <= 2)  # means of neighbours in [1, 2]
     assert np.all(tex[~grow(covered, 2), :3] == 0)
+
+
+def _ggx_rho_cos_written_out(w, n, wo, roughness):
+    """GGX rho(w, wo) (n.w) as the textbook writes it, one direction at a time in float64: the half
+    vector normalised, D, and the height-correlated Smith G2 over 4 (n.w)(n.wo)."""
+    a2 = max(roughness, 1e-3) ** 4
+    ci, co = float(n @ w), float(n @ wo)
+    if ci <= 0 or co <= 0:
+        return 0.0
+    h = (w + wo) / np.linalg.norm(w + wo)
+    d = a2 / (np.pi * ((n @ h) ** 2 * (a2 - 1) + 1) ** 2)
+
+    def lam(c):
+        return 0.5 * (-1 + np.sqrt(1 + a2 * (1 - c * c) / (c * c)))
+    return d / (1 + lam(ci) + lam(co)) / (4 * ci * co) * ci
+
+
+def test_ggx_slice_equals_the_textbook_formula_to_float32_precision():
+    from nbf_addon.glossy import ggx_slice_cos, roughness_floor
+
+    rng = np.random.default_rng(7)
+    d = sphere.texel_directions(32).astype(np.float64)
+    m = 40
+    n = rng.normal(size=(m, 3))
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    wo = rng.normal(size=(m, 3))
+    wo[:5] = n[:5] * 0.01 + np.cross(n[:5], [0.0, 0.0, 1.0])  # grazing views
+    wo /= np.linalg.norm(wo, axis=1, keepdims=True)
+    r = rng.uniform(roughness_floor(128), 1.0, m)
+    got = ggx_slice_cos(d, n, wo, r)
+    assert got.dtype == np.float32 and np.isfinite(got).all()
+    for i in range(m):
+        want = np.array([_ggx_rho_cos_written_out(w, n[i], wo[i], r[i]) for w in d])
+        assert np.array_equal(got[i] > 0, want > 0)
+        assert np.max(np.abs(got[i] - want)) <= 1e-3 * want.max()
