@@ -420,6 +420,10 @@ class NBF_OT_train(_Modal, bpy.types.Operator):
     def invoke(self, context, event):
         if bpy.app.background or context.window is None:
             return self.execute(context)
+        return self._begin(context)
+
+    def _begin(self, context):
+        """The modal run's start: plan, then the timer (modal() does the rest, one tick at a time)."""
         try:
             self._todo, self._skipped = train_plan(context, common.selected_meshes(context))
         except InputError as e:
@@ -612,6 +616,9 @@ class NBF_OT_bake_neural_basis(_Modal, bpy.types.Operator):
     def invoke(self, context, event):
         if bpy.app.background or context.window is None:
             return self.execute(context)
+        return self._begin(context)
+
+    def _begin(self, context):
         try:
             self._setup(context)
         except InputError as e:
@@ -645,9 +652,9 @@ class NBF_OT_bake_neural_basis(_Modal, bpy.types.Operator):
             if self._bake_index < len(self._jobs):
                 job = self._jobs[self._bake_index][1]
                 job.step()
+                self._progress(context, 0.2 * (self._bake_index + job.progress) / max(1, len(self._jobs)))
                 if job.done:
                     self._bake_index += 1
-                self._progress(context, 0.2 * (self._bake_index + job.progress) / max(1, len(self._jobs)))
                 return {'RUNNING_MODAL'}
             self._after_bake(context)
             self._stage = "train"

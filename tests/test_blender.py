@@ -410,6 +410,181 @@ def test_training_worker_cancels_keeping_a_checkpoint_and_resumes(blender, tmp_p
         worker.finished()
 
 
+# ---------------------------------------------------------------- the modal (interactive) runs
+class _WindowManager:
+    """Stands in for the window manager of a UI session: timers, the modal handler, the progress bar."""
+
+    def __init__(self):
+        self.timers, self.handlers, self.progress, self.open_bars = [], [], [], 0
+
+    def event_timer_add(self, step, window=None):
+        self.timers.append(object())
+        return self.timers[-1]
+
+    def event_timer_remove(self, timer):
+        self.timers.remove(timer)
+
+    def modal_handler_add(self, op):
+        self.handlers.append(op)
+
+    def progress_begin(self, low, high):
+        self.open_bars += 1
+
+    def progress_update(self, value):
+        self.progress.append(value)
+
+    def progress_end(self):
+        self.open_bars -= 1
+
+
+class _UIContext:
+    """bpy.context with a window manager and no screen: what a modal operator sees in the UI."""
+
+    def __init__(self, bpy):
+        self._bpy, self.window_manager, self.window, self.screen = bpy, _WindowManager(), None, None
+
+    def __getattr__(self, name):
+        return getattr(self._bpy.context, name)
+
+
+def _modal_instance(op_class):
+    """The operator's own methods on a plain object, so its modal() can be driven tick by tick
+    (background Blender has no event loop: invoke() runs execute() there)."""
+    import conftest
+
+    base = conftest.extension_module().operators.neural._Modal
+    methods = {k: v for k, v in vars(op_class).items() if callable(v) and not k.startswith("__")}
+    reports = []
+    methods.update(bl_label=op_class.bl_label, reports=reports,
+                   report=lambda self, kind, message: reports.append((set(kind), message)))
+    return type("Driven" + op_class.__name__, (base,), methods)()
+
+
+def _event(kind, ctrl=False):
+    import types
+
+    return types.SimpleNamespace(type=kind, ctrl=ctrl, oskey=False)
+
+
+def _tick(op, ctx, until, seconds=180):
+    """TIMER events until `until(result)`; the last result."""
+    import time
+
+    end = time.monotonic() + seconds
+    while True:
+        result = op.modal(ctx, _event('TIMER'))
+        if until(result):
+            return result
+        assert result == {'RUNNING_MODAL'} and time.monotonic() < end, (result, op.reports)
+        time.sleep(0.02)
+
+
+def _assert_released(bpy, ctx):
+    assert ctx.window_manager.timers == [] and ctx.window_manager.open_bars == 0
+    assert bpy.context.scene.nbf.busy == ""
+
+
+def test_modal_train_runs_to_the_end_with_progress(blender):
+    bpy = blender
+    recv, _ = _neural_setup(bpy)
+    assert bpy.ops.nbf.bake_transport() == {'FINISHED'}
+    ctx = _UIContext(bpy)
+    op = _modal_instance(bpy.types.NBF_OT_train)
+    assert op._begin(ctx) == {'RUNNING_MODAL'}
+    assert ctx.window_manager.handlers == [op] and len(ctx.window_manager.timers) == 1
+    assert "Esc" in bpy.context.scene.nbf.busy
+    assert bpy.types.NBF_OT_train.poll(bpy.context) is False  # one NBF job at a time
+    # an event other than the timer passes through; Ctrl+Z is swallowed (no undo under a job)
+    assert op.modal(ctx, _event('MOUSEMOVE')) == {'PASS_THROUGH'}
+    assert op.modal(ctx, _event('Z', ctrl=True)) == {'RUNNING_MODAL'}
+    assert _tick(op, ctx, lambda r: r != {'RUNNING_MODAL'}) == {'FINISHED'}
+    progress = ctx.window_manager.progress
+    assert progress and progress == sorted(progress) and 0 <= progress[0] and progress[-1] <= 1
+    assert op.reports[-1][0] == {'INFO'} and op.reports[-1][1].startswith("Trained 1")
+    assert os.path.isfile(bpy.path.abspath(recv[0].nbf.model_file))
+    _assert_released(bpy, ctx)
+
+
+def test_modal_train_esc_stops_the_worker_keeps_a_checkpoint_and_train_resumes(blender):
+    bpy = blender
+    recv, _ = _neural_setup(bpy)
+    sc = bpy.context.scene
+    sc.nbf.train_epochs = 400
+    assert bpy.ops.nbf.bake_transport() == {'FINISHED'}
+    ctx = _UIContext(bpy)
+    op = _modal_instance(bpy.types.NBF_OT_train)
+    assert op._begin(ctx) == {'RUNNING_MODAL'}
+    _tick(op, ctx, lambda r: op._worker is not None and op._worker.seen)  # the first epoch has run
+    worker = op._worker
+    states = [op.modal(ctx, _event('ESC'))]
+    states += [_tick(op, ctx, lambda r: r != {'RUNNING_MODAL'} or worker.running)]
+    if worker.running:  # still stopping: the UI stays responsive, the panel says so
+        assert "Cancelling" in sc.nbf.busy
+        states.append(_tick(op, ctx, lambda r: r != {'RUNNING_MODAL'}))
+    assert states[-1] == {'CANCELLED'} and not worker.running
+    assert op.reports[-1][0] == {'WARNING'} and "resumes" in op.reports[-1][1]
+    _assert_released(bpy, ctx)
+    out = op._todo[0][4]
+    assert os.path.isfile(out + ".checkpoint") and not os.path.exists(out)
+    assert not recv[0].nbf.model_file
+    sc.nbf.train_epochs = 400
+    assert bpy.ops.nbf.train() == {'FINISHED'}  # resumes from the checkpoint and finishes
+    assert os.path.isfile(out)
+
+
+def test_modal_train_dropped_by_blender_stops_its_worker(blender):
+    bpy = blender
+    _neural_setup(bpy)
+    bpy.context.scene.nbf.train_epochs = 400
+    assert bpy.ops.nbf.bake_transport() == {'FINISHED'}
+    ctx = _UIContext(bpy)
+    op = _modal_instance(bpy.types.NBF_OT_train)
+    op._begin(ctx)
+    _tick(op, ctx, lambda r: op._worker is not None)
+    worker = op._worker
+    op.cancel(ctx)  # what Blender calls when it drops a modal operator (a file load, quitting)
+    assert not worker.running
+    _assert_released(bpy, ctx)
+
+
+def test_modal_bake_neural_basis_runs_every_stage(blender):
+    bpy = blender
+    recv, _ = _neural_setup(bpy)
+    ctx = _UIContext(bpy)
+    op = _modal_instance(bpy.types.NBF_OT_bake_neural_basis)
+    assert op._begin(ctx) == {'RUNNING_MODAL'}
+    stages = []
+    _tick(op, ctx, lambda r: stages.append(op._stage) or r != {'RUNNING_MODAL'})
+    assert [s for i, s in enumerate(stages) if i == 0 or stages[i - 1] != s] == ["bake", "train", "finish"]
+    assert op.reports[-1][0] == {'INFO'} and "trained 1" in op.reports[-1][1]
+    progress = ctx.window_manager.progress
+    assert progress == sorted(progress) and progress[-1] <= 1
+    for prop in ("bake_file", "model_file", "latent_file"):
+        assert os.path.isfile(bpy.path.abspath(getattr(recv[0].nbf, prop))), prop
+    assert bpy.data.images.get("NBF_Plane") is not None
+    _assert_released(bpy, ctx)
+
+
+def test_modal_bake_neural_basis_esc_while_baking_keeps_the_finished_bakes(blender):
+    bpy = blender
+    import blender_scene
+
+    recv, _ = _neural_setup(bpy)
+    second = blender_scene.mesh_object(scenes.default_scene()[0][0])  # two objects to bake
+    second.location.z = -2.0
+    second.select_set(True)
+    ctx = _UIContext(bpy)
+    op = _modal_instance(bpy.types.NBF_OT_bake_neural_basis)
+    assert op._begin(ctx) == {'RUNNING_MODAL'} and len(op._jobs) == 2, op.reports
+    _tick(op, ctx, lambda r: op._bake_index == 1)
+    first, second = (bpy.data.objects[o.name] for o, _ in op._jobs)
+    assert op.modal(ctx, _event('ESC')) == {'CANCELLED'}
+    assert op.reports[-1][0] == {'WARNING'} and "finished steps are kept" in op.reports[-1][1]
+    assert os.path.isfile(bpy.path.abspath(first.nbf.bake_file)) and not second.nbf.bake_file
+    assert not first.nbf.model_file
+    _assert_released(bpy, ctx)
+
+
 # ---------------------------------------------------------------- UI and registration
 class RecordingLayout:
     """Stands in for bpy's UILayout: records every call, returns itself for sub-layouts."""
