@@ -204,7 +204,7 @@ def _fit(bake, kind, camera, config, out, checkpoint=None, json_lines=False, can
         if json_lines:
             print(json.dumps({"skipped": True, "reason": "unchanged", "out": out}), flush=True)
         return model
-    source = neural.transport_source(bake, kind, camera)
+    source = neural.fit_source(bake, kind, camera)
     if source.n_texels == 0:
         raise InputError(f"'{bake.object_name}' has no {kind} texels: nothing to train")
     if json_lines:

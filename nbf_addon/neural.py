@@ -456,11 +456,13 @@ def _load_fit_checkpoint(path, run_key, params, opt):
 
 # ---------------------------------------------------------------- what a model was fitted to
 def transport_key(bake, kind: str) -> str:
-    """A hash of what the functions of `kind` depend on, and nothing else: visibility and normals
-    (and for glossy, positions, roughness and which texels are glossy). Albedo and glossy tint
-    multiply outside the integral, so a colour change needs no new model."""
+    """A hash of what the functions of `kind` depend on, and nothing else: visibility, normals and
+    which texels are of that kind (and for glossy, positions and roughness). Albedo and glossy
+    tint multiply outside the integral, so a colour change needs no new model."""
     h = hashlib.sha256(f"{kind}:{bake.direction_res}:{bake.texture_size}".encode())
     arrays = [bake.texel_index, bake.visibility_bits, bake.normal]
+    if kind == "diffuse":  # which texels are diffuse: the fit sees those only (`fit_source`)
+        arrays.append(np.any(bake.albedo > 0, axis=1))
     if kind == "glossy":
         arrays += [bake.position, bake.roughness, np.any(bake.glossy_tint > 0, axis=1)]
     for a in arrays:
@@ -513,3 +515,29 @@ def transport_source(bake, kind: str, camera=None):
     from .glossy import GlossyReferenceShader, GlossyTransport
 
     return GlossyTransport(GlossyReferenceShader(bake, camera))
+
+
+class DiffuseRows:
+    """The diffuse texels of a bake (non-zero albedo), shaped like a bake for `fit`: the texels
+    of a mixed object that only reflect glossily take no share of the diffuse model."""
+
+    def __init__(self, bake):
+        self.bake = bake
+        self.active = np.nonzero(np.any(bake.albedo > 0, axis=1))[0]
+        self.direction_res, self.n_texels = bake.direction_res, len(self.active)
+        self.albedo = bake.albedo[self.active]
+
+    def transport(self, start: int = 0, stop: int | None = None, dtype=np.float32) -> np.ndarray:
+        idx = self.active[start:stop]
+        t = np.maximum(self.bake.normal[idx] @ sphere.texel_directions(self.direction_res).T, 0.0, dtype=np.float32)
+        t *= np.unpackbits(self.bake.visibility_bits[idx], axis=1, count=self.direction_res ** 2)
+        t *= np.float32(1.0 / np.pi)
+        return t.astype(dtype, copy=False)
+
+
+def fit_source(bake, kind: str, camera=None):
+    """The rows a model of `kind` is fitted to: `transport_source`'s, the diffuse ones restricted
+    to the diffuse texels (every texel is still encoded, a zero albedo shades it black)."""
+    if kind == "diffuse" and not np.all(np.any(bake.albedo > 0, axis=1)):
+        return DiffuseRows(bake)
+    return transport_source(bake, kind, camera)

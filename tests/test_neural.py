@@ -174,3 +174,19 @@ def test_an_exploding_loss_stops_and_keeps_the_last_checkpoint(bake, tmp_path):
 
     with safe_open(ck, framework="numpy") as f:
         assert f.metadata()["epoch"] == "1"  # the last good checkpoint, from the epoch before
+
+
+def test_the_diffuse_fit_sees_only_the_texels_with_an_albedo(bake):
+    import dataclasses
+
+    mixed = dataclasses.replace(bake, albedo=bake.albedo.copy())
+    glossy_only = np.arange(bake.n_texels) % 3 == 0
+    mixed.albedo[glossy_only] = 0.0
+    rows = neural.fit_source(mixed, "diffuse")
+    assert rows.n_texels == np.count_nonzero(~glossy_only)
+    assert np.array_equal(rows.transport(5, 40), bake.transport()[~glossy_only][5:40])
+    assert neural.fit_source(bake, "diffuse") is bake  # an all-diffuse bake is fitted whole
+    # which texels are diffuse is part of the model's key; their colour is not
+    assert neural.transport_key(mixed, "diffuse") != neural.transport_key(bake, "diffuse")
+    recoloured = dataclasses.replace(bake, albedo=bake.albedo * 0.5)
+    assert neural.transport_key(recoloured, "diffuse") == neural.transport_key(bake, "diffuse")
