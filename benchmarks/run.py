@@ -126,6 +126,37 @@ def unchanged_rebake_seconds(size: int = 256, n: int = 32) -> dict:
             "report": scene.nbf.last_report}
 
 
+def material_change_seconds(size: int = 256, n: int = 32) -> dict:
+    """A full re-shade after a material colour change: Bake Neural Basis writes the new albedo
+    into the bake (no ray traced), re-trains and re-encodes nothing, and shades (NEURAL). The
+    model is fitted for one epoch: the time does not depend on the weights."""
+    import json
+    import tempfile
+
+    import blender_scene
+    import conftest
+
+    conftest.extension_module()
+    bpy.ops.wm.read_factory_settings(use_empty=True)
+    recv, _ = blender_scene.default_scene()
+    scene = bpy.context.scene
+    scene.nbf.texture_size, scene.nbf.direction_res, scene.nbf.train_epochs = size, n, 1
+    scene.nbf.env_image = blender_scene.load_env("sunset")
+    scene.nbf.cache_dir = tempfile.mkdtemp(prefix="nbf-bench-") + "/"
+    bpy.ops.nbf.bake_neural_basis()
+    colour = recv[0].material_slots[0].material.node_tree.nodes["Diffuse BSDF"].inputs["Color"]
+    times = []
+    for k in range(5):
+        colour.default_value = (0.3 + 0.1 * k, 0.5, 0.6, 1.0)
+        t0 = time.perf_counter()
+        bpy.ops.nbf.bake_neural_basis()
+        times.append(time.perf_counter() - t0)
+    with open(scene.nbf.last_report.rsplit("summary: ", 1)[-1]) as f:
+        steps = json.load(f)["steps"]
+    return {"texture_size": size, "direction_res": n, "median_s": sorted(times)[len(times) // 2], "runs_s": times,
+            "steps": steps, "report": scene.nbf.last_report}
+
+
 def one_click_against_cycles(converged, env: str, rotation, size: int, epochs: int) -> dict:
     """Bake Neural Basis at the default settings (direction_res 32) in the scene the Cycles bakes
     just used, against the converged Cycles bake; then again, unchanged (it re-bakes, re-trains and
@@ -186,6 +217,8 @@ def main():
     report["cycles_ao"] = {"texture_size": size, "samples": samples, "seconds": cycles_ao_seconds(size, samples),
                            "nbf_seconds": nbf_row["seconds"], "nbf_rays_per_texel": nbf_row["rays"] / size ** 2}
     report["unchanged_rebake"] = unchanged_rebake_seconds(64 if a.quick else 256)
+    if bench._have_torch():
+        report["material_change"] = material_change_seconds(64 if a.quick else 256)
     report["cycles_rebake"] = cycles_rebake(64 if a.quick else 128, (16, 64) if a.quick else (16, 64, 256, 1024, 4096),
                                             neural_epochs=5 if a.quick else 120)
     bench.write(report, a.out)

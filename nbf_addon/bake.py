@@ -112,6 +112,7 @@ class BakeResult:
     stats: dict = field(default_factory=dict)
     glossy_tint: np.ndarray | None = None  # (n, 3) float32: Glossy BSDF colour, 0 on diffuse texels
     roughness: np.ndarray | None = None  # (n,) float32
+    visibility_hash: str = ""  # what the traced rays depend on (geometry, occluders, resolutions), not materials
 
     def __post_init__(self):
         if self.glossy_tint is None:
@@ -151,7 +152,8 @@ class BakeResult:
         io.atomic_savez(path, meta=meta, texel_index=self.texel_index.astype(np.int64),
                         position=self.position, normal=self.normal, albedo=self.albedo,
                         visibility_bits=self.visibility_bits, glossy_tint=self.glossy_tint, roughness=self.roughness,
-                        object_name=np.array(self.object_name), content_hash=np.array(self.content_hash))
+                        object_name=np.array(self.object_name), content_hash=np.array(self.content_hash),
+                        visibility_hash=np.array(self.visibility_hash))
 
     @classmethod
     def load(cls, path: str) -> "BakeResult":
@@ -168,7 +170,8 @@ class BakeResult:
                            normal=z["normal"], albedo=z["albedo"], visibility_bits=z["visibility_bits"],
                            content_hash=str(z["content_hash"]),
                            glossy_tint=z["glossy_tint"] if "glossy_tint" in z.files else None,
-                           roughness=z["roughness"] if "roughness" in z.files else None)
+                           roughness=z["roughness"] if "roughness" in z.files else None,
+                           visibility_hash=str(z["visibility_hash"]) if "visibility_hash" in z.files else "")
         except InputError:
             raise
         except Exception as e:
@@ -194,7 +197,8 @@ class BakeJob:
     def __init__(self, samples: TexelSamples, occluder_triangles: np.ndarray, albedo: np.ndarray,
                  direction_res: int, object_name: str = "", backend: str = "auto",
                  threads: int | None = None, chunk_rays: int = 1 << 21, content_hash: str = "",
-                 glossy_tint: np.ndarray | None = None, roughness: np.ndarray | None = None):
+                 glossy_tint: np.ndarray | None = None, roughness: np.ndarray | None = None,
+                 visibility_hash: str = ""):
         if direction_res < 4 or direction_res % 4:
             raise InputError(f"direction_res must be a multiple of 4 and at least 4, got {direction_res}")
         self.samples = samples
@@ -213,7 +217,7 @@ class BakeJob:
         self.albedo = np.asarray(albedo, dtype=np.float32)
         self.glossy_tint, self.roughness = glossy_tint, roughness
         self.object_name = object_name
-        self.content_hash = content_hash
+        self.content_hash, self.visibility_hash = content_hash, visibility_hash
         self.cursor = 0
         self.rays = 0
         self.step_seconds = 0.0
@@ -283,7 +287,7 @@ class BakeJob:
             object_name=self.object_name, texture_size=s.size, direction_res=self.n,
             texel_index=s.texel_index, position=s.position.astype(np.float32), normal=s.normal,
             albedo=self.albedo, visibility_bits=self.bits, content_hash=self.content_hash,
-            glossy_tint=self.glossy_tint, roughness=self.roughness,
+            glossy_tint=self.glossy_tint, roughness=self.roughness, visibility_hash=self.visibility_hash,
             stats={"backend": self.occlusion.name, "threads": self.threads, "rays": self.rays,
                    "covered_texels": self.n_texels, "skipped_faces": s.skipped_faces,
                    "uncovered_texels": s.size * s.size - self.n_texels, "seconds": seconds,

@@ -1,6 +1,9 @@
 """nbf.bake_transport: per-texel visibility and diffuse transport of the selected meshes."""
 from __future__ import annotations
 
+import dataclasses
+import os
+
 import numpy as np
 
 import bpy
@@ -13,8 +16,9 @@ from . import common, extract
 
 
 def scene_state(context, objects):
-    """Extracted arrays of each object and its content hash (geometry, UVs, normals, materials,
-    occluders and settings): what a bake depends on. Raises InputError on bad input."""
+    """Extracted arrays of each object, its content hash (geometry, UVs, normals, materials,
+    occluders and settings: what a bake depends on) and its visibility hash (the same without the
+    materials: what the traced rays depend on). Raises InputError on bad input."""
     scene = context.scene
     settings = scene.nbf
     size, n = int(settings.texture_size), int(settings.direction_res)
@@ -24,9 +28,11 @@ def scene_state(context, objects):
     states = []
     for obj in objects:
         arrays = extract.receiver_arrays(obj, depsgraph)
-        key = core_bake.content_hash(arrays["positions"], arrays["uv"], arrays["normals"], arrays["material_index"],
-                                     extract.material_signature(obj), occluder=occluder_key,
-                                     texture_size=size, direction_res=n)
+        geometry = (arrays["positions"], arrays["uv"], arrays["normals"])
+        key = core_bake.content_hash(*geometry, arrays["material_index"], extract.material_signature(obj),
+                                     occluder=occluder_key, texture_size=size, direction_res=n)
+        arrays["visibility_hash"] = core_bake.content_hash(*geometry, occluder=occluder_key, texture_size=size,
+                                                           direction_res=n, kind="visibility")
         states.append((obj, arrays, key))
     return states, occluders
 
@@ -38,43 +44,74 @@ def unchanged(scene, obj, key: str) -> bool:
             and core_bake.stored_hash(path) == key)
 
 
-def prepare_jobs(context, force: bool = False) -> tuple[list, list[str], list]:
-    """Extract the scene and set up one BakeJob per selected mesh that changed since its bake.
+def _materials(obj, arrays, samples, n, notes):
+    albedo, tint, roughness, warnings = extract.texel_materials(obj, arrays["material_index"], samples)
+    notes += warnings
+    floor = roughness_floor(n)
+    glossy = np.any(tint > 0, axis=1)
+    if np.any(roughness[glossy] < floor):
+        notes.append(f"'{obj.name}': glossy roughness below {floor:.2f} is shaded as {floor:.2f} at "
+                     f"{n}x{n} directions; raise Direction Resolution for sharper highlights")
+    return albedo, tint, roughness
 
-    Returns (jobs, notes, skipped objects). Raises InputError on bad input."""
-    settings = context.scene.nbf
+
+def _rematerial(scene, obj, arrays, samples, key, n, notes) -> bool:
+    """Only the materials changed since the object's bake: its visibility is kept and its
+    albedo, glossy tint and roughness are written anew (no ray is traced). False: bake it."""
+    path = common.resolve(obj.nbf.bake_file)
+    if not path or path != common.bake_path(scene, obj) or not os.path.isfile(path):
+        return False
+    try:
+        old = core_bake.BakeResult.load(path)
+    except InputError:
+        return False
+    if (not old.visibility_hash or old.visibility_hash != arrays["visibility_hash"]
+            or not np.array_equal(old.texel_index, samples.texel_index)):
+        return False
+    albedo, tint, roughness = _materials(obj, arrays, samples, n, notes)
+    dataclasses.replace(old, albedo=albedo, glossy_tint=tint, roughness=roughness, content_hash=key).save(path)
+    obj.nbf.content_hash = key
+    return True
+
+
+def prepare_jobs(context, force: bool = False) -> tuple[list, list[str], list, list]:
+    """Extract the scene and set up one BakeJob per selected mesh that changed since its bake.
+    An object whose materials alone changed has them rewritten into its bake at once, without
+    tracing (force traces it again).
+
+    Returns (jobs, notes, unchanged objects, objects with new materials only). Raises InputError
+    on bad input."""
+    scene = context.scene
+    settings = scene.nbf
     objects, hidden = common.split_hidden(context, common.selected_meshes(context))
     size, n = int(settings.texture_size), int(settings.direction_res)
     if n % 4:
         raise InputError(f"direction_res {n} is not a multiple of 4: use {max(4, n - n % 4)} or {n + 4 - n % 4}")
     states, occluders = scene_state(context, objects)
-    jobs, skipped = [], []
+    jobs, skipped, rematerialed = [], [], []
     notes = [f"not baked, hidden or disabled for rendering: {', '.join(o.name for o in hidden)}"] if hidden else []
     for obj, arrays, key in states:
-        if not force and unchanged(context.scene, obj, key):
+        if not force and unchanged(scene, obj, key):
             skipped.append(obj)
             continue
         samples = rasterize(arrays["uv"], arrays["positions"], arrays["normals"], size)
         if not len(samples.texel_index):
             raise InputError(f"'{obj.name}' covers no texel of its UV map (all UV faces have zero area): "
                              "unwrap it again")
-        albedo, tint, roughness, warnings = extract.texel_materials(obj, arrays["material_index"], samples)
-        notes += warnings
-        floor = roughness_floor(n)
-        glossy = np.any(tint > 0, axis=1)
-        if np.any(roughness[glossy] < floor):
-            notes.append(f"'{obj.name}': glossy roughness below {floor:.2f} is shaded as {floor:.2f} at "
-                         f"{n}x{n} directions; raise Direction Resolution for sharper highlights")
+        if not force and _rematerial(scene, obj, arrays, samples, key, n, notes):
+            rematerialed.append(obj)
+            continue
+        albedo, tint, roughness = _materials(obj, arrays, samples, n, notes)
         if samples.skipped_faces:
             notes.append(f"'{obj.name}': {samples.skipped_faces} zero-area faces skipped")
         job = core_bake.BakeJob(samples, occluders, albedo, n, object_name=obj.name, content_hash=key,
-                                glossy_tint=tint, roughness=roughness)
+                                glossy_tint=tint, roughness=roughness, visibility_hash=arrays["visibility_hash"])
         job.uv_name = arrays["uv_name"]
         jobs.append((obj, job))
-    return jobs, notes, skipped
+    return jobs, notes, skipped, rematerialed
 
 
-def finish_jobs(context, jobs, skipped=()) -> str:
+def finish_jobs(context, jobs, skipped=(), rematerialed=()) -> str:
     """Save each finished bake atomically and link it from the object; returns the summary line."""
     scene = context.scene
     rays = texels = skipped_texels = 0
@@ -100,6 +137,9 @@ def finish_jobs(context, jobs, skipped=()) -> str:
         parts.append(f"Baked {len(jobs)} object(s): {texels} texels x {n * n} directions, {rays / 1e6:.1f} M rays "
                      f"in {seconds:.2f} s ({rate:.1f} M rays/s, {backend}, {threads} threads)")
         parts.append(f"{skipped_texels} uncovered texels skipped")
+    if rematerialed:
+        parts.append(f"{len(rematerialed)} object(s) with new materials only, their visibility kept (no rays): "
+                     f"{', '.join(o.name for o in rematerialed[:4])}")
     if skipped:
         parts.append(f"{len(skipped)} unchanged object(s) not re-baked: {', '.join(o.name for o in skipped[:4])}")
     return "; ".join(parts)
@@ -128,7 +168,7 @@ class NBF_OT_bake_transport(bpy.types.Operator):
     def execute(self, context):
         wm = context.window_manager
         try:
-            jobs, notes, skipped = prepare_jobs(context, self.force)
+            jobs, notes, skipped, rematerialed = prepare_jobs(context, self.force)
             self._report_notes(notes)
             total = sum(j.n_texels for _, j in jobs)
             done = 0
@@ -140,7 +180,7 @@ class NBF_OT_bake_transport(bpy.types.Operator):
                     done += job.n_texels
             finally:
                 wm.progress_end()
-            message = finish_jobs(context, jobs, skipped)
+            message = finish_jobs(context, jobs, skipped, rematerialed)
         except InputError as e:
             self.report({'ERROR'}, str(e))
             return {'CANCELLED'}
@@ -156,13 +196,16 @@ class NBF_OT_bake_transport(bpy.types.Operator):
         if bpy.app.background or context.window is None:
             return self.execute(context)
         try:
-            self._jobs, notes, self._skipped = prepare_jobs(context, self.force)
+            self._jobs, notes, self._skipped, self._rematerialed = prepare_jobs(context, self.force)
         except InputError as e:
             self.report({'ERROR'}, str(e))
             return {'CANCELLED'}
         self._report_notes(notes)
-        if not self._jobs:
-            return self.execute(context)
+        if not self._jobs:  # nothing to trace (unchanged, or new materials only: already written)
+            message = finish_jobs(context, [], self._skipped, self._rematerialed)
+            context.scene.nbf.last_report = message
+            self.report({'INFO'}, message)
+            return {'FINISHED'}
         self._index = 0
         self._total = sum(j.n_texels for _, j in self._jobs)
         wm = context.window_manager
@@ -216,7 +259,7 @@ class NBF_OT_bake_transport(bpy.types.Operator):
         common.redraw(context)
         if self._index < len(self._jobs):
             return {'RUNNING_MODAL'}
-        message = finish_jobs(context, self._jobs, self._skipped)
+        message = finish_jobs(context, self._jobs, self._skipped, self._rematerialed)
         self._end(context)
         context.scene.nbf.last_report = message
         self.report({'INFO'}, message)

@@ -520,7 +520,7 @@ class NBF_OT_bake_neural_basis(_Modal, bpy.types.Operator):
         self._timings = {}
         objects, hidden = common.split_hidden(context, common.selected_meshes(context))
         self._names, self._hidden = [o.name for o in objects], [o.name for o in hidden]
-        self._jobs, self._notes, self._bake_skipped = prepare_jobs(context)
+        self._jobs, self._notes, self._bake_skipped, self._rematerialed = prepare_jobs(context)
         self._bake_index = 0
         self._baked, self._todo, self._trained = [], [], []
 
@@ -534,7 +534,7 @@ class NBF_OT_bake_neural_basis(_Modal, bpy.types.Operator):
     def _save_bakes(self, context, jobs):
         from .bake_transport import finish_jobs
 
-        self._bake_message = finish_jobs(context, jobs, self._bake_skipped) if jobs else ""
+        self._bake_message = finish_jobs(context, jobs, self._bake_skipped, self._rematerialed)
         self._baked = [o.name for o, _ in jobs]
 
     def _after_bake(self, context):
@@ -565,7 +565,8 @@ class NBF_OT_bake_neural_basis(_Modal, bpy.types.Operator):
             "objects": self._names, "method": "NEURAL",
             "texture_size": int(scene.nbf.texture_size), "direction_res": int(scene.nbf.direction_res),
             "steps": {
-                "bake": {"baked": self._baked, "unchanged": [o.name for o in self._bake_skipped]},
+                "bake": {"baked": self._baked, "unchanged": [o.name for o in self._bake_skipped],
+                         "new_materials_only": [o.name for o in self._rematerialed]},
                 "train": {"trained": self._trained, "skipped": self._train_skipped},
                 "encode": {"encoded": encoded, "skipped": encode_skipped},
                 "shade": shade_message,
@@ -580,9 +581,11 @@ class NBF_OT_bake_neural_basis(_Modal, bpy.types.Operator):
             "notes": self._notes,
         }
         path = write_summary(scene, summary)
-        nothing = not self._baked and not self._trained and not encoded
+        nothing = not self._baked and not self._trained and not encoded and not self._rematerialed
         head = "Nothing changed: re-baked, re-trained and re-encoded nothing" if nothing else \
             f"Bake Neural Basis: baked {len(self._baked)}, trained {len(self._trained)}, encoded {len(encoded)}"
+        if self._rematerialed:
+            head += f", new materials only (visibility kept) {len(self._rematerialed)}"
         return f"{head}; {shade_message}; {self._timings['total']:.1f} s in all; summary: {path}"
 
     def _report(self, context, message):

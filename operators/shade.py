@@ -1,6 +1,7 @@
 """nbf.shade: shade the baked objects under scene.nbf's environment and rotation."""
 from __future__ import annotations
 
+import copy
 import os
 import time
 import zlib
@@ -22,6 +23,7 @@ from .neural import GlossyTexels
 _BAKES: dict = {}
 _GLOSSY: dict = {}
 _SHADERS: dict = {}
+_NEURAL: dict = {}
 _LIGHTS: dict = {}
 
 
@@ -75,13 +77,32 @@ def _check_model(obj, bake, model, camera=None):
                          "run Bake Neural Basis (or Train, then Encode) again")
 
 
+def _texel_terms(obj, kind, bake, source, camera=None, latent_bake=None):
+    """obj's NeuralShader of `kind` over `source`. Its cached texel terms [z, h(z)] (the latent
+    file read and the residual network run, most of a shader's cost) are kept across a bake that
+    changed colours only, since the albedo and tint multiply outside them: keyed by the model and
+    latent files, the camera, and what the functions depend on (`neural.transport_key`)."""
+    model_path, latent_path = _neural_files(obj, kind)
+    key = (kind, _file_key(model_path), _file_key(latent_path), camera, neural.transport_key(bake, kind))
+    cached = _NEURAL.get((obj.name, kind))
+    if cached is None or cached[0] != key:
+        model = neural.SceneModel.load(model_path)
+        trained_camera = model.info.get("camera") if kind == "glossy" else None
+        _check_model(obj, bake, model, trained_camera)
+        if kind == "glossy" and (trained_camera is None or tuple(trained_camera) != tuple(camera)):
+            latents = None  # the camera moved since Train: the same model, re-encoded toward the new view
+        else:
+            latents = neural.read_latents(latent_path, latent_bake or bake, model)
+        cached = _NEURAL[(obj.name, kind)] = (key, neural.NeuralShader(source, model, latents))
+    shader = copy.copy(cached[1])
+    shader.source = source  # this bake's albedo (or tint)
+    return shader
+
+
 def _neural_shader(obj, bake):
     if not bake.has_diffuse:
         return _NoDiffuse(bake)
-    model_path, latent_path = _neural_files(obj, "diffuse")
-    model = neural.SceneModel.load(model_path)
-    _check_model(obj, bake, model)
-    shader = neural.NeuralShader(bake, model, neural.read_latents(latent_path, bake, model))
+    shader = _texel_terms(obj, "diffuse", bake, bake)
     shader.bake = bake
     return shader
 
@@ -131,14 +152,7 @@ def glossy_for(obj, scene, bake):
             shader = exact
         elif method == "NEURAL":
             source = GlossyTransport(exact)
-            model_path, latent_path = _neural_files(obj, "glossy")
-            model = neural.SceneModel.load(model_path)
-            _check_model(obj, bake, model, model.info.get("camera"))
-            if model.info.get("camera") is not None and tuple(model.info["camera"]) == tuple(cam):
-                latents = neural.read_latents(latent_path, GlossyTexels(bake), model)
-            else:  # the camera moved since Train: the same model, re-encoded toward the new view
-                latents = None
-            shader = _Scattered(neural.NeuralShader(source, model, latents), source)
+            shader = _Scattered(_texel_terms(obj, "glossy", bake, source, cam, GlossyTexels(bake)), source)
         else:
             source = GlossyTransport(exact)
             compressed = bases.make_shader(method, source, budget)

@@ -306,7 +306,7 @@ def test_bake_neural_basis_end_to_end_then_skips_everything(blender):
     assert bpy.ops.nbf.bake_neural_basis() == {'FINISHED'}
     assert sc.nbf.last_report.startswith("Nothing changed")
     summary = _summary(bpy)
-    assert summary["steps"]["bake"] == {"baked": [], "unchanged": ["Plane"]}
+    assert summary["steps"]["bake"] == {"baked": [], "unchanged": ["Plane"], "new_materials_only": []}
     assert summary["steps"]["train"]["trained"] == [] and summary["steps"]["encode"]["encoded"] == []
 
 
@@ -980,19 +980,32 @@ def test_neural_after_a_rebake_says_the_model_is_stale(blender):
     assert len(_summary(bpy)["steps"]["train"]["trained"]) == 1
 
 
-def test_a_colour_change_rebakes_but_does_not_retrain(blender):
+def test_a_colour_change_traces_no_ray_and_does_not_retrain(blender):
+    from nbf_addon.bake import BakeResult
+
     bpy = blender
     recv, _ = _neural_setup(bpy)
     assert bpy.ops.nbf.bake_neural_basis() == {'FINISHED'}
     before = pixels(bpy, "NBF_Plane")[:, :3].copy()
+    bake_before = BakeResult.load(bpy.path.abspath(recv[0].nbf.bake_file))
     diffuse = recv[0].material_slots[0].material.node_tree.nodes["Diffuse BSDF"]
     diffuse.inputs["Color"].default_value = (0.4, 0.4, 0.4, 1.0)  # half the albedo
     assert bpy.ops.nbf.bake_neural_basis() == {'FINISHED'}
+    assert "new materials only (visibility kept) 1" in bpy.context.scene.nbf.last_report
     steps = _summary(bpy)["steps"]
-    assert steps["bake"]["baked"] == ["Plane"]  # the albedo lives in the bake
+    assert steps["bake"]["baked"] == [] and steps["bake"]["new_materials_only"] == ["Plane"]
     assert steps["train"]["trained"] == [] and steps["encode"]["encoded"] == []  # the transport did not change
     after = pixels(bpy, "NBF_Plane")[:, :3]
     assert np.allclose(after, before * 0.5, rtol=1e-4, atol=1e-6)
+    bake_after = BakeResult.load(bpy.path.abspath(recv[0].nbf.bake_file))
+    assert np.array_equal(bake_after.visibility_bits, bake_before.visibility_bits)
+    assert np.allclose(bake_after.albedo, 0.4) and bake_after.content_hash == recv[0].nbf.content_hash
+    assert bpy.ops.nbf.bake_transport() == {'FINISHED'}  # now current
+    assert "1 unchanged object(s) not re-baked" in bpy.context.scene.nbf.last_report
+    # a geometry change traces again
+    recv[0].data.vertices[0].co.z += 0.05
+    assert bpy.ops.nbf.bake_transport() == {'FINISHED'}
+    assert "Baked 1 object" in bpy.context.scene.nbf.last_report
 
 
 def test_one_nbf_job_at_a_time(blender):
