@@ -464,6 +464,15 @@ def markdown(report: dict) -> str:
                   "| method | ms |", "| --- | --- |"]
         for name in ("REFERENCE", "NEURAL", "PCA 192"):
             lines.append(f"| {name} | {v[f'{name}_ms']:.0f} |")
+    if report.get("material_change"):
+        m = report["material_change"]
+        lines += ["", f"## Full re-shade after a material colour change ({m['texture_size']}² texels, "
+                      f"{m['direction_res']}² directions, NEURAL, median of {len(m['runs_s'])})", "",
+                  f"Bake Neural Basis after the plane's Diffuse BSDF colour changed: {1e3 * m['median_s']:.0f} ms "
+                  f"(re-baked {len(m['steps']['bake']['baked'])}, new materials only "
+                  f"{len(m['steps']['bake']['new_materials_only'])}, re-trained {len(m['steps']['train']['trained'])}, "
+                  f"re-encoded {len(m['steps']['encode']['encoded'])}): no ray is traced, the texel terms are kept, "
+                  "the new albedo multiplies the relight."]
     if report.get("equal_error"):
         lines += ["", "## NEURAL against Haar at equal error (evaluation HDRIs, mean relative RMSE)", "",
                   "| scene | NEURAL error | NEURAL relight ms | Haar floats at that error | Haar relight ms | speed-up |",
