@@ -280,7 +280,8 @@ def live_bench(size: int = 256, ns=(32, 64), env: str = "city") -> list[dict]:
         light = fast.light(rot)
         rotate_ms = median_ms(lambda: fast.light(rot))
         shade_ms = median_ms(lambda: pca.shade(light))
-        row = {"texture_size": size, "direction_res": n, "rotate_ms": rotate_ms, "pca192_shade_ms": shade_ms,
+        row = {"texture_size": size, "texels": result.n_texels, "direction_res": n, "rotate_ms": rotate_ms,
+               "pca192_shade_ms": shade_ms,
                "total_ms": rotate_ms + shade_ms}
         if _have_torch():
             from . import neural
@@ -402,7 +403,7 @@ def _run_core(quick: bool, images: dict) -> dict:
             "methods": methods_bench(keep_images=images) + methods_bench(receiver="sphere", keep_images=images)
             + glossy_methods_bench(keep_images=images) + glossy_methods_bench(receiver="sphere", keep_images=images)
             + glossy_methods_bench(receiver="sphere", roughness=0.2, keep_images=images),
-            "live": live_bench(),
+            "live": live_bench() + live_bench(418, ns=(32,)),  # 418^2: the paper's 174k texels
             "equal_error": equal_error_bench() if _have_torch() else [],
             "view_change": view_change_bench() if _have_torch() else {}}
 
@@ -455,7 +456,8 @@ def markdown(report: dict) -> str:
                   "| --- | --- | --- | --- | --- | --- | --- |"]
         for r in report["live"]:
             nn = (f"{r['neural_shade_ms']:.1f} | {r['neural_total_ms']:.1f}" if "neural_shade_ms" in r else "— | —")
-            lines.append(f"| {r['texture_size']}² | {r['direction_res']}² | {r['rotate_ms']:.1f} | "
+            texels = f"{r['texture_size']}²" + (f" ({r['texels'] / 1e3:.0f}k)" if r['texture_size'] > 256 else "")
+            lines.append(f"| {texels} | {r['direction_res']}² | {r['rotate_ms']:.1f} | "
                          f"{r['pca192_shade_ms']:.1f} | {r['total_ms']:.1f} | {nn} |")
     if report.get("view_change"):
         v = report["view_change"]
