@@ -364,10 +364,10 @@ def view_change_bench(size: int = 256, n: int = 32) -> dict:
         GlossyReferenceShader(bake, next(cams)).shade(light)
 
     def neural_reshade():
-        neural.NeuralShader(GlossyTransport(GlossyReferenceShader(bake, next(cams))), model).shade(light)
+        neural.NeuralShader(GlossyTransport(GlossyReferenceShader(bake, next(cams)), cache=False), model).shade(light)
 
     def pca_reshade():  # the basis kept, the new rows projected on it
-        src = GlossyTransport(GlossyReferenceShader(bake, next(cams)))
+        src = GlossyTransport(GlossyReferenceShader(bake, next(cams)), cache=False)
         coeffs = np.concatenate([src.transport(a, min(src.n_texels, a + 4096)) @ pca.basis
                                  for a in range(0, src.n_texels, 4096)])
         coeffs @ (pca.basis.T @ light)

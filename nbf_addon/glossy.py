@@ -41,9 +41,10 @@ def ggx_slice_cos(dirs, normals, views, roughness):
         s = views64 @ dirs64.T
         s *= 2.0
         s += np.einsum("dc,dc->d", dirs64, dirs64)[None, :] + np.einsum("mc,mc->m", views64, views64)[:, None]
-        h = s.astype(f32)
+        h = np.maximum(s, 0.0).astype(f32)
         np.sqrt(h, out=h)
-        np.divide(cos_i + cos_o, h, out=h)  # n.h
+        np.divide(cos_i + cos_o, h, out=h)
+        np.minimum(h, f32(1.0), out=h)  # n.h (rounding can push it past 1 when w and wo both graze)
         h *= h
         h *= a2 - f32(1.0)
         h += f32(1.0)  # D's denominator 1 - (n.h)^2 (1 - alpha^2)
@@ -113,7 +114,7 @@ class GlossyReferenceShader:
         if self.matrix is not None:
             out[self.active] = self.matrix @ weighted
         else:
-            step = 16 * self.chunk
+            step = max(self.chunk, (1 << 22) // self.n ** 2)  # 16 MiB of rows at a time
             for a in range(0, len(self.active), step):
                 out[self.active[a:a + step]] = self.rows(a, a + step) @ weighted
         return out * self.tint
@@ -125,8 +126,11 @@ class GlossyTransport:
     way the diffuse transport is compressed. Its results cover the glossy texels only; `scatter`
     puts them back in the bake's texel order."""
 
-    def __init__(self, glossy: GlossyReferenceShader):
-        self.glossy = glossy
+    def __init__(self, glossy: GlossyReferenceShader, cache: bool = True):
+        """cache: build the shader's matrix at the first read when it fits (the bases and the fit
+        read every row several times); False streams the rows (one pass: an encode toward a new
+        view)."""
+        self.glossy, self.cache = glossy, cache
         self.direction_res = glossy.n
         self.n_texels = len(glossy.active)
         self.albedo = glossy.tint[glossy.active]  # the tint plays the albedo's part
@@ -134,6 +138,8 @@ class GlossyTransport:
 
     def transport(self, start: int = 0, stop: int | None = None, dtype=np.float32) -> np.ndarray:
         stop = self.n_texels if stop is None else stop
+        if self.glossy.matrix is None and self.cache and self.glossy._fits:
+            self.glossy.matrix = self.glossy.rows()
         if self.glossy.matrix is not None:
             return self.glossy.matrix[start:stop].astype(dtype, copy=False)
         return self.glossy.rows(start, stop).astype(dtype, copy=False)

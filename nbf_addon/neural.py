@@ -461,8 +461,9 @@ def transport_key(bake, kind: str) -> str:
     tint multiply outside the integral, so a colour change needs no new model."""
     h = hashlib.sha256(f"{kind}:{bake.direction_res}:{bake.texture_size}".encode())
     arrays = [bake.texel_index, bake.visibility_bits, bake.normal]
-    if kind == "diffuse":  # which texels are diffuse: the fit sees those only (`fit_source`)
-        arrays.append(np.any(bake.albedo > 0, axis=1))
+    diffuse = np.any(bake.albedo > 0, axis=1)
+    if kind == "diffuse" and not np.all(diffuse):  # which texels are diffuse: the fit sees those only
+        arrays.append(diffuse)  # (`fit_source`); an all-diffuse bake keeps the key it always had
     if kind == "glossy":
         arrays += [bake.position, bake.roughness, np.any(bake.glossy_tint > 0, axis=1)]
     for a in arrays:

@@ -69,7 +69,12 @@ def _rematerial(scene, obj, arrays, samples, key, n, notes) -> bool:
             or not np.array_equal(old.texel_index, samples.texel_index)):
         return False
     albedo, tint, roughness = _materials(obj, arrays, samples, n, notes)
-    dataclasses.replace(old, albedo=albedo, glossy_tint=tint, roughness=roughness, content_hash=key).save(path)
+    try:
+        dataclasses.replace(old, object_name=obj.name, albedo=albedo, glossy_tint=tint, roughness=roughness,
+                            content_hash=key, stats={}).save(path)
+    except OSError as e:
+        raise InputError(f"cannot write the bake of '{obj.name}' to {path}: {e.strerror or e}; "
+                         "the earlier bake is intact") from e
     obj.nbf.content_hash = key
     return True
 
@@ -195,10 +200,16 @@ class NBF_OT_bake_transport(bpy.types.Operator):
     def invoke(self, context, event):
         if bpy.app.background or context.window is None:
             return self.execute(context)
+        return self._begin(context)
+
+    def _begin(self, context):
         try:
             self._jobs, notes, self._skipped, self._rematerialed = prepare_jobs(context, self.force)
         except InputError as e:
             self.report({'ERROR'}, str(e))
+            return {'CANCELLED'}
+        except Exception as e:  # noqa: BLE001 - one line for the user, never a traceback
+            self.report({'ERROR'}, f"Bake failed ({type(e).__name__}: {e}); earlier bakes are intact")
             return {'CANCELLED'}
         self._report_notes(notes)
         if not self._jobs:  # nothing to trace (unchanged, or new materials only: already written)

@@ -429,6 +429,9 @@ class NBF_OT_train(_Modal, bpy.types.Operator):
         except InputError as e:
             self.report({'ERROR'}, str(e))
             return {'CANCELLED'}
+        except Exception as e:  # noqa: BLE001 - one line for the user, never a traceback
+            self.report({'ERROR'}, f"Train failed ({type(e).__name__}: {e}); earlier models are intact")
+            return {'CANCELLED'}
         if not self._todo:
             return self.execute(context)
         self._index, self._worker, self._done, self._t0 = 0, None, [], time.perf_counter()
@@ -626,6 +629,9 @@ class NBF_OT_bake_neural_basis(_Modal, bpy.types.Operator):
             self._setup(context)
         except InputError as e:
             self.report({'ERROR'}, str(e))
+            return {'CANCELLED'}
+        except Exception as e:  # noqa: BLE001 - one line for the user, never a traceback
+            self.report({'ERROR'}, f"Bake Neural Basis failed ({type(e).__name__}: {e}); earlier results are intact")
             return {'CANCELLED'}
         self._stage = "bake"
         return self._start(context, "Bake Neural Basis")

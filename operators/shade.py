@@ -93,7 +93,11 @@ def _texel_terms(obj, kind, bake, source, camera=None, latent_bake=None):
             latents = None  # the camera moved since Train: the same model, re-encoded toward the new view
         else:
             latents = neural.read_latents(latent_path, latent_bake or bake, model)
-        cached = _NEURAL[(obj.name, kind)] = (key, neural.NeuralShader(source, model, latents))
+        for name, k in [k for k in _NEURAL if k[0] not in bpy.data.objects]:
+            del _NEURAL[(name, k)]  # objects deleted or renamed since
+        terms = neural.NeuralShader(source, model, latents)
+        terms.source = None  # the terms only: each shade gets this bake's source (its albedo)
+        cached = _NEURAL[(obj.name, kind)] = (key, terms)
     shader = copy.copy(cached[1])
     shader.source = source  # this bake's albedo (or tint)
     return shader
@@ -151,7 +155,7 @@ def glossy_for(obj, scene, bake):
         if method == "REFERENCE":
             shader = exact
         elif method == "NEURAL":
-            source = GlossyTransport(exact)
+            source = GlossyTransport(exact, cache=False)  # read at most once, toward a moved camera
             shader = _Scattered(_texel_terms(obj, "glossy", bake, source, cam, GlossyTexels(bake)), source)
         else:
             source = GlossyTransport(exact)

@@ -447,12 +447,12 @@ class _UIContext:
         return getattr(self._bpy.context, name)
 
 
-def _modal_instance(op_class):
+def _modal_instance(op_class, base=None):
     """The operator's own methods on a plain object, so its modal() can be driven tick by tick
     (background Blender has no event loop: invoke() runs execute() there)."""
     import conftest
 
-    base = conftest.extension_module().operators.neural._Modal
+    base = base or conftest.extension_module().operators.neural._Modal
     methods = {k: v for k, v in vars(op_class).items() if callable(v) and not k.startswith("__")}
     reports = []
     methods.update(bl_label=op_class.bl_label, reports=reports,
@@ -1006,6 +1006,37 @@ def test_a_colour_change_traces_no_ray_and_does_not_retrain(blender):
     recv[0].data.vertices[0].co.z += 0.05
     assert bpy.ops.nbf.bake_transport() == {'FINISHED'}
     assert "Baked 1 object" in bpy.context.scene.nbf.last_report
+
+
+def test_modal_bake_transport_after_a_colour_change_finishes_at_once(blender):
+    bpy = blender
+    recv, _ = setup_scene(bpy)
+    assert bpy.ops.nbf.bake_transport() == {'FINISHED'}
+    recv[0].material_slots[0].material.node_tree.nodes["Diffuse BSDF"].inputs["Color"].default_value = (0.1, 0.2, 0.3, 1)
+    ctx = _UIContext(bpy)
+    op = _modal_instance(bpy.types.NBF_OT_bake_transport, base=object)
+    op.force = False
+    assert op._begin(ctx) == {'FINISHED'}  # nothing to trace: no timer, no modal handler
+    assert ctx.window_manager.timers == [] and ctx.window_manager.handlers == []
+    assert "new materials only, their visibility kept (no rays): Plane" in op.reports[-1][1]
+
+
+def test_a_colour_turning_texels_black_retrains_the_diffuse_model(blender):
+    bpy = blender
+    recv, _ = _neural_setup(bpy)
+    assert bpy.ops.nbf.bake_neural_basis() == {'FINISHED'}
+    diffuse = recv[0].material_slots[0].material.node_tree.nodes["Diffuse BSDF"]
+    diffuse.inputs["Color"].default_value = (0.0, 0.0, 0.0, 1.0)  # no diffuse texel left
+    assert bpy.ops.nbf.bake_transport() == {'FINISHED'}
+    assert bpy.ops.nbf.shade() == {'FINISHED'}  # a diffuse-free object: nothing to refuse, black
+    assert np.all(pixels(bpy, "NBF_Plane")[:, :3] == 0)
+    diffuse.inputs["Color"].default_value = (0.8, 0.8, 0.8, 1.0)
+    glossy_half(bpy, recv[0], roughness=0.5)  # half the texels leave the diffuse model's texels
+    assert bpy.ops.nbf.bake_transport() == {'FINISHED'}
+    with pytest.raises(RuntimeError, match="trained on an earlier bake"):
+        bpy.ops.nbf.shade()
+    assert bpy.ops.nbf.bake_neural_basis() == {'FINISHED'}
+    assert "Plane diffuse" in " ".join(_summary(bpy)["steps"]["train"]["trained"])
 
 
 def test_one_nbf_job_at_a_time(blender):

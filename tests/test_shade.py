@@ -124,3 +124,6 @@ def test_ggx_slice_equals_the_textbook_formula_to_float32_precision():
         want = np.array([_ggx_rho_cos_written_out(w, n[i], wo[i], r[i]) for w in d])
         assert np.array_equal(got[i] > 0, want > 0)
         assert np.max(np.abs(got[i] - want)) <= 1e-3 * want.max()
+    # never above the lobe's peak: D <= 1 / (pi alpha^2) and G2 <= 1, also when light and view graze
+    peak = 1.0 / (4 * np.pi * r ** 4 * np.maximum(np.einsum("mc,mc->m", n, wo), 1e-6))
+    assert np.all(got <= peak[:, None] * (1 + 1e-4))
