@@ -492,6 +492,35 @@ def stored_source_key(path: str) -> str | None:
         return None
 
 
+# a fit that leaves more than this share of its functions' norm unexplained is reported: sharp
+# glossy lobes on a curved surface leave about 0.33 (roughness 0.2 at 64^2 directions), where the
+# benchmark finds Haar far more accurate; roughness 0.4 leaves about 0.05, a plane's diffuse
+# transport 0.01 to 0.04 (fit residuals alone, no light involved)
+RESIDUAL_WARNING = 0.15
+
+
+def fit_warning(info: dict, name: str, kind: str) -> str | None:
+    """The warning for a fit that explains its functions poorly, or None."""
+    left = info.get("relative_residual")
+    if left is None or left <= RESIDUAL_WARNING:
+        return None
+    return (f"'{name}' {kind}: the neural model leaves {100 * left:.0f}% of the {kind} transport unexplained, "
+            "so expect visible error (sharp glossy lobes on curved surfaces are the known case): compare "
+            "Method Haar Wavelets at the same Budget, or raise Direction Resolution")
+
+
+def stored_info(path: str) -> dict:
+    """A model file's info (fit residuals, epochs, config) without loading its weights ({} if unreadable)."""
+    try:
+        from safetensors import safe_open
+
+        with safe_open(path, framework="numpy") as f:
+            meta = f.metadata() or {}
+        return json.loads(meta.get("info", "{}")) if meta.get("format") == FORMAT else {}
+    except Exception:
+        return {}
+
+
 def stored_latent_key(path: str) -> tuple | None:
     """(model hash, source key) in a latent texture's header, or None."""
     try:

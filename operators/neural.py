@@ -239,11 +239,14 @@ def train_plan(context, objects) -> tuple[list, list[str]]:
     return todo, skipped
 
 
-def finish_training(name, kind, out) -> None:
+def finish_training(name, kind, out) -> list[str]:
+    """Link the trained model from its object; the warnings about the fit (a poor one is said)."""
     obj = bpy.data.objects.get(name)
     if obj is None:
         raise InputError(f"'{name}' was deleted or renamed during training; its model is at {out}")
     setattr(obj.nbf, _model_prop(kind), common.stored_path(out))
+    warning = neural.fit_warning(neural.stored_info(out), name, kind)
+    return [warning] if warning else []
 
 
 def encode_objects(context, objects) -> tuple[list[str], list[str]]:
@@ -373,14 +376,17 @@ class _Modal:
         common.redraw(context)
 
 
-def _run_training(context, todo, progress=None) -> list[str]:
+def _run_training(context, todo, progress=None, notes=None) -> list[str]:
+    """Train each of `todo` in turn, blocking; the done descriptions (warnings go to `notes`)."""
     config = fit_config(context.scene)
     done = []
     for i, (name, kind, path, camera, out) in enumerate(todo):
         worker = Worker(path, kind, camera, out, config)
         final = worker.result(progress=None if progress is None else
                               (lambda f, i=i: progress((i + f) / max(1, len(todo)))))
-        finish_training(name, kind, out)
+        warnings = finish_training(name, kind, out)
+        if notes is not None:
+            notes += warnings
         done.append(f"{name} {kind} in {final.get('seconds', 0):.0f} s")
     return done
 
@@ -401,9 +407,10 @@ class NBF_OT_train(_Modal, bpy.types.Operator):
         try:
             todo, skipped = train_plan(context, common.selected_meshes(context))
             t0 = time.perf_counter()
+            notes = []
             wm.progress_begin(0, 1)
             try:
-                done = _run_training(context, todo, progress=wm.progress_update)
+                done = _run_training(context, todo, progress=wm.progress_update, notes=notes)
             finally:
                 wm.progress_end()
         except (InputError, Cancelled) as e:
@@ -413,6 +420,8 @@ class NBF_OT_train(_Modal, bpy.types.Operator):
             self.report({'ERROR'}, f"Train failed ({type(e).__name__}: {e}); earlier models are intact")
             return {'CANCELLED'}
         message = _message("Trained", done, skipped, time.perf_counter() - t0)
+        for note in notes:
+            self.report({'WARNING'}, note)
         context.scene.nbf.last_report = message
         self.report({'INFO'}, message)
         return {'FINISHED'}
@@ -435,6 +444,7 @@ class NBF_OT_train(_Modal, bpy.types.Operator):
         if not self._todo:
             return self.execute(context)
         self._index, self._worker, self._done, self._t0 = 0, None, [], time.perf_counter()
+        self._notes = []
         return self._start(context, "Training")
 
     def _modal(self, context, event):
@@ -455,13 +465,15 @@ class NBF_OT_train(_Modal, bpy.types.Operator):
         if self._worker.running:
             return {'RUNNING_MODAL'}
         final = self._worker.finished()
-        finish_training(name, kind, out)
+        self._notes += finish_training(name, kind, out)
         self._done.append(f"{name} {kind} in {final.get('seconds', 0):.0f} s")
         self._index, self._worker = self._index + 1, None
         if self._index < len(self._todo):
             return {'RUNNING_MODAL'}
         self._end(context)
         message = _message("Trained", self._done, self._skipped, time.perf_counter() - self._t0)
+        for note in self._notes:
+            self.report({'WARNING'}, note)
         context.scene.nbf.last_report = message
         self.report({'INFO'}, message)
         return {'FINISHED'}
@@ -606,7 +618,8 @@ class NBF_OT_bake_neural_basis(_Modal, bpy.types.Operator):
                 for _, job in self._jobs:
                     job.run(progress=lambda f: wm.progress_update(0.2 * f))
                 self._after_bake(context)
-                self._trained = _run_training(context, self._todo, progress=lambda f: wm.progress_update(0.2 + 0.7 * f))
+                self._trained = _run_training(context, self._todo, progress=lambda f: wm.progress_update(0.2 + 0.7 * f),
+                                              notes=self._notes)
                 message = self._finish(context)
             finally:
                 wm.progress_end()
@@ -677,7 +690,7 @@ class NBF_OT_bake_neural_basis(_Modal, bpy.types.Operator):
                 if self._worker.running:
                     return {'RUNNING_MODAL'}
                 final = self._worker.finished()
-                finish_training(name, kind, out)
+                self._notes += finish_training(name, kind, out)
                 self._trained.append(f"{name} {kind} in {final.get('seconds', 0):.0f} s")
                 self._train_index, self._worker = self._train_index + 1, None
                 return {'RUNNING_MODAL'}

@@ -190,3 +190,14 @@ def test_the_diffuse_fit_sees_only_the_texels_with_an_albedo(bake):
     assert neural.transport_key(mixed, "diffuse") != neural.transport_key(bake, "diffuse")
     recoloured = dataclasses.replace(bake, albedo=bake.albedo * 0.5)
     assert neural.transport_key(recoloured, "diffuse") == neural.transport_key(bake, "diffuse")
+
+
+def test_a_poor_fit_is_reported_and_a_good_one_is_not(model, tmp_path):
+    path = str(tmp_path / "m.safetensors")
+    model.save(path)
+    info = neural.stored_info(path)  # read from the file's metadata, without the weights
+    assert info["relative_residual"] == model.info["relative_residual"] < neural.RESIDUAL_WARNING
+    assert neural.fit_warning(info, "Plane", "diffuse") is None
+    warning = neural.fit_warning(dict(info, relative_residual=0.33), "Ball", "glossy")
+    assert warning.startswith("'Ball' glossy") and "33%" in warning and "Haar" in warning
+    assert neural.stored_info(str(tmp_path / "missing.safetensors")) == {}
