@@ -492,10 +492,10 @@ def stored_source_key(path: str) -> str | None:
         return None
 
 
-# a fit that leaves more than this share of its functions' norm unexplained is reported: sharp
-# glossy lobes on a curved surface leave about 0.33 (roughness 0.2 at 64^2 directions), where the
-# benchmark finds Haar far more accurate; roughness 0.4 leaves about 0.05, a plane's diffuse
-# transport 0.01 to 0.04 (fit residuals alone, no light involved)
+# a fit that leaves more than this share of its functions' norm unexplained is reported. At 64^2
+# texels and directions (benchmarks/fit_residuals.py; fit residuals only, no light involved) sharp
+# glossy lobes on a curved surface leave 0.33 (the sphere at roughness 0.2, where the benchmark
+# finds Haar far more accurate), roughness 0.4 leaves 0.006-0.047, diffuse transport 0.033-0.065
 RESIDUAL_WARNING = 0.15
 
 
