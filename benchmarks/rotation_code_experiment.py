@@ -8,9 +8,15 @@ weighted by the texels' cached coefficients (the mean squared shading error). It
 the evaluation HDRIs against the exact path (the rotated map, projected). docs/neural-status.md
 reports the outcome. This is a measurement, not a product path.
 """
-import sys, time, json, math, numpy as np, torch
-sys.path.insert(0, __import__("os").path.dirname(__import__("os").path.dirname(__import__("os").path.abspath(__file__))))
-from nbf_addon import scenes, shade, envmap, datasets, neural, bench, sphere, train
+import os
+import sys
+import time
+
+import numpy as np
+import torch
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+from nbf_addon import bench, datasets, envmap, neural, shade, sphere  # noqa: E402
 from nbf_addon.bake import BakeJob
 torch.set_num_threads(2); torch.manual_seed(0)
 TS, N, STEPS = int(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3])

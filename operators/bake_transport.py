@@ -150,12 +150,13 @@ def finish_jobs(context, jobs, skipped=(), rematerialed=()) -> str:
     return "; ".join(parts)
 
 
-class NBF_OT_bake_transport(bpy.types.Operator):
+class NBF_OT_bake_transport(common.ModalStart, bpy.types.Operator):
     """Bake per-texel visibility and diffuse transport of the selected meshes (Esc cancels)"""
 
     bl_idname = "nbf.bake_transport"
     bl_label = "Bake Transport"
     bl_options = {'REGISTER', 'UNDO'}
+    intact = "earlier bakes are intact"
 
     force: bpy.props.BoolProperty(name="Force", default=False,
                                   description="Bake again even when nothing changed since the last bake")
@@ -170,53 +171,28 @@ class NBF_OT_bake_transport(bpy.types.Operator):
         for note in notes:
             self.report({'WARNING'}, note)
 
-    def execute(self, context):
+    def _execute(self, context):
         wm = context.window_manager
+        jobs, notes, skipped, rematerialed = prepare_jobs(context, self.force)
+        self._report_notes(notes)
+        total = sum(j.n_texels for _, j in jobs)
+        done = 0
+        wm.progress_begin(0, 1)
         try:
-            jobs, notes, skipped, rematerialed = prepare_jobs(context, self.force)
-            self._report_notes(notes)
-            total = sum(j.n_texels for _, j in jobs)
-            done = 0
-            wm.progress_begin(0, 1)
-            try:
-                for _, job in jobs:
-                    job.run(progress=lambda f, job=job, base=done: wm.progress_update(
-                        (base + f * job.n_texels) / max(1, total)))
-                    done += job.n_texels
-            finally:
-                wm.progress_end()
-            message = finish_jobs(context, jobs, skipped, rematerialed)
-        except InputError as e:
-            self.report({'ERROR'}, str(e))
-            return {'CANCELLED'}
-        except Exception as e:  # noqa: BLE001 - one line for the user, never a traceback
-            self.report({'ERROR'}, f"Bake failed ({type(e).__name__}: {e}); earlier bakes are intact")
-            return {'CANCELLED'}
-        context.scene.nbf.last_report = message
-        self.report({'INFO'}, message)
-        return {'FINISHED'}
+            for _, job in jobs:
+                job.run(progress=lambda f, job=job, base=done: wm.progress_update(
+                    (base + f * job.n_texels) / max(1, total)))
+                done += job.n_texels
+        finally:
+            wm.progress_end()
+        return self.done(context, finish_jobs(context, jobs, skipped, rematerialed))
 
     # ---- modal: one chunk per timer tick, Esc cancels
-    def invoke(self, context, event):
-        if bpy.app.background or context.window is None:
-            return self.execute(context)
-        return self._begin(context)
-
     def _begin(self, context):
-        try:
-            self._jobs, notes, self._skipped, self._rematerialed = prepare_jobs(context, self.force)
-        except InputError as e:
-            self.report({'ERROR'}, str(e))
-            return {'CANCELLED'}
-        except Exception as e:  # noqa: BLE001 - one line for the user, never a traceback
-            self.report({'ERROR'}, f"Bake failed ({type(e).__name__}: {e}); earlier bakes are intact")
-            return {'CANCELLED'}
+        self._jobs, notes, self._skipped, self._rematerialed = prepare_jobs(context, self.force)
         self._report_notes(notes)
         if not self._jobs:  # nothing to trace (unchanged, or new materials only: already written)
-            message = finish_jobs(context, [], self._skipped, self._rematerialed)
-            context.scene.nbf.last_report = message
-            self.report({'INFO'}, message)
-            return {'FINISHED'}
+            return self.done(context, finish_jobs(context, [], self._skipped, self._rematerialed))
         self._index = 0
         self._total = sum(j.n_texels for _, j in self._jobs)
         wm = context.window_manager
@@ -272,9 +248,7 @@ class NBF_OT_bake_transport(bpy.types.Operator):
             return {'RUNNING_MODAL'}
         message = finish_jobs(context, self._jobs, self._skipped, self._rematerialed)
         self._end(context)
-        context.scene.nbf.last_report = message
-        self.report({'INFO'}, message)
-        return {'FINISHED'}
+        return self.done(context, message)
 
 
 CLASSES = (NBF_OT_bake_transport,)

@@ -9,8 +9,46 @@ import numpy as np
 
 import bpy
 
-from ..nbf_addon.errors import InputError
+from ..nbf_addon.errors import Cancelled, InputError
 from .extract import NBF_OUTPUT
+
+
+class Reported:
+    """Operator mixin: execute() runs _execute() and turns every error into one report line
+    (InputError and Cancelled as they read, anything else with its type and what is kept, never
+    a traceback); done() reports the warnings and the result line."""
+
+    intact = "earlier results are intact"
+
+    def execute(self, context):
+        return self.guarded(self._execute, context)
+
+    def guarded(self, step, context):
+        try:
+            return step(context)
+        except (InputError, Cancelled) as e:
+            self.report({'ERROR'}, str(e))
+            return {'CANCELLED'}
+        except Exception as e:  # noqa: BLE001 - one line for the user, never a traceback
+            self.report({'ERROR'}, f"{self.bl_label} failed ({type(e).__name__}: {e}); {self.intact}")
+            return {'CANCELLED'}
+
+    def done(self, context, message, notes=()):
+        for note in notes:
+            self.report({'WARNING'}, note)
+        context.scene.nbf.last_report = message
+        self.report({'INFO'}, message)
+        return {'FINISHED'}
+
+
+class ModalStart(Reported):
+    """Reported, and invoke(): execute() where no window can run a modal operator (background
+    mode, where timers never fire), else _begin(), which starts the modal run."""
+
+    def invoke(self, context, event):
+        if bpy.app.background or context.window is None:
+            return self.execute(context)
+        return self.guarded(self._begin, context)
 
 
 def selected_meshes(context) -> list:

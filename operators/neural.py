@@ -312,7 +312,7 @@ def idle(cls, context) -> bool:
     return True
 
 
-class _Modal:
+class _Modal(common.ModalStart):
     """Shared modal plumbing: a timer, the progress bar, Esc and no undo while running."""
 
     _timer = None
@@ -397,50 +397,27 @@ class NBF_OT_train(_Modal, bpy.types.Operator):
     bl_idname = "nbf.train"
     bl_label = "Train"
     bl_options = {'REGISTER', 'UNDO'}
+    intact = "earlier models are intact"
 
     @classmethod
     def poll(cls, context):
         return idle(cls, context)
 
-    def execute(self, context):
+    def _execute(self, context):
         wm = context.window_manager
+        todo, skipped = train_plan(context, common.selected_meshes(context))
+        t0 = time.perf_counter()
+        notes = []
+        wm.progress_begin(0, 1)
         try:
-            todo, skipped = train_plan(context, common.selected_meshes(context))
-            t0 = time.perf_counter()
-            notes = []
-            wm.progress_begin(0, 1)
-            try:
-                done = _run_training(context, todo, progress=wm.progress_update, notes=notes)
-            finally:
-                wm.progress_end()
-        except (InputError, Cancelled) as e:
-            self.report({'ERROR'}, str(e))
-            return {'CANCELLED'}
-        except Exception as e:  # noqa: BLE001 - one line for the user, never a traceback
-            self.report({'ERROR'}, f"Train failed ({type(e).__name__}: {e}); earlier models are intact")
-            return {'CANCELLED'}
-        message = _message("Trained", done, skipped, time.perf_counter() - t0)
-        for note in notes:
-            self.report({'WARNING'}, note)
-        context.scene.nbf.last_report = message
-        self.report({'INFO'}, message)
-        return {'FINISHED'}
-
-    def invoke(self, context, event):
-        if bpy.app.background or context.window is None:
-            return self.execute(context)
-        return self._begin(context)
+            done = _run_training(context, todo, progress=wm.progress_update, notes=notes)
+        finally:
+            wm.progress_end()
+        return self.done(context, _message("Trained", done, skipped, time.perf_counter() - t0), notes)
 
     def _begin(self, context):
         """The modal run's start: plan, then the timer (modal() does the rest, one tick at a time)."""
-        try:
-            self._todo, self._skipped = train_plan(context, common.selected_meshes(context))
-        except InputError as e:
-            self.report({'ERROR'}, str(e))
-            return {'CANCELLED'}
-        except Exception as e:  # noqa: BLE001 - one line for the user, never a traceback
-            self.report({'ERROR'}, f"Train failed ({type(e).__name__}: {e}); earlier models are intact")
-            return {'CANCELLED'}
+        self._todo, self._skipped = train_plan(context, common.selected_meshes(context))
         if not self._todo:
             return self.execute(context)
         self._index, self._worker, self._done, self._t0 = 0, None, [], time.perf_counter()
@@ -471,12 +448,8 @@ class NBF_OT_train(_Modal, bpy.types.Operator):
         if self._index < len(self._todo):
             return {'RUNNING_MODAL'}
         self._end(context)
-        message = _message("Trained", self._done, self._skipped, time.perf_counter() - self._t0)
-        for note in self._notes:
-            self.report({'WARNING'}, note)
-        context.scene.nbf.last_report = message
-        self.report({'INFO'}, message)
-        return {'FINISHED'}
+        return self.done(context, _message("Trained", self._done, self._skipped, time.perf_counter() - self._t0),
+                         self._notes)
 
 
 def _message(verb, done, skipped, seconds) -> str:
@@ -487,31 +460,22 @@ def _message(verb, done, skipped, seconds) -> str:
     return "; ".join(parts)
 
 
-class NBF_OT_encode(bpy.types.Operator):
+class NBF_OT_encode(common.Reported, bpy.types.Operator):
     """Write the latent textures (3x8x8 floats a texel, OpenEXR) of each selected trained mesh"""
 
     bl_idname = "nbf.encode"
     bl_label = "Encode"
     bl_options = {'REGISTER', 'UNDO'}
+    intact = "earlier latents are intact"
 
     @classmethod
     def poll(cls, context):
         return idle(cls, context)
 
-    def execute(self, context):
+    def _execute(self, context):
         t0 = time.perf_counter()
-        try:
-            done, skipped = encode_objects(context, common.selected_meshes(context))
-        except InputError as e:
-            self.report({'ERROR'}, str(e))
-            return {'CANCELLED'}
-        except Exception as e:  # noqa: BLE001
-            self.report({'ERROR'}, f"Encode failed ({type(e).__name__}: {e}); earlier latents are intact")
-            return {'CANCELLED'}
-        message = _message("Encoded", done, skipped, time.perf_counter() - t0)
-        context.scene.nbf.last_report = message
-        self.report({'INFO'}, message)
-        return {'FINISHED'}
+        done, skipped = encode_objects(context, common.selected_meshes(context))
+        return self.done(context, _message("Encoded", done, skipped, time.perf_counter() - t0))
 
 
 class NBF_OT_bake_neural_basis(_Modal, bpy.types.Operator):
@@ -603,49 +567,23 @@ class NBF_OT_bake_neural_basis(_Modal, bpy.types.Operator):
             head += f", new materials only (visibility kept) {len(self._rematerialed)}"
         return f"{head}; {shade_message}; {self._timings['total']:.1f} s in all; summary: {path}"
 
-    def _report(self, context, message):
-        for note in self._notes:
-            self.report({'WARNING'}, note)
-        context.scene.nbf.last_report = message
-        self.report({'INFO'}, message)
-
-    def execute(self, context):
+    def _execute(self, context):
         wm = context.window_manager
+        self._setup(context)
+        wm.progress_begin(0, 1)
         try:
-            self._setup(context)
-            wm.progress_begin(0, 1)
-            try:
-                for _, job in self._jobs:
-                    job.run(progress=lambda f: wm.progress_update(0.2 * f))
-                self._after_bake(context)
-                self._trained = _run_training(context, self._todo, progress=lambda f: wm.progress_update(0.2 + 0.7 * f),
-                                              notes=self._notes)
-                message = self._finish(context)
-            finally:
-                wm.progress_end()
-        except (InputError, Cancelled) as e:
-            self.report({'ERROR'}, str(e))
-            return {'CANCELLED'}
-        except Exception as e:  # noqa: BLE001 - one line for the user, never a traceback
-            self.report({'ERROR'}, f"Bake Neural Basis failed ({type(e).__name__}: {e}); earlier results are intact")
-            return {'CANCELLED'}
-        self._report(context, message)
-        return {'FINISHED'}
-
-    def invoke(self, context, event):
-        if bpy.app.background or context.window is None:
-            return self.execute(context)
-        return self._begin(context)
+            for _, job in self._jobs:
+                job.run(progress=lambda f: wm.progress_update(0.2 * f))
+            self._after_bake(context)
+            self._trained = _run_training(context, self._todo, progress=lambda f: wm.progress_update(0.2 + 0.7 * f),
+                                          notes=self._notes)
+            message = self._finish(context)
+        finally:
+            wm.progress_end()
+        return self.done(context, message, self._notes)
 
     def _begin(self, context):
-        try:
-            self._setup(context)
-        except InputError as e:
-            self.report({'ERROR'}, str(e))
-            return {'CANCELLED'}
-        except Exception as e:  # noqa: BLE001 - one line for the user, never a traceback
-            self.report({'ERROR'}, f"Bake Neural Basis failed ({type(e).__name__}: {e}); earlier results are intact")
-            return {'CANCELLED'}
+        self._setup(context)
         self._stage = "bake"
         return self._start(context, "Bake Neural Basis")
 
@@ -699,8 +637,7 @@ class NBF_OT_bake_neural_basis(_Modal, bpy.types.Operator):
             return {'RUNNING_MODAL'}
         message = self._finish(context)
         self._end(context)
-        self._report(context, message)
-        return {'FINISHED'}
+        return self.done(context, message, self._notes)
 
 
 CLASSES = (NBF_OT_train, NBF_OT_encode, NBF_OT_bake_neural_basis)

@@ -241,7 +241,7 @@ def shade_objects(context, objects) -> tuple[str, list[str]]:
     return f"Shaded {len(objects)} object(s), {texels} texels, {method}{budget} in {ms:.0f} ms", notes
 
 
-class NBF_OT_shade(bpy.types.Operator):
+class NBF_OT_shade(common.Reported, bpy.types.Operator):
     """Shade the selected baked meshes with the current environment, rotation and method"""
 
     bl_idname = "nbf.shade"
@@ -252,21 +252,9 @@ class NBF_OT_shade(bpy.types.Operator):
     def poll(cls, context):
         return context.scene is not None
 
-    def execute(self, context):
-        try:
-            objects = common.selected_meshes(context)
-            message, notes = shade_objects(context, objects)
-        except InputError as e:
-            self.report({'ERROR'}, str(e))
-            return {'CANCELLED'}
-        except Exception as e:  # noqa: BLE001 - one line for the user, never a traceback
-            self.report({'ERROR'}, f"Shade failed ({type(e).__name__}: {e}); earlier results are intact")
-            return {'CANCELLED'}
-        for note in notes:
-            self.report({'WARNING'}, note)
-        context.scene.nbf.last_report = message
-        self.report({'INFO'}, message)
-        return {'FINISHED'}
+    def _execute(self, context):
+        message, notes = shade_objects(context, common.selected_meshes(context))
+        return self.done(context, message, notes)
 
 
 CLASSES = (NBF_OT_shade,)

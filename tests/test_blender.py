@@ -22,6 +22,15 @@ def setup_scene(bpy, size=16, n=8, scale=1.0, env="courtyard", rotation=(0.3, -0
     return recv, occ
 
 
+def scene_camera(bpy, location=(0.0, -5.0, 3.0)):
+    """A camera at `location`, made the scene camera (the glossy texels are shaded toward it)."""
+    cam = bpy.data.objects.new("Camera", bpy.data.cameras.new("Camera"))
+    bpy.context.scene.collection.objects.link(cam)
+    cam.location = location
+    bpy.context.scene.camera = cam
+    return cam
+
+
 def pixels(bpy, name):
     img = bpy.data.images[name]
     px = np.empty(img.size[0] * img.size[1] * 4, np.float32)
@@ -247,10 +256,7 @@ def test_hidden_objects_do_not_occlude(blender):
 
 def glossy_half(bpy, plane, roughness=None):
     """A scene camera, and the plane's second triangle a GGX Glossy BSDF seen from it."""
-    cam = bpy.data.objects.new("Camera", bpy.data.cameras.new("Camera"))
-    bpy.context.scene.collection.objects.link(cam)
-    cam.location = (0.0, -5.0, 3.0)
-    bpy.context.scene.camera = cam
+    scene_camera(bpy)
     shiny = bpy.data.materials.new("shiny")
     shiny.use_nodes = True
     nt = shiny.node_tree
@@ -919,10 +925,7 @@ def test_a_glossy_roughness_below_the_direction_maps_reach_is_floored_with_a_war
     from nbf_addon.glossy import roughness_floor
 
     recv, _ = setup_scene(bpy, n=16)
-    cam = bpy.data.objects.new("Camera", bpy.data.cameras.new("Camera"))
-    bpy.context.scene.collection.objects.link(cam)
-    cam.location = (0.0, -5.0, 3.0)
-    bpy.context.scene.camera = cam
+    scene_camera(bpy)
     nt = recv[0].material_slots[0].material.node_tree
     nt.nodes.remove(nt.nodes["Diffuse BSDF"])
     mirror = nt.nodes.new("ShaderNodeBsdfGlossy")
@@ -941,10 +944,7 @@ def test_principled_metallic_and_roughness_give_a_ggx_lobe(blender):
     bpy = blender
     recv, _ = setup_scene(bpy)
     shade_op = conftest.extension_module().operators.shade
-    cam = bpy.data.objects.new("Camera", bpy.data.cameras.new("Camera"))
-    bpy.context.scene.collection.objects.link(cam)
-    cam.location = (0.0, -5.0, 3.0)
-    bpy.context.scene.camera = cam
+    scene_camera(bpy)
     mat = bpy.data.materials.new("metal")
     mat.use_nodes = True
     p = mat.node_tree.nodes["Principled BSDF"]
@@ -1009,12 +1009,14 @@ def test_a_colour_change_traces_no_ray_and_does_not_retrain(blender):
 
 
 def test_modal_bake_transport_after_a_colour_change_finishes_at_once(blender):
+    import conftest
+
     bpy = blender
     recv, _ = setup_scene(bpy)
     assert bpy.ops.nbf.bake_transport() == {'FINISHED'}
     recv[0].material_slots[0].material.node_tree.nodes["Diffuse BSDF"].inputs["Color"].default_value = (0.1, 0.2, 0.3, 1)
     ctx = _UIContext(bpy)
-    op = _modal_instance(bpy.types.NBF_OT_bake_transport, base=object)
+    op = _modal_instance(bpy.types.NBF_OT_bake_transport, base=conftest.extension_module().operators.common.ModalStart)
     op.force = False
     assert op._begin(ctx) == {'FINISHED'}  # nothing to trace: no timer, no modal handler
     assert ctx.window_manager.timers == [] and ctx.window_manager.handlers == []

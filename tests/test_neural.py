@@ -6,7 +6,7 @@ import pytest
 
 pytest.importorskip("torch")
 
-from nbf_addon import bases, datasets, envmap, io, neural, scenes, shade  # noqa: E402
+from nbf_addon import bases, datasets, envmap, neural, scenes, shade  # noqa: E402
 from nbf_addon.bake import BakeJob  # noqa: E402
 from nbf_addon.errors import Cancelled, InputError  # noqa: E402
 
