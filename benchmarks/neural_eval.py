@@ -19,7 +19,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from nbf_addon import bases, bench, io, neural  # noqa: E402
+from nbf_addon import bases, bench, envmap, io, neural  # noqa: E402
 from nbf_addon.bake import BakeJob  # noqa: E402
 from nbf_addon.glossy import GlossyReferenceShader, GlossyTransport  # noqa: E402
 from nbf_addon.shade import ReferenceShader, relative_rmse  # noqa: E402
@@ -46,15 +46,22 @@ def main():
     ap.add_argument("--direction-res", type=int, default=64)
     ap.add_argument("--rotations", type=int, default=3)
     ap.add_argument("--epochs", type=int, default=neural.FitConfig.epochs)
+    ap.add_argument("--features", type=int, default=neural.FitConfig.features)
+    ap.add_argument("--hidden", type=int, default=neural.FitConfig.hidden)
+    ap.add_argument("--lights", choices=("evaluation", "training"), default="evaluation",
+                    help="training: the training HDRIs (city ... studio), the only lights settings are chosen on")
     ap.add_argument("--scenes", nargs="+", default=["default", "sphere", "sphere glossy r=0.4"])
     ap.add_argument("--out", default="out/bench/neural.json")
     a = ap.parse_args()
-    lights = bench.evaluation_lights(a.direction_res, a.rotations)
+    names = envmap.EVALUATION_HDRIS if a.lights == "evaluation" else envmap.TRAINING_HDRIS
+    lights = bench.evaluation_lights(a.direction_res, a.rotations, seed=2022 if a.lights == "evaluation" else 7,
+                                     names=names)
+    config = neural.FitConfig(epochs=a.epochs, features=a.features, hidden=a.hidden)
     rows = []
     for name in a.scenes:
         bake, source, exact = scene(name, a.texture_size, a.direction_res)
         t0 = time.perf_counter()
-        model = neural.fit(source, "glossy" if "glossy" in name else "diffuse", neural.FitConfig(epochs=a.epochs))
+        model = neural.fit(source, "glossy" if "glossy" in name else "diffuse", config)
         fit_s = time.perf_counter() - t0
         shader = neural.NeuralShader(source, model)
         pca = bases.PCAShader(source, 192)
@@ -67,6 +74,7 @@ def main():
             rows.append(row)
             print(json.dumps(row), flush=True)
     summary = {"texture_size": a.texture_size, "direction_res": a.direction_res, "epochs": a.epochs,
+               "features": a.features, "hidden": a.hidden, "lights": a.lights,
                "machine": bench.machine(), "rows": rows}
     io.atomic_write_json(a.out, summary)
     print(f"-> {a.out}")

@@ -75,13 +75,14 @@ def relight_bench(sizes, n: int, env: str = "courtyard") -> list[dict]:
     return rows
 
 
-def evaluation_lights(n: int, rotations: int, seed: int = 2022) -> list:
-    """(env, k, light) for the evaluation HDRIs at seeded random rotations: measured only, never fitted."""
+def evaluation_lights(n: int, rotations: int, seed: int = 2022, names=envmap.EVALUATION_HDRIS) -> list:
+    """(env, k, light) for the evaluation HDRIs at seeded random rotations: measured only, never fitted.
+    `names=envmap.TRAINING_HDRIS` gives the lights that settings may be chosen on."""
     from . import datasets
 
     rng = np.random.default_rng(seed)
     lights = []
-    for name in envmap.EVALUATION_HDRIS:
+    for name in names:
         img = envmap.sanitize(envmap.read_exr(envmap.bundled_hdri(name))).radiance
         for k in range(rotations):
             lights.append((name, k, envmap.equirect_to_octahedral(img, n, datasets.random_rotation(rng))))

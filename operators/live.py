@@ -4,8 +4,11 @@
   Python assignments).
 - A frame_change_post handler for keyframes and drivers, which the animation system writes without
   calling update callbacks: F12 and `blender -b -a` render each frame under its own rotation.
-- A key of everything that decides the light (environment, rotation, method, budget) is kept per
-  scene: when nothing changed, nothing is recomputed.
+- A depsgraph_update_post handler notices camera moves; once the camera has been still for
+  CAMERA_SETTLE_S, a timer re-shades the glossy highlights toward it (viewport sessions only: in
+  background mode timers never fire, and renders re-shade on their frame change).
+- A key of everything that decides the light (environment, rotation, method, budget, and the camera
+  when an object is glossy) is kept per scene: when nothing changed, nothing is recomputed.
 
 Interactive updates use envmap.FastRotation (a few ms a rotation, shading within a few percent of the
 exact resample); background runs and renders use the exact resample.
@@ -14,6 +17,7 @@ Only objects shaded before (their NBF_<object> image exists) are re-shaded.
 from __future__ import annotations
 
 import os
+import time
 
 import numpy as np
 
@@ -44,14 +48,22 @@ def image_state(image) -> tuple:
             image.packed_file.size if image.packed_file else 0)
 
 
+def has_glossy(scene) -> bool:
+    """Whether a shaded object has glossy texels (the camera decides their highlights)."""
+    from .shade import bake_of
+
+    return any(bake_of(obj)[1].has_glossy for obj in shaded_objects(scene))
+
+
 def light_key(scene):
     s = scene.nbf
     image = s.env_image
     image_key = None if image is None else image_state(image)
     from .shade import camera_position
 
-    # the camera position matters to glossy highlights
-    return (image_key, tuple(round(float(a), 7) for a in s.rotation), s.method, int(s.budget), camera_position(scene))
+    # the camera position matters to glossy highlights only: a diffuse scene ignores camera moves
+    camera = camera_position(scene) if has_glossy(scene) else None
+    return (image_key, tuple(round(float(a), 7) for a in s.rotation), s.method, int(s.budget), camera)
 
 
 def _fast_light(scene, n: int) -> np.ndarray:
@@ -117,6 +129,47 @@ def on_frame_change(scene, depsgraph=None):
     _safe_reshade(scene, exact=bpy.app.background or bool(bpy.app.is_job_running("RENDER")))
 
 
+# -- glossy highlights follow a camera moved in the viewport, once it has stopped moving
+CAMERA_SETTLE_S = 0.3  # how long the camera stays still before the re-shade
+_CAMERA_SEEN: dict = {}  # scene name -> last camera position seen by the depsgraph handler
+_CAMERA_MOVED: dict = {}  # scene name -> time.monotonic() of the last camera move not yet shaded
+
+
+def interactive() -> bool:
+    """Timers run: a UI session (never in background mode, where bpy.app.timers do not fire)."""
+    return not bpy.app.background
+
+
+@persistent
+def on_depsgraph_update(scene, depsgraph=None):
+    """A camera move (the object, a parent, a constraint, lock-camera-to-view navigation) starts the
+    settle timer; everything else costs one matrix read. Renders and frame changes have their own
+    paths, so this only serves the viewport."""
+    from .shade import camera_position
+
+    if not scene.nbf.follow_camera:
+        return
+    cam = camera_position(scene)
+    if _CAMERA_SEEN.get(scene.name, cam) != cam:
+        _CAMERA_MOVED[scene.name] = time.monotonic()
+        if interactive() and not bpy.app.timers.is_registered(camera_settled):
+            bpy.app.timers.register(camera_settled, first_interval=CAMERA_SETTLE_S)
+    _CAMERA_SEEN[scene.name] = cam
+
+
+def camera_settled():
+    """Timer: re-shade (interactively) each scene whose camera has been still for CAMERA_SETTLE_S.
+    Diffuse-only scenes leave the camera out of their light key, so nothing is recomputed there."""
+    now = time.monotonic()
+    for name, moved in list(_CAMERA_MOVED.items()):
+        if now - moved >= CAMERA_SETTLE_S:
+            del _CAMERA_MOVED[name]
+            scene = bpy.data.scenes.get(name)
+            if scene is not None and scene.nbf.follow_camera:
+                _safe_reshade(scene, exact=False)
+    return 0.1 if _CAMERA_MOVED else None
+
+
 @persistent
 def on_save(*_args):
     """Pack the NBF textures that live updates changed, so the .blend holds what the viewport shows."""
@@ -129,12 +182,13 @@ def on_save(*_args):
 def on_load(*_args):
     from . import shade
 
-    for cache in (_LAST_KEY, _FAST, shade._BAKES, shade._SHADERS, shade._GLOSSY, shade._LIGHTS):
+    for cache in (_LAST_KEY, _FAST, _CAMERA_SEEN, _CAMERA_MOVED, shade._BAKES, shade._SHADERS, shade._GLOSSY,
+                  shade._LIGHTS):
         cache.clear()
 
 
 HANDLERS = ((bpy.app.handlers.frame_change_post, on_frame_change), (bpy.app.handlers.save_pre, on_save),
-            (bpy.app.handlers.load_post, on_load))
+            (bpy.app.handlers.load_post, on_load), (bpy.app.handlers.depsgraph_update_post, on_depsgraph_update))
 
 
 def register_handlers():
@@ -149,3 +203,6 @@ def unregister_handlers():
         for h in [h for h in handlers if getattr(h, "__name__", "") == fn.__name__
                   and getattr(h, "__module__", "").endswith("operators.live")]:
             handlers.remove(h)
+    if bpy.app.timers.is_registered(camera_settled):
+        bpy.app.timers.unregister(camera_settled)
+    _CAMERA_MOVED.clear()

@@ -2,7 +2,7 @@
 import bpy
 
 from .live import on_setting_change
-from bpy.props import (EnumProperty, FloatProperty, FloatVectorProperty, IntProperty, PointerProperty,
+from bpy.props import (BoolProperty, EnumProperty, FloatProperty, FloatVectorProperty, IntProperty, PointerProperty,
                        StringProperty)
 
 # Blender 5 warns about '//' paths unless a property declares it supports them; older versions
@@ -29,6 +29,9 @@ class NBF_SceneSettings(bpy.types.PropertyGroup):
                                   description="Environment rotation, Euler XYZ: light from world direction d "
                                               "is the map's value at R d",
                                   update=on_setting_change)
+    follow_camera: BoolProperty(name="Follow Camera", default=True,
+                                description="Re-shade glossy highlights toward the scene camera once it stops "
+                                            "moving in the viewport (renders always use the frame's camera)")
     texture_size: IntProperty(name="Texture Size", default=128, min=8, max=4096,
                               description="Texels per side of the baked textures")
     direction_res: IntProperty(name="Direction Resolution", default=32, min=8, max=256, step=4,

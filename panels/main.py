@@ -18,6 +18,7 @@ class NBF_PT_main(bpy.types.Panel):
         col.prop(settings, "method")
         if settings.method != 'REFERENCE':
             col.prop(settings, "budget")
+        col.prop(settings, "follow_camera")
         col.separator()
         col.prop(settings, "texture_size")
         col.prop(settings, "direction_res")

@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from test_blender import pixels, setup_scene
+from test_blender import glossy_half, pixels, scene_camera, setup_scene
 
 
 @pytest.fixture
@@ -93,15 +93,16 @@ def test_handlers_are_registered_once_and_removed(live_scene):
 
     def ours():
         return [h for hs in (bpy.app.handlers.frame_change_post, bpy.app.handlers.save_pre,
-                             bpy.app.handlers.load_post) for h in hs if h.__module__.endswith("operators.live")]
+                             bpy.app.handlers.load_post, bpy.app.handlers.depsgraph_update_post)
+                for h in hs if h.__module__.endswith("operators.live")]
 
     for _ in range(3):
         ext.register()
-    assert len(ours()) == 3
+    assert len(ours()) == 4
     ext.unregister()
     assert ours() == []
     ext.register()
-    assert len(ours()) == 3
+    assert len(ours()) == 4
 
 
 def test_unshaded_objects_are_left_alone(blender):
@@ -150,3 +151,62 @@ def test_an_animation_render_shades_each_frame_under_its_rotation(live_scene, tm
     still = envmap.read_exr(str(tmp_path / "still.exr"))
     assert np.abs(frame2 - still).mean() < 1e-3 * still.mean()
     assert np.abs(frame1 - frame2).mean() > 0.1 * still.mean()
+
+
+def _settle(live, scene):
+    """What the viewport's timer does once the camera has been still for CAMERA_SETTLE_S."""
+    live.on_depsgraph_update(scene)
+    if scene.name in live._CAMERA_MOVED:
+        live._CAMERA_MOVED[scene.name] -= live.CAMERA_SETTLE_S
+    return live.camera_settled()
+
+
+def test_glossy_highlights_follow_a_camera_once_it_stops(blender):
+    bpy = blender
+    import conftest
+
+    live = conftest.extension_module().operators.live
+    recv, _ = setup_scene(bpy, size=16, n=16)
+    glossy_half(bpy, recv[0], roughness=0.4)
+    scene = bpy.context.scene
+    bpy.ops.nbf.bake_transport()
+    bpy.ops.nbf.shade()
+    live.on_depsgraph_update(scene)  # the camera as shaded
+    before = pixels(bpy, "NBF_Plane").copy()
+    count = live.STATS["reshades"]
+    scene.camera.location = (2.0, -3.0, 2.0)
+    bpy.context.view_layer.update()
+    live.on_depsgraph_update(scene)
+    assert scene.name in live._CAMERA_MOVED and live.STATS["reshades"] == count  # waits for the camera to settle
+    assert live.camera_settled() == 0.1 and live.STATS["reshades"] == count  # still moving: checked again
+    assert _settle(live, scene) is None  # settled: shaded once, the timer stops
+    assert live.STATS["reshades"] == count + 1 and live._CAMERA_MOVED == {}
+    moved = pixels(bpy, "NBF_Plane")[:, :3].copy()
+    bpy.ops.nbf.shade()  # the exact shade toward the new camera: the interactive one (a fast rotation
+    exact = pixels(bpy, "NBF_Plane")[:, :3]  # of the light) is near it, and far nearer than the old view
+
+    def rel(a):
+        return np.sqrt(np.mean((a - exact) ** 2) / np.mean(exact ** 2))
+
+    assert rel(moved) < 0.1 and rel(moved) < 0.5 * rel(before[:, :3])
+    # an update that leaves the camera where it was starts nothing
+    live.on_depsgraph_update(scene)
+    assert live._CAMERA_MOVED == {}
+    # Follow Camera off: a move is ignored
+    scene.nbf.follow_camera = False
+    scene.camera.location = (0.0, -5.0, 3.0)
+    bpy.context.view_layer.update()
+    _settle(live, scene)
+    assert live.STATS["reshades"] == count + 1
+
+
+def test_a_diffuse_scene_ignores_camera_moves(live_scene):
+    bpy, live = live_scene
+    scene = bpy.context.scene
+    scene_camera(bpy)
+    live.on_depsgraph_update(scene)
+    count, skipped = live.STATS["reshades"], live.STATS["skipped"]
+    scene.camera.location = (3.0, 1.0, 2.0)
+    bpy.context.view_layer.update()
+    assert _settle(live, scene) is None
+    assert live.STATS["reshades"] == count and live.STATS["skipped"] == skipped + 1
