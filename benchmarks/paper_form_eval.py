@@ -38,7 +38,7 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("model")
     ap.add_argument("--texture-size", type=int, default=64)
-    ap.add_argument("--out", default="out/bench/neural.json")
+    ap.add_argument("--out", default="out/bench/paper_form.json")
     a = ap.parse_args()
     model = train.load_checkpoint(a.model)[0].eval()
     n = model.n

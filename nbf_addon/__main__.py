@@ -41,7 +41,11 @@ def _progress(desc: str, total: int = 1000):
 
 
 def _load_env(spec: str) -> np.ndarray:
-    path = spec if os.path.splitext(spec)[1].lower() == ".exr" else envmap.bundled_hdri(spec)
+    ext = os.path.splitext(spec)[1].lower()
+    if ext and ext != ".exr":
+        raise InputError(f"{spec}: only OpenEXR environments (.exr) are read here; convert it, or name a bundled "
+                         f"HDRI ({', '.join(envmap.TRAINING_HDRIS + envmap.EVALUATION_HDRIS)})")
+    path = spec if ext == ".exr" else envmap.bundled_hdri(spec)
     clean = envmap.sanitize(envmap.read_exr(path))
     if clean.nonfinite:
         print(f"warning: {clean.nonfinite} NaN/Inf texels in {os.path.basename(path)} treated as black",
@@ -118,6 +122,9 @@ def cmd_shade(a) -> int:
 
     bake = BakeResult.load(a.bake)
     equirect = _load_env(a.env)
+    if bake.has_glossy:
+        print(f"warning: {int(np.any(bake.glossy_tint > 0, axis=1).sum())} glossy texels are not shaded here (they "
+              "need a camera) and come out with their diffuse part only; shade them in Blender", file=sys.stderr)
     model = neural.SceneModel.load(a.model) if a.model else None
     if model is not None and model.kind != "diffuse":
         raise InputError(f"{os.path.basename(a.model)} is a {model.kind} model: shade takes a diffuse one")
@@ -197,7 +204,7 @@ def _fit(bake, kind, camera, config, out, checkpoint=None, json_lines=False, can
         from . import neural
         import torch  # noqa: F401
     except ImportError as e:
-        raise InputError(f"training needs torch and safetensors ({e.name} is missing): make setup") from e
+        raise InputError(f"training needs torch and safetensors ({e.name} is missing): in Blender, Install Missing Modules in the NBF preferences; from a shell, make setup") from e
     key = neural.source_key(bake, kind, camera, config)
     if os.path.isfile(out) and neural.stored_source_key(out) == key:
         model = neural.SceneModel.load(out)
@@ -277,7 +284,7 @@ def cmd_pretrain(a) -> int:
     try:
         from . import datasets, train
     except ImportError as e:
-        raise InputError(f"training needs torch and safetensors ({e.name} is missing): make setup") from e
+        raise InputError(f"training needs torch and safetensors ({e.name} is missing): in Blender, Install Missing Modules in the NBF preferences; from a shell, make setup") from e
     if a.n not in (16, 32, 64, 128):
         raise InputError(f"--n {a.n}: maps must be 16, 32, 64 or 128 texels a side")
     rng = np.random.default_rng(a.seed)
@@ -328,7 +335,7 @@ def parser() -> argparse.ArgumentParser:
     common(b, "out/bake")
     b.set_defaults(run=cmd_bake)
 
-    s = sub.add_parser("shade", help="shade a bake file under an environment (REFERENCE)")
+    s = sub.add_parser("shade", help="shade a bake file's diffuse texels under an environment with a method")
     s.add_argument("bake", help="a .nbfbake.npz file")
     s.add_argument("--env", default="courtyard", help="an .exr file or a bundled HDRI name (default courtyard)")
     s.add_argument("--rotation", type=float, nargs=3, default=(0.0, 0.0, 0.0), metavar=("X", "Y", "Z"),

@@ -1,7 +1,8 @@
 """Glossy reflection toward a camera: the triple product of light, visibility and a GGX BRDF slice.
 
 Radiance toward the camera of a texel x with normal n, view direction wo = normalize(camera - x)
-(a perspective camera's position; orthographic cameras are not handled yet):
+(a perspective camera's position; Blender's orthographic cameras pass a point far back along their
+axis, so every texel is seen along it):
     L_o = tint * sum_w L(w) V(x, w) rho(w, wo) max(0, n.w) dOmega,
     rho = D(h) G2(w, wo) / (4 (n.w) (n.wo)), GGX with alpha = roughness^2, height-correlated Smith G2,
 and no Fresnel term (the tint is the reflectance), as Cycles' Glossy BSDF with the GGX distribution.

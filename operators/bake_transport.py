@@ -167,14 +167,9 @@ class NBF_OT_bake_transport(common.ModalStart, bpy.types.Operator):
 
         return idle(cls, context)
 
-    def _report_notes(self, notes):
-        for note in notes:
-            self.report({'WARNING'}, note)
-
     def _execute(self, context):
         wm = context.window_manager
         jobs, notes, skipped, rematerialed = prepare_jobs(context, self.force)
-        self._report_notes(notes)
         total = sum(j.n_texels for _, j in jobs)
         done = 0
         wm.progress_begin(0, 1)
@@ -185,14 +180,13 @@ class NBF_OT_bake_transport(common.ModalStart, bpy.types.Operator):
                 done += job.n_texels
         finally:
             wm.progress_end()
-        return self.done(context, finish_jobs(context, jobs, skipped, rematerialed))
+        return self.done(context, finish_jobs(context, jobs, skipped, rematerialed), notes)
 
     # ---- modal: one chunk per timer tick, Esc cancels
     def _begin(self, context):
-        self._jobs, notes, self._skipped, self._rematerialed = prepare_jobs(context, self.force)
-        self._report_notes(notes)
+        self._jobs, self._notes, self._skipped, self._rematerialed = prepare_jobs(context, self.force)
         if not self._jobs:  # nothing to trace (unchanged, or new materials only: already written)
-            return self.done(context, finish_jobs(context, [], self._skipped, self._rematerialed))
+            return self.done(context, finish_jobs(context, [], self._skipped, self._rematerialed), self._notes)
         self._index = 0
         self._total = sum(j.n_texels for _, j in self._jobs)
         wm = context.window_manager
@@ -204,31 +198,40 @@ class NBF_OT_bake_transport(common.ModalStart, bpy.types.Operator):
 
     def _end(self, context):
         wm = context.window_manager
-        wm.event_timer_remove(self._timer)
+        if self._timer is not None:
+            wm.event_timer_remove(self._timer)
+            self._timer = None
         wm.progress_end()
         context.scene.nbf.busy = ""
         context.scene.nbf.progress = 0.0
         common.redraw(context)
 
+    def _stop(self, context):
+        for _, job in self._jobs:
+            job.close()
+        self._end(context)
+
+    def cancel(self, context):
+        """Blender drops the modal (a file load, quit): stop the threads, remove the timer, clear Busy."""
+        self._stop(context)
+
     def modal(self, context, event):
         try:
             return self._modal(context, event)
         except Exception as e:  # noqa: BLE001 - e.g. the object was deleted mid-bake
-            for _, job in self._jobs:
-                job.close()
-            self._end(context)
+            self._stop(context)
             message = str(e) if isinstance(e, InputError) else f"{type(e).__name__}: {e}"
-            self.report({'ERROR'}, f"Bake stopped ({message}); earlier bakes are intact")
-            return {'CANCELLED'}
+            return self.failed(context, f"Bake stopped ({message}); earlier bakes are intact")
 
     def _modal(self, context, event):
         if event.type == 'Z' and (event.ctrl or event.oskey):
             return {'RUNNING_MODAL'}  # no undo under a running bake: its objects must stay
         if event.type == 'ESC':
-            for _, job in self._jobs:
-                job.close()
-            self._end(context)
-            self.report({'WARNING'}, "Bake cancelled; earlier bakes are intact")
+            finished = [(o, j) for o, j in self._jobs if j.done]  # the objects already baked keep their bakes
+            kept = finish_jobs(context, finished) if finished else ""
+            self._stop(context)
+            self.report({'WARNING'}, "Bake cancelled; " + (f"kept the finished bakes ({kept})" if kept
+                                                           else "earlier bakes are intact"))
             return {'CANCELLED'}
         if event.type != 'TIMER':
             return {'PASS_THROUGH'}
@@ -248,7 +251,7 @@ class NBF_OT_bake_transport(common.ModalStart, bpy.types.Operator):
             return {'RUNNING_MODAL'}
         message = finish_jobs(context, self._jobs, self._skipped, self._rematerialed)
         self._end(context)
-        return self.done(context, message)
+        return self.done(context, message, self._notes)
 
 
 CLASSES = (NBF_OT_bake_transport,)

@@ -27,18 +27,29 @@ class Reported:
         try:
             return step(context)
         except (InputError, Cancelled) as e:
-            self.report({'ERROR'}, str(e))
-            return {'CANCELLED'}
+            return self.failed(context, str(e))
         except Exception as e:  # noqa: BLE001 - one line for the user, never a traceback
-            self.report({'ERROR'}, f"{self.bl_label} failed ({type(e).__name__}: {e}); {self.intact}")
-            return {'CANCELLED'}
+            return self.failed(context, f"{self.bl_label} failed ({type(e).__name__}: {e}); {self.intact}")
+
+    def failed(self, context, message):
+        """An ERROR report, kept in the panel (scene.nbf.last_notes) after the status bar clears."""
+        self.report({'ERROR'}, message)
+        _keep_notes(context, [f"{self.bl_label}: {message}"])
+        return {'CANCELLED'}
 
     def done(self, context, message, notes=()):
         for note in notes:
             self.report({'WARNING'}, note)
         context.scene.nbf.last_report = message
+        _keep_notes(context, notes)
         self.report({'INFO'}, message)
         return {'FINISHED'}
+
+
+def _keep_notes(context, notes):
+    scene = getattr(context, "scene", None)
+    if scene is not None and hasattr(scene, "nbf"):
+        scene.nbf.last_notes = "; ".join(notes)
 
 
 class ModalStart(Reported):

@@ -29,6 +29,7 @@ from ..nbf_addon.errors import InputError
 from ..nbf_addon.shade import to_texture
 from . import common, extract
 
+BUDGET_METHODS = ("PCA", "SH", "HAAR", "SG")  # the methods whose storage scene.nbf.budget sets
 _LAST_KEY: dict = {}  # scene pointer -> light key of the last re-shade
 _FAST: dict = {}  # (image key, n) -> FastRotation
 STATS = {"reshades": 0, "skipped": 0}
@@ -63,7 +64,8 @@ def light_key(scene):
 
     # the camera position matters to glossy highlights only: a diffuse scene ignores camera moves
     camera = camera_position(scene) if has_glossy(scene) else None
-    return (image_key, tuple(round(float(a), 7) for a in s.rotation), s.method, int(s.budget), camera)
+    budget = int(s.budget) if s.method in BUDGET_METHODS else None  # NEURAL and REFERENCE have no budget
+    return (image_key, tuple(round(float(a), 7) for a in s.rotation), s.method, budget, camera)
 
 
 def _fast_light(scene, n: int) -> np.ndarray:

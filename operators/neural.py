@@ -352,14 +352,17 @@ class _Modal(common.ModalStart):
             return {'RUNNING_MODAL'}  # no undo under a running job: its objects must stay
         try:
             return self._modal(context, event)
-        except (InputError, Cancelled) as e:
+        except InputError as e:
             self._stop(context)
-            self.report({'ERROR'} if isinstance(e, InputError) else {'WARNING'}, str(e))
+            return self.failed(context, str(e))
+        except Cancelled as e:
+            self._stop(context)
+            self.report({'WARNING'}, str(e))
+            context.scene.nbf.last_notes = str(e)
             return {'CANCELLED'}
         except Exception as e:  # noqa: BLE001 - the timer, bake threads and the worker never stay behind
             self._stop(context)
-            self.report({'ERROR'}, f"{self.bl_label} stopped ({type(e).__name__}: {e}); earlier results are intact")
-            return {'CANCELLED'}
+            return self.failed(context, f"stopped ({type(e).__name__}: {e}); earlier results are intact")
 
     def _cancelling(self, context) -> bool:
         """Esc was pressed: True while the worker is still stopping (the UI stays responsive)."""

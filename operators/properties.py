@@ -52,6 +52,7 @@ class NBF_SceneSettings(bpy.types.PropertyGroup):
     progress: FloatProperty(name="Progress", min=0.0, max=1.0, subtype='FACTOR', options={'SKIP_SAVE'})
     busy: StringProperty(name="Busy", options={'SKIP_SAVE'})
     last_report: StringProperty(name="Last result")
+    last_notes: StringProperty(name="Last warnings", description="Warnings or the error of the last NBF operation")
 
 
 class NBF_ObjectSettings(bpy.types.PropertyGroup):

@@ -130,8 +130,21 @@ def shader_for(obj, method: str = "REFERENCE", budget: int = 192):
     return shader[1]
 
 
+ORTHO_DISTANCE = 1e6  # an orthographic camera's glossy view point, this far back along its axis
+
+
 def camera_position(scene):
-    return None if scene.camera is None else tuple(round(float(c), 6) for c in scene.camera.matrix_world.translation)
+    """The point glossy texels are shaded toward: a perspective camera's position, or for an
+    orthographic camera a point ORTHO_DISTANCE back along its axis, so every texel sees it along
+    the axis (within scene size / 1e6 radians), as an orthographic render does."""
+    cam = scene.camera
+    if cam is None:
+        return None
+    m = cam.matrix_world
+    point = m.translation
+    if cam.type == 'CAMERA' and cam.data.type == 'ORTHO':
+        point = point + m.col[2].xyz.normalized() * ORTHO_DISTANCE  # the camera looks down its -Z
+    return tuple(round(float(c), 6) for c in point)
 
 
 def glossy_for(obj, scene, bake):
@@ -146,7 +159,7 @@ def glossy_for(obj, scene, bake):
         raise InputError(f"'{obj.name}' has glossy materials: add a scene camera, the highlights are shaded "
                          "toward it")
     method, budget = scene.nbf.method, int(scene.nbf.budget)
-    key = (id(bake), cam, method, budget if method != "REFERENCE" else 0)
+    key = (id(bake), cam, method, budget if method not in ("REFERENCE", "NEURAL") else 0)
     if method == "NEURAL":
         key += tuple(_file_key(p) for p in _neural_files(obj, "glossy"))
     cached = _GLOSSY.get(obj.name)

@@ -16,7 +16,7 @@ class NBF_PT_main(bpy.types.Panel):
         col.template_ID(settings, "env_image", open="image.open")
         col.prop(settings, "rotation")
         col.prop(settings, "method")
-        if settings.method != 'REFERENCE':
+        if settings.method not in ('REFERENCE', 'NEURAL'):  # NEURAL's latent is always 192 floats
             col.prop(settings, "budget")
         col.prop(settings, "follow_camera")
         col.separator()
@@ -40,6 +40,10 @@ class NBF_PT_main(bpy.types.Panel):
             box = col.box()
             for line in settings.last_report.split("; "):
                 box.label(text=line)
+        if settings.last_notes:
+            box = col.box()
+            for line in settings.last_notes.split("; "):
+                box.label(text=line, icon='ERROR')
         obj = context.active_object
         if obj is not None and obj.type == 'MESH' and hasattr(obj, "nbf"):
             col.separator()

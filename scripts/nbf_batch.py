@@ -51,6 +51,24 @@ def run(argv) -> int:
     outside = [n for n in a.objects if n not in bpy.context.view_layer.objects]
     if outside:
         return fail(f"not in the active view layer: {', '.join(outside)}: include their collections")
+    hidden = [n for n in a.objects if bpy.data.objects[n].hide_render
+              or not bpy.data.objects[n].visible_get(view_layer=bpy.context.view_layer)]
+    if hidden:
+        return fail(f"hidden or disabled for rendering: {', '.join(hidden)}: show them and enable them for rendering")
+    if a.texture_size is not None and a.texture_size < 8:
+        return fail(f"--texture-size {a.texture_size}: use 8 or more")
+    if a.direction_res is not None and (a.direction_res < 8 or a.direction_res % 4):
+        return fail(f"--direction-res {a.direction_res}: use a multiple of 4, 8 or more")
+    if a.epochs is not None and a.epochs < 1:
+        return fail(f"--epochs {a.epochs}: use 1 or more")
+    try:  # the output folder is checked before minutes of baking, not after
+        os.makedirs(a.out, exist_ok=True)
+        probe = os.path.join(a.out, ".nbf-write-test")
+        with open(probe, "w"):
+            pass
+        os.remove(probe)
+    except OSError as e:
+        return fail(f"cannot write to {a.out}: {e.strerror or e}")
     if not os.path.isfile(a.env):
         return fail(f"environment file not found: {a.env}")
     try:
@@ -59,11 +77,11 @@ def run(argv) -> int:
         return fail(f"cannot load {a.env}: {e}")
     if a.rotation is not None:
         scene.nbf.rotation = a.rotation
-    if a.texture_size:
+    if a.texture_size is not None:
         scene.nbf.texture_size = a.texture_size
-    if a.direction_res:
+    if a.direction_res is not None:
         scene.nbf.direction_res = a.direction_res
-    if a.epochs:
+    if a.epochs is not None:
         scene.nbf.train_epochs = a.epochs
     for o in scene.objects:
         o.select_set(o.name in a.objects)
@@ -85,7 +103,10 @@ def run(argv) -> int:
         for name in a.objects:  # each file is written beside its target, then renamed into place
             final = os.path.join(os.path.abspath(a.out), f"NBF_{name}.exr")
             tmp = os.path.join(os.path.dirname(final), f".tmp-NBF_{name}.exr")
-            copy = bpy.data.images[f"NBF_{name}"].copy()
+            image = bpy.data.images.get(f"NBF_{name}")
+            if image is None:
+                return fail(f"'{name}' was not shaded: {scene.nbf.last_report or 'see the warnings above'}")
+            copy = image.copy()
             copy.filepath_raw = tmp
             copy.file_format = 'OPEN_EXR'
             copy.save()

@@ -611,6 +611,7 @@ def test_panel_and_preferences_draw(blender):
     setup_scene(bpy)
     bpy.context.scene.nbf.last_report = "Baked 1 object; 0 uncovered texels skipped"
     bpy.context.scene.nbf.busy = "Baking"
+    bpy.context.scene.nbf.last_notes = "first warning; second warning"
     panel_cls = bpy.types.NBF_PT_main
     assert panel_cls.bl_space_type == 'VIEW_3D' and panel_cls.bl_category == "NBF"
     fake = type("P", (), {"layout": RecordingLayout()})()
@@ -618,13 +619,31 @@ def test_panel_and_preferences_draw(blender):
     ops = [a[0] for n, a, k in fake.layout.calls if n == "operator"]
     assert {"nbf.bake_neural_basis", "nbf.bake_transport", "nbf.train", "nbf.encode", "nbf.shade"} <= set(ops)
     props = [a[1] for n, a, k in fake.layout.calls if n == "prop"]
-    assert {"rotation", "method", "texture_size", "direction_res", "progress"} <= set(props)
+    assert {"rotation", "method", "texture_size", "direction_res", "progress", "follow_camera"} <= set(props)
+    warned = [k.get("text") for n, a, k in fake.layout.calls if n == "label" and k.get("icon") == 'ERROR']
+    assert warned == ["first warning", "second warning"]
     prefs = next(c for c in bpy.types.AddonPreferences.__subclasses__() if c.__name__ == "NBF_AddonPreferences")
     fake = type("P", (), {"layout": RecordingLayout()})()
     prefs.draw(fake, bpy.context)
     labels = [k.get("text", "") for n, a, k in fake.layout.calls if n == "label"]
     assert any(t.startswith("embreex: found") for t in labels)
     assert any(t.startswith("torch: ") for t in labels)
+
+
+def test_warnings_and_errors_stay_in_the_panel(blender):
+    bpy = blender
+    recv, _ = setup_scene(bpy)
+    glossy_half(bpy, recv[0], roughness=0.0)  # below the direction maps' reach: a warning
+    assert bpy.ops.nbf.bake_transport() == {'FINISHED'}
+    assert "shaded as" in bpy.context.scene.nbf.last_notes
+    bpy.context.scene.camera = None
+    with pytest.raises(RuntimeError, match="add a scene camera"):
+        bpy.ops.nbf.shade()
+    assert bpy.context.scene.nbf.last_notes.startswith("Shade: ") and "add a scene camera" in \
+        bpy.context.scene.nbf.last_notes
+    scene_camera(bpy)
+    assert bpy.ops.nbf.shade() == {'FINISHED'}  # a clean run clears them
+    assert bpy.context.scene.nbf.last_notes == ""
 
 
 def test_register_unregister_ten_times(blender):
@@ -668,7 +687,21 @@ def test_batch_script_bakes_shades_and_reports_bad_input(blender, tmp_path, caps
     assert "nbf: no object named Nope in this file" in err
     assert any(e.startswith("nbf: environment file not found") for e in err)
     assert err[-1] == "nbf: not a mesh: Cam: name mesh objects to bake"
-    assert not any(p.name.startswith(".tmp") for p in out.iterdir())
+    assert not any(p.name.startswith(".") for p in out.iterdir())
+    # checked before any baking: a hidden object, a bad setting, an output folder that cannot be made
+    bpy.data.objects["Plane"].hide_render = True
+    assert batch.run(["--objects", "Plane", "--env", env, "--out", str(out)]) == 2
+    bpy.data.objects["Plane"].hide_render = False
+    assert batch.run(["--objects", "Plane", "--env", env, "--out", str(out), "--direction-res", "10"]) == 2
+    assert batch.run(["--objects", "Plane", "--env", env, "--out", str(out), "--epochs", "0"]) == 2
+    blocker = tmp_path / "a_file"
+    blocker.write_text("")
+    assert batch.run(["--objects", "Plane", "--env", env, "--out", str(blocker / "sub")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[0] == "nbf: hidden or disabled for rendering: Plane: show them and enable them for rendering"
+    assert err[1] == "nbf: --direction-res 10: use a multiple of 4, 8 or more"
+    assert err[2] == "nbf: --epochs 0: use 1 or more"
+    assert err[3].startswith(f"nbf: cannot write to {blocker / 'sub'}")
 
 
 def test_bvhtree_fallback_bakes_the_same_visibility(blender):
@@ -815,6 +848,28 @@ def test_glossy_and_diffuse_slots_on_one_mesh(blender):
     moved = pixels(bpy, "NBF_Plane")[bake.texel_index, :3]
     assert np.allclose(moved[diffuse_texels], px[diffuse_texels])
     assert not np.allclose(moved[~diffuse_texels], px[~diffuse_texels])
+
+
+def test_an_orthographic_camera_sees_every_glossy_texel_along_its_axis(blender):
+    bpy = blender
+    recv, _ = setup_scene(bpy)
+    glossy_half(bpy, recv[0], roughness=0.5)
+    cam = bpy.context.scene.camera
+    cam.rotation_euler = (0.6, 0.0, 0.3)
+    cam.data.type = 'ORTHO'
+    assert bpy.ops.nbf.bake_transport() == {'FINISHED'}
+    assert bpy.ops.nbf.shade() == {'FINISHED'}
+    first = pixels(bpy, "NBF_Plane").copy()
+    cam.location = (2.0, -4.0, 3.5)  # a move: an orthographic view does not change
+    assert bpy.ops.nbf.shade() == {'FINISHED'}
+    assert np.allclose(pixels(bpy, "NBF_Plane"), first, rtol=1e-4, atol=1e-6)
+    cam.data.type = 'PERSP'  # where a perspective camera at that point sees the highlights move
+    assert bpy.ops.nbf.shade() == {'FINISHED'}
+    assert not np.allclose(pixels(bpy, "NBF_Plane"), first, rtol=1e-2, atol=1e-3)
+    cam.data.type = 'ORTHO'
+    cam.rotation_euler = (0.2, 0.0, -0.5)  # turning it does
+    assert bpy.ops.nbf.shade() == {'FINISHED'}
+    assert not np.allclose(pixels(bpy, "NBF_Plane"), first, rtol=1e-2, atol=1e-3)
 
 
 def test_a_diffuse_scene_builds_no_glossy_shader(blender):
@@ -1021,6 +1076,44 @@ def test_modal_bake_transport_after_a_colour_change_finishes_at_once(blender):
     assert op._begin(ctx) == {'FINISHED'}  # nothing to trace: no timer, no modal handler
     assert ctx.window_manager.timers == [] and ctx.window_manager.handlers == []
     assert "new materials only, their visibility kept (no rays): Plane" in op.reports[-1][1]
+
+
+def _two_object_transport_bake(bpy):
+    import blender_scene
+    import conftest
+
+    setup_scene(bpy)
+    second = blender_scene.mesh_object(scenes.default_scene()[0][0])
+    second.location.z = -2.0
+    second.select_set(True)
+    ctx = _UIContext(bpy)
+    op = _modal_instance(bpy.types.NBF_OT_bake_transport, base=conftest.extension_module().operators.common.ModalStart)
+    op.force = False
+    assert op._begin(ctx) == {'RUNNING_MODAL'} and len(op._jobs) == 2, op.reports
+    return op, ctx
+
+
+def test_modal_bake_transport_esc_keeps_the_finished_bakes(blender):
+    bpy = blender
+    op, ctx = _two_object_transport_bake(bpy)
+    _tick(op, ctx, lambda r: op._index == 1)
+    first, second = (bpy.data.objects[o.name] for o, _ in op._jobs)
+    assert op.modal(ctx, _event('ESC')) == {'CANCELLED'}
+    assert op.reports[-1][0] == {'WARNING'} and "kept the finished bakes (Baked 1 object" in op.reports[-1][1]
+    assert os.path.isfile(bpy.path.abspath(first.nbf.bake_file)) and not second.nbf.bake_file
+    _assert_released(bpy, ctx)
+    assert bpy.ops.nbf.bake_transport() == {'FINISHED'}  # the next bake skips the kept one
+    assert "1 unchanged object(s) not re-baked" in bpy.context.scene.nbf.last_report
+
+
+def test_modal_bake_transport_dropped_by_blender_releases_everything(blender):
+    bpy = blender
+    op, ctx = _two_object_transport_bake(bpy)
+    op.modal(ctx, _event('TIMER'))
+    op.cancel(ctx)  # what Blender calls on a file load or quit
+    _assert_released(bpy, ctx)
+    assert all(j._pool is None for _, j in op._jobs)
+    assert bpy.ops.nbf.bake_transport() == {'FINISHED'}  # not left busy
 
 
 def test_a_colour_turning_texels_black_retrains_the_diffuse_model(blender):

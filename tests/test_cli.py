@@ -51,6 +51,7 @@ def test_bake_then_shade(tmp_path):
     (["shade", "BAKE", "--method", "NEURAL", "--model", "BAKE"], "cannot read neural model"),
     (["train", "BAKE", "--kind", "glossy"], "has no glossy texels"),
     (["pretrain", "--n", "24"], "must be 16, 32, 64 or 128"),
+    (["shade", "BAKE", "--env", "sky.hdr"], "only OpenEXR environments"),
 ])
 def test_bad_input_exits_2_with_one_line(tmp_path, args, message):
     if "BAKE" in args:

@@ -81,8 +81,12 @@ def test_an_environment_swap_reshades(live_scene):
 def test_method_change_reshades(live_scene):
     bpy, live = live_scene
     count = live.STATS["reshades"]
+    bpy.context.scene.nbf.budget = 48  # REFERENCE has no budget: nothing to redo
+    assert live.STATS["reshades"] == count
     bpy.context.scene.nbf.method = 'PCA'
     assert live.STATS["reshades"] == count + 1
+    bpy.context.scene.nbf.budget = 16  # PCA's storage: shaded again
+    assert live.STATS["reshades"] == count + 2
 
 
 def test_handlers_are_registered_once_and_removed(live_scene):
