@@ -1,6 +1,7 @@
 """Shared pieces of the operators: selection, cache paths, result images and material wiring."""
 from __future__ import annotations
 
+import hashlib
 import os
 import re
 import tempfile
@@ -93,12 +94,21 @@ def cache_dir(scene) -> str:
     return os.path.abspath(bpy.path.abspath(raw))
 
 
-def _safe(name: str) -> str:
-    return re.sub(r"[^A-Za-z0-9._-]+", "_", name) or "object"
+def object_stem(obj) -> str:
+    """The cache file stem of an object: its name where that is a safe file name, else the safe
+    characters plus a hash of the exact name, so names that differ only in unsafe characters
+    ("Rock A", "Rock_A", two all-non-ASCII names) or only in case (on case-insensitive disks) never
+    share files."""
+    name = obj.name
+    safe = re.sub(r"[^A-Za-z0-9._-]+", "_", name).strip(".") or "object"
+    twins = [o for o in bpy.data.objects if o.name != name and o.name.lower() == name.lower()]
+    if safe == name and not twins:
+        return name
+    return f"{safe}-{hashlib.sha1(name.encode('utf-8')).hexdigest()[:8]}"
 
 
 def bake_path(scene, obj) -> str:
-    return os.path.join(cache_dir(scene), f"{_safe(obj.name)}.nbfbake.npz")
+    return os.path.join(cache_dir(scene), f"{object_stem(obj)}.nbfbake.npz")
 
 
 def stored_path(path: str) -> str:

@@ -188,6 +188,9 @@ def texel_materials(obj, material_index: np.ndarray, samples):
         color = _socket_color(material, socket, samples.uv[sel], warnings)
         metallic = _principled_value(node, "Metallic", material, warnings)
         if metallic > 0.0:
+            if getattr(node, "distribution", "GGX") != 'GGX':
+                warnings.append(f"material '{material.name}': the Principled BSDF's {node.distribution} metal lobe "
+                                "is shaded as single-scatter GGX")
             albedo[sel] = color * (1.0 - metallic)
             tint[sel] = color * metallic
             roughness[sel] = _principled_value(node, "Roughness", material, warnings)

@@ -38,11 +38,11 @@ KINDS = ("diffuse", "glossy")
 
 # ---------------------------------------------------------------- paths and what is up to date
 def model_path(scene, obj, kind: str) -> str:
-    return os.path.join(common.cache_dir(scene), f"{common._safe(obj.name)}.{kind}.nbfmodel.safetensors")
+    return os.path.join(common.cache_dir(scene), f"{common.object_stem(obj)}.{kind}.nbfmodel.safetensors")
 
 
 def latent_path(scene, obj, kind: str) -> str:
-    return os.path.join(common.cache_dir(scene), f"{common._safe(obj.name)}.{kind}.latents.exr")
+    return os.path.join(common.cache_dir(scene), f"{common.object_stem(obj)}.{kind}.latents.exr")
 
 
 def _model_prop(kind):

@@ -807,6 +807,20 @@ def test_saved_file_links_bakes_relatively_and_reopens(blender, tmp_path):
     assert np.allclose(pixels(bpy, "NBF_Plane"), before, rtol=1e-5, atol=1e-6)
 
 
+def test_object_names_that_sanitise_alike_get_their_own_cache_files(blender):
+    import conftest
+
+    bpy = blender
+    common = conftest.extension_module().operators.common
+    scene = bpy.context.scene
+    names = ["Rock A", "Rock_A", "Камень", "Дерево", "Tree", "tree"]
+    objs = [bpy.data.objects.new(n, bpy.data.meshes.new(n)) for n in names]
+    paths = [common.bake_path(scene, o) for o in objs]
+    assert len(set(p.lower() for p in paths)) == len(names)  # distinct even on a case-insensitive disk
+    assert os.path.basename(paths[1]) == "Rock_A.nbfbake.npz"  # a safe, unique name is kept as it is
+    assert all(os.path.basename(p).isascii() for p in paths)
+
+
 def test_a_renamed_object_keeps_its_bake(blender):
     bpy = blender
     recv, _ = setup_scene(bpy)
@@ -1013,6 +1027,11 @@ def test_principled_metallic_and_roughness_give_a_ggx_lobe(blender):
     assert np.allclose(bake.albedo, np.array([0.9, 0.6, 0.3]) * 0.25, atol=1e-6)
     assert np.allclose(bake.glossy_tint, np.array([0.9, 0.6, 0.3]) * 0.75, atol=1e-6)
     assert np.allclose(bake.roughness, 0.45)
+    # Principled's default multiscatter GGX is shaded single-scatter, and says so; GGX does not warn
+    assert p.distribution == 'MULTI_GGX' and "shaded as single-scatter GGX" in bpy.context.scene.nbf.last_notes
+    p.distribution = 'GGX'
+    assert bpy.ops.nbf.bake_transport() == {'FINISHED'}
+    assert "single-scatter" not in bpy.context.scene.nbf.last_notes
     # editing Metallic makes the bake stale
     key = recv[0].nbf.content_hash
     p.inputs["Metallic"].default_value = 0.5
