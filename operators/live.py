@@ -4,9 +4,10 @@
   Python assignments).
 - A frame_change_post handler for keyframes and drivers, which the animation system writes without
   calling update callbacks: F12 and `blender -b -a` render each frame under its own rotation.
-- A depsgraph_update_post handler notices camera moves; once the camera has been still for
-  CAMERA_SETTLE_S, a timer re-shades the glossy highlights toward it (viewport sessions only: in
-  background mode timers never fire, and renders re-shade on their frame change).
+- A depsgraph_update_post handler notices camera moves. Once nothing has changed for SETTLE_S, a
+  timer re-shades exactly: the glossy highlights toward the moved camera, and the exact light in
+  place of the interactive approximation, so a still F12 render and a saved file hold the exact
+  result (viewport sessions only: in background mode timers never fire and every update is exact).
 - A key of everything that decides the light (environment, rotation, method, budget, and the camera
   when an object is glossy) is kept per scene: when nothing changed, nothing is recomputed.
 
@@ -120,21 +121,13 @@ def _safe_reshade(scene, exact):
         scene.nbf.last_report = f"Live update failed ({type(e).__name__}: {e}); use Shade to see the error"
 
 
-def on_setting_change(self, context):
-    scene = self.id_data  # the scene that owns these settings, not necessarily the active one
-    if isinstance(scene, bpy.types.Scene):
-        _safe_reshade(scene, exact=bpy.app.background)
-
-
-@persistent
-def on_frame_change(scene, depsgraph=None):
-    _safe_reshade(scene, exact=bpy.app.background or bool(bpy.app.is_job_running("RENDER")))
-
-
-# -- glossy highlights follow a camera moved in the viewport, once it has stopped moving
-CAMERA_SETTLE_S = 0.3  # how long the camera stays still before the re-shade
+# -- settling: once changes stop for SETTLE_S, a timer replaces the interactive approximation (a
+# fast rotation of the light) with the exact shade, and re-shades glossy texels toward a camera
+# moved in the viewport. Viewport sessions only: in background mode timers never fire, and every
+# update there is exact already.
+SETTLE_S = 0.3  # how long nothing changes before the exact re-shade
+_PENDING: dict = {}  # scene name -> time.monotonic() of the last change not yet shaded exactly
 _CAMERA_SEEN: dict = {}  # scene name -> last camera position seen by the depsgraph handler
-_CAMERA_MOVED: dict = {}  # scene name -> time.monotonic() of the last camera move not yet shaded
 
 
 def interactive() -> bool:
@@ -142,34 +135,54 @@ def interactive() -> bool:
     return not bpy.app.background
 
 
+def _settle_later(scene) -> None:
+    _PENDING[scene.name] = time.monotonic()
+    if not bpy.app.timers.is_registered(settled):
+        bpy.app.timers.register(settled, first_interval=SETTLE_S)
+
+
+def settled():
+    """Timer: the exact re-shade of each scene whose changes stopped SETTLE_S ago (nothing happens
+    where the exact result is already shown: a diffuse scene's light key ignores the camera)."""
+    now = time.monotonic()
+    for name, changed in list(_PENDING.items()):
+        if now - changed >= SETTLE_S:
+            del _PENDING[name]
+            scene = bpy.data.scenes.get(name)
+            if scene is not None:
+                _safe_reshade(scene, exact=True)
+    return 0.1 if _PENDING else None
+
+
+def on_setting_change(self, context):
+    scene = self.id_data  # the scene that owns these settings, not necessarily the active one
+    if isinstance(scene, bpy.types.Scene):
+        _safe_reshade(scene, exact=not interactive())
+        if interactive():
+            _settle_later(scene)
+
+
+@persistent
+def on_frame_change(scene, depsgraph=None):
+    rendering = bool(bpy.app.is_job_running("RENDER"))
+    _safe_reshade(scene, exact=not interactive() or rendering)
+    if interactive() and not rendering:  # playback or scrubbing: exact once it stops
+        _settle_later(scene)
+
+
 @persistent
 def on_depsgraph_update(scene, depsgraph=None):
-    """A camera move (the object, a parent, a constraint, lock-camera-to-view navigation) starts the
-    settle timer; everything else costs one matrix read. Renders and frame changes have their own
-    paths, so this only serves the viewport."""
+    """A camera move (the object, a parent, a constraint, lock-camera-to-view navigation) waits for
+    the camera to settle, then glossy texels are shaded toward it; everything else costs one matrix
+    read. Renders and frame changes have their own paths, so this only serves the viewport."""
     from .shade import camera_position
 
     if not scene.nbf.follow_camera:
         return
     cam = camera_position(scene)
-    if _CAMERA_SEEN.get(scene.name, cam) != cam:
-        _CAMERA_MOVED[scene.name] = time.monotonic()
-        if interactive() and not bpy.app.timers.is_registered(camera_settled):
-            bpy.app.timers.register(camera_settled, first_interval=CAMERA_SETTLE_S)
+    if _CAMERA_SEEN.get(scene.name, cam) != cam and interactive():
+        _settle_later(scene)
     _CAMERA_SEEN[scene.name] = cam
-
-
-def camera_settled():
-    """Timer: re-shade (interactively) each scene whose camera has been still for CAMERA_SETTLE_S.
-    Diffuse-only scenes leave the camera out of their light key, so nothing is recomputed there."""
-    now = time.monotonic()
-    for name, moved in list(_CAMERA_MOVED.items()):
-        if now - moved >= CAMERA_SETTLE_S:
-            del _CAMERA_MOVED[name]
-            scene = bpy.data.scenes.get(name)
-            if scene is not None and scene.nbf.follow_camera:
-                _safe_reshade(scene, exact=False)
-    return 0.1 if _CAMERA_MOVED else None
 
 
 @persistent
@@ -184,7 +197,7 @@ def on_save(*_args):
 def on_load(*_args):
     from . import shade
 
-    for cache in (_LAST_KEY, _FAST, _CAMERA_SEEN, _CAMERA_MOVED, shade._BAKES, shade._SHADERS, shade._GLOSSY,
+    for cache in (_LAST_KEY, _FAST, _CAMERA_SEEN, _PENDING, shade._BAKES, shade._SHADERS, shade._GLOSSY,
                   shade._LIGHTS):
         cache.clear()
 
@@ -205,6 +218,6 @@ def unregister_handlers():
         for h in [h for h in handlers if getattr(h, "__name__", "") == fn.__name__
                   and getattr(h, "__module__", "").endswith("operators.live")]:
             handlers.remove(h)
-    if bpy.app.timers.is_registered(camera_settled):
-        bpy.app.timers.unregister(camera_settled)
-    _CAMERA_MOVED.clear()
+    if bpy.app.timers.is_registered(settled):
+        bpy.app.timers.unregister(settled)
+    _PENDING.clear()

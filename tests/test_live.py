@@ -157,19 +157,49 @@ def test_an_animation_render_shades_each_frame_under_its_rotation(live_scene, tm
     assert np.abs(frame1 - frame2).mean() > 0.1 * still.mean()
 
 
-def _settle(live, scene):
-    """What the viewport's timer does once the camera has been still for CAMERA_SETTLE_S."""
-    live.on_depsgraph_update(scene)
-    if scene.name in live._CAMERA_MOVED:
-        live._CAMERA_MOVED[scene.name] -= live.CAMERA_SETTLE_S
-    return live.camera_settled()
-
-
-def test_glossy_highlights_follow_a_camera_once_it_stops(blender):
-    bpy = blender
+@pytest.fixture
+def viewport(monkeypatch):
+    """The live pass as a viewport session runs it: timers are registered (background Blender never
+    fires them, so the tests call the timer function themselves)."""
     import conftest
 
     live = conftest.extension_module().operators.live
+    monkeypatch.setattr(live, "interactive", lambda: True)
+    yield live
+    import bpy
+
+    if bpy.app.timers.is_registered(live.settled):
+        bpy.app.timers.unregister(live.settled)
+    live._PENDING.clear()
+
+
+def _settle(live, scene):
+    """What the viewport's timer does once nothing has changed for SETTLE_S."""
+    live.on_depsgraph_update(scene)
+    if scene.name in live._PENDING:
+        live._PENDING[scene.name] -= live.SETTLE_S
+    return live.settled()
+
+
+def test_an_interactive_rotation_is_replaced_by_the_exact_shade_once_it_settles(live_scene, viewport):
+    bpy, live = live_scene
+    scene = bpy.context.scene
+    count = live.STATS["reshades"]
+    scene.nbf.rotation = (0.4, 0.1, 2.5)  # a drag: the fast rotation of the light, at once
+    assert live.STATS["reshades"] == count + 1 and bpy.app.timers.is_registered(live.settled)
+    fast = pixels(bpy, "NBF_Plane").copy()
+    assert live.settled() == 0.1 and live.STATS["reshades"] == count + 1  # not settled yet: checked again
+    assert _settle(live, scene) is None  # settled: the exact shade, and the timer stops
+    assert live.STATS["reshades"] == count + 2 and live._PENDING == {}
+    settled = pixels(bpy, "NBF_Plane").copy()
+    assert not np.array_equal(settled, fast)
+    bpy.ops.nbf.shade()
+    assert np.allclose(pixels(bpy, "NBF_Plane"), settled, rtol=1e-6, atol=1e-7)  # what Shade gives
+
+
+def test_glossy_highlights_follow_a_camera_once_it_stops(blender, viewport):
+    bpy = blender
+    live = viewport
     recv, _ = setup_scene(bpy, size=16, n=16)
     glossy_half(bpy, recv[0], roughness=0.4)
     scene = bpy.context.scene
@@ -181,30 +211,23 @@ def test_glossy_highlights_follow_a_camera_once_it_stops(blender):
     scene.camera.location = (2.0, -3.0, 2.0)
     bpy.context.view_layer.update()
     live.on_depsgraph_update(scene)
-    assert scene.name in live._CAMERA_MOVED and live.STATS["reshades"] == count  # waits for the camera to settle
-    assert live.camera_settled() == 0.1 and live.STATS["reshades"] == count  # still moving: checked again
-    assert _settle(live, scene) is None  # settled: shaded once, the timer stops
-    assert live.STATS["reshades"] == count + 1 and live._CAMERA_MOVED == {}
-    moved = pixels(bpy, "NBF_Plane")[:, :3].copy()
-    bpy.ops.nbf.shade()  # the exact shade toward the new camera: the interactive one (a fast rotation
-    exact = pixels(bpy, "NBF_Plane")[:, :3]  # of the light) is near it, and far nearer than the old view
-
-    def rel(a):
-        return np.sqrt(np.mean((a - exact) ** 2) / np.mean(exact ** 2))
-
-    assert rel(moved) < 0.1 and rel(moved) < 0.5 * rel(before[:, :3])
-    # an update that leaves the camera where it was starts nothing
-    live.on_depsgraph_update(scene)
-    assert live._CAMERA_MOVED == {}
-    # Follow Camera off: a move is ignored
-    scene.nbf.follow_camera = False
+    assert scene.name in live._PENDING and live.STATS["reshades"] == count  # waits for the camera to settle
+    assert _settle(live, scene) is None
+    assert live.STATS["reshades"] == count + 1 and live._PENDING == {}
+    moved = pixels(bpy, "NBF_Plane").copy()
+    assert not np.allclose(moved, before)
+    bpy.ops.nbf.shade()  # the exact shade toward the new camera is what the settled pass made
+    assert np.allclose(pixels(bpy, "NBF_Plane"), moved, rtol=1e-6, atol=1e-7)
+    live.on_depsgraph_update(scene)  # an update that leaves the camera where it was starts nothing
+    assert live._PENDING == {}
+    scene.nbf.follow_camera = False  # Follow Camera off: a move is ignored
     scene.camera.location = (0.0, -5.0, 3.0)
     bpy.context.view_layer.update()
     _settle(live, scene)
     assert live.STATS["reshades"] == count + 1
 
 
-def test_a_diffuse_scene_ignores_camera_moves(live_scene):
+def test_a_diffuse_scene_ignores_camera_moves(live_scene, viewport):
     bpy, live = live_scene
     scene = bpy.context.scene
     scene_camera(bpy)
