@@ -209,6 +209,7 @@ class BakeJob:
         self.threads = max(1, threads or os.cpu_count() or 1)
         if self.occlusion.name != "embreex":
             self.threads = 1  # BVHTree calls hold the GIL
+            chunk_rays = min(chunk_rays, 1 << 18)  # about 0.5 s a step at its 0.5 M rays/s: Esc stays prompt
         n_tex = len(samples.texel_index)
         # about half the directions of a texel are above its horizon
         self.chunk_texels = max(1, int(chunk_rays // max(1, self.n * self.n // 2)))

@@ -142,6 +142,9 @@ def finish_jobs(context, jobs, skipped=(), rematerialed=()) -> str:
         parts.append(f"Baked {len(jobs)} object(s): {texels} texels x {n * n} directions, {rays / 1e6:.1f} M rays "
                      f"in {seconds:.2f} s ({rate:.1f} M rays/s, {backend}, {threads} threads)")
         parts.append(f"{skipped_texels} uncovered texels skipped")
+        if backend == "bvhtree":
+            parts.append("traced with Blender's BVHTree on one thread: install embreex in the NBF preferences "
+                         "for bakes about 40x faster a core, on every core (docs/benchmarks.md)")
     if rematerialed:
         parts.append(f"{len(rematerialed)} object(s) with new materials only, their visibility kept (no rays): "
                      f"{', '.join(o.name for o in rematerialed[:4])}")

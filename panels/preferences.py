@@ -14,7 +14,7 @@ DEPENDENCIES = {
     "safetensors": "safetensors",
 }
 WHY = {
-    "embreex": "fast ray tracing for the bake (else mathutils BVHTree, about 30x slower)",
+    "embreex": "fast ray tracing for the bake (else mathutils BVHTree, about 40x slower a thread, on one thread)",
     "OpenEXR": "reading and writing EXR files",
     "torch": "training and neural inference",
     "safetensors": "model weights",

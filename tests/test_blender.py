@@ -712,6 +712,7 @@ def test_bvhtree_fallback_bakes_the_same_visibility(blender):
     a = BakeJob(s, tris, albedo, 8, backend="embreex").run()
     b = BakeJob(s, tris, albedo, 8, backend="bvhtree").run()
     assert b.stats["backend"] == "bvhtree" and b.stats["threads"] == 1
+    assert BakeJob(s, tris, albedo, 256, backend="bvhtree").chunk_texels * 256 * 256 // 2 <= 1 << 18  # short steps
     assert (a.visibility() != b.visibility()).mean() < 2e-3  # edge-grazing rays may differ between tracers
 
 
