@@ -4,6 +4,7 @@ from __future__ import annotations
 import hashlib
 import os
 import re
+import shutil
 import tempfile
 
 import numpy as np
@@ -92,6 +93,38 @@ def cache_dir(scene) -> str:
     if raw.startswith("//") and not bpy.data.filepath:
         return os.path.join(tempfile.gettempdir(), "nbf_cache", raw[2:])
     return os.path.abspath(bpy.path.abspath(raw))
+
+
+FILE_PROPS = ("bake_file", "model_file", "latent_file", "glossy_model_file", "glossy_latent_file")
+
+
+def adopt_cache(filepath: str) -> int:
+    """The first save of an unsaved file (save_pre, with the new path): the NBF files of its
+    objects are copied from the temporary cache into the cache beside the new .blend, and the
+    objects point there, so nothing is baked or trained again after the save. Copies, not moves:
+    other unsaved files share the temporary folder. Returns the number of files copied."""
+    if bpy.data.filepath or not filepath:
+        return 0
+    folder = os.path.dirname(os.path.abspath(filepath))
+    copied = 0
+    for scene in bpy.data.scenes:
+        raw = scene.nbf.cache_dir or "//nbf_cache/"
+        if not raw.startswith("//"):
+            continue  # an absolute cache folder stays where it is
+        old_dir, new_dir = os.path.normpath(cache_dir(scene)), os.path.normpath(os.path.join(folder, raw[2:]))
+        for obj in scene.objects:
+            for prop in FILE_PROPS:
+                path = resolve(getattr(obj.nbf, prop))
+                if not path or os.path.dirname(path) != old_dir or not os.path.isfile(path):
+                    continue
+                dest = os.path.join(new_dir, os.path.basename(path))
+                os.makedirs(new_dir, exist_ok=True)
+                tmp = dest + ".tmp"
+                shutil.copy2(path, tmp)
+                os.replace(tmp, dest)
+                setattr(obj.nbf, prop, "//" + os.path.relpath(dest, folder).replace(os.sep, "/"))
+                copied += 1
+    return copied
 
 
 def object_stem(obj) -> str:

@@ -186,8 +186,13 @@ def on_depsgraph_update(scene, depsgraph=None):
 
 
 @persistent
-def on_save(*_args):
-    """Pack the NBF textures that live updates changed, so the .blend holds what the viewport shows."""
+def on_save(filepath="", *_args):
+    """Pack the NBF textures that live updates changed, so the .blend holds what the viewport shows;
+    on the first save of an unsaved file, bring its NBF files beside it (common.adopt_cache)."""
+    try:
+        common.adopt_cache(filepath if isinstance(filepath, str) else "")
+    except OSError as e:  # a save must never fail for this: the files stay in the temporary cache
+        print(f"NBF: could not copy the cache beside {filepath}: {e}")
     for image in bpy.data.images:
         if image.name.startswith("NBF_") and image.is_dirty:
             image.pack()

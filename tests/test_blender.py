@@ -1,4 +1,5 @@
 """The Blender layer under the bpy module: operators, errors, materials, panel, registration."""
+import json
 import os
 
 import numpy as np
@@ -806,6 +807,27 @@ def test_saved_file_links_bakes_relatively_and_reopens(blender, tmp_path):
         o.select_set(o.name == "Plane")
     assert bpy.ops.nbf.shade() == {'FINISHED'}
     assert np.allclose(pixels(bpy, "NBF_Plane"), before, rtol=1e-5, atol=1e-6)
+
+
+def test_the_first_save_brings_the_cache_beside_the_blend_and_nothing_is_redone(blender, tmp_path):
+    bpy = blender
+    _neural_setup(bpy)
+    bpy.context.scene.nbf.cache_dir = "//nbf_cache/"  # the default: a temporary folder while unsaved
+    assert bpy.ops.nbf.bake_neural_basis() == {'FINISHED'}
+    plane = bpy.data.objects["Plane"]
+    temp_bake = plane.nbf.bake_file
+    assert os.path.isabs(temp_bake) and os.path.isfile(temp_bake)
+    blend = tmp_path / "project" / "scene.blend"
+    os.makedirs(blend.parent)
+    bpy.ops.wm.save_as_mainfile(filepath=str(blend))
+    for prop in ("bake_file", "model_file", "latent_file"):
+        stored = getattr(plane.nbf, prop)
+        assert stored.startswith("//nbf_cache/"), (prop, stored)
+        assert os.path.isfile(bpy.path.abspath(stored))
+    assert os.path.isfile(temp_bake)  # copied: other unsaved files share the temporary folder
+    assert bpy.ops.nbf.bake_neural_basis() == {'FINISHED'}
+    summary = json.loads(open(bpy.context.scene.nbf.last_report.rsplit("summary: ", 1)[-1]).read())
+    assert summary["steps"]["bake"]["baked"] == [] and summary["steps"]["train"]["trained"] == []
 
 
 def test_object_names_that_sanitise_alike_get_their_own_cache_files(blender):
