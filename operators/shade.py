@@ -270,4 +270,22 @@ class NBF_OT_shade(common.Reported, bpy.types.Operator):
         return self.done(context, message, notes)
 
 
-CLASSES = (NBF_OT_shade,)
+class NBF_OT_show_own_material(common.Reported, bpy.types.Operator):
+    """Make the selected meshes' own material outputs active again (Shade shows the NBF result again)"""
+
+    bl_idname = "nbf.show_own_material"
+    bl_label = "Show Own Material"
+    bl_options = {'REGISTER', 'UNDO'}
+
+    @classmethod
+    def poll(cls, context):
+        return context.scene is not None
+
+    def _execute(self, context):
+        objects = common.selected_meshes(context)
+        for obj in objects:
+            common.unwire_material(obj)
+        return self.done(context, f"{len(objects)} object(s) show their own material; Shade shows NBF again")
+
+
+CLASSES = (NBF_OT_shade, NBF_OT_show_own_material)

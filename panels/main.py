@@ -32,6 +32,9 @@ class NBF_PT_main(bpy.types.Panel):
         row = col.row(align=True)
         row.operator("nbf.encode")
         row.operator("nbf.shade")
+        row = col.row(align=True)
+        row.operator("nbf.bake_transport", text="Force Re-bake", icon='FILE_REFRESH').force = True
+        row.operator("nbf.show_own_material", icon='MATERIAL')
         if settings.busy:
             box = col.box()
             box.label(text=settings.busy, icon='TIME')

@@ -72,6 +72,11 @@ def test_result_is_wired_into_the_material_and_albedo_survives_a_rebake(blender)
     bpy.ops.nbf.bake_transport()
     bpy.ops.nbf.shade()
     assert not any("albedo" in r for r in [bpy.context.scene.nbf.last_report])
+    # back to the material's own output, and to NBF again
+    assert bpy.ops.nbf.show_own_material() == {'FINISHED'}
+    assert nodes["Material Output"].is_active_output and not out.is_active_output
+    assert bpy.ops.nbf.shade() == {'FINISHED'}
+    assert out.is_active_output and not nodes["Material Output"].is_active_output
 
 
 def test_albedo_from_slots_and_image_texture(blender):
