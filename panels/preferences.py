@@ -3,15 +3,16 @@ import importlib.util
 import os
 import subprocess
 import sys
+import threading
 
 import bpy
 
-# module name -> pip requirement
+# module name -> pip requirement, pinned as requirements.txt pins them (a test keeps them equal)
 DEPENDENCIES = {
-    "embreex": "embreex",
-    "OpenEXR": "OpenEXR",
-    "torch": "torch",
-    "safetensors": "safetensors",
+    "embreex": "embreex==4.4.0.post1",
+    "OpenEXR": "OpenEXR==3.5.3",
+    "torch": "torch==2.15.0",
+    "safetensors": "safetensors==0.8.0",
 }
 WHY = {
     "embreex": "fast ray tracing for the bake (else mathutils BVHTree, about 40x slower a thread, on one thread)",
@@ -47,8 +48,15 @@ def available(module: str) -> bool:
         return False
 
 
+STATUS = {"line": ""}  # the running install's last pip line, shown in the preferences
+
+
+def pip_command(missing: list[str]) -> list[str]:
+    return [sys.executable, "-m", "pip", "install", "--upgrade", "--target", site_packages(), *missing]
+
+
 class NBF_OT_install_dependencies(bpy.types.Operator):
-    """Install the missing Python modules into this extension's user folder with pip"""
+    """Install the missing Python modules into this extension's user folder with pip (Esc cancels)"""
 
     bl_idname = "nbf.install_dependencies"
     bl_label = "Install Missing Modules"
@@ -61,23 +69,98 @@ class NBF_OT_install_dependencies(bpy.types.Operator):
             return False
         return any(not available(m) for m in DEPENDENCIES)
 
-    def execute(self, context):
-        missing = [req for mod, req in DEPENDENCIES.items() if not available(mod)]
-        target = site_packages()
-        cmd = [sys.executable, "-m", "pip", "install", "--upgrade", "--target", target, *missing]
-        try:
-            r = subprocess.run(cmd, capture_output=True, text=True)
-        except OSError as e:
-            self.report({'ERROR'}, f"cannot run pip: {e}")
-            return {'CANCELLED'}
-        if r.returncode:
-            last = (r.stderr or r.stdout).strip().splitlines()[-1:] or ["unknown error"]
-            self.report({'ERROR'}, f"pip failed: {last[0]}")
+    def _missing(self):
+        return [req for mod, req in DEPENDENCIES.items() if not available(mod)]
+
+    def _finished(self, code: int, lines: list[str], missing: list[str]):
+        if code:
+            last = [ln for ln in lines if ln.strip()][-1:] or ["unknown error"]
+            self.report({'ERROR'}, f"pip failed: {last[0].strip()}")
             return {'CANCELLED'}
         add_site_packages_to_path()
         importlib.invalidate_caches()
-        self.report({'INFO'}, f"Installed {', '.join(missing)} into {target}")
+        self.report({'INFO'}, f"Installed {', '.join(missing)} into {site_packages()}")
         return {'FINISHED'}
+
+    def execute(self, context):
+        """Blocking: scripts and background mode."""
+        missing = self._missing()
+        try:
+            r = subprocess.run(pip_command(missing), capture_output=True, text=True)
+        except OSError as e:
+            self.report({'ERROR'}, f"cannot run pip: {e}")
+            return {'CANCELLED'}
+        return self._finished(r.returncode, (r.stdout + r.stderr).splitlines(), missing)
+
+    # ---- modal: pip in a child process, its lines shown as they come, Esc stops it
+    def invoke(self, context, event):
+        if bpy.app.background or context.window is None:
+            return self.execute(context)
+        return self._begin(context)
+
+    def _begin(self, context):
+        self._missing_reqs = self._missing()
+        try:
+            self._proc = subprocess.Popen(pip_command(self._missing_reqs), stdout=subprocess.PIPE,
+                                          stderr=subprocess.STDOUT, text=True, bufsize=1)
+        except OSError as e:
+            self.report({'ERROR'}, f"cannot run pip: {e}")
+            return {'CANCELLED'}
+        self._lines = []
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+        STATUS["line"] = "Starting pip (Esc cancels)"
+        wm = context.window_manager
+        self._timer = wm.event_timer_add(0.25, window=context.window)
+        wm.modal_handler_add(self)
+        return {'RUNNING_MODAL'}
+
+    def _read(self):
+        for line in self._proc.stdout:
+            self._lines.append(line.rstrip())
+            STATUS["line"] = line.strip()[:120]
+
+    def _end(self, context):
+        if self._timer is not None:
+            context.window_manager.event_timer_remove(self._timer)
+            self._timer = None
+        STATUS["line"] = ""
+        _redraw(context)
+
+    def _stop(self, context):
+        if self._proc.poll() is None:
+            self._proc.terminate()
+            try:
+                self._proc.wait(10)
+            except subprocess.TimeoutExpired:
+                self._proc.kill()
+                self._proc.wait()
+        self._end(context)
+
+    def cancel(self, context):
+        """Blender drops the modal (a file load, quit): stop pip."""
+        self._stop(context)
+
+    def modal(self, context, event):
+        if event.type == 'ESC':
+            self._stop(context)
+            self.report({'WARNING'}, "Install cancelled; run it again to finish (pip may have left some "
+                                     "modules installed)")
+            return {'CANCELLED'}
+        if event.type != 'TIMER':
+            return {'PASS_THROUGH'}
+        _redraw(context)
+        if self._proc.poll() is None:
+            return {'RUNNING_MODAL'}
+        self._reader.join(5)
+        self._end(context)
+        return self._finished(self._proc.returncode, self._lines, self._missing_reqs)
+
+
+def _redraw(context) -> None:
+    screen = getattr(context, "screen", None)
+    for area in (screen.areas if screen is not None else ()):
+        area.tag_redraw()
 
 
 class NBF_AddonPreferences(bpy.types.AddonPreferences):
@@ -96,6 +179,8 @@ class NBF_AddonPreferences(bpy.types.AddonPreferences):
         col.label(text=f"Install folder: {site_packages()}")
         if not bpy.app.online_access:
             col.label(text="Online access is off (Preferences > System > Network): install by hand", icon='INFO')
+        if STATUS["line"]:
+            col.label(text=f"Installing: {STATUS['line']} (Esc cancels)", icon='TIME')
         col.operator(NBF_OT_install_dependencies.bl_idname, icon='IMPORT')
 
 

@@ -652,6 +652,61 @@ def test_warnings_and_errors_stay_in_the_panel(blender):
     assert bpy.context.scene.nbf.last_notes == ""
 
 
+def test_the_module_installer_pins_what_requirements_txt_pins(blender):
+    import conftest
+
+    prefs = conftest.extension_module().panels.preferences
+    root = os.path.join(os.path.dirname(__file__), "..")
+    with open(os.path.join(root, "requirements.txt")) as f:
+        pins = dict(line.strip().split("==") for line in f if "==" in line and not line.startswith("#"))
+    for requirement in prefs.DEPENDENCIES.values():
+        name, version = requirement.split("==")
+        assert pins[name] == version, requirement
+
+
+def _fake_pip(monkeypatch, prefs, code: str):
+    import sys
+
+    monkeypatch.setattr(prefs, "pip_command", lambda missing: [sys.executable, "-c", code])
+    monkeypatch.setattr(prefs, "available", lambda module: module != "torch")  # one missing module
+
+
+def test_modal_module_install_shows_pip_lines_and_finishes(blender, monkeypatch):
+    import conftest
+
+    bpy = blender
+    prefs = conftest.extension_module().panels.preferences
+    _fake_pip(monkeypatch, prefs, "import time; print('Collecting torch', flush=True); time.sleep(0.3); "
+                                  "print('Successfully installed torch')")
+    ctx = _UIContext(bpy)
+    op = _modal_instance(bpy.types.NBF_OT_install_dependencies, base=object)
+    assert op._begin(ctx) == {'RUNNING_MODAL'} and op._missing_reqs == ["torch==2.15.0"]
+    assert ctx.window_manager.handlers == [op] and len(ctx.window_manager.timers) == 1
+    result = _tick(op, ctx, lambda r: r != {'RUNNING_MODAL'}, seconds=30)
+    assert result == {'FINISHED'} and op.reports[-1][0] == {'INFO'} and "Installed torch==2.15.0" in op.reports[-1][1]
+    assert op._lines == ["Collecting torch", "Successfully installed torch"]
+    assert ctx.window_manager.timers == [] and prefs.STATUS["line"] == ""
+
+
+def test_modal_module_install_reports_a_pip_failure_and_esc_stops_pip(blender, monkeypatch):
+    import conftest
+
+    bpy = blender
+    prefs = conftest.extension_module().panels.preferences
+    _fake_pip(monkeypatch, prefs, "import sys; print('ERROR: No matching distribution found for torch'); sys.exit(1)")
+    ctx = _UIContext(bpy)
+    op = _modal_instance(bpy.types.NBF_OT_install_dependencies, base=object)
+    assert op._begin(ctx) == {'RUNNING_MODAL'}
+    assert _tick(op, ctx, lambda r: r != {'RUNNING_MODAL'}, seconds=30) == {'CANCELLED'}
+    assert op.reports[-1] == ({'ERROR'}, "pip failed: ERROR: No matching distribution found for torch")
+    _fake_pip(monkeypatch, prefs, "import time; print('Downloading', flush=True); time.sleep(60)")
+    op = _modal_instance(bpy.types.NBF_OT_install_dependencies, base=object)
+    assert op._begin(ctx) == {'RUNNING_MODAL'}
+    assert op.modal(ctx, _event('ESC')) == {'CANCELLED'}
+    assert op._proc.poll() is not None and ctx.window_manager.timers == []
+    assert op.reports[-1][0] == {'WARNING'} and "Install cancelled" in op.reports[-1][1]
+
+
 def test_register_unregister_ten_times(blender):
     import conftest
 
