@@ -10,9 +10,6 @@ The bake stays view-independent: the BRDF slice is built at shade time from the 
 """
 from __future__ import annotations
 
-import os
-from concurrent.futures import ThreadPoolExecutor
-
 import numpy as np
 
 from . import sphere
@@ -76,7 +73,7 @@ class GlossyReferenceShader:
     """Exact discrete TPI toward a camera for the texels whose glossy tint is non-zero."""
 
     def __init__(self, bake: BakeResult, camera_position, roughness=None, tint=None, chunk: int = 64,
-                 max_entries: int = 1 << 26, threads: int | None = None):
+                 max_entries: int = 1 << 26):
         self.bake = bake
         self.n = bake.direction_res
         self.tint = np.asarray(bake.glossy_tint if tint is None else tint, np.float32)
@@ -89,7 +86,6 @@ class GlossyReferenceShader:
         self.views = views / np.maximum(np.linalg.norm(views, axis=1, keepdims=True), 1e-12)
         self.dirs = sphere.texel_directions(self.n)
         self.chunk = chunk
-        self.threads = max(1, threads or os.cpu_count() or 1)
         # for a fixed camera the product V rho cos is a matrix: held when it fits, so a relight is one
         # product. Built at the first shade(): a one-pass user (an encode toward a new view) streams
         # the rows instead and never pays for the 4 bytes per entry.
@@ -97,28 +93,17 @@ class GlossyReferenceShader:
         self._fits = len(self.active) * self.n ** 2 <= max_entries
 
     def rows(self, start: int = 0, stop: int | None = None) -> np.ndarray:
-        """V rho cos of the active texels start..stop, (stop - start, N^2) float32.
-
-        Chunks of `chunk` texels keep each elementwise pass in the core's cache, and they are spread
-        over the cores: numpy's elementwise work runs on one thread and releases the GIL."""
+        """V rho cos of the active texels start..stop, (stop - start, N^2) float32, `chunk` texels at
+        a time, so each elementwise pass stays in the core's cache (64 texels: 15% faster than 256
+        at 32^2 directions; threads gain nothing on this 2-core machine)."""
         stop = len(self.active) if stop is None else min(stop, len(self.active))
         out = np.empty((max(0, stop - start), self.n ** 2), np.float32)
-
-        def fill(a):
+        for a in range(start, stop, self.chunk):
             b = min(stop, a + self.chunk)
             idx = self.active[a:b]
             rows = ggx_slice_cos(self.dirs, self.bake.normal[idx], self.views[a:b], self.roughness[idx])
             rows *= np.unpackbits(self.bake.visibility_bits[idx], axis=1, count=self.n * self.n)
             out[a - start:b - start] = rows
-
-        starts = range(start, stop, self.chunk)
-        workers = min(len(starts), self.threads)
-        if workers > 1:
-            with ThreadPoolExecutor(workers) as pool:
-                list(pool.map(fill, starts))
-        else:
-            for a in starts:
-                fill(a)
         return out
 
     def shade(self, light: np.ndarray) -> np.ndarray:

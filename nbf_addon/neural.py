@@ -29,7 +29,6 @@ import json
 import math
 import os
 import time
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
@@ -100,8 +99,7 @@ class SceneModel:
         """(m, 192) latents -> (m, K) h(z), the non-linear half of the decoder, in float32.
 
         1 / zscale and w0 are folded into the weights, so a layer is one product, one bias add and
-        one sine, in place. The products use BLAS's threads; the sines (numpy's, one thread each)
-        are split over the cores."""
+        one sine, in place (about 15% faster at 256^2 texels than scaling the activations)."""
         f32 = np.float32
         w0 = f32(self.w0)
         weights = [(w * w0).T for w, _ in self.layers[:-1]] + [self.layers[-1][0].T]
@@ -109,24 +107,15 @@ class SceneModel:
         weights = [np.ascontiguousarray(w, f32) for w in weights]
         biases = [np.asarray(b, f32) * w0 for _, b in self.layers[:-1]] + [np.asarray(self.layers[-1][1], f32)]
         out = np.empty((len(z), self.features), f32)
-        threads = max(1, min(os.cpu_count() or 1, 8))
-        pool = ThreadPoolExecutor(threads) if threads > 1 else None
-        try:
-            for a in range(0, len(z), chunk):
-                x = np.asarray(z[a:a + chunk], f32)
-                for w, b in zip(weights[:-1], biases[:-1]):
-                    x = x @ w
-                    x += b
-                    if pool and len(x) >= 2 * threads:
-                        list(pool.map(lambda p: np.sin(p, out=p), np.array_split(x, threads)))
-                    else:
-                        np.sin(x, out=x)
-                x = x @ weights[-1]
-                x += biases[-1]
-                out[a:a + chunk] = x
-        finally:
-            if pool:
-                pool.shutdown()
+        for a in range(0, len(z), chunk):
+            x = np.asarray(z[a:a + chunk], f32)
+            for w, b in zip(weights[:-1], biases[:-1]):
+                x = x @ w
+                x += b
+                np.sin(x, out=x)
+            x = x @ weights[-1]
+            x += biases[-1]
+            out[a:a + chunk] = x
         return out
 
     def decode(self, z: np.ndarray) -> np.ndarray:
