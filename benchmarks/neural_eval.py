@@ -7,7 +7,13 @@ Scenes: the default plane (diffuse, contact shadows), the sphere (diffuse, curve
 as a GGX Glossy BSDF (roughness 0.4) seen from the benchmark camera (the TPI path). The evaluation
 HDRIs (sunrise, sunset, night) are only measured here, never fitted or tuned on. Error: relative
 RMSE of the shaded texture against REFERENCE (the exact discrete integral), beside PCA at the same
-192 floats a texel.
+192 floats a texel (--pca-ranks: at other ranks too).
+
+Settings are chosen with --lights training (city, courtyard, forest, interior, studio, at other
+seeded rotations), never on the evaluation HDRIs:
+
+    .venv/bin/python benchmarks/neural_eval.py --lights training --epochs 360 --scenes default --out F.json
+    .venv/bin/python benchmarks/neural_eval.py --lights training --skip-neural --pca-ranks 192 320 448 640 --out F.json
 """
 import argparse
 import json
@@ -51,6 +57,9 @@ def main():
     ap.add_argument("--lights", choices=("evaluation", "training"), default="evaluation",
                     help="training: the training HDRIs (city ... studio), the only lights settings are chosen on")
     ap.add_argument("--scenes", nargs="+", default=["default", "sphere", "sphere glossy r=0.4"])
+    ap.add_argument("--pca-ranks", type=int, nargs="+", default=[192],
+                    help="PCA at these many terms beside NEURAL (the rank NEURAL's decoded span is compared with)")
+    ap.add_argument("--skip-neural", action="store_true", help="PCA only: no fit")
     ap.add_argument("--out", default="out/bench/neural.json")
     a = ap.parse_args()
     names = envmap.EVALUATION_HDRIS if a.lights == "evaluation" else envmap.TRAINING_HDRIS
@@ -61,16 +70,18 @@ def main():
     for name in a.scenes:
         bake, source, exact = scene(name, a.texture_size, a.direction_res)
         t0 = time.perf_counter()
-        model = neural.fit(source, "glossy" if "glossy" in name else "diffuse", config)
+        model = None if a.skip_neural else neural.fit(source, "glossy" if "glossy" in name else "diffuse", config)
         fit_s = time.perf_counter() - t0
-        shader = neural.NeuralShader(source, model)
-        pca = bases.PCAShader(source, 192)
+        shader = None if model is None else neural.NeuralShader(source, model)
+        pcas = {k: bases.PCAShader(source, k) for k in a.pca_ranks}
         scatter = getattr(source, "scatter", lambda r: r)
         for env, k, light in lights:
             ref = exact.shade(light)
-            row = {"scene": name, "env": env, "rotation": k, "fit_s": round(fit_s, 1),
-                   "neural": relative_rmse(scatter(shader.shade(light)), ref),
-                   "pca192": relative_rmse(scatter(pca.shade(light)), ref)}
+            row = {"scene": name, "env": env, "rotation": k}
+            if shader is not None:
+                row.update(fit_s=round(fit_s, 1), neural=relative_rmse(scatter(shader.shade(light)), ref))
+            for rank, pca in pcas.items():
+                row[f"pca{rank}"] = relative_rmse(scatter(pca.shade(light)), ref)
             rows.append(row)
             print(json.dumps(row), flush=True)
     summary = {"texture_size": a.texture_size, "direction_res": a.direction_res, "epochs": a.epochs,
