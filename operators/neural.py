@@ -575,8 +575,11 @@ class NBF_OT_bake_neural_basis(_Modal, bpy.types.Operator):
         self._setup(context)
         wm.progress_begin(0, 1)
         try:
-            for _, job in self._jobs:
-                job.run(progress=lambda f: wm.progress_update(0.2 * f))
+            total, done = sum(j.n_texels for _, j in self._jobs) or 1, 0
+            for _, job in self._jobs:  # the bar runs over all objects' texels, not again for each
+                job.run(progress=lambda f, base=done, job=job: wm.progress_update(
+                    0.2 * (base + f * job.n_texels) / total))
+                done += job.n_texels
             self._after_bake(context)
             self._trained = _run_training(context, self._todo, progress=lambda f: wm.progress_update(0.2 + 0.7 * f),
                                           notes=self._notes)

@@ -577,6 +577,31 @@ def test_modal_bake_neural_basis_runs_every_stage(blender):
     _assert_released(bpy, ctx)
 
 
+def test_blocking_bake_neural_basis_progress_runs_once_over_all_objects(blender):
+    bpy = blender
+    import blender_scene
+
+    _neural_setup(bpy)
+    second = blender_scene.mesh_object(scenes.default_scene()[0][0])
+    second.location.z = -2.0
+    second.select_set(True)
+    ctx = _UIContext(bpy)
+    op = _modal_instance(bpy.types.NBF_OT_bake_neural_basis)
+    setup = type(op)._setup
+
+    def small_steps(context):  # several bake steps an object, so each reports progress more than once
+        setup(op, context)
+        for _, job in op._jobs:
+            job.chunk_texels = 40
+
+    op._setup = small_steps
+    assert op._execute(ctx) == {'FINISHED'}, op.reports
+    bar = ctx.window_manager.progress
+    assert len(bar) >= 4
+    assert bar and all(b >= a for a, b in zip(bar, bar[1:])) and bar[-1] <= 1.0  # never runs back
+    assert ctx.window_manager.open_bars == 0
+
+
 def test_modal_bake_neural_basis_esc_while_baking_keeps_the_finished_bakes(blender):
     bpy = blender
     import blender_scene
