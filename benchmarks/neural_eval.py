@@ -53,7 +53,8 @@ def main():
     ap.add_argument("--rotations", type=int, default=3)
     ap.add_argument("--epochs", type=int, default=neural.FitConfig.epochs)
     ap.add_argument("--features", type=int, default=neural.FitConfig.features)
-    ap.add_argument("--hidden", type=int, default=neural.FitConfig.hidden)
+    ap.add_argument("--hidden", type=int, default=None,
+                    help="width of the sine layers (default: the fit's, 512 diffuse and 256 glossy)")
     ap.add_argument("--lights", choices=("evaluation", "training"), default="evaluation",
                     help="training: the training HDRIs (city ... studio), the only lights settings are chosen on")
     ap.add_argument("--scenes", nargs="+", default=["default", "sphere", "sphere glossy r=0.4"])
@@ -65,7 +66,9 @@ def main():
     names = envmap.EVALUATION_HDRIS if a.lights == "evaluation" else envmap.TRAINING_HDRIS
     lights = bench.evaluation_lights(a.direction_res, a.rotations, seed=2022 if a.lights == "evaluation" else 7,
                                      names=names)
-    config = neural.FitConfig(epochs=a.epochs, features=a.features, hidden=a.hidden)
+    config = neural.FitConfig(epochs=a.epochs, features=a.features)
+    if a.hidden is not None:
+        config.hidden = config.glossy_hidden = a.hidden
     rows = []
     for name in a.scenes:
         bake, source, exact = scene(name, a.texture_size, a.direction_res)

@@ -53,7 +53,11 @@ class FitConfig:
     paper's convolutions, trains stably there and the CPU budget is minutes."""
 
     features: int = 128
-    hidden: int = 512
+    hidden: int = 512  # the diffuse model's sine layers
+    # The glossy model's: half as wide, as accurate on the training HDRIs (2.76% against 2.75%
+    # mean, sphere at roughness 0.4), and its MLP, which a camera move re-runs over every glossy
+    # texel, about 3.5x cheaper (docs/neural-status.md)
+    glossy_hidden: int = 256
     layers: int = 3
     w0: float = 3.0
     epochs: int = 120
@@ -351,7 +355,8 @@ def fit(source, kind: str = "diffuse", config: FitConfig | None = None, checkpoi
     zt = torch.from_numpy(z / zscale).to(dev)
     rt = torch.from_numpy(resid / np.float32(rscale)).to(dev)
 
-    width = [LATENT_SIZE] + [config.hidden] * config.layers
+    hidden = config.glossy_hidden if kind == "glossy" else config.hidden
+    width = [LATENT_SIZE] + [hidden] * config.layers
     mlp = []
     for i in range(config.layers):
         lin = torch.nn.Linear(width[i], width[i + 1])
@@ -359,7 +364,7 @@ def fit(source, kind: str = "diffuse", config: FitConfig | None = None, checkpoi
         torch.nn.init.uniform_(lin.weight, -bound, bound)
         torch.nn.init.uniform_(lin.bias, -bound, bound)
         mlp.append(lin.to(dev))
-    head = torch.nn.Linear(config.hidden, config.features).to(dev)
+    head = torch.nn.Linear(hidden, config.features).to(dev)
     phi = torch.nn.Parameter(torch.zeros(n * n, config.features, device=dev))  # starts exactly at PCA
     params = [p for m in mlp + [head] for p in m.parameters()] + [phi]
     opt = torch.optim.Adam(params, lr=config.lr, betas=config.betas)
