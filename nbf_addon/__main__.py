@@ -354,9 +354,10 @@ def parser() -> argparse.ArgumentParser:
     common(d, "out/demo")
     d.set_defaults(run=cmd_demo)
 
-    e = sub.add_parser("bench", help="benchmarks: bake rays/s, relight times (docs/benchmarks.md)")
+    e = sub.add_parser("bench", help="the core benchmarks without Blender (make bench adds the Cycles and "
+                                     "BVHTree rows): bake rays/s, relight times, errors")
     e.add_argument("--quick", action="store_true", help="a small version")
-    e.add_argument("--out", default="out/bench")
+    e.add_argument("--out", default="out/bench-core", help="output folder (make bench writes out/bench)")
     e.set_defaults(run=cmd_bench)
 
     f = sub.add_parser("train", help="fit the scene model to a bake (per-scene fine-tune); resumes")
