@@ -119,6 +119,13 @@ class BakeResult:
             self.glossy_tint = np.zeros((len(self.texel_index), 3), np.float32)
         if self.roughness is None:
             self.roughness = np.zeros(len(self.texel_index), np.float32)
+        self.memo = {}  # keys computed from this bake's arrays (neural.transport_key); never saved
+
+    def freeze(self) -> None:
+        """Make the traced arrays read-only, so what `memo` holds can never go stale."""
+        for a in (self.texel_index, self.visibility_bits, self.normal, self.position):
+            if isinstance(a, np.ndarray):
+                a.flags.writeable = False
 
     @property
     def n_texels(self) -> int:

@@ -476,16 +476,27 @@ def transport_key(bake, kind: str) -> str:
     """A hash of what the functions of `kind` depend on, and nothing else: visibility, normals and
     which texels are of that kind (and for glossy, positions and roughness). Albedo and glossy
     tint multiply outside the integral, so a colour change needs no new model."""
-    h = hashlib.sha256(f"{kind}:{bake.direction_res}:{bake.texture_size}".encode())
     arrays = [bake.texel_index, bake.visibility_bits, bake.normal]
     diffuse = np.any(bake.albedo > 0, axis=1)
     if kind == "diffuse" and not np.all(diffuse):  # which texels are diffuse: the fit sees those only
         arrays.append(diffuse)  # (`fit_source`); an all-diffuse bake keeps the key it always had
     if kind == "glossy":
         arrays += [bake.position, bake.roughness, np.any(bake.glossy_tint > 0, axis=1)]
+    # Hashing the 8 MB of visibility takes tens of ms, and an operation asks several times: the key
+    # is kept on the bake object, under a hash of the small arrays it also depends on (the masks,
+    # roughness), with the traced arrays made read-only so it cannot go stale.
+    memo = getattr(bake, "memo", None)
+    small = hashlib.sha1(b"".join(np.ascontiguousarray(a).tobytes() for a in arrays[3:])).hexdigest()
+    if memo is not None and (kind, small) in memo:
+        return memo[(kind, small)]
+    h = hashlib.sha256(f"{kind}:{bake.direction_res}:{bake.texture_size}".encode())
     for a in arrays:
         h.update(np.ascontiguousarray(a).tobytes())
-    return h.hexdigest()[:16]
+    key = h.hexdigest()[:16]
+    if memo is not None:
+        bake.freeze()
+        memo[(kind, small)] = key
+    return key
 
 
 def source_key(bake, kind: str, camera=None, config: FitConfig | None = None) -> str:

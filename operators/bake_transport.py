@@ -61,20 +61,25 @@ def _rematerial(scene, obj, arrays, samples, key, n, notes) -> bool:
     path = common.resolve(obj.nbf.bake_file)
     if not path or path != common.bake_path(scene, obj) or not os.path.isfile(path):
         return False
+    from . import shade
+
     try:
-        old = core_bake.BakeResult.load(path)
+        _, old = shade.bake_of(obj)  # the shading pass's copy when the file is unchanged: no reload
     except InputError:
         return False
     if (not old.visibility_hash or old.visibility_hash != arrays["visibility_hash"]
             or not np.array_equal(old.texel_index, samples.texel_index)):
         return False
     albedo, tint, roughness = _materials(obj, arrays, samples, n, notes)
+    new = dataclasses.replace(old, object_name=obj.name, albedo=albedo, glossy_tint=tint, roughness=roughness,
+                              content_hash=key, stats={})
+    new.memo.update(old.memo)  # the same read-only traced arrays: their keys hold (neural.transport_key)
     try:
-        dataclasses.replace(old, object_name=obj.name, albedo=albedo, glossy_tint=tint, roughness=roughness,
-                            content_hash=key, stats={}).save(path)
+        new.save(path)
     except OSError as e:
         raise InputError(f"cannot write the bake of '{obj.name}' to {path}: {e.strerror or e}; "
                          "the earlier bake is intact") from e
+    shade.remember_bake(path, new)  # what was just written, without reading it back
     obj.nbf.content_hash = key
     return True
 

@@ -44,6 +44,12 @@ def bake_of(obj) -> tuple[str, BakeResult]:
     return path, cached[1]
 
 
+def remember_bake(path: str, bake: BakeResult) -> None:
+    """A bake just saved at `path`: the cache holds it under the file's new key, as bake_of would
+    after reading it back."""
+    _BAKES[path] = (_file_key(path), bake)
+
+
 def _neural_files(obj, kind: str) -> tuple[str, str]:
     model_prop, latent_prop = ("model_file", "latent_file") if kind == "diffuse" else \
         ("glossy_model_file", "glossy_latent_file")

@@ -1182,6 +1182,13 @@ def test_a_colour_change_traces_no_ray_and_does_not_retrain(blender):
     bake_after = BakeResult.load(bpy.path.abspath(recv[0].nbf.bake_file))
     assert np.array_equal(bake_after.visibility_bits, bake_before.visibility_bits)
     assert np.allclose(bake_after.albedo, 0.4) and bake_after.content_hash == recv[0].nbf.content_hash
+    # the shading pass holds what was written, and the keys it carried over equal fresh ones
+    import conftest
+    from nbf_addon import neural
+
+    _, held = conftest.extension_module().operators.shade.bake_of(recv[0])
+    assert held is not bake_after and np.array_equal(held.albedo, bake_after.albedo) and held.memo
+    assert neural.transport_key(held, "diffuse") == neural.transport_key(bake_after, "diffuse")
     assert bpy.ops.nbf.bake_transport() == {'FINISHED'}  # now current
     assert "1 unchanged object(s) not re-baked" in bpy.context.scene.nbf.last_report
     # a geometry change traces again
