@@ -98,11 +98,17 @@ def cache_dir(scene) -> str:
 FILE_PROPS = ("bake_file", "model_file", "latent_file", "glossy_model_file", "glossy_latent_file")
 
 
+_ADOPTED: list = []  # (object name, property, value before) of the save in progress
+
+
 def adopt_cache(filepath: str) -> int:
     """The first save of an unsaved file (save_pre, with the new path): the NBF files of its
     objects are copied from the temporary cache into the cache beside the new .blend, and the
     objects point there, so nothing is baked or trained again after the save. Copies, not moves:
-    other unsaved files share the temporary folder. Returns the number of files copied."""
+    other unsaved files share the temporary folder. A save that leaves the session unsaved (Save
+    Copy, an autosave) gets the old paths back in `adoption_done`; the copy keeps its own files.
+    Returns the number of files copied."""
+    _ADOPTED.clear()
     if bpy.data.filepath or not filepath:
         return 0
     folder = os.path.dirname(os.path.abspath(filepath))
@@ -112,9 +118,12 @@ def adopt_cache(filepath: str) -> int:
         if not raw.startswith("//"):
             continue  # an absolute cache folder stays where it is
         old_dir, new_dir = os.path.normpath(cache_dir(scene)), os.path.normpath(os.path.join(folder, raw[2:]))
+        if old_dir == new_dir:
+            continue
         for obj in scene.objects:
             for prop in FILE_PROPS:
-                path = resolve(getattr(obj.nbf, prop))
+                stored = getattr(obj.nbf, prop)
+                path = resolve(stored)
                 if not path or os.path.dirname(path) != old_dir or not os.path.isfile(path):
                     continue
                 dest = os.path.join(new_dir, os.path.basename(path))
@@ -122,9 +131,21 @@ def adopt_cache(filepath: str) -> int:
                 tmp = dest + ".tmp"
                 shutil.copy2(path, tmp)
                 os.replace(tmp, dest)
+                _ADOPTED.append((obj.name, prop, stored))
                 setattr(obj.nbf, prop, "//" + os.path.relpath(dest, folder).replace(os.sep, "/"))
                 copied += 1
     return copied
+
+
+def adoption_done() -> None:
+    """save_post: the session is saved now, so the relative paths resolve; otherwise (Save Copy,
+    an autosave) the session is still unsaved and gets its absolute paths back."""
+    if not bpy.data.filepath:
+        for name, prop, stored in _ADOPTED:
+            obj = bpy.data.objects.get(name)
+            if obj is not None:
+                setattr(obj.nbf, prop, stored)
+    _ADOPTED.clear()
 
 
 def object_stem(obj) -> str:

@@ -199,6 +199,11 @@ def on_save(filepath="", *_args):
 
 
 @persistent
+def on_save_post(*_args):
+    common.adoption_done()
+
+
+@persistent
 def on_load(*_args):
     from . import shade
 
@@ -208,7 +213,8 @@ def on_load(*_args):
 
 
 HANDLERS = ((bpy.app.handlers.frame_change_post, on_frame_change), (bpy.app.handlers.save_pre, on_save),
-            (bpy.app.handlers.load_post, on_load), (bpy.app.handlers.depsgraph_update_post, on_depsgraph_update))
+            (bpy.app.handlers.load_post, on_load), (bpy.app.handlers.depsgraph_update_post, on_depsgraph_update),
+            (bpy.app.handlers.save_post, on_save_post))
 
 
 def register_handlers():

@@ -904,6 +904,11 @@ def test_the_first_save_brings_the_cache_beside_the_blend_and_nothing_is_redone(
     assert os.path.isabs(temp_bake) and os.path.isfile(temp_bake)
     blend = tmp_path / "project" / "scene.blend"
     os.makedirs(blend.parent)
+    copy = tmp_path / "copy" / "copy.blend"  # Save Copy: the copy gets its files, the session stays unsaved
+    os.makedirs(copy.parent)
+    bpy.ops.wm.save_as_mainfile(filepath=str(copy), copy=True)
+    assert not bpy.data.filepath and plane.nbf.bake_file == temp_bake
+    assert (copy.parent / "nbf_cache" / os.path.basename(temp_bake)).is_file()
     bpy.ops.wm.save_as_mainfile(filepath=str(blend))
     for prop in ("bake_file", "model_file", "latent_file"):
         stored = getattr(plane.nbf, prop)

@@ -97,16 +97,17 @@ def test_handlers_are_registered_once_and_removed(live_scene):
 
     def ours():
         return [h for hs in (bpy.app.handlers.frame_change_post, bpy.app.handlers.save_pre,
-                             bpy.app.handlers.load_post, bpy.app.handlers.depsgraph_update_post)
+                             bpy.app.handlers.load_post, bpy.app.handlers.depsgraph_update_post,
+                             bpy.app.handlers.save_post)
                 for h in hs if h.__module__.endswith("operators.live")]
 
     for _ in range(3):
         ext.register()
-    assert len(ours()) == 4
+    assert len(ours()) == 5
     ext.unregister()
     assert ours() == []
     ext.register()
-    assert len(ours()) == 4
+    assert len(ours()) == 5
 
 
 def test_unshaded_objects_are_left_alone(blender):
