@@ -102,14 +102,15 @@ _ADOPTED: list = []  # (object name, property, value before) of the save in prog
 
 
 def adopt_cache(filepath: str) -> int:
-    """The first save of an unsaved file (save_pre, with the new path): the NBF files of its
-    objects are copied from the temporary cache into the cache beside the new .blend, and the
-    objects point there, so nothing is baked or trained again after the save. Copies, not moves:
-    other unsaved files share the temporary folder. A save that leaves the session unsaved (Save
-    Copy, an autosave) gets the old paths back in `adoption_done`; the copy keeps its own files.
-    Returns the number of files copied."""
+    """A save to a new folder (save_pre, with the new path): the first save of an unsaved file, or
+    Save As elsewhere. A '//' cache then means another folder, so the NBF files of the objects are
+    copied from the cache they are in (the temporary one of an unsaved file) into the cache beside
+    the new .blend, and the objects point there: nothing is baked or trained again after the save.
+    Copies, not moves: other unsaved files share the temporary folder, and the old .blend still
+    uses its own. A save that leaves the session where it was (Save Copy, an autosave) gets the old
+    paths back in `adoption_done`; the copy keeps its files. Returns the number of files copied."""
     _ADOPTED.clear()
-    if bpy.data.filepath or not filepath:
+    if not filepath:
         return 0
     folder = os.path.dirname(os.path.abspath(filepath))
     copied = 0
@@ -137,10 +138,11 @@ def adopt_cache(filepath: str) -> int:
     return copied
 
 
-def adoption_done() -> None:
-    """save_post: the session is saved now, so the relative paths resolve; otherwise (Save Copy,
-    an autosave) the session is still unsaved and gets its absolute paths back."""
-    if not bpy.data.filepath:
+def adoption_done(filepath: str = "") -> None:
+    """save_post: a session now at the new path keeps the new paths; otherwise (Save Copy, an
+    autosave) the session is where it was and gets its old paths back."""
+    here = os.path.abspath(bpy.data.filepath) if bpy.data.filepath else ""
+    if not filepath or here != os.path.abspath(filepath):
         for name, prop, stored in _ADOPTED:
             obj = bpy.data.objects.get(name)
             if obj is not None:

@@ -199,8 +199,8 @@ def on_save(filepath="", *_args):
 
 
 @persistent
-def on_save_post(*_args):
-    common.adoption_done()
+def on_save_post(filepath="", *_args):
+    common.adoption_done(filepath if isinstance(filepath, str) else "")
 
 
 @persistent

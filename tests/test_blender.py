@@ -918,6 +918,19 @@ def test_the_first_save_brings_the_cache_beside_the_blend_and_nothing_is_redone(
     assert bpy.ops.nbf.bake_neural_basis() == {'FINISHED'}
     summary = json.loads(open(bpy.context.scene.nbf.last_report.rsplit("summary: ", 1)[-1]).read())
     assert summary["steps"]["bake"]["baked"] == [] and summary["steps"]["train"]["trained"] == []
+    # Save As into another folder: the files follow, the old project keeps its own
+    elsewhere = tmp_path / "elsewhere" / "scene2.blend"
+    os.makedirs(elsewhere.parent)
+    bpy.ops.wm.save_as_mainfile(filepath=str(elsewhere))
+    assert plane.nbf.bake_file == "//nbf_cache/Plane.nbfbake.npz"
+    assert os.path.isfile(bpy.path.abspath(plane.nbf.bake_file)) and str(elsewhere.parent) in \
+        bpy.path.abspath(plane.nbf.bake_file)
+    assert (blend.parent / "nbf_cache" / "Plane.nbfbake.npz").is_file()
+    assert bpy.ops.nbf.bake_neural_basis() == {'FINISHED'}
+    summary = json.loads(open(bpy.context.scene.nbf.last_report.rsplit("summary: ", 1)[-1]).read())
+    assert summary["steps"]["bake"]["baked"] == [] and summary["steps"]["train"]["trained"] == []
+    bpy.ops.wm.save_mainfile()  # a plain save copies nothing
+    assert plane.nbf.bake_file == "//nbf_cache/Plane.nbfbake.npz"
 
 
 def test_object_names_that_sanitise_alike_get_their_own_cache_files(blender):
