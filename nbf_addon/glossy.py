@@ -41,31 +41,33 @@ def ggx_slice_cos(dirs, normals, views, roughness):
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         s = views64 @ dirs64.T
         s *= 2.0
-        s += np.einsum("dc,dc->d", dirs64, dirs64)[None, :] + np.einsum("mc,mc->m", views64, views64)[:, None]
-        h = np.maximum(s, 0.0).astype(f32)
+        s += np.einsum("dc,dc->d", dirs64, dirs64)[None, :]
+        s += np.einsum("mc,mc->m", views64, views64)[:, None]
+        h = s.astype(f32)
+        np.maximum(h, f32(0.0), out=h)
         np.sqrt(h, out=h)
-        np.divide(cos_i + cos_o, h, out=h)
+        num = cos_i + cos_o
+        np.divide(num, h, out=h)
         np.minimum(h, f32(1.0), out=h)  # n.h (rounding can push it past 1 when w and wo both graze)
-        h *= h
+        np.multiply(h, h, out=h)
         h *= a2 - f32(1.0)
         h += f32(1.0)  # D's denominator 1 - (n.h)^2 (1 - alpha^2)
-        h *= h
-        # G2's 1 + Lambda_i + Lambda_o, times 2, with Lambda(x) = (sqrt(1 + alpha^2 (1/x^2 - 1)) - 1) / 2
+        np.multiply(h, h, out=h)
+        # G2's 1 + Lambda_i + Lambda_o, times 2, with 2 Lambda(x) + 1 = sqrt(1 - alpha^2 + alpha^2 / x^2)
         co2 = np.maximum(cos_o, f32(1e-7)) ** 2
         lam_o = np.sqrt(f32(1.0) + a2 * (f32(1.0) / co2 - f32(1.0)))
-        lam = np.maximum(cos_i, f32(1e-7))
-        lam *= lam
-        np.divide(f32(1.0), lam, out=lam)
-        lam -= f32(1.0)
-        lam *= a2
-        lam += f32(1.0)
+        lam = np.maximum(cos_i, f32(1e-7), out=num)  # the numerator's buffer, reused
+        np.multiply(lam, lam, out=lam)
+        np.divide(a2, lam, out=lam)
+        lam += f32(1.0) - a2
         np.sqrt(lam, out=lam)
         lam += lam_o
         # rho cos = D G2 / (4 n.wo) = alpha^2 / (2 pi den^2 lam n.wo): rho's (n.w) cancels the cosine
         lam *= h
         lam *= f32(2.0 * np.pi) * np.maximum(cos_o, f32(1e-6))
         out = np.divide(a2, lam, out=lam)
-    out[(cos_i <= 0) | (cos_o <= 0)] = 0.0
+    np.copyto(out, f32(0.0), where=cos_i <= 0)  # below the horizon (also where w = -wo gave 0/0)
+    out[cos_o[:, 0] <= 0] = 0.0  # a texel seen from behind
     return out
 
 

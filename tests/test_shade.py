@@ -127,3 +127,7 @@ def test_ggx_slice_equals_the_textbook_formula_to_float32_precision():
     # never above the lobe's peak: D <= 1 / (pi alpha^2) and G2 <= 1, also when light and view graze
     peak = 1.0 / (4 * np.pi * r ** 4 * np.maximum(np.einsum("mc,mc->m", n, wo), 1e-6))
     assert np.all(got <= peak[:, None] * (1 + 1e-4))
+    # a view exactly opposite a direction (w + wo = 0, n.h = 0/0) is 0 there, not NaN
+    up = np.array([[0.0, 0.0, 1.0]])
+    opposite = ggx_slice_cos(d, up, -d[d[:, 2] < 0][:1], np.array([0.5]))
+    assert np.isfinite(opposite).all() and opposite.max() > 0
