@@ -16,7 +16,7 @@ import math
 
 import numpy as np
 
-from . import sphere
+from . import linalg, sphere
 from .bake import BakeResult
 from .errors import InputError
 
@@ -131,14 +131,15 @@ class SHShader(BasisShader):
         self.order = sh_order_for(floats)
         self.floats_used = (self.order + 1) ** 2
         self.basis = real_sh(self.order, sphere.texel_directions(self.n)).astype(np.float32)  # (N^2, K)
+        self.basis_t = np.ascontiguousarray(self.basis.T)
         self.coeffs = np.empty((bake.n_texels, self.floats_used), np.float32)
         for a, b in self._chunks():
             self.coeffs[a:b] = bake.transport(a, b) @ self.basis * np.float32(self.omega)
 
     def shade(self, light):
         # both projections carry dOmega: Y is orthonormal over the sphere, not over texels
-        light_coeffs = self.basis.T @ self._check(light) * np.float32(self.omega)  # (K, 3)
-        return self.bake.albedo * (self.coeffs @ light_coeffs)
+        light_coeffs = linalg.tall_skinny(self.basis_t, self._check(light)) * np.float32(self.omega)  # (K, 3)
+        return self.bake.albedo * linalg.tall_skinny(self.coeffs, light_coeffs)
 
 
 class PCAShader(BasisShader):
@@ -155,6 +156,7 @@ class PCAShader(BasisShader):
             v = self._exact(bake) if self.n * self.n <= 4096 else self._randomized(bake, max(k, 192))
             bake._pca_eigenvectors = v
         self.basis = np.ascontiguousarray(v[:, :k], dtype=np.float32)  # (N^2, K) orthonormal
+        self.basis_t = np.ascontiguousarray(self.basis.T)  # the relight projects the light with it
         self.floats_used = k
         self.coeffs = np.empty((bake.n_texels, k), np.float32)
         for a, b in self._chunks():
@@ -188,7 +190,7 @@ class PCAShader(BasisShader):
         return (q @ u[:, ::-1])[:, :k]
 
     def shade(self, light):
-        return self.bake.albedo * (self.coeffs @ (self.basis.T @ self._check(light)))
+        return self.bake.albedo * linalg.tall_skinny(self.coeffs, linalg.tall_skinny(self.basis_t, self._check(light)))
 
 
 class HaarShader(BasisShader):
@@ -215,10 +217,7 @@ class HaarShader(BasisShader):
     def shade(self, light):
         light = self._check(light)
         lc = haar2d(light.T.reshape(3, self.n, self.n)).reshape(3, -1).T.astype(np.float32)  # (N^2, 3)
-        out = np.empty((self.bake.n_texels, 3), np.float32)
-        for a, b in self._chunks(4096):
-            out[a:b] = np.einsum("tk,tkc->tc", self.value[a:b], lc[self.index[a:b]])
-        return self.bake.albedo * out
+        return self.bake.albedo * linalg.gather_dot(self.value, self.index, lc)
 
 
 class SGShader(BasisShader):
@@ -282,11 +281,8 @@ class SGShader(BasisShader):
         return order, c0
 
     def shade(self, light):
-        projected = self.atoms @ self._check(light)  # (A, 3): each lobe against the light
-        out = np.empty((self.bake.n_texels, 3), np.float32)
-        for a, b in self._chunks(4096):
-            out[a:b] = np.einsum("tk,tkc->tc", self.amplitude[a:b], projected[self.index[a:b]])
-        return self.bake.albedo * out
+        projected = linalg.tall_skinny(self.atoms, self._check(light))  # (A, 3): each lobe against the light
+        return self.bake.albedo * linalg.gather_dot(self.amplitude, self.index, projected)
 
 
 METHODS = {"SH": SHShader, "PCA": PCAShader, "HAAR": HaarShader, "SG": SGShader}

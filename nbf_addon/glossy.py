@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from . import sphere
+from . import linalg, sphere
 from .bake import BakeResult
 from .errors import InputError
 
@@ -117,11 +117,11 @@ class GlossyReferenceShader:
         if self.matrix is None and self._fits:
             self.matrix = self.rows()
         if self.matrix is not None:
-            out[self.active] = self.matrix @ weighted
+            out[self.active] = linalg.tall_skinny(self.matrix, weighted)
         else:
             step = max(self.chunk, (1 << 22) // self.n ** 2)  # 16 MiB of rows at a time
             for a in range(0, len(self.active), step):
-                out[self.active[a:a + step]] = self.rows(a, a + step) @ weighted
+                out[self.active[a:a + step]] = linalg.tall_skinny(self.rows(a, a + step), weighted)
         return out * self.tint
 
 

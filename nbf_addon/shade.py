@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from . import sphere
+from . import linalg, sphere
 from .bake import BakeResult
 from .errors import InputError
 
@@ -32,12 +32,12 @@ class ReferenceShader:
                              f"resample the environment at direction_res {self.n}")
         weighted = light * np.float32(sphere.texel_solid_angle(self.n))
         if self.matrix is not None:
-            irradiance = self.matrix @ weighted
+            irradiance = linalg.tall_skinny(self.matrix, weighted)
         else:
             irradiance = np.empty((self.bake.n_texels, 3), dtype=np.float32)
             for a in range(0, self.bake.n_texels, self.chunk):
                 b = min(self.bake.n_texels, a + self.chunk)
-                irradiance[a:b] = self.bake.transport(a, b) @ weighted
+                irradiance[a:b] = linalg.tall_skinny(self.bake.transport(a, b), weighted)
         return self.bake.albedo * irradiance
 
 

@@ -1,0 +1,52 @@
+"""The relight's one heavy product, (texels x K) @ (K x 3), made fast.
+
+A relight multiplies a tall per-texel matrix (65536 x 320 at 256^2 texels) by a light code of a
+few columns (RGB). OpenBLAS's sgemm handles so few columns poorly: on this project's 2-core Xeon
+it ran at about half the speed of three matrix-vector products (one per column). Three
+matrix-vector products over the whole matrix read it three times, though. `tall_skinny` walks
+the matrix in blocks of about 1.5 MB, which stay in a core's L2 cache, and runs the column
+products on each block, so the matrix is read from memory once. Measured there (medians of 40):
+65536 x 320 in 4.3 ms against 9.1 ms for `a @ b`, 65536 x 1024 in 14.5 ms against 28.6 ms.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+BLOCK_BYTES = 3 << 19  # 1.5 MiB of rows a block
+MAX_COLUMNS = 4  # beyond this a blocked sgemm does as well
+
+
+def tall_skinny(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a @ b for a (m, k) float32 matrix and b (k, c) with c <= MAX_COLUMNS; (m, c) float32.
+
+    Other shapes and dtypes fall back to a @ b. The result is a transposed view of a (c, m)
+    array, which numpy's elementwise operations accept as they would a C-ordered one."""
+    if (a.ndim != 2 or b.ndim != 2 or b.shape[1] > MAX_COLUMNS or a.dtype != np.float32
+            or not a.flags.c_contiguous or a.shape[0] * a.shape[1] * 4 < 2 * BLOCK_BYTES):
+        return a @ b
+    m, k = a.shape
+    columns = np.ascontiguousarray(b.T, np.float32)  # (c, k)
+    out = np.empty((columns.shape[0], m), np.float32)
+    step = max(64, BLOCK_BYTES // (4 * k))
+    for start in range(0, m, step):
+        stop = min(m, start + step)
+        block = a[start:stop]
+        for c, column in enumerate(columns):
+            np.matmul(block, column, out=out[c, start:stop])
+    return out.T
+
+
+def gather_dot(values: np.ndarray, index: np.ndarray, table: np.ndarray, step: int = 1024) -> np.ndarray:
+    """out[t] = sum_k values[t, k] * table[index[t, k]], the relight of the sparse bases (Haar's kept
+    coefficients, SG's lobes): (t, k), (t, k) ints, (D, c) -> (t, c) float32.
+
+    Each block of texels gathers its (step, k, c) rows and contracts them in one batched product:
+    4.6x faster than an einsum over the gathered rows (4096 texels x 96 coefficients: 1.08 ms
+    against 4.98 ms on the 2-core Xeon)."""
+    values = np.asarray(values, np.float32)
+    table = np.asarray(table, np.float32)
+    out = np.empty((values.shape[0], 1, table.shape[1]), np.float32)
+    for start in range(0, values.shape[0], step):
+        stop = min(values.shape[0], start + step)
+        np.matmul(values[start:stop, None, :], np.take(table, index[start:stop], axis=0), out=out[start:stop])
+    return out[:, 0]

@@ -1,0 +1,36 @@
+"""The relight's products: the blocked forms give what the plain products give."""
+import numpy as np
+import pytest
+
+from nbf_addon import linalg
+
+
+@pytest.mark.parametrize("rows, k, columns", [(40000, 320, 3), (5000, 1024, 1), (3001, 700, 4), (10, 320, 3), (9000, 200, 6)])
+def test_tall_skinny_matches_matmul(rows, k, columns):
+    rng = np.random.default_rng(rows)
+    a = rng.standard_normal((rows, k)).astype(np.float32)
+    b = rng.standard_normal((k, columns)).astype(np.float32)
+    got = linalg.tall_skinny(a, b)
+    want = a.astype(np.float64) @ b
+    assert got.shape == (rows, columns) and got.dtype == np.float32
+    np.testing.assert_allclose(got, want, rtol=0, atol=2e-4 * np.sqrt(k))
+
+
+def test_tall_skinny_takes_views_and_other_dtypes():
+    rng = np.random.default_rng(1)
+    a = rng.standard_normal((1000, 2000)).astype(np.float32)
+    b = rng.standard_normal((1000, 3))
+    view = a.T  # not C-contiguous: the plain product
+    np.testing.assert_allclose(linalg.tall_skinny(view, b), view @ b, rtol=1e-5, atol=1e-3)
+    np.testing.assert_allclose(linalg.tall_skinny(a[:, :1000].copy(), b), a[:, :1000] @ b, rtol=1e-4, atol=1e-3)
+
+
+def test_gather_dot_matches_einsum():
+    rng = np.random.default_rng(2)
+    table = rng.standard_normal((4096, 3)).astype(np.float32)
+    index = rng.integers(0, 4096, (2500, 96))
+    values = rng.standard_normal((2500, 96)).astype(np.float32)
+    got = linalg.gather_dot(values, index, table, step=1000)  # a last, shorter block
+    want = np.einsum("tk,tkc->tc", values.astype(np.float64), table[index])
+    assert got.shape == (2500, 3)
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-4 * np.sqrt(96))
