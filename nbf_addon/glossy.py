@@ -24,50 +24,50 @@ def roughness_floor(n: int) -> float:
     return float(np.sqrt(np.sqrt(sphere.texel_solid_angle(n))))
 
 
-def ggx_slice_cos(dirs, normals, views, roughness):
+def ggx_slice_cos(dirs, normals, views, roughness, horizon: bool = True, out=None):
     """rho(w, wo) max(0, n.w) for every direction w (D,3) and texel (normals, views (m,3); roughness (m,)),
-    (m, D) float32.
+    (m, D) float32, written into `out` when given.
 
-    The half vector is never formed: n.h = (n.w + n.wo) / |w + wo| with |w + wo|^2 = |w|^2 + |wo|^2
-    + 2 w.wo, so the cosines come from matrix products and the rest is elementwise on (m, D), in
-    place and in float32. Only |w + wo|^2 is summed in float64: it cancels when a grazing light
-    faces a grazing view."""
+    The half vector is never formed: (n.h)^2 = (n.w + n.wo)^2 / |w + wo|^2 with |w + wo|^2 =
+    2 (1 + w.wo) for unit vectors, so the cosines come from matrix products and the rest is
+    elementwise on (m, D), in place and in float32. Only 1 + w.wo is formed in
+    float64: it cancels when a grazing light faces a grazing view. `horizon=False` leaves the
+    directions below the horizon (n.w <= 0) to the caller, which multiplies by a visibility that
+    is 0 there already: they then hold small positive values instead of 0."""
     f32 = np.float32
     dirs64, views64 = np.asarray(dirs, np.float64), np.asarray(views, np.float64)
     dirs, normals, views = dirs64.astype(f32), np.asarray(normals, f32), views64.astype(f32)
-    a2 = (np.maximum(np.asarray(roughness, f32), f32(1e-3)) ** 4)[:, None]
-    cos_o = np.einsum("mc,mc->m", normals, views)[:, None]
+    a2 = np.maximum(np.asarray(roughness, f32), f32(1e-3)) ** 4  # alpha^2, alpha = roughness^2
+    cos_o = np.einsum("mc,mc->m", normals, views)
     cos_i = normals @ dirs.T  # (m, D)
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        s = views64 @ dirs64.T
-        s *= 2.0
-        s += np.einsum("dc,dc->d", dirs64, dirs64)[None, :]
-        s += np.einsum("mc,mc->m", views64, views64)[:, None]
-        h = s.astype(f32)
-        np.maximum(h, f32(0.0), out=h)
-        np.sqrt(h, out=h)
-        num = cos_i + cos_o
-        np.divide(num, h, out=h)
-        np.minimum(h, f32(1.0), out=h)  # n.h (rounding can push it past 1 when w and wo both graze)
-        np.multiply(h, h, out=h)
-        h *= a2 - f32(1.0)
-        h += f32(1.0)  # D's denominator 1 - (n.h)^2 (1 - alpha^2)
-        np.multiply(h, h, out=h)
-        # G2's 1 + Lambda_i + Lambda_o, times 2, with 2 Lambda(x) + 1 = sqrt(1 - alpha^2 + alpha^2 / x^2)
-        co2 = np.maximum(cos_o, f32(1e-7)) ** 2
-        lam_o = np.sqrt(f32(1.0) + a2 * (f32(1.0) / co2 - f32(1.0)))
-        lam = np.maximum(cos_i, f32(1e-7), out=num)  # the numerator's buffer, reused
+        # (n.h)^2 clamped to 1 (rounding can push it past 1 when w and wo both graze), as
+        # x = 2 (n.h)^2 = (n.w + n.wo)^2 / (1 + w.wo)
+        half = np.add(views64 @ dirs64.T, 1.0, out=np.empty(cos_i.shape, f32), casting="same_kind")
+        np.maximum(half, f32(1e-30), out=half)  # w = -wo: 0 / tiny, the horizon test below zeroes it
+        x = np.add(cos_i, cos_o[:, None])
+        np.multiply(x, x, out=x)
+        np.divide(x, half, out=x)
+        np.minimum(x, f32(2.0), out=x)
+        # D's denominator squared, (1 + (n.h)^2 (alpha^2 - 1))^2
+        x *= ((a2 - f32(1.0)) * f32(0.5))[:, None]
+        x += f32(1.0)
+        np.multiply(x, x, out=x)
+        # G2's 1 + Lambda_i + Lambda_o, times 2, with 2 Lambda(c) + 1 = sqrt(1 - alpha^2 + alpha^2 / c^2)
+        lam_o = np.sqrt(f32(1.0) + a2 * (f32(1.0) / np.maximum(cos_o, f32(1e-7)) ** 2 - f32(1.0)))
+        lam = np.maximum(cos_i, f32(1e-7), out=half)  # the half vector's buffer, reused
         np.multiply(lam, lam, out=lam)
-        np.divide(a2, lam, out=lam)
-        lam += f32(1.0) - a2
+        np.divide(a2[:, None], lam, out=lam)
+        lam += (f32(1.0) - a2)[:, None]
         np.sqrt(lam, out=lam)
-        lam += lam_o
+        lam += lam_o[:, None]
         # rho cos = D G2 / (4 n.wo) = alpha^2 / (2 pi den^2 lam n.wo): rho's (n.w) cancels the cosine
-        lam *= h
-        lam *= f32(2.0 * np.pi) * np.maximum(cos_o, f32(1e-6))
-        out = np.divide(a2, lam, out=lam)
-    np.copyto(out, f32(0.0), where=cos_i <= 0)  # below the horizon (also where w = -wo gave 0/0)
-    out[cos_o[:, 0] <= 0] = 0.0  # a texel seen from behind
+        lam *= x
+        scale = a2 / (f32(2.0 * np.pi) * np.maximum(cos_o, f32(1e-6)))
+        out = np.divide(scale[:, None], lam, out=lam if out is None else out)
+    if horizon:
+        np.copyto(out, f32(0.0), where=cos_i <= 0)  # below the horizon (also where w = -wo gave 0/0)
+    out[cos_o <= 0] = 0.0  # a texel seen from behind
     return out
 
 
@@ -103,9 +103,9 @@ class GlossyReferenceShader:
         for a in range(start, stop, self.chunk):
             b = min(stop, a + self.chunk)
             idx = self.active[a:b]
-            rows = ggx_slice_cos(self.dirs, self.bake.normal[idx], self.views[a:b], self.roughness[idx])
-            rows *= np.unpackbits(self.bake.visibility_bits[idx], axis=1, count=self.n * self.n)
-            out[a - start:b - start] = rows
+            rows = ggx_slice_cos(self.dirs, self.bake.normal[idx], self.views[a:b], self.roughness[idx],
+                                 horizon=False, out=out[a - start:b - start])
+            rows *= np.unpackbits(self.bake.visibility_bits[idx], axis=1, count=self.n * self.n)  # 0 below n.w = 0
         return out
 
     def shade(self, light: np.ndarray) -> np.ndarray:
