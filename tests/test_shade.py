@@ -89,6 +89,15 @@ def test_uv_borders_are_dilated_without_touching_covered_texels_or_alpha():
     assert ring.sum() > 0
     assert np.all(tex[ring, :3] >= 1) and np.all(tex[ring, :3] <= 2)  # means of neighbours in [1, 2]
     assert np.all(tex[~grow(covered, 2), :3] == 0)
+    # the first ring: each texel is the mean of its covered 8-neighbours, exactly
+    first = grow(covered, 1) & ~covered
+    for y, x in zip(*np.nonzero(first)):
+        near = [(y + dy, x + dx) for dy in (-1, 0, 1) for dx in (-1, 0, 1)
+                if (dy or dx) and 0 <= y + dy < 16 and 0 <= x + dx < 16 and covered[y + dy, x + dx]]
+        np.testing.assert_allclose(tex[y, x, :3], np.mean([plain[p][:3] for p in near], axis=0), rtol=1e-6)
+    # the rings are kept on the bake: a second texture of other radiance uses them rightly
+    again = to_texture(r, rad * 2, margin=2)
+    assert np.array_equal(again[..., :3], tex[..., :3] * 2) and np.array_equal(again[..., 3], tex[..., 3])
 
 
 def _ggx_rho_cos_written_out(w, n, wo, roughness):
