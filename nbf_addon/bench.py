@@ -14,7 +14,7 @@ import numpy as np
 
 from . import envmap, io, scenes, sphere
 from .bake import BakeJob
-from .shade import ReferenceShader, relative_rmse
+from .shade import ReferenceShader, relative_rmse, to_texture
 
 
 def machine() -> dict:
@@ -121,7 +121,6 @@ def _neural_maker(source, kind: str, epochs: int):
 def _method_rows(scene: str, bake, exact, make, lights, budgets, keep_images: dict | None = None,
                  neural_make=None) -> list[dict]:
     from . import metrics
-    from .shade import to_texture
 
     def texture(radiance):
         return to_texture(bake, radiance)[..., :3]
@@ -281,9 +280,12 @@ def live_bench(size: int = 256, ns=(32, 64), env: str = "city") -> list[dict]:
         light = fast.light(rot)
         rotate_ms = median_ms(lambda: fast.light(rot))
         shade_ms = median_ms(lambda: pca.shade(light))
+        radiance = pca.shade(light)
         row = {"texture_size": size, "texels": result.n_texels, "direction_res": n, "rotate_ms": rotate_ms,
                "pca192_shade_ms": shade_ms,
-               "total_ms": rotate_ms + shade_ms}
+               "total_ms": rotate_ms + shade_ms,
+               # the shaded texels into an RGBA texture with its UV borders dilated (shade.to_texture)
+               "texture_ms": median_ms(lambda: to_texture(result, radiance))}
         if _have_torch():
             from . import neural
 
@@ -453,13 +455,14 @@ def markdown(report: dict) -> str:
                           f"re-encoded {len(u['steps']['encode']['encoded'])})."]
     if report.get("live"):
         lines += ["", "## Live rotation (fast rotated light + relight, warm, median of 15)", "",
-                  "| texels | directions | rotate ms | PCA-192 shade ms | PCA total ms | NEURAL shade ms | NEURAL total ms |",
-                  "| --- | --- | --- | --- | --- | --- | --- |"]
+                  "| texels | directions | rotate ms | PCA-192 shade ms | PCA total ms | NEURAL shade ms | NEURAL total ms "
+                  "| texture ms |",
+                  "| --- | --- | --- | --- | --- | --- | --- | --- |"]
         for r in report["live"]:
             nn = (f"{r['neural_shade_ms']:.1f} | {r['neural_total_ms']:.1f}" if "neural_shade_ms" in r else "— | —")
             texels = f"{r['texture_size']}²" + (f" ({r['texels'] / 1e3:.0f}k)" if r['texture_size'] > 256 else "")
             lines.append(f"| {texels} | {r['direction_res']}² | {r['rotate_ms']:.1f} | "
-                         f"{r['pca192_shade_ms']:.1f} | {r['total_ms']:.1f} | {nn} |")
+                         f"{r['pca192_shade_ms']:.1f} | {r['total_ms']:.1f} | {nn} | {r.get('texture_ms', float('nan')):.1f} |")
     if report.get("view_change"):
         v = report["view_change"]
         lines += ["", f"## Full re-shade after a camera move ({v['texture_size']}² glossy texels, {v['direction_res']}² "

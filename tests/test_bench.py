@@ -20,7 +20,7 @@ def test_quick_core_benchmark_writes_report(tmp_path):
     assert data["methods"] and all(keys <= set(r) for r in data["methods"])
     assert {r["method"] for r in data["methods"]} == {"REFERENCE", "SH", "HAAR", "PCA", "SG", "NEURAL"}
     assert {r["floats_per_texel"] for r in data["methods"] if r["method"] == "NEURAL"} == {192}
-    assert all("neural_shade_ms" in r for r in data["live"]) and "NEURAL total ms" in md
+    assert all("neural_shade_ms" in r and r["texture_ms"] > 0 for r in data["live"]) and "NEURAL total ms" in md
     assert {r["env"] for r in data["methods"]} == {"sunrise", "sunset", "night"}
     for name in ("pareto.png", "grid.png"):
         assert (tmp_path / name).read_bytes()[:4] == b"\x89PNG"
