@@ -8,6 +8,9 @@
   timer re-shades exactly: the glossy highlights toward the moved camera, and the exact light in
   place of the interactive approximation, so a still F12 render and a saved file hold the exact
   result (viewport sessions only: in background mode timers never fire and every update is exact).
+  What takes long there (the exact light resample, glossy shaders toward a moved camera) is built
+  by a worker thread first, so the viewport stays responsive; until then the last glossy shader
+  stands in.
 - A key of everything that decides the light (environment, rotation, method, budget, and the camera
   when an object is glossy) is kept per scene: when nothing changed, nothing is recomputed.
 
@@ -17,7 +20,9 @@ Only objects shaded before (their NBF_<object> image exists) are re-shaded.
 """
 from __future__ import annotations
 
+import functools
 import os
+import threading
 import time
 
 import numpy as np
@@ -95,7 +100,9 @@ def reshade(scene, exact: bool) -> bool:
     for obj in objects:
         shader = shade_op.shader_for(obj, scene.nbf.method, int(scene.nbf.budget))
         light = shade_op.light_map(scene, shader.n)[0] if exact else _fast_light(scene, shader.n)
-        radiance = shade_op.object_radiance(obj, scene, shader, light)
+        # between changes a glossy shader built toward the previous camera stands in: the settled
+        # pass rebuilds it toward the new one (off the UI thread), then shades exactly
+        radiance = shade_op.object_radiance(obj, scene, shader, light, stale_glossy=not exact)
         common.write_result_image(obj, to_texture(shader.bake, radiance), pack=False)
     _LAST_KEY[scene.as_pointer()] = (key, exact)
     STATS["reshades"] += 1
@@ -143,15 +150,74 @@ def _settle_later(scene) -> None:
 
 def settled():
     """Timer: the exact re-shade of each scene whose changes stopped SETTLE_S ago (nothing happens
-    where the exact result is already shown: a diffuse scene's light key ignores the camera)."""
+    where the exact result is already shown: a diffuse scene's light key ignores the camera).
+
+    What takes long, the exact light resample and the glossy shaders toward a moved camera (about
+    a second at 256^2 texels), is built by a worker thread first, so the viewport stays
+    responsive; the re-shade runs once it is done, unless something changed again meanwhile."""
     now = time.monotonic()
+    for name, thread in list(_BUILDS.items()):
+        if not thread.is_alive():
+            del _BUILDS[name]
+            scene = bpy.data.scenes.get(name)
+            if scene is not None and name not in _PENDING:
+                _safe_reshade(scene, exact=True)  # quick: what it needs is in the caches now
     for name, changed in list(_PENDING.items()):
-        if now - changed >= SETTLE_S:
+        if now - changed >= SETTLE_S and name not in _BUILDS:
             del _PENDING[name]
             scene = bpy.data.scenes.get(name)
-            if scene is not None:
+            if scene is not None and not _build_in_background(scene):
                 _safe_reshade(scene, exact=True)
-    return 0.1 if _PENDING else None
+    return 0.1 if _PENDING or _BUILDS else None
+
+
+_BUILDS: dict = {}  # scene name -> the worker thread building what its exact re-shade needs
+
+
+def _build_in_background(scene) -> bool:
+    """Start a worker thread on what the exact re-shade of `scene` needs and the caches lack; True
+    when one started. The plans read Blender's data here, on the UI thread; the builds touch
+    numpy only. A plan or build that fails leaves its cache empty, and the re-shade then runs it
+    itself and reports the error."""
+    from . import shade as shade_op
+
+    if scene.nbf.env_image is None or _LAST_KEY.get(scene.as_pointer()) == (light_key(scene), True):
+        return False  # the exact shade of this light is shown already
+    builds = []
+    try:
+        objects = shaded_objects(scene)
+        for n in sorted({shade_op.bake_of(obj)[1].direction_res for obj in objects}):
+            key, build = shade_op.light_plan(scene, n)
+            cached = shade_op._LIGHTS.get(n)
+            if cached is None or cached[0] != key:
+                builds.append(build)
+        for obj in objects:
+            bake = shade_op.bake_of(obj)[1]
+            if bake.has_glossy:
+                key, build = shade_op.glossy_plan(obj, scene, bake)
+                cached = shade_op._GLOSSY.get(obj.name)
+                if cached is None or cached[0] != key:
+                    builds.append(functools.partial(_store, shade_op._GLOSSY, obj.name, key, build))
+    except Exception:  # noqa: BLE001 - the re-shade will meet it again and say why
+        return False
+    if not builds:
+        return False
+    thread = threading.Thread(target=_run_builds, args=(builds,), name="NBF exact re-shade", daemon=True)
+    _BUILDS[scene.name] = thread
+    thread.start()
+    return True
+
+
+def _store(cache: dict, name, key, build) -> None:
+    cache[name] = (key, build())
+
+
+def _run_builds(builds) -> None:
+    for build in builds:
+        try:
+            build()
+        except Exception:  # noqa: BLE001 - left to the re-shade, which reports it on the UI thread
+            pass
 
 
 def on_setting_change(self, context):
@@ -207,7 +273,7 @@ def on_save_post(filepath="", *_args):
 def on_load(*_args):
     from . import shade
 
-    for cache in (_LAST_KEY, _FAST, _CAMERA_SEEN, _PENDING, shade._BAKES, shade._SHADERS, shade._GLOSSY,
+    for cache in (_LAST_KEY, _FAST, _CAMERA_SEEN, _PENDING, _BUILDS, shade._BAKES, shade._SHADERS, shade._GLOSSY,
                   shade._LIGHTS):
         cache.clear()
 
@@ -232,3 +298,4 @@ def unregister_handlers():
     if bpy.app.timers.is_registered(settled):
         bpy.app.timers.unregister(settled)
     _PENDING.clear()
+    _BUILDS.clear()  # a running build finishes into caches nothing reads any more

@@ -73,40 +73,53 @@ class _NoDiffuse:
         return np.zeros((self.bake.n_texels, 3), np.float32)
 
 
-def _check_model(obj, bake, model, camera=None):
-    """The model was fitted to this very bake (and, for glossy, the camera it recorded): a re-bake
-    after an edit makes the model and its latents stale, which must not shade silently."""
+def _check_model(name, bake, model, camera=None):
+    """The model of object `name` was fitted to this very bake (and, for glossy, the camera it
+    recorded): a re-bake after an edit makes the model and its latents stale, which must not shade
+    silently."""
     from .neural import _config_dict
 
     if model.source_hash != neural.source_key(bake, model.kind, camera, neural.FitConfig(**_config_dict(model))):
-        raise InputError(f"'{obj.name}': its {model.kind} neural model was trained on an earlier bake: "
+        raise InputError(f"'{name}': its {model.kind} neural model was trained on an earlier bake: "
                          "run Bake Neural Basis (or Train, then Encode) again")
 
 
-def _texel_terms(obj, kind, bake, source, camera=None, latent_bake=None):
+def _texel_terms(obj, kind, bake, source, camera=None):
     """obj's NeuralShader of `kind` over `source`. Its cached texel terms [z, h(z)] (the latent
     file read and the residual network run, most of a shader's cost) are kept across a bake that
     changed colours only, since the albedo and tint multiply outside them: keyed by the model and
     latent files, the camera, and what the functions depend on (`neural.transport_key`)."""
+    return _texel_terms_plan(obj, kind, bake, camera)(source)
+
+
+def _texel_terms_plan(obj, kind, bake, camera=None):
+    """What _texel_terms reads from Blender, read now; the returned build(source) touches no bpy
+    data, so a worker thread may run it."""
     model_path, latent_path = _neural_files(obj, kind)
     key = (kind, _file_key(model_path), _file_key(latent_path), camera, neural.transport_key(bake, kind))
-    cached = _NEURAL.get((obj.name, kind))
-    if cached is None or cached[0] != key:
-        model = neural.SceneModel.load(model_path)
-        trained_camera = model.info.get("camera") if kind == "glossy" else None
-        _check_model(obj, bake, model, trained_camera)
-        if kind == "glossy" and (trained_camera is None or tuple(trained_camera) != tuple(camera)):
-            latents = None  # the camera moved since Train: the same model, re-encoded toward the new view
-        else:
-            latents = neural.read_latents(latent_path, latent_bake or bake, model)
-        for name, k in [k for k in _NEURAL if k[0] not in bpy.data.objects]:
-            del _NEURAL[(name, k)]  # objects deleted or renamed since
-        terms = neural.NeuralShader(source, model, latents)
-        terms.source = None  # the terms only: each shade gets this bake's source (its albedo)
-        cached = _NEURAL[(obj.name, kind)] = (key, terms)
-    shader = copy.copy(cached[1])
-    shader.source = source  # this bake's albedo (or tint)
-    return shader
+    name = obj.name
+    for gone, k in [k for k in _NEURAL if k[0] not in bpy.data.objects]:
+        del _NEURAL[(gone, k)]  # objects deleted or renamed since
+
+    def build(source):
+        cached = _NEURAL.get((name, kind))
+        if cached is None or cached[0] != key:
+            model = neural.SceneModel.load(model_path)
+            trained_camera = model.info.get("camera") if kind == "glossy" else None
+            _check_model(name, bake, model, trained_camera)
+            if kind == "glossy" and (trained_camera is None or tuple(trained_camera) != tuple(camera)):
+                latents = None  # the camera moved since Train: the same model, re-encoded toward the new view
+            else:
+                # a glossy latent texture covers the glossy texels only
+                latents = neural.read_latents(latent_path, GlossyTexels(bake) if kind == "glossy" else bake, model)
+            terms = neural.NeuralShader(source, model, latents)
+            terms.source = None  # the terms only: each shade gets this bake's source (its albedo)
+            cached = _NEURAL[(name, kind)] = (key, terms)
+        shader = copy.copy(cached[1])
+        shader.source = source  # this bake's albedo (or tint)
+        return shader
+
+    return build
 
 
 def _neural_shader(obj, bake):
@@ -153,35 +166,54 @@ def camera_position(scene):
     return tuple(round(float(c), 6) for c in point)
 
 
-def glossy_for(obj, scene, bake):
+def glossy_for(obj, scene, bake, stale_ok: bool = False):
     """obj's glossy shader toward the scene camera with scene.nbf's method, or None (diffuse only).
 
     REFERENCE is the exact TPI; the compressed methods compress the glossy transport toward this
-    camera like the diffuse one (a camera move rebuilds them)."""
+    camera like the diffuse one (a camera move rebuilds them). stale_ok (the live pass between
+    changes): when only the camera differs from the shader already built, that one is used, and
+    the settled pass rebuilds it toward the camera, off the UI thread."""
     if not bake.has_glossy:
         return None
+    key, build = glossy_plan(obj, scene, bake)
+    cached = _GLOSSY.get(obj.name)
+    if cached is not None and (cached[0] == key or (stale_ok and _camera_only(cached[0], key))):
+        return cached[1]
+    shader = build()
+    _GLOSSY[obj.name] = (key, shader)
+    return shader
+
+
+def _camera_only(a, b) -> bool:
+    """Two glossy_plan keys that differ in their camera only."""
+    return a[0] == b[0] and a[2:] == b[2:]
+
+
+def glossy_plan(obj, scene, bake):
+    """(key, build) of obj's glossy shader toward the scene camera. What it needs from Blender is
+    read now; build() touches no bpy data, so a worker thread may run it."""
     cam = camera_position(scene)
     if cam is None:
         raise InputError(f"'{obj.name}' has glossy materials: add a scene camera, the highlights are shaded "
                          "toward it")
     method, budget = scene.nbf.method, int(scene.nbf.budget)
     key = (id(bake), cam, method, budget if method not in ("REFERENCE", "NEURAL") else 0)
+    terms = None
     if method == "NEURAL":
         key += tuple(_file_key(p) for p in _neural_files(obj, "glossy"))
-    cached = _GLOSSY.get(obj.name)
-    if cached is None or cached[0] != key:
+        terms = _texel_terms_plan(obj, "glossy", bake, cam)
+
+    def build():
         exact = GlossyReferenceShader(bake, cam)
         if method == "REFERENCE":
-            shader = exact
-        elif method == "NEURAL":
+            return exact
+        if method == "NEURAL":
             source = GlossyTransport(exact, cache=False)  # read at most once, toward a moved camera
-            shader = _Scattered(_texel_terms(obj, "glossy", bake, source, cam, GlossyTexels(bake)), source)
-        else:
-            source = GlossyTransport(exact)
-            compressed = bases.make_shader(method, source, budget)
-            shader = _Scattered(compressed, source)
-        cached = _GLOSSY[obj.name] = (key, shader)
-    return cached[1]
+            return _Scattered(terms(source), source)
+        source = GlossyTransport(exact)
+        return _Scattered(bases.make_shader(method, source, budget), source)
+
+    return key, build
 
 
 class _Scattered:
@@ -194,31 +226,44 @@ class _Scattered:
         return self.source.scatter(self.shader.shade(light))
 
 
-def object_radiance(obj, scene, shader, light) -> np.ndarray:
+def object_radiance(obj, scene, shader, light, stale_glossy: bool = False) -> np.ndarray:
     """Diffuse (the chosen method; skipped for glossy-only objects) plus glossy radiance."""
     bake = shader.bake
     out = shader.shade(light) if bake.has_diffuse else np.zeros((bake.n_texels, 3), np.float32)
-    glossy = glossy_for(obj, scene, bake)
+    glossy = glossy_for(obj, scene, bake, stale_ok=stale_glossy)
     return out if glossy is None else out + glossy.shade(light)
 
 
 def light_map(scene, n: int) -> tuple[np.ndarray, list[str]]:
     """The environment of scene.nbf, rotated and resampled to an n x n octahedral map."""
+    key, build = light_plan(scene, n)
+    entry = _LIGHTS.get(n)  # read once: a worker thread may replace it meanwhile (live.settled)
+    if entry is None or entry[0] != key:
+        entry = build()
+    return entry[1], entry[2]
+
+
+def light_plan(scene, n: int):
+    """(key, build) of light_map(scene, n): the image's pixels are read now, and build() resamples
+    them, keeps the result under `key` and returns it, touching no bpy data (a worker thread may
+    run it)."""
     settings = scene.nbf
     image = settings.env_image
     equirect = extract.environment_equirect(image)
     rotation = tuple(round(float(a), 9) for a in settings.rotation)
-    key = (image.name, image.filepath_raw, equirect.shape, zlib.crc32(equirect.tobytes()), rotation, n)
-    cached = _LIGHTS.get("last")
-    if cached is not None and cached[0] == key:
-        return cached[1], cached[2]
-    clean = envmap.sanitize(equirect)
-    notes = []
-    if clean.nonfinite:
-        notes.append(f"environment '{image.name}': {clean.nonfinite} NaN/Inf texels treated as black")
-    light = envmap.equirect_to_octahedral(clean.radiance, n, sphere.euler_xyz_matrix(rotation))
-    _LIGHTS["last"] = (key, light, notes)
-    return light, notes
+    key = (image.name, image.filepath_raw, equirect.shape, zlib.crc32(equirect.tobytes()), rotation)
+    name = image.name
+
+    def build():
+        clean = envmap.sanitize(equirect)
+        notes = []
+        if clean.nonfinite:
+            notes.append(f"environment '{name}': {clean.nonfinite} NaN/Inf texels treated as black")
+        light = envmap.equirect_to_octahedral(clean.radiance, n, sphere.euler_xyz_matrix(rotation))
+        entry = _LIGHTS[n] = (key, light, notes)
+        return entry
+
+    return key, build
 
 
 def stale_notes(context, objects) -> list[str]:

@@ -1,4 +1,6 @@
 """The driver pass: re-shade on rotation, keyframe and environment changes, and only then."""
+import sys
+
 import numpy as np
 import pytest
 
@@ -175,11 +177,17 @@ def viewport(monkeypatch):
 
 
 def _settle(live, scene):
-    """What the viewport's timer does once nothing has changed for SETTLE_S."""
+    """What the viewport's timer does once nothing has changed for SETTLE_S: it starts the worker
+    thread where there is something to build, and shades at its next tick after the thread ends."""
     live.on_depsgraph_update(scene)
     if scene.name in live._PENDING:
         live._PENDING[scene.name] -= live.SETTLE_S
-    return live.settled()
+    result = live.settled()
+    while live._BUILDS:
+        for thread in list(live._BUILDS.values()):
+            thread.join(timeout=60)
+        result = live.settled()
+    return result
 
 
 def test_an_interactive_rotation_is_replaced_by_the_exact_shade_once_it_settles(live_scene, viewport):
@@ -226,6 +234,94 @@ def test_glossy_highlights_follow_a_camera_once_it_stops(blender, viewport):
     bpy.context.view_layer.update()
     _settle(live, scene)
     assert live.STATS["reshades"] == count + 1
+
+
+def test_the_settled_pass_builds_off_the_ui_thread_and_shades_at_the_next_tick(blender, viewport):
+    bpy = blender
+    live = viewport
+    shade = sys.modules[live.__name__.rsplit(".", 1)[0] + ".shade"]
+    recv, _ = setup_scene(bpy, size=16, n=16)
+    glossy_half(bpy, recv[0], roughness=0.4)
+    scene = bpy.context.scene
+    bpy.ops.nbf.bake_transport()
+    bpy.ops.nbf.shade()
+    live.on_depsgraph_update(scene)
+    before = pixels(bpy, "NBF_Plane").copy()
+    old_camera = shade._GLOSSY["Plane"][0][1]
+    # a rotation dragged after a camera move: the glossy shader of the old camera stands in
+    scene.camera.location = (2.0, -3.0, 2.0)
+    bpy.context.view_layer.update()
+    live.on_depsgraph_update(scene)
+    scene.nbf.rotation = (0.3, 0.0, 1.0)
+    assert shade._GLOSSY["Plane"][0][1] == old_camera
+    dragged = pixels(bpy, "NBF_Plane").copy()
+    # settled: the first tick starts the worker and leaves the texture as it is
+    live._PENDING[scene.name] -= live.SETTLE_S
+    count = live.STATS["reshades"]
+    assert live.settled() == 0.1 and scene.name in live._BUILDS
+    assert live.STATS["reshades"] == count and np.array_equal(pixels(bpy, "NBF_Plane"), dragged)
+    live._BUILDS[scene.name].join(timeout=60)
+    assert shade._GLOSSY["Plane"][0][1] == shade.camera_position(scene)  # built by the worker
+    assert live.settled() is None and live.STATS["reshades"] == count + 1 and live._BUILDS == {}
+    settled = pixels(bpy, "NBF_Plane").copy()
+    assert not np.allclose(settled, dragged) and not np.allclose(settled, before)
+    bpy.ops.nbf.shade()  # the exact shade toward the new camera under the new rotation
+    assert np.allclose(pixels(bpy, "NBF_Plane"), settled, rtol=1e-6, atol=1e-7)
+
+
+def test_a_change_during_the_build_waits_for_the_next_settle(blender, viewport):
+    bpy = blender
+    live = viewport
+    recv, _ = setup_scene(bpy, size=16, n=16)
+    glossy_half(bpy, recv[0], roughness=0.4)
+    scene = bpy.context.scene
+    bpy.ops.nbf.bake_transport()
+    bpy.ops.nbf.shade()
+    live.on_depsgraph_update(scene)
+    scene.camera.location = (2.0, -3.0, 2.0)
+    bpy.context.view_layer.update()
+    live.on_depsgraph_update(scene)
+    live._PENDING[scene.name] -= live.SETTLE_S
+    live.settled()
+    thread = live._BUILDS[scene.name]
+    scene.camera.location = (-1.0, -4.0, 2.5)  # moved again while the worker runs
+    bpy.context.view_layer.update()
+    live.on_depsgraph_update(scene)
+    thread.join(timeout=60)
+    count = live.STATS["reshades"]
+    live.settled()  # the build is stale and the change is recent: nothing is shaded
+    assert live.STATS["reshades"] == count and scene.name in live._PENDING
+    assert _settle(live, scene) is None and live.STATS["reshades"] == count + 1
+    moved = pixels(bpy, "NBF_Plane").copy()
+    bpy.ops.nbf.shade()
+    assert np.allclose(pixels(bpy, "NBF_Plane"), moved, rtol=1e-6, atol=1e-7)
+
+
+def test_a_neural_glossy_model_is_re_encoded_toward_a_settled_camera_by_the_worker(blender, viewport):
+    from test_blender import _neural_setup
+
+    bpy = blender
+    live = viewport
+    shade = sys.modules[live.__name__.rsplit(".", 1)[0] + ".shade"]
+    _neural_setup(bpy, glossy=True)
+    scene = bpy.context.scene
+    scene.nbf.method = 'NEURAL'
+    assert bpy.ops.nbf.bake_neural_basis() == {'FINISHED'}
+    live.on_depsgraph_update(scene)
+    before = pixels(bpy, "NBF_Plane").copy()
+    scene.camera.location = (1.0, -4.0, 3.5)
+    bpy.context.view_layer.update()
+    live.on_depsgraph_update(scene)
+    live._PENDING[scene.name] -= live.SETTLE_S
+    live.settled()
+    assert scene.name in live._BUILDS
+    live._BUILDS[scene.name].join(timeout=60)
+    assert shade._NEURAL[("Plane", "glossy")][0][3] == shade.camera_position(scene)  # re-encoded there
+    assert live.settled() is None
+    moved = pixels(bpy, "NBF_Plane").copy()
+    assert not np.allclose(moved, before)
+    assert bpy.ops.nbf.shade() == {'FINISHED'}
+    assert np.allclose(pixels(bpy, "NBF_Plane"), moved, rtol=1e-6, atol=1e-7)
 
 
 def test_a_diffuse_scene_ignores_camera_moves(live_scene, viewport):
