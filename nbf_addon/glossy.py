@@ -86,6 +86,10 @@ class GlossyReferenceShader:
         self.camera_position = tuple(float(c) for c in camera_position)
         views = np.asarray(self.camera_position) - bake.position[self.active].astype(np.float64)
         self.views = views / np.maximum(np.linalg.norm(views, axis=1, keepdims=True), 1e-12)
+        # a texel seen from behind (n.wo <= 0, the float32 test of ggx_slice_cos) reflects nothing
+        # toward the camera: its row is 0 and is never computed (about half a closed object's texels)
+        self.facing = np.einsum("mc,mc->m", np.asarray(bake.normal[self.active], np.float32),
+                                self.views.astype(np.float32)) > 0
         self.dirs = sphere.texel_directions(self.n)
         self.chunk = chunk
         # for a fixed camera the product V rho cos is a matrix: held when it fits, so a relight is one
@@ -102,10 +106,15 @@ class GlossyReferenceShader:
         out = np.empty((max(0, stop - start), self.n ** 2), np.float32)
         for a in range(start, stop, self.chunk):
             b = min(stop, a + self.chunk)
-            idx = self.active[a:b]
-            rows = ggx_slice_cos(self.dirs, self.bake.normal[idx], self.views[a:b], self.roughness[idx],
-                                 horizon=False, out=out[a - start:b - start])
+            block, facing = out[a - start:b - start], self.facing[a:b]
+            seen = slice(a, b) if facing.all() else np.nonzero(facing)[0] + a
+            idx = self.active[seen]
+            rows = ggx_slice_cos(self.dirs, self.bake.normal[idx], self.views[seen], self.roughness[idx],
+                                 horizon=False, out=block if facing.all() else None)
             rows *= np.unpackbits(self.bake.visibility_bits[idx], axis=1, count=self.n * self.n)  # 0 below n.w = 0
+            if not facing.all():
+                block[:] = 0.0
+                block[facing] = rows
         return out
 
     def shade(self, light: np.ndarray) -> np.ndarray:
@@ -139,6 +148,7 @@ class GlossyTransport:
         self.direction_res = glossy.n
         self.n_texels = len(glossy.active)
         self.albedo = glossy.tint[glossy.active]  # the tint plays the albedo's part
+        self.facing = glossy.facing  # the rows of the other texels are 0
         self.has_diffuse = True
 
     def transport(self, start: int = 0, stop: int | None = None, dtype=np.float32) -> np.ndarray:

@@ -188,7 +188,15 @@ class NeuralShader:
             raise InputError(f"latents have shape {latents.shape}, the bake needs ({source.n_texels}, {LATENT_SIZE})")
         self.latents = np.asarray(latents, np.float32)
         omega = np.float32(sphere.texel_solid_angle(self.n))
-        self.coeffs = np.concatenate([self.latents, model.residual_features(self.latents)], axis=1) * omega
+        # glossy texels seen from behind reflect nothing toward the camera (GlossyTransport.facing):
+        # their terms are 0, as their functions are, and the network skips them
+        seen = getattr(source, "facing", None)
+        if seen is None or seen.all():
+            self.coeffs = np.concatenate([self.latents, model.residual_features(self.latents)], axis=1) * omega
+        else:
+            self.coeffs = np.zeros((source.n_texels, LATENT_SIZE + model.features), np.float32)
+            z = self.latents[seen]
+            self.coeffs[seen] = np.concatenate([z, model.residual_features(z)], axis=1) * omega
         # [U, Phi] stored transposed, (192 + K, N^2): the light's projection on it is then a product
         # of a contiguous matrix by three columns (linalg.tall_skinny), 2.5x faster at 64^2 directions
         self.basis_t = np.ascontiguousarray(np.concatenate([model.basis, model.phi], axis=1).T, np.float32)

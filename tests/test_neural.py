@@ -201,3 +201,27 @@ def test_a_poor_fit_is_reported_and_a_good_one_is_not(model, tmp_path):
     warning = neural.fit_warning(dict(info, relative_residual=0.33), "Ball", "glossy")
     assert warning.startswith("'Ball' glossy") and "33%" in warning and "Haar" in warning
     assert neural.stored_info(str(tmp_path / "missing.safetensors")) == {}
+
+
+def test_glossy_texels_seen_from_behind_are_skipped_and_shade_black():
+    from nbf_addon.glossy import GlossyReferenceShader, GlossyTransport, ggx_slice_cos
+
+    rec, occ = scenes.sphere_scene()
+    s = rec[0].rasterize(16)
+    m = len(s.texel_index)
+    bake = BakeJob(s, scenes.all_triangles(rec + occ), np.zeros((m, 3), np.float32), 16,
+                   glossy_tint=np.full((m, 3), 0.9, np.float32), roughness=np.full(m, 0.4, np.float32)).run()
+    camera = (0.5, -6.0, 4.0)
+    exact = GlossyReferenceShader(bake, camera, chunk=8)  # chunks that mix facing and hidden texels
+    assert 0.2 < exact.facing.mean() < 0.8  # a closed object: about half faces the camera
+    want = ggx_slice_cos(exact.dirs, bake.normal[exact.active], exact.views, exact.roughness[exact.active])
+    want *= np.unpackbits(bake.visibility_bits[exact.active], axis=1, count=256)
+    rows = exact.rows()
+    np.testing.assert_allclose(rows, want, rtol=1e-6, atol=1e-6 * want.max())
+    assert np.all(rows[~exact.facing] == 0) and np.all(rows[exact.facing].max(axis=1) > 0)
+    source = GlossyTransport(exact, cache=False)
+    model = neural.fit(GlossyTransport(exact), "glossy", neural.FitConfig(epochs=2, hidden=16, features=4))
+    nn = neural.NeuralShader(source, model)
+    assert np.all(nn.coeffs[~exact.facing] == 0) and np.any(nn.coeffs[exact.facing] != 0)
+    out = nn.shade(_light("city", 16, 3))
+    assert np.all(out[~exact.facing] == 0) and np.all(np.isfinite(out))
