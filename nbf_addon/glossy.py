@@ -35,7 +35,9 @@ def ggx_slice_cos(dirs, normals, views, roughness, horizon: bool = True, out=Non
     directions below the horizon (n.w <= 0) to the caller, which multiplies by a visibility that
     is 0 there already: they then hold small positive values instead of 0."""
     f32 = np.float32
-    dirs64, views64 = np.asarray(dirs, np.float64), np.asarray(views, np.float64)
+    # unit length in float64 (float32 texel directions are off by up to 6e-8, which 1 + w.wo
+    # would amplify where light and view both graze)
+    dirs64, views64 = _unit64(dirs), _unit64(views)
     dirs, normals, views = dirs64.astype(f32), np.asarray(normals, f32), views64.astype(f32)
     a2 = np.maximum(np.asarray(roughness, f32), f32(1e-3)) ** 4  # alpha^2, alpha = roughness^2
     cos_o = np.einsum("mc,mc->m", normals, views)
@@ -69,6 +71,11 @@ def ggx_slice_cos(dirs, normals, views, roughness, horizon: bool = True, out=Non
         np.copyto(out, f32(0.0), where=cos_i <= 0)  # below the horizon (also where w = -wo gave 0/0)
     out[cos_o <= 0] = 0.0  # a texel seen from behind
     return out
+
+
+def _unit64(v) -> np.ndarray:
+    v = np.asarray(v, np.float64)
+    return v / np.sqrt(np.einsum("mc,mc->m", v, v))[:, None]
 
 
 class GlossyReferenceShader:

@@ -19,8 +19,9 @@ MAX_COLUMNS = 4  # beyond this a blocked sgemm does as well
 def tall_skinny(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """a @ b for a (m, k) float32 matrix and b (k, c) with c <= MAX_COLUMNS; (m, c) float32.
 
-    Other shapes and dtypes fall back to a @ b. The result is a transposed view of a (c, m)
-    array, which numpy's elementwise operations accept as they would a C-ordered one."""
+    Other shapes, a matrix `a` that is not C-ordered float32, and small products fall back to
+    a @ b; `b` is used in float32. The result is a transposed view of a (c, m) array, which
+    numpy's elementwise operations accept as they would a C-ordered one."""
     if (a.ndim != 2 or b.ndim != 2 or b.shape[1] > MAX_COLUMNS or a.dtype != np.float32
             or not a.flags.c_contiguous or a.shape[0] * a.shape[1] * 4 < 2 * BLOCK_BYTES):
         return a @ b

@@ -62,9 +62,9 @@ def dilation_rings(bake: BakeResult, margin: int) -> list:
     """How the UV borders are dilated, ring by ring: each uncovered texel next to a filled one
     takes the mean of its filled 8-neighbours. It depends only on which texels are covered, so it
     is worked out once per bake and coverage: the sphere's 256^2 texture (60064 texels) is then
-    written in 1.8 ms instead of 11.5 ms, more than its relight took. Each ring is (flat texel indices (r,), their 8 neighbours' indices (r, 8),
-    with S^2, a black texel, for a neighbour that is unfilled or off the texture, and how many are
-    filled (r,))."""
+    written in 1.8 ms instead of 11.5 ms, more than its relight took. Each ring is (flat texel
+    indices (r,), their 8 neighbours' indices (r, 8), with S^2, a black texel, for a neighbour
+    that is unfilled or off the texture, and how many are filled (r,))."""
     s = bake.texture_size
     key = ("dilation", margin, s, zlib.crc32(np.ascontiguousarray(bake.texel_index, np.int64).tobytes()))
     if key in bake.memo:

@@ -86,8 +86,11 @@ def _fast_light(scene, n: int) -> np.ndarray:
     return fast.light(sphere.euler_xyz_matrix(scene.nbf.rotation))
 
 
-def reshade(scene, exact: bool) -> bool:
-    """Re-shade the scene's shaded objects if the light changed; True when it did work."""
+def reshade(scene, exact: bool, stale_glossy: bool = False) -> bool:
+    """Re-shade the scene's shaded objects if the light changed; True when it did work.
+    stale_glossy (a setting dragged in the viewport): a glossy shader built toward the previous
+    camera stands in for one toward the current camera, which the settled pass builds off the UI
+    thread. Frame changes never pass it, so an animated camera's highlights follow every frame."""
     from . import shade as shade_op
 
     objects = shaded_objects(scene)
@@ -100,9 +103,7 @@ def reshade(scene, exact: bool) -> bool:
     for obj in objects:
         shader = shade_op.shader_for(obj, scene.nbf.method, int(scene.nbf.budget))
         light = shade_op.light_map(scene, shader.n)[0] if exact else _fast_light(scene, shader.n)
-        # between changes a glossy shader built toward the previous camera stands in: the settled
-        # pass rebuilds it toward the new one (off the UI thread), then shades exactly
-        radiance = shade_op.object_radiance(obj, scene, shader, light, stale_glossy=not exact)
+        radiance = shade_op.object_radiance(obj, scene, shader, light, stale_glossy=stale_glossy and not exact)
         common.write_result_image(obj, to_texture(shader.bake, radiance), pack=False)
     _LAST_KEY[scene.as_pointer()] = (key, exact)
     STATS["reshades"] += 1
@@ -118,10 +119,10 @@ def remember(scene) -> None:
     _LAST_KEY[scene.as_pointer()] = (light_key(scene), True)
 
 
-def _safe_reshade(scene, exact):
+def _safe_reshade(scene, exact, stale_glossy=False):
     # a handler or update callback must never raise into Blender: the reason goes to the panel
     try:
-        reshade(scene, exact)
+        reshade(scene, exact, stale_glossy)
     except InputError as e:
         scene.nbf.last_report = f"Live update skipped: {e}"
     except Exception as e:  # noqa: BLE001 - anything else, once, instead of a traceback every frame
@@ -172,6 +173,7 @@ def settled():
 
 
 _BUILDS: dict = {}  # scene name -> the worker thread building what its exact re-shade needs
+_GENERATION = [0]  # counts file loads: a worker's results from before a load are dropped
 
 
 def _build_in_background(scene) -> bool:
@@ -181,23 +183,24 @@ def _build_in_background(scene) -> bool:
     itself and reports the error."""
     from . import shade as shade_op
 
-    if scene.nbf.env_image is None or _LAST_KEY.get(scene.as_pointer()) == (light_key(scene), True):
-        return False  # the exact shade of this light is shown already
     builds = []
     try:
+        if scene.nbf.env_image is None or _LAST_KEY.get(scene.as_pointer()) == (light_key(scene), True):
+            return False  # the exact shade of this light is shown already
         objects = shaded_objects(scene)
         for n in sorted({shade_op.bake_of(obj)[1].direction_res for obj in objects}):
-            key, build = shade_op.light_plan(scene, n)
-            cached = shade_op._LIGHTS.get(n)
-            if cached is None or cached[0] != key:
-                builds.append(build)
+            key, make = shade_op.light_plan(scene, n)
+            seen = shade_op._LIGHTS.get(n)
+            if seen is None or seen[0] != key:
+                builds.append(functools.partial(_store, shade_op._LIGHTS, n, seen, _GENERATION[0], make))
         for obj in objects:
             bake = shade_op.bake_of(obj)[1]
             if bake.has_glossy:
                 key, build = shade_op.glossy_plan(obj, scene, bake)
-                cached = shade_op._GLOSSY.get(obj.name)
-                if cached is None or cached[0] != key:
-                    builds.append(functools.partial(_store, shade_op._GLOSSY, obj.name, key, build))
+                seen = shade_op._GLOSSY.get(obj.name)
+                if seen is None or seen[0] != key:
+                    make = functools.partial(_keyed, key, build)
+                    builds.append(functools.partial(_store, shade_op._GLOSSY, obj.name, seen, _GENERATION[0], make))
     except Exception:  # noqa: BLE001 - the re-shade will meet it again and say why
         return False
     if not builds:
@@ -208,8 +211,16 @@ def _build_in_background(scene) -> bool:
     return True
 
 
-def _store(cache: dict, name, key, build) -> None:
-    cache[name] = (key, build())
+def _keyed(key, build):
+    return key, build()
+
+
+def _store(cache: dict, name, seen, generation: int, make) -> None:
+    """cache[name] = make(), unless the UI thread replaced the entry meanwhile (a newer one) or a
+    file was loaded since (its caches were cleared)."""
+    entry = make()
+    if cache.get(name) is seen and _GENERATION[0] == generation:
+        cache[name] = entry
 
 
 def _run_builds(builds) -> None:
@@ -223,7 +234,7 @@ def _run_builds(builds) -> None:
 def on_setting_change(self, context):
     scene = self.id_data  # the scene that owns these settings, not necessarily the active one
     if isinstance(scene, bpy.types.Scene):
-        _safe_reshade(scene, exact=not interactive())
+        _safe_reshade(scene, exact=not interactive(), stale_glossy=True)
         if interactive():
             _settle_later(scene)
 
@@ -273,6 +284,7 @@ def on_save_post(filepath="", *_args):
 def on_load(*_args):
     from . import shade
 
+    _GENERATION[0] += 1
     for cache in (_LAST_KEY, _FAST, _CAMERA_SEEN, _PENDING, _BUILDS, shade._BAKES, shade._SHADERS, shade._GLOSSY,
                   shade._LIGHTS):
         cache.clear()
@@ -298,4 +310,4 @@ def unregister_handlers():
     if bpy.app.timers.is_registered(settled):
         bpy.app.timers.unregister(settled)
     _PENDING.clear()
-    _BUILDS.clear()  # a running build finishes into caches nothing reads any more
+    _BUILDS.clear()  # a running build still fills the caches; no timer applies it

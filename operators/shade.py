@@ -98,8 +98,9 @@ def _texel_terms_plan(obj, kind, bake, camera=None):
     model_path, latent_path = _neural_files(obj, kind)
     key = (kind, _file_key(model_path), _file_key(latent_path), camera, neural.transport_key(bake, kind))
     name = obj.name
-    for gone, k in [k for k in _NEURAL if k[0] not in bpy.data.objects]:
-        del _NEURAL[(gone, k)]  # objects deleted or renamed since
+    for k in list(_NEURAL):  # a snapshot: a worker thread may add entries meanwhile
+        if k[0] not in bpy.data.objects:
+            _NEURAL.pop(k, None)  # objects deleted or renamed since
 
     def build(source):
         cached = _NEURAL.get((name, kind))
@@ -206,6 +207,8 @@ def glossy_plan(obj, scene, bake):
     def build():
         exact = GlossyReferenceShader(bake, cam)
         if method == "REFERENCE":
+            if exact._fits:
+                exact.matrix = exact.rows()  # here, not at the first shade: the worker's part
             return exact
         if method == "NEURAL":
             source = GlossyTransport(exact, cache=False)  # read at most once, toward a moved camera
@@ -236,17 +239,17 @@ def object_radiance(obj, scene, shader, light, stale_glossy: bool = False) -> np
 
 def light_map(scene, n: int) -> tuple[np.ndarray, list[str]]:
     """The environment of scene.nbf, rotated and resampled to an n x n octahedral map."""
-    key, build = light_plan(scene, n)
+    key, make = light_plan(scene, n)
     entry = _LIGHTS.get(n)  # read once: a worker thread may replace it meanwhile (live.settled)
     if entry is None or entry[0] != key:
-        entry = build()
+        entry = _LIGHTS[n] = make()
     return entry[1], entry[2]
 
 
 def light_plan(scene, n: int):
-    """(key, build) of light_map(scene, n): the image's pixels are read now, and build() resamples
-    them, keeps the result under `key` and returns it, touching no bpy data (a worker thread may
-    run it)."""
+    """(key, make) of light_map(scene, n): the image's pixels are read now, and make() resamples
+    them into the cache entry (key, light, notes), touching no bpy data (a worker thread may run
+    it)."""
     settings = scene.nbf
     image = settings.env_image
     equirect = extract.environment_equirect(image)
@@ -254,16 +257,15 @@ def light_plan(scene, n: int):
     key = (image.name, image.filepath_raw, equirect.shape, zlib.crc32(equirect.tobytes()), rotation)
     name = image.name
 
-    def build():
+    def make():
         clean = envmap.sanitize(equirect)
         notes = []
         if clean.nonfinite:
             notes.append(f"environment '{name}': {clean.nonfinite} NaN/Inf texels treated as black")
         light = envmap.equirect_to_octahedral(clean.radiance, n, sphere.euler_xyz_matrix(rotation))
-        entry = _LIGHTS[n] = (key, light, notes)
-        return entry
+        return key, light, notes
 
-    return key, build
+    return key, make
 
 
 def stale_notes(context, objects) -> list[str]:

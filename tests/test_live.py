@@ -1,5 +1,7 @@
 """The driver pass: re-shade on rotation, keyframe and environment changes, and only then."""
+import os
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -174,6 +176,9 @@ def viewport(monkeypatch):
     if bpy.app.timers.is_registered(live.settled):
         bpy.app.timers.unregister(live.settled)
     live._PENDING.clear()
+    for thread in live._BUILDS.values():
+        thread.join(timeout=60)
+    live._BUILDS.clear()
 
 
 def _settle(live, scene):
@@ -261,7 +266,8 @@ def test_the_settled_pass_builds_off_the_ui_thread_and_shades_at_the_next_tick(b
     assert live.settled() == 0.1 and scene.name in live._BUILDS
     assert live.STATS["reshades"] == count and np.array_equal(pixels(bpy, "NBF_Plane"), dragged)
     live._BUILDS[scene.name].join(timeout=60)
-    assert shade._GLOSSY["Plane"][0][1] == shade.camera_position(scene)  # built by the worker
+    built = shade._GLOSSY["Plane"]
+    assert built[0][1] == shade.camera_position(scene) and built[1].matrix is not None  # by the worker
     assert live.settled() is None and live.STATS["reshades"] == count + 1 and live._BUILDS == {}
     settled = pixels(bpy, "NBF_Plane").copy()
     assert not np.allclose(settled, dragged) and not np.allclose(settled, before)
@@ -288,6 +294,7 @@ def test_a_change_during_the_build_waits_for_the_next_settle(blender, viewport):
     bpy.context.view_layer.update()
     live.on_depsgraph_update(scene)
     thread.join(timeout=60)
+    live._PENDING[scene.name] = time.monotonic()  # the move was just now, however long the join took
     count = live.STATS["reshades"]
     live.settled()  # the build is stale and the change is recent: nothing is shaded
     assert live.STATS["reshades"] == count and scene.name in live._PENDING
@@ -295,6 +302,30 @@ def test_a_change_during_the_build_waits_for_the_next_settle(blender, viewport):
     moved = pixels(bpy, "NBF_Plane").copy()
     bpy.ops.nbf.shade()
     assert np.allclose(pixels(bpy, "NBF_Plane"), moved, rtol=1e-6, atol=1e-7)
+
+
+def test_playback_follows_an_animated_camera_and_a_lost_bake_is_reported(blender, viewport):
+    bpy = blender
+    live = viewport
+    shade = sys.modules[live.__name__.rsplit(".", 1)[0] + ".shade"]
+    recv, _ = setup_scene(bpy, size=16, n=16)
+    glossy_half(bpy, recv[0], roughness=0.4)
+    scene = bpy.context.scene
+    bpy.ops.nbf.bake_transport()
+    bpy.ops.nbf.shade()
+    # a frame of viewport playback with the camera moved: its highlights follow at once
+    scene.camera.location = (2.0, -3.0, 2.0)
+    bpy.context.view_layer.update()
+    scene.nbf["rotation"] = (0.2, 0.1, 0.4)  # as an animated value is written: no update callback
+    live.on_frame_change(scene)
+    assert shade._GLOSSY["Plane"][0][1] == shade.camera_position(scene)
+    # the bake file gone before the camera settles: the timer reports it and does not raise
+    os.remove(bpy.path.abspath(recv[0].nbf.bake_file))
+    shade._BAKES.clear()
+    scene.camera.location = (1.0, -4.0, 2.0)
+    bpy.context.view_layer.update()
+    assert _settle(live, scene) is None
+    assert "Live update skipped" in scene.nbf.last_report and "no bake" in scene.nbf.last_report
 
 
 def test_a_neural_glossy_model_is_re_encoded_toward_a_settled_camera_by_the_worker(blender, viewport):

@@ -89,13 +89,14 @@ def test_uv_borders_are_dilated_without_touching_covered_texels_or_alpha():
     assert ring.sum() > 0
     assert np.all(tex[ring, :3] >= 1) and np.all(tex[ring, :3] <= 2)  # means of neighbours in [1, 2]
     assert np.all(tex[~grow(covered, 2), :3] == 0)
-    # the first ring: each texel is the mean of its covered 8-neighbours, exactly
+    # the first ring: each texel is the mean of its covered 8-neighbours
     first = grow(covered, 1) & ~covered
     for y, x in zip(*np.nonzero(first)):
         near = [(y + dy, x + dx) for dy in (-1, 0, 1) for dx in (-1, 0, 1)
                 if (dy or dx) and 0 <= y + dy < 16 and 0 <= x + dx < 16 and covered[y + dy, x + dx]]
         np.testing.assert_allclose(tex[y, x, :3], np.mean([plain[p][:3] for p in near], axis=0), rtol=1e-6)
     # the rings are kept on the bake: a second texture of other radiance uses them rightly
+    assert any(isinstance(k, tuple) and k[0] == "dilation" for k in r.memo)
     again = to_texture(r, rad * 2, margin=2)
     assert np.array_equal(again[..., :3], tex[..., :3] * 2) and np.array_equal(again[..., 3], tex[..., 3])
 
@@ -125,9 +126,10 @@ def test_ggx_slice_equals_the_textbook_formula_to_float32_precision():
     n /= np.linalg.norm(n, axis=1, keepdims=True)
     wo = rng.normal(size=(m, 3))
     wo[:5] = n[:5] * 0.01 + np.cross(n[:5], [0.0, 0.0, 1.0])  # grazing views
+    wo[5:20] = n[5:20] * rng.uniform(1e-4, 1e-2, (15, 1)) + np.cross(n[5:20], rng.normal(size=(15, 3)))
     wo /= np.linalg.norm(wo, axis=1, keepdims=True)
     r = rng.uniform(roughness_floor(128), 1.0, m)
-    got = ggx_slice_cos(d, n, wo, r)
+    got = ggx_slice_cos(d.astype(np.float32), n, wo, r)  # float32 directions, as the shaders pass them
     assert got.dtype == np.float32 and np.isfinite(got).all()
     for i in range(m):
         want = np.array([_ggx_rho_cos_written_out(w, n[i], wo[i], r[i]) for w in d])
