@@ -381,6 +381,32 @@ def view_change_bench(size: int = 256, n: int = 32) -> dict:
     return out
 
 
+def view_change_pieces(size: int = 256, n: int = 32, camera=(0.5, -6.0, 4.0)) -> dict:
+    """Where view_change_bench's NEURAL re-shade goes, each piece timed alone (ms, medians of 5):
+    the V rho cos rows toward a moved camera, their projection on U (the latents), the glossy MLP."""
+    from . import neural
+    from .glossy import GlossyReferenceShader, GlossyTransport
+
+    samples, tris = default_scene_samples(size)
+    m = len(samples.texel_index)
+    bake = BakeJob(samples, tris, np.zeros((m, 3), np.float32), n, glossy_tint=np.ones((m, 3), np.float32),
+                   roughness=np.full(m, 0.4, np.float32)).run()
+    model = neural.fit(GlossyTransport(GlossyReferenceShader(bake, camera)), "glossy",
+                       neural.FitConfig(epochs=1, max_rows=4096))
+    cams = iter([(camera[0] + 0.01 * i, camera[1], camera[2]) for i in range(100)])
+    held: dict = {}
+
+    def rows():
+        held["rows"] = GlossyReferenceShader(bake, next(cams)).rows()
+
+    def project():
+        held["z"] = np.concatenate([model.latents(held["rows"][a:a + 2048]) for a in range(0, m, 2048)])
+
+    return {name: median_ms(fn, repeat=5, warmup=1) for name, fn in
+            (("ggx_rows_ms", rows), ("projection_ms", project),
+             ("mlp_ms", lambda: model.residual_features(held["z"])))}
+
+
 def run_core(quick: bool = False) -> dict:
     images: dict = {}
     report = _run_core(quick, images)
