@@ -195,6 +195,22 @@ def _settle(live, scene):
     return result
 
 
+def _glossy_shaded(bpy):
+    """The plane, half of it GGX glossy at roughness 0.4 toward the scene camera, baked and shaded."""
+    recv, _ = setup_scene(bpy, size=16, n=16)
+    glossy_half(bpy, recv[0], roughness=0.4)
+    bpy.ops.nbf.bake_transport()
+    bpy.ops.nbf.shade()
+    return recv, bpy.context.scene
+
+
+def _move_camera(bpy, live, scene, location):
+    """A camera move in the viewport, as the depsgraph handler sees it."""
+    scene.camera.location = location
+    bpy.context.view_layer.update()
+    live.on_depsgraph_update(scene)
+
+
 def test_an_interactive_rotation_is_replaced_by_the_exact_shade_once_it_settles(live_scene, viewport):
     bpy, live = live_scene
     scene = bpy.context.scene
@@ -214,17 +230,11 @@ def test_an_interactive_rotation_is_replaced_by_the_exact_shade_once_it_settles(
 def test_glossy_highlights_follow_a_camera_once_it_stops(blender, viewport):
     bpy = blender
     live = viewport
-    recv, _ = setup_scene(bpy, size=16, n=16)
-    glossy_half(bpy, recv[0], roughness=0.4)
-    scene = bpy.context.scene
-    bpy.ops.nbf.bake_transport()
-    bpy.ops.nbf.shade()
+    recv, scene = _glossy_shaded(bpy)
     live.on_depsgraph_update(scene)  # the camera as shaded
     before = pixels(bpy, "NBF_Plane").copy()
     count = live.STATS["reshades"]
-    scene.camera.location = (2.0, -3.0, 2.0)
-    bpy.context.view_layer.update()
-    live.on_depsgraph_update(scene)
+    _move_camera(bpy, live, scene, (2.0, -3.0, 2.0))
     assert scene.name in live._PENDING and live.STATS["reshades"] == count  # waits for the camera to settle
     assert _settle(live, scene) is None
     assert live.STATS["reshades"] == count + 1 and live._PENDING == {}
@@ -245,18 +255,12 @@ def test_the_settled_pass_builds_off_the_ui_thread_and_shades_at_the_next_tick(b
     bpy = blender
     live = viewport
     shade = sys.modules[live.__name__.rsplit(".", 1)[0] + ".shade"]
-    recv, _ = setup_scene(bpy, size=16, n=16)
-    glossy_half(bpy, recv[0], roughness=0.4)
-    scene = bpy.context.scene
-    bpy.ops.nbf.bake_transport()
-    bpy.ops.nbf.shade()
+    recv, scene = _glossy_shaded(bpy)
     live.on_depsgraph_update(scene)
     before = pixels(bpy, "NBF_Plane").copy()
     old_camera = shade._GLOSSY["Plane"][0][1]
     # a rotation dragged after a camera move: the glossy shader of the old camera stands in
-    scene.camera.location = (2.0, -3.0, 2.0)
-    bpy.context.view_layer.update()
-    live.on_depsgraph_update(scene)
+    _move_camera(bpy, live, scene, (2.0, -3.0, 2.0))
     scene.nbf.rotation = (0.3, 0.0, 1.0)
     assert shade._GLOSSY["Plane"][0][1] == old_camera
     dragged = pixels(bpy, "NBF_Plane").copy()
@@ -278,15 +282,9 @@ def test_the_settled_pass_builds_off_the_ui_thread_and_shades_at_the_next_tick(b
 def test_a_change_during_the_build_waits_for_the_next_settle(blender, viewport):
     bpy = blender
     live = viewport
-    recv, _ = setup_scene(bpy, size=16, n=16)
-    glossy_half(bpy, recv[0], roughness=0.4)
-    scene = bpy.context.scene
-    bpy.ops.nbf.bake_transport()
-    bpy.ops.nbf.shade()
+    recv, scene = _glossy_shaded(bpy)
     live.on_depsgraph_update(scene)
-    scene.camera.location = (2.0, -3.0, 2.0)
-    bpy.context.view_layer.update()
-    live.on_depsgraph_update(scene)
+    _move_camera(bpy, live, scene, (2.0, -3.0, 2.0))
     live._PENDING[scene.name] -= live.SETTLE_S
     live.settled()
     thread = live._BUILDS[scene.name]
@@ -308,11 +306,7 @@ def test_playback_follows_an_animated_camera_and_a_lost_bake_is_reported(blender
     bpy = blender
     live = viewport
     shade = sys.modules[live.__name__.rsplit(".", 1)[0] + ".shade"]
-    recv, _ = setup_scene(bpy, size=16, n=16)
-    glossy_half(bpy, recv[0], roughness=0.4)
-    scene = bpy.context.scene
-    bpy.ops.nbf.bake_transport()
-    bpy.ops.nbf.shade()
+    recv, scene = _glossy_shaded(bpy)
     # a frame of viewport playback with the camera moved: its highlights follow at once
     scene.camera.location = (2.0, -3.0, 2.0)
     bpy.context.view_layer.update()
@@ -340,9 +334,7 @@ def test_a_neural_glossy_model_is_re_encoded_toward_a_settled_camera_by_the_work
     assert bpy.ops.nbf.bake_neural_basis() == {'FINISHED'}
     live.on_depsgraph_update(scene)
     before = pixels(bpy, "NBF_Plane").copy()
-    scene.camera.location = (1.0, -4.0, 3.5)
-    bpy.context.view_layer.update()
-    live.on_depsgraph_update(scene)
+    _move_camera(bpy, live, scene, (1.0, -4.0, 3.5))
     live._PENDING[scene.name] -= live.SETTLE_S
     live.settled()
     assert scene.name in live._BUILDS
