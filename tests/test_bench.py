@@ -1,6 +1,8 @@
 """The benchmark's quick mode produces a complete report (figures are not asserted: speed is not a test)."""
 import json
 
+import pytest
+
 from nbf_addon import bench
 
 
@@ -24,3 +26,9 @@ def test_quick_core_benchmark_writes_report(tmp_path):
     assert {r["env"] for r in data["methods"]} == {"sunrise", "sunset", "night"}
     for name in ("pareto.png", "grid.png"):
         assert (tmp_path / name).read_bytes()[:4] == b"\x89PNG"
+
+
+def test_view_change_pieces_times_each_piece():
+    pytest.importorskip("torch")
+    pieces = bench.view_change_pieces(16, 8)
+    assert set(pieces) == {"ggx_rows_ms", "projection_ms", "mlp_ms"} and all(v > 0 for v in pieces.values())
