@@ -346,14 +346,15 @@ def equal_error_bench(texture_size: int = 64, n: int = 64, rotations: int = 3, n
     return rows
 
 
-def view_change_bench(size: int = 256, n: int = 32) -> dict:
+def view_change_bench(size: int = 256, n: int = 32, scene: str = "default") -> dict:
     """A full re-shade after a camera move, glossy texels (GGX r = 0.4) at size^2: the V rho cos
     rows toward the new view, their latents and features (NEURAL) or projections (PCA), and the
-    shade. The models are fitted for one epoch: the cost does not depend on the weights."""
+    shade. The models are fitted for one epoch: the cost does not depend on the weights. scene
+    "sphere" is a closed receiver, about half of whose texels face away from the camera."""
     from . import bases, neural
     from .glossy import GlossyReferenceShader, GlossyTransport
 
-    samples, tris = default_scene_samples(size)
+    samples, tris = default_scene_samples(size, scene)
     m = len(samples.texel_index)
     bake = BakeJob(samples, tris, np.zeros((m, 3), np.float32), n, glossy_tint=np.ones((m, 3), np.float32),
                    roughness=np.full(m, 0.4, np.float32)).run()
@@ -361,7 +362,7 @@ def view_change_bench(size: int = 256, n: int = 32) -> dict:
     model = neural.fit(GlossyTransport(GlossyReferenceShader(bake, (0.5, -6.0, 4.0))), "glossy",
                        neural.FitConfig(epochs=1, max_rows=4096))
     cams = iter([(0.5 + 0.01 * i, -6.0, 4.0) for i in range(1000)])
-    out = {"texture_size": size, "direction_res": n, "texels": m}
+    out = {"scene": scene, "texture_size": size, "direction_res": n, "texels": m}
 
     def reference():
         GlossyReferenceShader(bake, next(cams)).shade(light)

@@ -5,8 +5,9 @@ few columns (RGB). OpenBLAS's sgemm handles so few columns poorly: on this proje
 it ran at about half the speed of three matrix-vector products (one per column). Three
 matrix-vector products over the whole matrix read it three times, though. `tall_skinny` walks
 the matrix in blocks of about 1.5 MB, which stay in a core's L2 cache, and runs the column
-products on each block, so the matrix is read from memory once. Measured there (medians of 40):
-65536 x 320 in 4.3 ms against 9.1 ms for `a @ b`, 65536 x 1024 in 14.5 ms against 28.6 ms.
+products on each block, so the matrix is read from memory once. benchmarks/products.py times
+both forms: 65536 x 320 in 4.9 ms against 9.8 ms for `a @ b`, 65536 x 1024 in 18.8 ms against
+31.7 ms (2026-12-13).
 """
 from __future__ import annotations
 
@@ -42,8 +43,8 @@ def gather_dot(values: np.ndarray, index: np.ndarray, table: np.ndarray, step: i
     coefficients, SG's lobes): (t, k), (t, k) ints, (D, c) -> (t, c) float32.
 
     Each block of texels gathers its (step, k, c) rows and contracts them in one batched product:
-    4.6x faster than an einsum over the gathered rows (4096 texels x 96 coefficients: 1.08 ms
-    against 4.98 ms on the 2-core Xeon)."""
+    6.7x faster than an einsum over the gathered rows at 4096 texels x 96 coefficients
+    (benchmarks/products.py)."""
     values = np.asarray(values, np.float32)
     table = np.asarray(table, np.float32)
     out = np.empty((values.shape[0], 1, table.shape[1]), np.float32)

@@ -347,6 +347,22 @@ def test_a_neural_glossy_model_is_re_encoded_toward_a_settled_camera_by_the_work
     assert np.allclose(pixels(bpy, "NBF_Plane"), moved, rtol=1e-6, atol=1e-7)
 
 
+def test_a_worker_result_never_replaces_a_newer_entry_nor_outlives_a_file_load(blender, viewport):
+    live = viewport
+    old, newer = ("key 1", "shader 1"), ("key 2", "shader 2")
+    cache = {"Plane": old}
+    generation = live._GENERATION[0]
+    live._store(cache, "Plane", old, generation, lambda: ("key 3", "built"))
+    assert cache["Plane"] == ("key 3", "built")  # the entry it planned against: replaced
+    cache["Plane"] = newer  # the UI thread stored a newer one while the worker ran
+    live._store(cache, "Plane", old, generation, lambda: ("key 4", "stale"))
+    assert cache["Plane"] == newer
+    live.on_load()  # a file load between the plan and the store
+    cache.clear()
+    live._store(cache, "Plane", None, generation, lambda: ("key 5", "stale"))
+    assert cache == {} and live._GENERATION[0] == generation + 1
+
+
 def test_a_diffuse_scene_ignores_camera_moves(live_scene, viewport):
     bpy, live = live_scene
     scene = bpy.context.scene

@@ -1,0 +1,56 @@
+"""The relight's products, the plain numpy forms against nbf_addon.linalg's (medians of 40).
+
+    .venv/bin/python benchmarks/products.py
+
+- (texels x K) @ (K x 3), the linear methods' relight: `a @ b` against linalg.tall_skinny;
+- the sparse relights (Haar's kept coefficients, SG's lobes): an einsum over the gathered rows
+  against linalg.gather_dot;
+- for scale, the float32 throughput of the plain product of a camera move's projection on U,
+  (65536 x 1024) @ (1024 x 192).
+"""
+import os
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+import numpy as np  # noqa: E402
+
+from nbf_addon import linalg  # noqa: E402
+
+
+def median_ms(fn, repeat=40):
+    fn()
+    fn()
+    times = []
+    for _ in range(repeat):
+        t = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t)
+    return 1e3 * float(np.median(times))
+
+
+def main() -> int:
+    rng = np.random.default_rng(0)
+    for rows, k in ((65536, 320), (65536, 1024), (4096, 320)):
+        a = rng.standard_normal((rows, k)).astype(np.float32)
+        b = rng.standard_normal((k, 3)).astype(np.float32)
+        plain, blocked = median_ms(lambda: a @ b), median_ms(lambda: linalg.tall_skinny(a, b))
+        print(f"({rows} x {k}) @ ({k} x 3): a @ b {plain:.2f} ms, tall_skinny {blocked:.2f} ms ({plain / blocked:.1f}x)")
+    for name, texels, kept in (("Haar-192", 4096, 96), ("SG-192", 4096, 48)):
+        index = rng.integers(0, 4096, (texels, kept)).astype(np.int32)
+        values = rng.standard_normal((texels, kept)).astype(np.float32)
+        table = rng.standard_normal((4096, 3)).astype(np.float32)
+        plain = median_ms(lambda: np.einsum("tk,tkc->tc", values, table[index]))
+        gathered = median_ms(lambda: linalg.gather_dot(values, index, table))
+        print(f"{name} ({texels} texels x {kept}): einsum {plain:.2f} ms, gather_dot {gathered:.2f} ms "
+              f"({plain / gathered:.1f}x)")
+    rows = rng.standard_normal((65536, 1024)).astype(np.float32)
+    basis = rng.standard_normal((1024, 192)).astype(np.float32)
+    ms = median_ms(lambda: rows @ basis, repeat=5)
+    print(f"(65536 x 1024) @ (1024 x 192): {ms:.0f} ms, {2 * 65536 * 1024 * 192 / ms / 1e6:.0f} GFLOP/s")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
