@@ -74,8 +74,8 @@ def ggx_slice_cos(dirs, normals, views, roughness, horizon: bool = True, out=Non
 
 
 def _unit64(v) -> np.ndarray:
-    v = np.asarray(v, np.float64)
-    return v / np.sqrt(np.einsum("mc,mc->m", v, v))[:, None]
+    v = np.asarray(v, np.float64)  # a zero vector (a camera at the texel) stays zero: seen from behind
+    return v / np.maximum(np.sqrt(np.einsum("mc,mc->m", v, v)), 1e-300)[:, None]
 
 
 class GlossyReferenceShader:

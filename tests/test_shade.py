@@ -142,3 +142,7 @@ def test_ggx_slice_equals_the_textbook_formula_to_float32_precision():
     up = np.array([[0.0, 0.0, 1.0]])
     opposite = ggx_slice_cos(d, up, -d[d[:, 2] < 0][:1], np.array([0.5]))
     assert np.isfinite(opposite).all() and opposite.max() > 0
+    # a camera at the texel itself (a zero view vector): nothing is seen, and nothing is NaN
+    with np.errstate(all="raise"):
+        at = ggx_slice_cos(d, up, np.zeros((1, 3)), np.array([0.5]))
+    assert np.all(at == 0)
