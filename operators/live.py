@@ -153,9 +153,10 @@ def settled():
     """Timer: the exact re-shade of each scene whose changes stopped SETTLE_S ago (nothing happens
     where the exact result is already shown: a diffuse scene's light key ignores the camera).
 
-    What takes long, the exact light resample and the glossy shaders toward a moved camera (about
-    a second at 256^2 texels), is built by a worker thread first, so the viewport stays
-    responsive; the re-shade runs once it is done, unless something changed again meanwhile."""
+    What takes long, the exact light resample (about 0.2 s) and the glossy shaders toward a moved
+    camera (0.85 s with NEURAL at 256^2 glossy texels, docs/benchmarks.md), is built by a worker
+    thread first, so the viewport stays responsive; the re-shade runs at the first tick after it
+    is done, unless something changed again meanwhile."""
     now = time.monotonic()
     for name, thread in list(_BUILDS.items()):
         if not thread.is_alive():
