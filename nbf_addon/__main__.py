@@ -1,4 +1,4 @@
-"""Command line: python -m nbf_addon {bake,train,encode,shade,demo,bench,pretrain} --help.
+"""Command line: python -m nbf_addon {bake,train,encode,shade,demo,bench,pretrain,pretrain-rotation} --help.
 
 Exit codes: 0 success, 2 bad input (one line on stderr), 130 cancelled with Ctrl-C.
 """
@@ -98,10 +98,18 @@ def cmd_bake(a) -> int:
 
 
 def shade_bake(bake: BakeResult, equirect: np.ndarray, rotation, method: str = "REFERENCE",
-               budget: int = 192, model=None, latents=None) -> np.ndarray:
+               budget: int = 192, model=None, latents=None, light_rotation: str = "RESAMPLE") -> np.ndarray:
     from . import bases, neural
 
-    light = envmap.equirect_to_octahedral(equirect, bake.direction_res, sphere.euler_xyz_matrix(rotation))
+    matrix = sphere.euler_xyz_matrix(rotation)
+    if light_rotation == "NETWORK":
+        if method != "NEURAL":
+            raise InputError("--light-rotation network rotates NEURAL's light latent: use it with --method NEURAL")
+        from . import lightcode
+
+        light = lightcode.LightCode(equirect, bake.direction_res).light(matrix)
+    else:
+        light = envmap.equirect_to_octahedral(equirect, bake.direction_res, matrix)
     if method == "NEURAL":
         if model is None:
             raise InputError("--method NEURAL needs --model (a model from `python -m nbf_addon train`)")
@@ -135,7 +143,7 @@ def cmd_shade(a) -> int:
             raise InputError(f"{os.path.basename(a.model)} was trained on another bake: train it again on this one")
     latents = neural.read_latents(a.latents, bake, model) if a.latents and model is not None else None
     t0 = time.perf_counter()
-    radiance = shade_bake(bake, equirect, a.rotation, a.method, a.budget, model, latents)
+    radiance = shade_bake(bake, equirect, a.rotation, a.method, a.budget, model, latents, a.light_rotation.upper())
     ms = (time.perf_counter() - t0) * 1e3
     stem = f"{bake.object_name}_shaded"
     write_outputs(a.out, stem, bake, radiance)
@@ -314,6 +322,38 @@ def cmd_pretrain(a) -> int:
     return 0
 
 
+def cmd_pretrain_rotation(a) -> int:
+    """Train R (lightcode) on the training HDRIs' skies and write it to --out."""
+    try:
+        from . import train_rotation
+    except ImportError as e:
+        raise InputError(f"training needs torch and safetensors ({e.name} is missing): in Blender, Install Missing "
+                         "Modules in the NBF preferences; from a shell, make setup") from e
+    if a.steps < 1:
+        raise InputError(f"--steps {a.steps}: train at least one step")
+    if a.json:
+        def report(d):
+            print(json.dumps(d), flush=True)
+        close = lambda: None  # noqa: E731
+    else:
+        update, close = _progress("pretrain rotation")
+
+        def report(d):
+            update(d["fraction"])
+    try:
+        model = train_rotation.fit(steps=a.steps, seed=a.seed, lr=a.lr, progress=report,
+                                   train_mixing=not a.kernel_only)
+    except FloatingPointError as e:
+        raise InputError(str(e)) from e
+    finally:
+        close()
+    model.save(a.out)
+    print(json.dumps({"done": True, "out": a.out, "steps": a.steps, "seconds": model.info["seconds"],
+                      "held_out_start": model.info["held_out_start"], "held_out_end": model.info["held_out_end"],
+                      "kept_step": model.info["kept_step"], "held_out_kept": model.info["held_out_kept"]}))
+    return 0
+
+
 def neural_epochs() -> int:
     from .neural import FitConfig
 
@@ -344,6 +384,9 @@ def parser() -> argparse.ArgumentParser:
     s.add_argument("--budget", type=int, default=192, help="floats per texel for PCA, SH, HAAR and SG")
     s.add_argument("--model", help="NEURAL: the scene model (from train)")
     s.add_argument("--latents", help="NEURAL: the latent texture (from encode); encoded on the fly when omitted")
+    s.add_argument("--light-rotation", choices=("resample", "network"), default="resample",
+                   help="NEURAL: encode the rotated environment (resample, exact) or rotate its latent with "
+                        "the rotation network R (network)")
     s.add_argument("--out", default="out/shade", help="output folder")
     s.set_defaults(run=cmd_shade)
 
@@ -385,6 +428,16 @@ def parser() -> argparse.ArgumentParser:
     t.add_argument("--json", action="store_true", help="progress as JSON lines on stdout")
     t.add_argument("--out", default="out/train/model.safetensors", help="checkpoint (resumed when present)")
     t.set_defaults(run=cmd_pretrain)
+
+    r = sub.add_parser("pretrain-rotation", help="train the rotation network R of the light latent (training "
+                                                 "HDRIs only); the shipped one is nbf_addon/data/rotation_base.safetensors")
+    r.add_argument("--steps", type=int, default=1000)
+    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--lr", type=float, default=1e-4)
+    r.add_argument("--kernel-only", action="store_true", help="train the kernel g only, not the mixing layer P")
+    r.add_argument("--json", action="store_true", help="progress as JSON lines on stdout")
+    r.add_argument("--out", default="out/train/rotation.safetensors", help="the model file")
+    r.set_defaults(run=cmd_pretrain_rotation)
 
     u = sub.add_parser("encode", help="write the latent texture of a bake under a scene model")
     u.add_argument("bake", help="a .nbfbake.npz file")

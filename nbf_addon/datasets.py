@@ -87,21 +87,30 @@ def random_ggx(n: int, count: int, rng) -> np.ndarray:
     return out
 
 
-@functools.lru_cache(maxsize=8)
-def _small_equirect(name: str) -> np.ndarray:
-    """A training HDRI box-downsampled 4x (energy-preserving), for fast rotated resampling."""
+def training_equirect(name: str) -> np.ndarray:
+    """A training HDRI at full resolution; the evaluation HDRIs are refused."""
     if name not in envmap.TRAINING_HDRIS:
         raise InputError(f"{name!r} is not a training HDRI ({', '.join(envmap.TRAINING_HDRIS)}); "
                          "sunrise, sunset and night are for evaluation only")
-    img = envmap.sanitize(envmap.read_exr(envmap.bundled_hdri(name))).radiance
-    h, w = img.shape[0] // 4 * 4, img.shape[1] // 4 * 4
-    # average over 4x4 blocks weighted by each row's solid angle, so the integral is kept
+    return envmap.sanitize(envmap.read_exr(envmap.bundled_hdri(name))).radiance
+
+
+def box_downsample(img: np.ndarray, factor: int = 4) -> np.ndarray:
+    """An equirect map averaged over factor x factor blocks, weighted by each row's solid angle, so
+    the integral is kept."""
+    h, w = img.shape[0] // factor * factor, img.shape[1] // factor * factor
     lat = np.pi * (0.5 - np.arange(h + 1) / h)
     omega = np.sin(lat[:-1]) - np.sin(lat[1:])
     weighted = img[:h, :w] * omega[:, None, None]
-    blocks = weighted.reshape(h // 4, 4, w // 4, 4, 3).sum(axis=(1, 3))
-    block_omega = omega.reshape(h // 4, 4).sum(axis=1) * 4
+    blocks = weighted.reshape(h // factor, factor, w // factor, factor, -1).sum(axis=(1, 3))
+    block_omega = omega.reshape(h // factor, factor).sum(axis=1) * factor
     return (blocks / block_omega[:, None, None]).astype(np.float32)
+
+
+@functools.lru_cache(maxsize=8)
+def _small_equirect(name: str) -> np.ndarray:
+    """A training HDRI box-downsampled 4x (energy-preserving), for fast rotated resampling."""
+    return box_downsample(training_equirect(name), 4)
 
 
 def random_rotation(rng) -> np.ndarray:

@@ -4,6 +4,7 @@ import os
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -13,7 +14,7 @@ def run(*args):
     return subprocess.run([sys.executable, "-m", "nbf_addon", *args], cwd=ROOT, capture_output=True, text=True)
 
 
-@pytest.mark.parametrize("cmd", ["bake", "shade", "demo", "bench", "train", "pretrain", "encode"])
+@pytest.mark.parametrize("cmd", ["bake", "shade", "demo", "bench", "train", "pretrain", "pretrain-rotation", "encode"])
 def test_every_command_has_help(cmd):
     r = run(cmd, "--help")
     assert r.returncode == 0 and "usage" in r.stdout
@@ -51,6 +52,8 @@ def test_bake_then_shade(tmp_path):
     (["shade", "BAKE", "--method", "NEURAL", "--model", "BAKE"], "cannot read neural model"),
     (["train", "BAKE", "--kind", "glossy"], "has no glossy texels"),
     (["pretrain", "--n", "24"], "must be 16, 32, 64 or 128"),
+    (["pretrain-rotation", "--steps", "0"], "at least one step"),
+    (["shade", "BAKE", "--light-rotation", "network"], "use it with --method NEURAL"),
     (["shade", "BAKE", "--env", "sky.hdr"], "only OpenEXR environments"),
 ])
 def test_bad_input_exits_2_with_one_line(tmp_path, args, message):
@@ -60,6 +63,7 @@ def test_bad_input_exits_2_with_one_line(tmp_path, args, message):
     if args[0] == "train" and "--kind" in args:
         args = args + ["--camera", "0", "-5", "3"]
     out = {"encode": ["--out", str(tmp_path / "z.exr")], "pretrain": ["--out", str(tmp_path / "m.safetensors")],
+           "pretrain-rotation": ["--out", str(tmp_path / "r.safetensors")],
            "train": ["--out", str(tmp_path / "m.safetensors")]}.get(args[0], ["--out", str(tmp_path)])
     r = run(*args, *out)
     assert r.returncode == 2
@@ -94,6 +98,15 @@ def test_train_encode_shade_neural(tmp_path):
     assert r.returncode == 0, r.stderr
     r = run("shade", bake, "--method", "NEURAL", "--model", model, "--latents", latents, "--out", str(tmp_path))
     assert r.returncode == 0 and "NEURAL" in r.stdout, r.stderr
+    from nbf_addon import envmap
+
+    exact = envmap.read_exr(str(tmp_path / "Plane_shaded.exr"))
+    r = run("shade", bake, "--method", "NEURAL", "--model", model, "--latents", latents, "--light-rotation",
+            "network", "--rotation", "0", "0", "0", "--out", str(tmp_path))
+    assert r.returncode == 0, r.stderr
+    via_r = envmap.read_exr(str(tmp_path / "Plane_shaded.exr"))
+    assert not np.array_equal(via_r, exact)  # the light latent through R: another light, near the exact one
+    assert np.sqrt(np.mean((via_r - exact) ** 2) / np.mean(exact ** 2)) < 0.05
 
 
 def test_neural_files_that_do_not_belong_are_refused_by_the_command_line(tmp_path):

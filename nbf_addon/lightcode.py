@@ -1,0 +1,305 @@
+"""The light's latent and the rotation network R: NEURAL's "rotate the encoded map" path.
+
+The light is split once per environment (`split`):
+- the **sun**: what the brightest pixels hold above a threshold (4 times the map's mean luminance,
+  raised so at most 1% of the pixels take part). It is kept as a list of sub-pixel directions and
+  energies, and a rotation turns those directions exactly: a latent of 192 floats cannot place a
+  3.5e4 point light to a texel, and a texel off moves every sharp shadow.
+- the **sky**: everything else, each pixel at most that threshold. Each colour of it becomes a
+  3 x 8 x 8 latent z (192 floats) of a radial basis function network: sky(d) = s sum_j k(d.c_j) z_j,
+  with 192 Fibonacci centres c_j, a Gaussian kernel k(t) = exp(kappa (t - 1)), and s the sky's
+  mean kept outside the latent. The encoder is the least-squares fit of z to the octahedral sky
+  (a fixed linear map per direction_res). The decoder works at any direction_res.
+
+**R** takes a latent and a rotation in the continuous 6D form of Zhou et al. 2019 and returns the
+rotated latent: z' = P F(Q) z, where F(Q)_ij = f(angle(c_i, Q^T c_j)) is a learned kernel of the
+angle between centre i and the rotated centre j (a continuous convolution on the sphere), and P a
+learned 192 x 192 mixing layer. f is h(angle) (1 + g(angle)), h the Gaussian of twice k's variance
+and g a small MLP whose last layer starts at zero, and P starts at the inverse of h(c_i . c_j).
+Before training, R is then the least-squares re-projection of the rotated RBF field onto the fixed
+centres (K^+ K_Q z, in Gram form: the correlation of two Gaussians is a Gaussian of twice the
+variance), and training (`train_rotation.fit`, on the training HDRIs' skies only) starts there. R is linear in the latent, as a rotation is,
+and depends on the rotation only through angles: nothing in it can favour an orientation.
+
+Inference is numpy (the UI process never imports torch): f is tabulated once, so a rotation costs
+one 192 x 192 kernel lookup, two small products, the decode and the sun's splat.
+"""
+from __future__ import annotations
+
+import functools
+import hashlib
+import json
+import math
+import os
+
+import numpy as np
+
+from . import envmap, io, linalg, sphere
+from .errors import InputError
+
+FORMAT = "nbf-rotation-1"
+CENTRES = 768  # floats a colour in the light latent: 4 x the texel latent (the light is one map a scene)
+KERNEL_WIDTH = 0.8  # Gaussian sigma in centre spacings (chosen on the training HDRIs' skies)
+CUTOFF = 7.0  # F_ij is zero beyond this many spacings (R's initial kernel there is below 1e-8)
+SUN_FACTOR = 4.0  # a pixel brighter than this many times the mean luminance gives its excess to the sun
+SUN_MAX_FRACTION = 0.01
+LUMINANCE = np.array([0.2126, 0.7152, 0.0722], np.float32)
+BASE_PATH = os.path.join(os.path.dirname(os.path.abspath(__file__)), "data", "rotation_base.safetensors")
+
+
+@functools.lru_cache(maxsize=1)
+def centres() -> np.ndarray:
+    """(CENTRES, 3) float64 Fibonacci directions, read-only."""
+    i = np.arange(CENTRES) + 0.5
+    z = 1.0 - 2.0 * i / CENTRES
+    r = np.sqrt(1.0 - z * z)
+    phi = np.pi * (1.0 + 5.0 ** 0.5) * i
+    c = np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=1)
+    c.setflags(write=False)
+    return c
+
+
+@functools.lru_cache(maxsize=1)
+def centres32() -> np.ndarray:
+    return centres().astype(np.float32)
+
+
+def spacing() -> float:
+    return math.sqrt(4.0 * math.pi / CENTRES)
+
+
+def kappa() -> float:
+    return 1.0 / (KERNEL_WIDTH * spacing()) ** 2
+
+
+def kernel(cosines) -> np.ndarray:
+    return np.exp(kappa() * (np.asarray(cosines, np.float64) - 1.0))
+
+
+@functools.lru_cache(maxsize=8)
+def decoder_matrix(n: int) -> np.ndarray:
+    """(n^2, CENTRES) float32: the sky at texel d is s * (K z)_d."""
+    k = kernel(sphere.texel_directions(n).astype(np.float64) @ centres().T)
+    k[k < 1e-12] = 0.0  # far texels: no float32 denormals (they make the product 10x slower)
+    k = k.astype(np.float32)
+    k.setflags(write=False)
+    return k
+
+
+@functools.lru_cache(maxsize=8)
+def encoder_matrix(n: int) -> np.ndarray:
+    """(CENTRES, n^2) float64: the least-squares latent of an octahedral sky, K^+."""
+    e = np.linalg.pinv(decoder_matrix(n).astype(np.float64), rcond=1e-6)
+    e.setflags(write=False)
+    return e
+
+
+def product_kernel(cosines) -> np.ndarray:
+    """h(t) = exp(kappa / 2 (t - 1)): the integral of k(d.a) k(d.b) over d is nearly a constant
+    times h(a.b) (two Gaussians of variance sigma^2 correlate as one of 2 sigma^2)."""
+    return np.exp(0.5 * kappa() * (np.asarray(cosines, np.float64) - 1.0))
+
+
+def gram_inverse() -> np.ndarray:
+    """The inverse of h(c_i . c_j), R's mixing layer at the start."""
+    return np.linalg.pinv(product_kernel(centres() @ centres().T), rcond=1e-10)
+
+
+def rotation_6d(matrix) -> np.ndarray:
+    """Zhou et al. 2019: the first two columns of the rotation, (6,)."""
+    m = np.asarray(matrix, np.float64)
+    return np.concatenate([m[:, 0], m[:, 1]])
+
+
+def matrix_from_6d(six) -> np.ndarray:
+    """The rotation of a 6D vector (Gram-Schmidt on its two columns, then their cross product)."""
+    a = np.asarray(six, np.float64).reshape(2, 3)
+    x = a[0] / np.linalg.norm(a[0])
+    y = a[1] - x * (x @ a[1])
+    y /= np.linalg.norm(y)
+    return np.stack([x, y, np.cross(x, y)], axis=1)
+
+
+def angles(matrix) -> np.ndarray:
+    """(CENTRES, CENTRES) angle between centre i and the rotated centre Q^T c_j, in centre spacings."""
+    c = centres()
+    cos = c @ (np.asarray(matrix, np.float64).T @ c.T)
+    return np.arccos(np.clip(cos, -1.0, 1.0)) / spacing()
+
+
+# ---------------------------------------------------------------- the model (numpy inference)
+class RotationModel:
+    """R's weights: g's layers [(W (out, in), b (out,))...] (SiLU between them) and P (CENTRES, CENTRES)."""
+
+    def __init__(self, layers: list, mixing: np.ndarray, info: dict | None = None):
+        self.layers = [(np.asarray(w, np.float32), np.asarray(b, np.float32)) for w, b in layers]
+        self.mixing = np.asarray(mixing, np.float64)
+        self.info = dict(info or {})
+        self._table = None
+        self._mixing32 = None
+
+    @classmethod
+    def initial(cls, hidden: int = 64) -> "RotationModel":
+        """R before training: exact RBF interpolation (g = 0, P = the Gram inverse)."""
+        rng = np.random.default_rng(0)
+        layers = [(rng.uniform(-1, 1, (hidden, 1)), np.zeros(hidden)),
+                  (rng.uniform(-1, 1, (hidden, hidden)) / math.sqrt(hidden), np.zeros(hidden)),
+                  (np.zeros((1, hidden)), np.zeros(1))]
+        return cls(layers, gram_inverse(), {"trained_steps": 0})
+
+    def g(self, a: np.ndarray) -> np.ndarray:
+        x = np.asarray(a, np.float64).reshape(-1, 1)
+        for i, (w, b) in enumerate(self.layers):
+            x = x @ w.T.astype(np.float64) + b
+            if i < len(self.layers) - 1:
+                x = x / (1.0 + np.exp(-x))  # SiLU
+        return x[:, 0]
+
+    def f(self, a: np.ndarray) -> np.ndarray:
+        """The learned kernel of the angle (in spacings), zero beyond the cutoff."""
+        a = np.asarray(a, np.float64)
+        out = product_kernel(np.cos(a * spacing())) * (1.0 + self.g(a.ravel()).reshape(a.shape))
+        return np.where(a < CUTOFF, out, 0.0)
+
+    def kernel_matrix(self, matrix) -> np.ndarray:
+        """F(Q), (CENTRES, CENTRES), from a table of f over the cosine of the angle: 65537 samples
+        from the cutoff to 1, each pair taking the nearest (within 1.5e-4 of f's peak of 1), 0 beyond
+        the cutoff. No arccos per pair."""
+        if self._table is None:
+            low = math.cos(CUTOFF * spacing())
+            grid = np.linspace(low, 1.0, 65537)
+            table = self.f(np.arccos(np.clip(grid, -1.0, 1.0)) / spacing())
+            table[0] = 0.0  # at the cutoff, and every pair beyond it (clipped to this entry)
+            self._table = (low, (grid.size - 1) / (1.0 - low), table.astype(np.float32))
+        c = centres32()
+        low, per, table = self._table
+        x = c @ (np.asarray(matrix, np.float32).T @ c.T)  # c_i . Q^T c_j
+        x -= np.float32(low - 0.5 / per)  # + half a step: the cast below rounds to the nearest entry
+        x *= np.float32(per)
+        np.clip(x, 0.0, len(table) - 1, out=x)
+        return table[x.astype(np.int32)]
+
+    def rotate(self, latent: np.ndarray, six) -> np.ndarray:
+        """R: (CENTRES, c) latents and a 6D rotation -> the rotated latents (CENTRES, c)."""
+        q = matrix_from_6d(six)
+        if self._mixing32 is None:
+            self._mixing32 = np.ascontiguousarray(self.mixing, np.float32)
+        return self._mixing32 @ (self.kernel_matrix(q) @ np.asarray(latent, np.float32))
+
+    @property
+    def hash(self) -> str:
+        h = hashlib.sha256(f"{FORMAT}:{CENTRES}:{KERNEL_WIDTH}:{CUTOFF}".encode())
+        for a in [self.mixing.astype(np.float32)] + [x for wb in self.layers for x in wb]:
+            h.update(np.ascontiguousarray(a, np.float32).tobytes())
+        return h.hexdigest()[:16]
+
+    def save(self, path: str) -> None:
+        from safetensors.numpy import save_file
+
+        tensors = {"mixing": np.ascontiguousarray(self.mixing, np.float32)}
+        for i, (w, b) in enumerate(self.layers):
+            tensors[f"g{i}.weight"], tensors[f"g{i}.bias"] = np.ascontiguousarray(w), np.ascontiguousarray(b)
+        meta = {"format": FORMAT, "centres": str(CENTRES), "kernel_width": repr(KERNEL_WIDTH),
+                "cutoff": repr(CUTOFF), "layers": str(len(self.layers)), "model_hash": self.hash,
+                "info": json.dumps(self.info)}
+        with io.atomic_path(path) as tmp:
+            save_file(tensors, tmp, metadata=meta)
+
+    @classmethod
+    def load(cls, path: str = BASE_PATH) -> "RotationModel":
+        try:
+            from safetensors import safe_open
+        except ImportError as e:  # pragma: no cover - depends on the install
+            raise InputError("the safetensors module is missing: install it from the NBF preferences") from e
+        if not os.path.isfile(path):
+            raise InputError(f"no rotation network at {path}: reinstall the extension, or train one with "
+                             "python -m nbf_addon pretrain-rotation")
+        try:
+            with safe_open(path, framework="numpy") as f:
+                meta = f.metadata() or {}
+                t = {k: f.get_tensor(k) for k in f.keys()}
+            if meta.get("format") != FORMAT or int(meta.get("centres", 0)) != CENTRES \
+                    or float(meta.get("kernel_width", 0)) != KERNEL_WIDTH or float(meta.get("cutoff", 0)) != CUTOFF:
+                raise InputError(f"{os.path.basename(path)} is not a rotation network of this version (format "
+                                 f"{meta.get('format')!r}, {meta.get('centres', '?')} centres; this version reads "
+                                 f"{FORMAT!r} with {CENTRES}): train it again with python -m nbf_addon pretrain-rotation")
+            layers = [(t[f"g{i}.weight"], t[f"g{i}.bias"]) for i in range(int(meta["layers"]))]
+            model = cls(layers, t["mixing"], json.loads(meta.get("info", "{}")))
+        except InputError:
+            raise
+        except Exception as e:
+            raise InputError(f"cannot read rotation network {os.path.basename(path)}: {e}") from e
+        if meta.get("model_hash") != model.hash:
+            raise InputError(f"{os.path.basename(path)} is corrupted (its weights do not match its hash)")
+        return model
+
+
+@functools.lru_cache(maxsize=1)
+def base_model() -> RotationModel:
+    """The shipped, pretrained R (nbf_addon/data/rotation_base.safetensors)."""
+    return RotationModel.load(BASE_PATH)
+
+
+# ---------------------------------------------------------------- the light: sun and sky
+def _row_omega(rows: int, cols: int) -> np.ndarray:
+    lat = np.pi * (0.5 - np.arange(rows + 1) / rows)
+    return (2.0 * np.pi / cols) * (np.sin(lat[:-1]) - np.sin(lat[1:]))
+
+
+def split(equirect) -> tuple[np.ndarray, np.ndarray]:
+    """(sky, sun) equirect maps with sky + sun = the map; every sky pixel's luminance is at most
+    the threshold, and the sun holds the excess of the pixels above it."""
+    a = np.asarray(equirect, np.float32)[..., :3]
+    h, w = a.shape[:2]
+    lum = a @ LUMINANCE
+    omega = _row_omega(h, w)
+    mean = float((lum * omega[:, None]).sum() / (omega.sum() * w))
+    tau = SUN_FACTOR * mean
+    count = int(SUN_MAX_FRACTION * h * w)
+    if count and (lum > tau).sum() > count:
+        tau = float(np.partition(lum.ravel(), h * w - count)[h * w - count])
+    if not tau > 0:
+        return a.copy(), np.zeros_like(a)
+    scale = np.minimum(1.0, tau / np.maximum(lum, np.float32(1e-30)))[..., None].astype(np.float32)
+    sky = a * scale
+    return sky, a - sky
+
+
+class LightCode:
+    """An environment's light latent, rotated by R: `light(rotation_matrix)` is the (n^2, 3)
+    octahedral map, like envmap.FastRotation.light and envmap.equirect_to_octahedral."""
+
+    def __init__(self, equirect, n: int, model: RotationModel | None = None):
+        self.n = n
+        self.model = model or base_model()
+        sky, sun = split(equirect)
+        oct_sky = envmap.equirect_to_octahedral(sky, n).astype(np.float64)
+        self.scale = np.maximum(oct_sky.mean(axis=0), 1e-30)  # (3,), kept outside the latent
+        self.latent = encoder_matrix(n) @ (oct_sky / self.scale)  # (CENTRES, 3)
+        # the sun's sub-pixels, as equirect_to_octahedral splits pixels (its default supersampling)
+        h, w = sun.shape[:2]
+        texel_angle = math.sqrt(sphere.texel_solid_angle(n))
+        s = int(np.clip(np.ceil(16.0 * (np.pi / h) / texel_angle), 2, 4))
+        rows, cols = np.nonzero((sun @ LUMINANCE) > 0)
+        sub = (np.arange(s) + 0.5) / s
+        rr = (rows[:, None, None] + sub[None, :, None]) + 0 * sub[None, None, :]
+        cc = (cols[:, None, None] + 0 * sub[None, :, None]) + sub[None, None, :]
+        q = sphere.equirect_to_direction(cc.ravel() / w, 1.0 - rr.ravel() / h)
+        omega = _row_omega(h * s, w * s)[np.floor(rr.ravel() * s).astype(np.int64)]
+        energy = np.repeat(sun[rows, cols].astype(np.float64), s * s, axis=0) * omega[:, None]
+        self.sun_dirs = np.asarray(q, np.float64)
+        self.sun_energy = energy / sphere.texel_solid_angle(n)  # radiance over one texel
+
+    def sky_latent(self, rotation_matrix) -> np.ndarray:
+        return self.model.rotate(self.latent, rotation_6d(sphere.nearest_rotation(rotation_matrix)))
+
+    def light(self, rotation_matrix) -> np.ndarray:
+        r = sphere.nearest_rotation(rotation_matrix)
+        z = self.model.rotate(self.latent, rotation_6d(r))
+        light = linalg.tall_skinny(decoder_matrix(self.n), z.astype(np.float32)) * self.scale.astype(np.float32)
+        if len(self.sun_dirs):
+            # texel d receives the map's light at q = R d: the sun at map direction q lands at R^T q
+            target = sphere.direction_to_texel(self.sun_dirs @ r, self.n)
+            for c in range(3):
+                light[:, c] += np.bincount(target, weights=self.sun_energy[:, c], minlength=self.n * self.n)
+        return np.ascontiguousarray(light, np.float32)

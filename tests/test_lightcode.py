@@ -1,0 +1,148 @@
+"""The light latent and the rotation network R (lightcode): the split, the RBF code, R and its file."""
+import os
+
+import numpy as np
+import pytest
+
+from nbf_addon import datasets, envmap, lightcode, sphere
+from nbf_addon.errors import InputError
+
+
+def _sky_from_latent(z, n):
+    return lightcode.decoder_matrix(n).astype(np.float64) @ z
+
+
+def test_split_keeps_the_map_and_bounds_the_sky():
+    img = np.full((32, 64, 3), 0.5, np.float32)
+    img[10, 20] = 3.5e4  # a sun
+    sky, sun = lightcode.split(img)
+    np.testing.assert_allclose(sky + sun, img, rtol=1e-6)
+    assert sun[10, 20].sum() > 0.98 * 3 * 3.5e4 and np.count_nonzero(sun.sum(axis=2)) == 1
+    lum = sky @ lightcode.LUMINANCE
+    assert lum.max() < 0.02 * 3.5e4  # the sky keeps what is at most 16x the mean luminance
+    uniform = np.full((16, 32, 3), 2.0, np.float32)
+    assert not lightcode.split(uniform)[1].any()  # nothing stands out: no sun
+    assert not lightcode.split(np.zeros((8, 16, 3), np.float32))[1].any()  # a black map is all sky, and finite
+
+
+def test_encoder_recovers_a_latent_its_decoder_made():
+    z = np.random.default_rng(1).normal(size=(lightcode.CENTRES, 3))
+    back = lightcode.encoder_matrix(64) @ _sky_from_latent(z, 64)
+    np.testing.assert_allclose(back, z, atol=1e-4 * np.abs(z).max())
+
+
+def test_rotation_network_is_the_identity_at_no_rotation_and_follows_a_rotated_field():
+    model = lightcode.base_model()
+    n = 64
+    z = np.random.default_rng(2).normal(size=(lightcode.CENTRES, 2))
+    field = _sky_from_latent(z, n)
+    same = _sky_from_latent(model.rotate(z, lightcode.rotation_6d(np.eye(3))), n)
+    assert np.linalg.norm(same - field) < 0.005 * np.linalg.norm(field)  # 0.1% measured
+    # a field of the decoder's own under a rotation: decoding R(z) is close to the field evaluated
+    # at the rotated directions (the re-projection on fixed centres loses a little)
+    r = datasets.random_rotation(np.random.default_rng(3))
+    d = sphere.texel_directions(n).astype(np.float64)
+    exact = lightcode.kernel((d @ r.T) @ lightcode.centres().T) @ z  # field(R d)
+    via_r = _sky_from_latent(model.rotate(z, lightcode.rotation_6d(r)), n)
+    assert np.linalg.norm(via_r - exact) < 0.06 * np.linalg.norm(exact)  # 3.1% measured (a rough random field)
+    assert np.linalg.norm(field - exact) > 0.5 * np.linalg.norm(exact)  # the rotation is not trivial
+
+
+def test_rotation_6d_round_trips_and_is_continuous_across_pi():
+    r = datasets.random_rotation(np.random.default_rng(4))
+    np.testing.assert_allclose(lightcode.matrix_from_6d(lightcode.rotation_6d(r)), r, atol=1e-12)
+    model = lightcode.base_model()
+    z = np.random.default_rng(5).normal(size=(lightcode.CENTRES, 1))
+    axis = np.array([0.3, -0.5, 0.8]) / np.linalg.norm([0.3, -0.5, 0.8])
+
+    def about(angle):  # Rodrigues
+        k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+        return np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * k @ k
+
+    eps = 1e-4
+    a, b = lightcode.rotation_6d(about(np.pi - eps)), lightcode.rotation_6d(about(-np.pi + eps))
+    assert np.linalg.norm(a - b) < 4 * eps  # +pi and -pi are one rotation, and the 6D input says so
+    out_a, out_b = _sky_from_latent(model.rotate(z, a), 32), _sky_from_latent(model.rotate(z, b), 32)
+    assert np.linalg.norm(out_a - out_b) < 1e-2 * np.linalg.norm(out_a)
+
+
+def test_light_code_matches_the_exact_resample_and_keeps_the_sun():
+    img = datasets._small_equirect("city")  # a training HDRI with a 3e4 sun
+    n = 32
+    code = lightcode.LightCode(img, n)
+    omega = sphere.texel_solid_angle(n)
+    d = sphere.texel_directions(n).astype(np.float64)
+    for seed in (6, 7):
+        r = datasets.random_rotation(np.random.default_rng(seed))
+        exact = envmap.equirect_to_octahedral(img, n, r)
+        light = code.light(r)
+        assert light.dtype == np.float32 and light.shape == (n * n, 3) and np.isfinite(light).all()
+        np.testing.assert_allclose(light.sum(axis=0) * omega, exact.sum(axis=0) * omega, rtol=0.005)  # 0.12% measured (2026-12-13)
+        # the sun lands in the texel the exact resample puts it in
+        assert np.argmax(light[:, 1]) == np.argmax(exact[:, 1])
+        # irradiance of cosine lobes around the sphere (diffuse shading without shadows)
+        normals = datasets.random_unit(np.random.default_rng(seed), 64)
+        cos = np.maximum(0.0, normals @ d.T) * omega
+        e_exact, e_code = cos @ exact, cos @ light
+        assert np.linalg.norm(e_code - e_exact) < 0.005 * np.linalg.norm(e_exact)  # 0.06% and 0.10% measured
+
+
+def test_light_code_of_a_black_or_extreme_environment_stays_finite():
+    n = 16
+    r = datasets.random_rotation(np.random.default_rng(8))
+    assert not lightcode.LightCode(np.zeros((16, 32, 3), np.float32), n).light(r).any()
+    img = np.full((32, 64, 3), 1e-3, np.float32)
+    img[5, 7] = 1e6  # a sun far above the bundled maps' 3.5e4, on a sky at their darkest
+    light = lightcode.LightCode(img, n).light(r)
+    exact = envmap.equirect_to_octahedral(img, n, r)
+    assert np.isfinite(light).all()
+    np.testing.assert_allclose(light.sum(axis=0), exact.sum(axis=0), rtol=0.005)
+    assert np.argmax(light[:, 0]) == np.argmax(exact[:, 0])
+
+
+def test_rotation_file_round_trip_and_clear_errors(tmp_path):
+    model = lightcode.base_model()
+    path = str(tmp_path / "r.safetensors")
+    model.save(path)
+    back = lightcode.RotationModel.load(path)
+    assert back.hash == model.hash
+    with pytest.raises(InputError, match="no rotation network"):
+        lightcode.RotationModel.load(str(tmp_path / "missing.safetensors"))
+    from safetensors.numpy import save_file
+
+    bad = str(tmp_path / "bad.safetensors")
+    save_file({"mixing": np.zeros((2, 2), np.float32)}, bad, metadata={"format": "something-else"})
+    with pytest.raises(InputError, match="not a rotation network"):
+        lightcode.RotationModel.load(bad)
+    tampered = lightcode.RotationModel(model.layers, model.mixing * 1.01, model.info)
+    tampered_path = str(tmp_path / "t.safetensors")
+    tampered.save(tampered_path)
+    with open(tampered_path, "rb") as f:
+        blob = f.read()
+    blob = blob.replace(tampered.hash.encode(), model.hash.encode())  # the weights no longer match the hash
+    with open(tampered_path, "wb") as f:
+        f.write(blob)
+    with pytest.raises(InputError, match="corrupted"):
+        lightcode.RotationModel.load(tampered_path)
+
+
+def test_shipped_rotation_network_is_small_and_says_how_it_was_trained():
+    assert os.path.getsize(lightcode.BASE_PATH) <= 20 * 2 ** 20
+    info = lightcode.base_model().info
+    assert info["hdris"] == list(envmap.TRAINING_HDRIS)  # never the evaluation HDRIs
+    assert info["trained_steps"] >= 1 and info["held_out_kept"] <= info["held_out_start"]
+
+
+def test_rotation_training_is_seeded_keeps_its_best_and_cancels():
+    pytest.importorskip("torch")
+    from nbf_addon import train_rotation
+    from nbf_addon.errors import Cancelled
+
+    skies = train_rotation.Skies(16)
+    a = train_rotation.fit(steps=4, n=16, lr=1e-3, epoch_steps=2, skies=skies)
+    b = train_rotation.fit(steps=4, n=16, lr=1e-3, epoch_steps=2, skies=skies)
+    assert a.hash == b.hash  # the same seed gives the same weights
+    assert a.info["held_out_kept"] <= a.info["held_out_start"]
+    assert a.info["held_out_kept"] == pytest.approx(train_rotation.held_out_error(a, 16, skies=skies), rel=1e-5)
+    with pytest.raises(Cancelled):
+        train_rotation.fit(steps=4, n=16, skies=skies, cancelled=lambda: True)
