@@ -14,6 +14,10 @@ seeded rotations), never on the evaluation HDRIs:
 
     .venv/bin/python benchmarks/neural_eval.py --lights training --epochs 360 --scenes default --out F.json
     .venv/bin/python benchmarks/neural_eval.py --lights training --skip-neural --pca-ranks 192 320 448 640 --out F.json
+
+--network-rotation adds the "rotate the encoded map" path: NEURAL lit by the light latent rotated
+with the shipped rotation network R (lightcode.LightCode), column neural_r, beside neural (the
+rotated map, resampled exactly and then encoded).
 """
 import argparse
 import json
@@ -25,7 +29,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from nbf_addon import bases, bench, envmap, io, neural  # noqa: E402
+from nbf_addon import bases, bench, envmap, io, lightcode, neural  # noqa: E402
 from nbf_addon.bake import BakeJob  # noqa: E402
 from nbf_addon.glossy import GlossyReferenceShader, GlossyTransport  # noqa: E402
 from nbf_addon.shade import ReferenceShader, relative_rmse  # noqa: E402
@@ -61,11 +65,19 @@ def main():
     ap.add_argument("--pca-ranks", type=int, nargs="+", default=[192],
                     help="PCA at these many terms beside NEURAL (the rank NEURAL's decoded span is compared with)")
     ap.add_argument("--skip-neural", action="store_true", help="PCA only: no fit")
+    ap.add_argument("--network-rotation", action="store_true",
+                    help="also shade NEURAL with the light latent rotated by R (column neural_r)")
     ap.add_argument("--out", default="out/bench/neural.json")
     a = ap.parse_args()
     names = envmap.EVALUATION_HDRIS if a.lights == "evaluation" else envmap.TRAINING_HDRIS
-    lights = bench.evaluation_lights(a.direction_res, a.rotations, seed=2022 if a.lights == "evaluation" else 7,
-                                     names=names)
+    seed = 2022 if a.lights == "evaluation" else 7
+    lights = bench.evaluation_lights(a.direction_res, a.rotations, seed=seed, names=names)
+    network_lights = {}
+    if a.network_rotation:
+        codes = {name: lightcode.LightCode(envmap.sanitize(envmap.read_exr(envmap.bundled_hdri(name))).radiance,
+                                           a.direction_res) for name in names}
+        network_lights = {(env, k): codes[env].light(r)
+                          for env, k, r in bench.evaluation_rotations(a.rotations, seed, names)}
     config = neural.FitConfig(epochs=a.epochs, features=a.features)
     if a.hidden is not None:
         config.hidden = config.glossy_hidden = a.hidden
@@ -83,12 +95,15 @@ def main():
             row = {"scene": name, "env": env, "rotation": k}
             if shader is not None:
                 row.update(fit_s=round(fit_s, 1), neural=relative_rmse(scatter(shader.shade(light)), ref))
+                if network_lights:
+                    row["neural_r"] = relative_rmse(scatter(shader.shade(network_lights[(env, k)])), ref)
             for rank, pca in pcas.items():
                 row[f"pca{rank}"] = relative_rmse(scatter(pca.shade(light)), ref)
             rows.append(row)
             print(json.dumps(row), flush=True)
     summary = {"texture_size": a.texture_size, "direction_res": a.direction_res, "epochs": a.epochs,
                "features": a.features, "hidden": a.hidden, "lights": a.lights,
+               "rotation_model": lightcode.base_model().hash if a.network_rotation else None,
                "machine": bench.machine(), "rows": rows}
     io.atomic_write_json(a.out, summary)
     print(f"-> {a.out}")

@@ -75,17 +75,23 @@ def relight_bench(sizes, n: int, env: str = "courtyard") -> list[dict]:
     return rows
 
 
-def evaluation_lights(n: int, rotations: int, seed: int = 2022, names=envmap.EVALUATION_HDRIS) -> list:
-    """(env, k, light) for the evaluation HDRIs at seeded random rotations: measured only, never fitted.
-    `names=envmap.TRAINING_HDRIS` gives the lights that settings may be chosen on."""
+def evaluation_rotations(rotations: int, seed: int = 2022, names=envmap.EVALUATION_HDRIS) -> list:
+    """(env, k, rotation matrix) of `evaluation_lights`, the same seeded draws."""
     from . import datasets
 
     rng = np.random.default_rng(seed)
+    return [(name, k, datasets.random_rotation(rng)) for name in names for k in range(rotations)]
+
+
+def evaluation_lights(n: int, rotations: int, seed: int = 2022, names=envmap.EVALUATION_HDRIS) -> list:
+    """(env, k, light) for the evaluation HDRIs at seeded random rotations: measured only, never fitted.
+    `names=envmap.TRAINING_HDRIS` gives the lights that settings may be chosen on."""
+    images = {}
     lights = []
-    for name in names:
-        img = envmap.sanitize(envmap.read_exr(envmap.bundled_hdri(name))).radiance
-        for k in range(rotations):
-            lights.append((name, k, envmap.equirect_to_octahedral(img, n, datasets.random_rotation(rng))))
+    for name, k, rotation in evaluation_rotations(rotations, seed, names):
+        if name not in images:
+            images[name] = envmap.sanitize(envmap.read_exr(envmap.bundled_hdri(name))).radiance
+        lights.append((name, k, envmap.equirect_to_octahedral(images[name], n, rotation)))
     return lights
 
 
@@ -266,9 +272,11 @@ def methods_table(rows: list[dict]) -> str:
 
 def live_bench(size: int = 256, ns=(32, 64), env: str = "city") -> list[dict]:
     """What a rotation drag costs: the fast rotated light plus a PCA-192 or NEURAL relight, warm
-    medians. The NEURAL model here is fitted for one epoch only: its relight cost (192 + K floats a
-    texel) does not depend on the weights, and its accuracy is measured in the methods tables."""
-    from . import bases
+    medians; and NEURAL's other path, the light latent rotated by the rotation network R
+    (lightcode.LightCode: R, the decode and the sun's splat) in place of the fast rotation. The
+    NEURAL model here is fitted for one epoch only: its relight cost (192 + K floats a texel) does
+    not depend on the weights, and its accuracy is measured in the methods tables."""
+    from . import bases, lightcode
 
     equirect = envmap.sanitize(envmap.read_exr(envmap.bundled_hdri(env))).radiance
     rot = sphere.euler_xyz_matrix((0.4, -0.3, 1.2))
@@ -294,6 +302,10 @@ def live_bench(size: int = 256, ns=(32, 64), env: str = "city") -> list[dict]:
             row["neural_shade_ms"] = median_ms(lambda: nn.shade(light))
             row["neural_total_ms"] = rotate_ms + row["neural_shade_ms"]
             row["neural_cached_floats"] = int(nn.coeffs.shape[1])
+        code = lightcode.LightCode(equirect, n)
+        row["r_rotate_ms"] = median_ms(lambda: code.light(rot))
+        if "neural_shade_ms" in row:
+            row["neural_r_total_ms"] = row["r_rotate_ms"] + row["neural_shade_ms"]
         rows.append(row)
     return rows
 
@@ -483,13 +495,16 @@ def markdown(report: dict) -> str:
     if report.get("live"):
         lines += ["", "## Live rotation (fast rotated light + relight, warm, median of 15)", "",
                   "| texels | directions | rotate ms | PCA-192 shade ms | PCA total ms | NEURAL shade ms | NEURAL total ms "
-                  "| texture ms |",
-                  "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+                  "| R rotate ms | NEURAL total with R ms | texture ms |",
+                  "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
         for r in report["live"]:
             nn = (f"{r['neural_shade_ms']:.1f} | {r['neural_total_ms']:.1f}" if "neural_shade_ms" in r else "— | —")
             texels = f"{r['texture_size']}²" + (f" ({r['texels'] / 1e3:.0f}k)" if r['texture_size'] > 256 else "")
+            with_r = (f"{r['r_rotate_ms']:.1f} | " + (f"{r['neural_r_total_ms']:.1f}" if "neural_r_total_ms" in r else "—")
+                      if "r_rotate_ms" in r else "— | —")
             lines.append(f"| {texels} | {r['direction_res']}² | {r['rotate_ms']:.1f} | "
-                         f"{r['pca192_shade_ms']:.1f} | {r['total_ms']:.1f} | {nn} | {r.get('texture_ms', float('nan')):.1f} |")
+                         f"{r['pca192_shade_ms']:.1f} | {r['total_ms']:.1f} | {nn} | {with_r} | "
+                         f"{r.get('texture_ms', float('nan')):.1f} |")
     if report.get("view_change"):
         v = report["view_change"]
         lines += ["", f"## Full re-shade after a camera move ({v['texture_size']}² glossy texels, {v['direction_res']}² "

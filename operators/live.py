@@ -15,7 +15,8 @@
   when an object is glossy) is kept per scene: when nothing changed, nothing is recomputed.
 
 Interactive updates use envmap.FastRotation (a few ms a rotation, shading within a few percent of the
-exact resample); background runs and renders use the exact resample.
+exact resample); background runs and renders use the exact resample. With NEURAL and Light Rotation
+'Rotate Latent (R)' both use the light latent rotated by the rotation network (lightcode.LightCode).
 Only objects shaded before (their NBF_<object> image exists) are re-shaded.
 """
 from __future__ import annotations
@@ -71,10 +72,39 @@ def light_key(scene):
     # the camera position matters to glossy highlights only: a diffuse scene ignores camera moves
     camera = camera_position(scene) if has_glossy(scene) else None
     budget = int(s.budget) if s.method in BUDGET_METHODS else None  # NEURAL and REFERENCE have no budget
-    return (image_key, tuple(round(float(a), 7) for a in s.rotation), s.method, budget, camera)
+    return (image_key, tuple(round(float(a), 7) for a in s.rotation), s.method, budget, camera,
+            uses_network_rotation(scene))
+
+
+def uses_network_rotation(scene) -> bool:
+    """NEURAL with Light Rotation 'Rotate Latent (R)': the light comes from lightcode.LightCode."""
+    return scene.nbf.method == 'NEURAL' and scene.nbf.light_rotation == 'NETWORK'
+
+
+_CODES: dict = {}  # (image key, n) -> lightcode.LightCode, one environment at a time
+
+
+def light_code(image_key, n: int, equirect):
+    """The environment's light latent for R, kept per image and direction_res. `equirect` is the
+    image's pixels or a function returning them (called only when the code must be built). Touches
+    no bpy data: a worker thread may call it."""
+    from ..nbf_addon import lightcode
+
+    code = _CODES.get((image_key, n))
+    if code is None:
+        pixels = equirect() if callable(equirect) else equirect
+        code = lightcode.LightCode(envmap.sanitize(pixels).radiance, n)
+        for k in [k for k in list(_CODES) if k[0] != image_key]:
+            _CODES.pop(k, None)
+        _CODES[(image_key, n)] = code
+    return code
 
 
 def _fast_light(scene, n: int) -> np.ndarray:
+    if uses_network_rotation(scene):  # R costs about what the fast rotation does, and is what Shade uses
+        image = scene.nbf.env_image
+        code = light_code(image_state(image), n, lambda: extract.environment_equirect(image))
+        return code.light(sphere.euler_xyz_matrix(scene.nbf.rotation))
     image = scene.nbf.env_image
     image_key = image_state(image)
     if any(k[0] != image_key for k in _FAST):
@@ -286,7 +316,7 @@ def on_load(*_args):
     from . import shade
 
     _GENERATION[0] += 1
-    for cache in (_LAST_KEY, _FAST, _CAMERA_SEEN, _PENDING, _BUILDS, shade._BAKES, shade._SHADERS, shade._GLOSSY,
+    for cache in (_LAST_KEY, _FAST, _CODES, _CAMERA_SEEN, _PENDING, _BUILDS, shade._BAKES, shade._SHADERS, shade._GLOSSY,
                   shade._LIGHTS):
         cache.clear()
 

@@ -39,6 +39,13 @@ class NBF_SceneSettings(bpy.types.PropertyGroup):
                                            "(a multiple of 4)")
     method: EnumProperty(name="Method", items=METHODS, default="REFERENCE",
                          description="How baked textures are shaded", update=on_setting_change)
+    light_rotation: EnumProperty(
+        name="Light Rotation", default="RESAMPLE", update=on_setting_change,
+        items=[("RESAMPLE", "Encode Rotated Map", "Resample the environment under the rotation, then project it "
+                                                  "(exact; the default)"),
+               ("NETWORK", "Rotate Latent (R)", "Encode the environment once and rotate its latent with the rotation "
+                                                "network R; its sun turns exactly (NEURAL only)")],
+        description="How NEURAL's light follows the rotation")
     budget: IntProperty(name="Budget", default=192, min=1, max=4096,
                         description="Floats per texel for the compressed methods (the paper's budget is 192)",
                         update=on_setting_change)

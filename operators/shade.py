@@ -254,7 +254,11 @@ def light_plan(scene, n: int):
     image = settings.env_image
     equirect = extract.environment_equirect(image)
     rotation = tuple(round(float(a), 9) for a in settings.rotation)
-    key = (image.name, image.filepath_raw, equirect.shape, zlib.crc32(equirect.tobytes()), rotation)
+    from . import live
+
+    network = live.uses_network_rotation(scene)  # NEURAL's light latent rotated by R (lightcode)
+    image_key = live.image_state(image)
+    key = (image.name, image.filepath_raw, equirect.shape, zlib.crc32(equirect.tobytes()), rotation, network)
     name = image.name
 
     def make():
@@ -262,7 +266,10 @@ def light_plan(scene, n: int):
         notes = []
         if clean.nonfinite:
             notes.append(f"environment '{name}': {clean.nonfinite} NaN/Inf texels treated as black")
-        light = envmap.equirect_to_octahedral(clean.radiance, n, sphere.euler_xyz_matrix(rotation))
+        if network:
+            light = live.light_code(image_key, n, clean.radiance).light(sphere.euler_xyz_matrix(rotation))
+        else:
+            light = envmap.equirect_to_octahedral(clean.radiance, n, sphere.euler_xyz_matrix(rotation))
         return key, light, notes
 
     return key, make

@@ -18,6 +18,8 @@ class NBF_PT_main(bpy.types.Panel):
         col.prop(settings, "method")
         if settings.method not in ('REFERENCE', 'NEURAL'):  # NEURAL's latent is always 192 floats
             col.prop(settings, "budget")
+        if settings.method == 'NEURAL':
+            col.prop(settings, "light_rotation")
         col.prop(settings, "follow_camera")
         col.separator()
         col.prop(settings, "texture_size")

@@ -651,6 +651,11 @@ def test_panel_and_preferences_draw(blender):
     assert {"nbf.bake_neural_basis", "nbf.bake_transport", "nbf.train", "nbf.encode", "nbf.shade"} <= set(ops)
     props = [a[1] for n, a, k in fake.layout.calls if n == "prop"]
     assert {"rotation", "method", "texture_size", "direction_res", "progress", "follow_camera"} <= set(props)
+    assert "light_rotation" not in props  # REFERENCE: the light is always resampled exactly
+    bpy.context.scene.nbf.method = 'NEURAL'
+    fake_neural = type("P", (), {"layout": RecordingLayout()})()
+    panel_cls.draw(fake_neural, bpy.context)
+    assert "light_rotation" in [a[1] for n, a, k in fake_neural.layout.calls if n == "prop"]
     warned = [k.get("text") for n, a, k in fake.layout.calls if n == "label" and k.get("icon") == 'ERROR']
     assert warned == ["first warning", "second warning"]
     prefs = next(c for c in bpy.types.AddonPreferences.__subclasses__() if c.__name__ == "NBF_AddonPreferences")

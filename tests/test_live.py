@@ -93,6 +93,33 @@ def test_method_change_reshades(live_scene):
     assert live.STATS["reshades"] == count + 2
 
 
+def test_the_rotation_network_path_reshades_and_stays_near_the_exact_light(blender):
+    bpy = blender
+    import conftest
+
+    live = conftest.extension_module().operators.live
+    setup_scene(bpy, size=16, n=16, rotation=(0.3, -0.2, 1.1))
+    sc = bpy.context.scene
+    sc.nbf.train_epochs = 3
+    assert bpy.ops.nbf.bake_neural_basis() == {'FINISHED'} and sc.nbf.method == 'NEURAL'
+    exact = pixels(bpy, "NBF_Plane")[:, :3].copy()
+    count = live.STATS["reshades"]
+    sc.nbf.light_rotation = 'NETWORK'  # the light latent, rotated by R: a new light, shaded again
+    assert live.STATS["reshades"] == count + 1
+    via_r = pixels(bpy, "NBF_Plane")[:, :3].copy()
+    assert not np.array_equal(via_r, exact)
+    assert np.sqrt(np.mean((via_r - exact) ** 2) / np.mean(exact ** 2)) < 0.05
+    sc.nbf.rotation = (0.3, -0.2, 2.0)
+    assert live.STATS["reshades"] == count + 2
+    driven = pixels(bpy, "NBF_Plane").copy()
+    assert bpy.ops.nbf.shade() == {'FINISHED'}  # Shade uses R too, and gives what the driver pass gave
+    assert np.allclose(pixels(bpy, "NBF_Plane"), driven, rtol=1e-6, atol=1e-7)
+    sc.nbf.method = 'REFERENCE'  # other methods always take the exact light: the setting is ignored
+    reference = pixels(bpy, "NBF_Plane").copy()
+    sc.nbf.light_rotation = 'RESAMPLE'
+    assert np.array_equal(pixels(bpy, "NBF_Plane"), reference)
+
+
 def test_handlers_are_registered_once_and_removed(live_scene):
     bpy, live = live_scene
     import conftest
