@@ -113,3 +113,25 @@ def write_png(path: str, rgb8: np.ndarray) -> None:
     with atomic_path(path) as tmp:
         with open(tmp, "wb") as f:
             f.write(png)
+
+
+def load_model_file(path: str, what: str, build, remedy: str):
+    """Read a safetensors model: build(metadata, tensors) makes the model and raises InputError for
+    a file of another kind or version. Any other failure, and weights that do not match the stored
+    model_hash, become a one-line InputError naming `what` and the `remedy`."""
+    try:
+        from safetensors import safe_open
+    except ImportError as e:  # pragma: no cover - depends on the install
+        raise InputError("the safetensors module is missing: install it from the NBF preferences") from e
+    try:
+        with safe_open(path, framework="numpy") as f:
+            meta = f.metadata() or {}
+            tensors = {k: f.get_tensor(k) for k in f.keys()}
+        model = build(meta, tensors)
+    except InputError:
+        raise
+    except Exception as e:
+        raise InputError(f"cannot read {what} {os.path.basename(path)}: {e}; {remedy}") from e
+    if meta.get("model_hash") != model.hash:
+        raise InputError(f"{os.path.basename(path)} is corrupted (its weights do not match its hash): {remedy}")
+    return model

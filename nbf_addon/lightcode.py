@@ -207,31 +207,21 @@ class RotationModel:
 
     @classmethod
     def load(cls, path: str = BASE_PATH) -> "RotationModel":
-        try:
-            from safetensors import safe_open
-        except ImportError as e:  # pragma: no cover - depends on the install
-            raise InputError("the safetensors module is missing: install it from the NBF preferences") from e
+        remedy = "train it again with python -m nbf_addon pretrain-rotation (or reinstall the extension)"
         if not os.path.isfile(path):
             raise InputError(f"no rotation network at {path}: reinstall the extension, or train one with "
                              "python -m nbf_addon pretrain-rotation")
-        try:
-            with safe_open(path, framework="numpy") as f:
-                meta = f.metadata() or {}
-                t = {k: f.get_tensor(k) for k in f.keys()}
+
+        def build(meta, t):
             if meta.get("format") != FORMAT or int(meta.get("centres", 0)) != CENTRES \
                     or float(meta.get("kernel_width", 0)) != KERNEL_WIDTH or float(meta.get("cutoff", 0)) != CUTOFF:
                 raise InputError(f"{os.path.basename(path)} is not a rotation network of this version (format "
                                  f"{meta.get('format')!r}, {meta.get('centres', '?')} centres; this version reads "
-                                 f"{FORMAT!r} with {CENTRES}): train it again with python -m nbf_addon pretrain-rotation")
+                                 f"{FORMAT!r} with {CENTRES}): {remedy}")
             layers = [(t[f"g{i}.weight"], t[f"g{i}.bias"]) for i in range(int(meta["layers"]))]
-            model = cls(layers, t["mixing"], json.loads(meta.get("info", "{}")))
-        except InputError:
-            raise
-        except Exception as e:
-            raise InputError(f"cannot read rotation network {os.path.basename(path)}: {e}") from e
-        if meta.get("model_hash") != model.hash:
-            raise InputError(f"{os.path.basename(path)} is corrupted (its weights do not match its hash)")
-        return model
+            return cls(layers, t["mixing"], json.loads(meta.get("info", "{}")))
+
+        return io.load_model_file(path, "rotation network", build, remedy)
 
 
 @functools.lru_cache(maxsize=1)

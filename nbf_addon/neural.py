@@ -142,29 +142,18 @@ class SceneModel:
 
     @classmethod
     def load(cls, path: str) -> "SceneModel":
-        try:
-            from safetensors import safe_open
-        except ImportError as e:  # pragma: no cover - depends on the install
-            raise InputError("the safetensors module is missing: install it from the NBF preferences") from e
         if not os.path.isfile(path):
             raise InputError(f"no neural model at {path}: run Train first")
-        try:
-            with safe_open(path, framework="numpy") as f:
-                meta = f.metadata() or {}
-                if meta.get("format") != FORMAT:
-                    raise InputError(f"{os.path.basename(path)} is not an NBF scene model "
-                                     f"(format {meta.get('format')!r}, this version reads {FORMAT!r}): train again")
-                t = {k: f.get_tensor(k) for k in f.keys()}
+
+        def build(meta, t):
+            if meta.get("format") != FORMAT:
+                raise InputError(f"{os.path.basename(path)} is not an NBF scene model "
+                                 f"(format {meta.get('format')!r}, this version reads {FORMAT!r}): train again")
             layers = [(t[f"layer{i}.weight"], t[f"layer{i}.bias"]) for i in range(int(meta["layers"]))]
-            model = cls(int(meta["direction_res"]), meta["kind"], t["basis"], t["zscale"], layers, t["phi"],
-                        float(meta["w0"]), meta.get("source_hash", ""), json.loads(meta.get("info", "{}")))
-        except InputError:
-            raise
-        except Exception as e:
-            raise InputError(f"cannot read neural model {os.path.basename(path)}: {e}; train again") from e
-        if meta.get("model_hash") != model.hash:
-            raise InputError(f"{os.path.basename(path)} is corrupted (its weights do not match its hash): train again")
-        return model
+            return cls(int(meta["direction_res"]), meta["kind"], t["basis"], t["zscale"], layers, t["phi"],
+                       float(meta["w0"]), meta.get("source_hash", ""), json.loads(meta.get("info", "{}")))
+
+        return io.load_model_file(path, "neural model", build, "train again")
 
 
 # ---------------------------------------------------------------- shading (numpy)
