@@ -3,26 +3,30 @@
 The light is split once per environment (`split`):
 - the **sun**: what the brightest pixels hold above a threshold (4 times the map's mean luminance,
   raised so at most 1% of the pixels take part). It is kept as a list of sub-pixel directions and
-  energies, and a rotation turns those directions exactly: a latent of 192 floats cannot place a
-  3.5e4 point light to a texel, and a texel off moves every sharp shadow.
+  energies, and a rotation turns those directions exactly: a latent of a few hundred floats cannot
+  place a 3.5e4 point light to a texel, and a texel off moves every sharp shadow.
 - the **sky**: everything else, each pixel at most that threshold. Each colour of it becomes a
-  3 x 8 x 8 latent z (192 floats) of a radial basis function network: sky(d) = s sum_j k(d.c_j) z_j,
-  with 192 Fibonacci centres c_j, a Gaussian kernel k(t) = exp(kappa (t - 1)), and s the sky's
-  mean kept outside the latent. The encoder is the least-squares fit of z to the octahedral sky
-  (a fixed linear map per direction_res). The decoder works at any direction_res.
+  latent z of CENTRES (768) floats, the weights of a radial basis function network:
+  sky(d) = s sum_j k(d.c_j) z_j, with 768 Fibonacci centres c_j, a Gaussian kernel
+  k(t) = exp(kappa (t - 1)), and s the sky's mean kept outside the latent. The light is one map a
+  scene, so its latent costs no per-texel storage; 192 centres (the texel latent's size) blur the
+  sky to about 15 degrees, which glossy lobes see (docs/neural-status.md). The encoder is the
+  least-squares fit of z to the octahedral sky (a fixed linear map per direction_res). The decoder
+  works at any direction_res.
 
 **R** takes a latent and a rotation in the continuous 6D form of Zhou et al. 2019 and returns the
 rotated latent: z' = P F(Q) z, where F(Q)_ij = f(angle(c_i, Q^T c_j)) is a learned kernel of the
 angle between centre i and the rotated centre j (a continuous convolution on the sphere), and P a
-learned 192 x 192 mixing layer. f is h(angle) (1 + g(angle)), h the Gaussian of twice k's variance
+learned 768 x 768 mixing layer. f is h(angle) (1 + g(angle)), h the Gaussian of twice k's variance
 and g a small MLP whose last layer starts at zero, and P starts at the inverse of h(c_i . c_j).
 Before training, R is then the least-squares re-projection of the rotated RBF field onto the fixed
 centres (K^+ K_Q z, in Gram form: the correlation of two Gaussians is a Gaussian of twice the
-variance), and training (`train_rotation.fit`, on the training HDRIs' skies only) starts there. R is linear in the latent, as a rotation is,
-and depends on the rotation only through angles: nothing in it can favour an orientation.
+variance), and training (`train_rotation.fit`, on the training HDRIs' skies only) starts there.
+R is linear in the latent, as a rotation is, and depends on the rotation only through angles:
+nothing in it can favour an orientation.
 
 Inference is numpy (the UI process never imports torch): f is tabulated once, so a rotation costs
-one 192 x 192 kernel lookup, two small products, the decode and the sun's splat.
+one 768 x 768 kernel lookup, two small products, the decode and the sun's splat.
 """
 from __future__ import annotations
 
@@ -87,9 +91,27 @@ def decoder_matrix(n: int) -> np.ndarray:
 
 
 @functools.lru_cache(maxsize=8)
+def _gram(n: int) -> np.ndarray:
+    """K^T K (CENTRES, CENTRES) float64 at n^2 directions, with a 1e-12 ridge (below 768 texels,
+    at 16^2, the fit is underdetermined and the ridge picks the small solution)."""
+    k = decoder_matrix(n).astype(np.float64)
+    gram = k.T @ k
+    gram[np.diag_indices_from(gram)] += 1e-12 * np.trace(gram) / len(gram)
+    gram.setflags(write=False)
+    return gram
+
+
+def encode(sky: np.ndarray, n: int) -> np.ndarray:
+    """(n^2, c) octahedral maps -> their (CENTRES, c) least-squares latents, by the normal
+    equations (0.1 s at 64^2 the first time, for K^T K; then a 768^2 solve)."""
+    k = decoder_matrix(n).astype(np.float64)
+    return np.linalg.solve(_gram(n), k.T @ np.asarray(sky, np.float64))
+
+
+@functools.lru_cache(maxsize=4)
 def encoder_matrix(n: int) -> np.ndarray:
-    """(CENTRES, n^2) float64: the least-squares latent of an octahedral sky, K^+."""
-    e = np.linalg.pinv(decoder_matrix(n).astype(np.float64), rcond=1e-6)
+    """(CENTRES, n^2) float64, the encoder as one matrix, (K^T K)^-1 K^T (training uses it)."""
+    e = np.linalg.solve(_gram(n), decoder_matrix(n).astype(np.float64).T)
     e.setflags(write=False)
     return e
 
@@ -265,7 +287,7 @@ class LightCode:
         sky, sun = split(equirect)
         oct_sky = envmap.equirect_to_octahedral(sky, n).astype(np.float64)
         self.scale = np.maximum(oct_sky.mean(axis=0), 1e-30)  # (3,), kept outside the latent
-        self.latent = encoder_matrix(n) @ (oct_sky / self.scale)  # (CENTRES, 3)
+        self.latent = encode(oct_sky / self.scale, n)  # (CENTRES, 3)
         # the sun's sub-pixels, as equirect_to_octahedral splits pixels (its default supersampling)
         h, w = sun.shape[:2]
         texel_angle = math.sqrt(sphere.texel_solid_angle(n))

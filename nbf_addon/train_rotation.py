@@ -23,10 +23,12 @@ from .errors import Cancelled
 
 
 class Skies:
-    """The training skies as 128^2 octahedral maps (one per HDRI), rotated by gathers."""
+    """The training skies as (oversample n)^2 octahedral maps (one per HDRI), rotated by gathers.
+    Only training HDRIs are accepted (datasets.training_equirect refuses the others)."""
 
     def __init__(self, n: int = 64, oversample: int = 4, names=envmap.TRAINING_HDRIS):
         self.n = n
+        self.names = list(names)
         self.fine_n = n * oversample
         self.maps = []
         for name in names:
@@ -113,7 +115,7 @@ def _batch(skies: Skies, rng, rotations: int, per_rotation: int):
 
 def relative_error(net: TorchR, batch, n: int) -> torch.Tensor:
     """R's error against encoding the rotated sky directly: |K (P F(Q) z - K^+ S_Q)|^2 / |K K^+ S_Q|^2,
-    the part of the error that R adds (what the sky loses to 192 centres either way is not R's)."""
+    the part of the error that R adds (what the sky loses to the centres either way is not R's)."""
     dec = torch.from_numpy(np.array(lightcode.decoder_matrix(n)))
     enc = torch.from_numpy(lightcode.encoder_matrix(n).astype(np.float32))
     num = 0.0
@@ -176,7 +178,7 @@ def fit(steps: int = 1500, n: int = 64, seed: int = 0, lr: float = 1e-4, rotatio
     model.info = {"trained_steps": steps, "kept_step": kept_step, "seed": seed, "lr": lr, "n": n,
                   "train_mixing": train_mixing, "seconds": round(time.perf_counter() - t0, 1),
                   "held_out_start": start_error, "held_out_end": end_error, "held_out_kept": held,
-                  "hdris": list(envmap.TRAINING_HDRIS), "history": history}
+                  "hdris": skies.names, "history": history}
     return model
 
 

@@ -84,26 +84,34 @@ def uses_network_rotation(scene) -> bool:
 _CODES: dict = {}  # (image key, n) -> lightcode.LightCode, one environment at a time
 
 
-def light_code(image_key, n: int, equirect):
-    """The environment's light latent for R, kept per image and direction_res. `equirect` is the
-    image's pixels or a function returning them (called only when the code must be built). Touches
-    no bpy data: a worker thread may call it."""
+def light_code(image_key, n: int, equirect, content, generation=None):
+    """The environment's light latent for R, kept per image and direction_res. `content` identifies
+    the pixels `equirect` (shade.image_content_key): a cached code of other pixels (the image was
+    edited in place) is rebuilt. A worker thread may call this (it touches no bpy data); it passes
+    the `generation` of its plan, and a code built before a file load is not kept."""
     from ..nbf_addon import lightcode
 
     code = _CODES.get((image_key, n))
-    if code is None:
-        pixels = equirect() if callable(equirect) else equirect
-        code = lightcode.LightCode(envmap.sanitize(pixels).radiance, n)
-        for k in [k for k in list(_CODES) if k[0] != image_key]:
-            _CODES.pop(k, None)
-        _CODES[(image_key, n)] = code
+    if code is None or getattr(code, "content", None) != content:
+        code = lightcode.LightCode(envmap.sanitize(equirect).radiance, n)
+        code.content = content
+        if generation is None or generation == _GENERATION[0]:
+            for k in [k for k in list(_CODES) if k[0] != image_key]:
+                _CODES.pop(k, None)
+            _CODES[(image_key, n)] = code
     return code
 
 
 def _fast_light(scene, n: int) -> np.ndarray:
     if uses_network_rotation(scene):  # R costs about what the fast rotation does, and is what Shade uses
         image = scene.nbf.env_image
-        code = light_code(image_state(image), n, lambda: extract.environment_equirect(image))
+        image_key = image_state(image)
+        code = _CODES.get((image_key, n))  # cached: a drag reads no pixels (the settled pass checks them)
+        if code is None:
+            from .shade import image_content_key
+
+            pixels = extract.environment_equirect(image)
+            code = light_code(image_key, n, pixels, image_content_key(image.name, image.filepath_raw, pixels))
         return code.light(sphere.euler_xyz_matrix(scene.nbf.rotation))
     image = scene.nbf.env_image
     image_key = image_state(image)

@@ -246,6 +246,12 @@ def light_map(scene, n: int) -> tuple[np.ndarray, list[str]]:
     return entry[1], entry[2]
 
 
+def image_content_key(name: str, filepath: str, equirect: np.ndarray) -> tuple:
+    """What identifies an environment's pixels exactly (a crc of them): an image painted or edited
+    in place keeps its name, size and file but gets a new key."""
+    return (name, filepath, equirect.shape, zlib.crc32(np.ascontiguousarray(equirect).tobytes()))
+
+
 def light_plan(scene, n: int):
     """(key, make) of light_map(scene, n): the image's pixels are read now, and make() resamples
     them into the cache entry (key, light, notes), touching no bpy data (a worker thread may run
@@ -258,8 +264,10 @@ def light_plan(scene, n: int):
 
     network = live.uses_network_rotation(scene)  # NEURAL's light latent rotated by R (lightcode)
     image_key = live.image_state(image)
-    key = (image.name, image.filepath_raw, equirect.shape, zlib.crc32(equirect.tobytes()), rotation, network)
+    content = image_content_key(image.name, image.filepath_raw, equirect)
+    key = content + (rotation, network)
     name = image.name
+    generation = live._GENERATION[0]
 
     def make():
         clean = envmap.sanitize(equirect)
@@ -267,7 +275,8 @@ def light_plan(scene, n: int):
         if clean.nonfinite:
             notes.append(f"environment '{name}': {clean.nonfinite} NaN/Inf texels treated as black")
         if network:
-            light = live.light_code(image_key, n, clean.radiance).light(sphere.euler_xyz_matrix(rotation))
+            code = live.light_code(image_key, n, equirect, content, generation)
+            light = code.light(sphere.euler_xyz_matrix(rotation))
         else:
             light = envmap.equirect_to_octahedral(clean.radiance, n, sphere.euler_xyz_matrix(rotation))
         return key, light, notes

@@ -96,13 +96,14 @@ def test_train_encode_shade_neural(tmp_path):
     assert r.returncode == 0 and json.loads(r.stdout.splitlines()[0])["skipped"]
     r = run("encode", bake, "--model", model, "--out", latents)
     assert r.returncode == 0, r.stderr
-    r = run("shade", bake, "--method", "NEURAL", "--model", model, "--latents", latents, "--out", str(tmp_path))
+    r = run("shade", bake, "--method", "NEURAL", "--model", model, "--latents", latents, "--rotation", "0.3", "-1.1",
+            "2.0", "--out", str(tmp_path))
     assert r.returncode == 0 and "NEURAL" in r.stdout, r.stderr
     from nbf_addon import envmap
 
     exact = envmap.read_exr(str(tmp_path / "Plane_shaded.exr"))
     r = run("shade", bake, "--method", "NEURAL", "--model", model, "--latents", latents, "--light-rotation",
-            "network", "--rotation", "0", "0", "0", "--out", str(tmp_path))
+            "network", "--rotation", "0.3", "-1.1", "2.0", "--out", str(tmp_path))
     assert r.returncode == 0, r.stderr
     via_r = envmap.read_exr(str(tmp_path / "Plane_shaded.exr"))
     assert not np.array_equal(via_r, exact)  # the light latent through R: another light, near the exact one

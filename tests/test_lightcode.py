@@ -19,7 +19,9 @@ def test_split_keeps_the_map_and_bounds_the_sky():
     np.testing.assert_allclose(sky + sun, img, rtol=1e-6)
     assert sun[10, 20].sum() > 0.98 * 3 * 3.5e4 and np.count_nonzero(sun.sum(axis=2)) == 1
     lum = sky @ lightcode.LUMINANCE
-    assert lum.max() < 0.02 * 3.5e4  # the sky keeps what is at most 16x the mean luminance
+    assert lum.max() < 0.02 * 3.5e4
+    # the sun's pixel is clamped to the threshold, and every other sky pixel is below it
+    assert lum[10, 20] == pytest.approx(lum.max(), rel=1e-5) and np.delete(lum.ravel(), 10 * 64 + 20).max() < lum.max()
     uniform = np.full((16, 32, 3), 2.0, np.float32)
     assert not lightcode.split(uniform)[1].any()  # nothing stands out: no sun
     assert not lightcode.split(np.zeros((8, 16, 3), np.float32))[1].any()  # a black map is all sky, and finite
@@ -27,8 +29,8 @@ def test_split_keeps_the_map_and_bounds_the_sky():
 
 def test_encoder_recovers_a_latent_its_decoder_made():
     z = np.random.default_rng(1).normal(size=(lightcode.CENTRES, 3))
-    back = lightcode.encoder_matrix(64) @ _sky_from_latent(z, 64)
-    np.testing.assert_allclose(back, z, atol=1e-4 * np.abs(z).max())
+    np.testing.assert_allclose(lightcode.encode(_sky_from_latent(z, 64), 64), z, atol=1e-6 * np.abs(z).max())
+    np.testing.assert_allclose(lightcode.encoder_matrix(32) @ _sky_from_latent(z, 32), z, atol=1e-6 * np.abs(z).max())
 
 
 def test_rotation_network_is_the_identity_at_no_rotation_and_follows_a_rotated_field():
@@ -129,7 +131,7 @@ def test_rotation_file_round_trip_and_clear_errors(tmp_path):
 def test_shipped_rotation_network_is_small_and_says_how_it_was_trained():
     assert os.path.getsize(lightcode.BASE_PATH) <= 20 * 2 ** 20
     info = lightcode.base_model().info
-    assert info["hdris"] == list(envmap.TRAINING_HDRIS)  # never the evaluation HDRIs
+    assert info["hdris"] == list(envmap.TRAINING_HDRIS)  # what its skies were made of: never the evaluation HDRIs
     assert info["trained_steps"] >= 1 and info["held_out_kept"] <= info["held_out_start"]
 
 
@@ -138,10 +140,13 @@ def test_rotation_training_is_seeded_keeps_its_best_and_cancels():
     from nbf_addon import train_rotation
     from nbf_addon.errors import Cancelled
 
-    skies = train_rotation.Skies(16)
+    with pytest.raises(InputError, match="evaluation only"):
+        train_rotation.Skies(16, names=("city", "sunset"))
+    skies = train_rotation.Skies(16, names=("city", "studio"))
     a = train_rotation.fit(steps=4, n=16, lr=1e-3, epoch_steps=2, skies=skies)
     b = train_rotation.fit(steps=4, n=16, lr=1e-3, epoch_steps=2, skies=skies)
     assert a.hash == b.hash  # the same seed gives the same weights
+    assert a.info["hdris"] == ["city", "studio"]
     assert a.info["held_out_kept"] <= a.info["held_out_start"]
     assert a.info["held_out_kept"] == pytest.approx(train_rotation.held_out_error(a, 16, skies=skies), rel=1e-5)
     with pytest.raises(Cancelled):

@@ -114,10 +114,44 @@ def test_the_rotation_network_path_reshades_and_stays_near_the_exact_light(blend
     driven = pixels(bpy, "NBF_Plane").copy()
     assert bpy.ops.nbf.shade() == {'FINISHED'}  # Shade uses R too, and gives what the driver pass gave
     assert np.allclose(pixels(bpy, "NBF_Plane"), driven, rtol=1e-6, atol=1e-7)
-    sc.nbf.method = 'REFERENCE'  # other methods always take the exact light: the setting is ignored
+    # an environment edited in place (same name, size and file) is encoded again: R is linear and
+    # the sun threshold scales with the map, so twice the pixels shade twice as bright
+    env = sc.nbf.env_image
+    px = np.empty(env.size[0] * env.size[1] * env.channels, np.float32)
+    env.pixels.foreach_get(px)
+    px[np.arange(len(px)) % env.channels < 3] *= 2.0
+    env.pixels.foreach_set(px)
+    assert bpy.ops.nbf.shade() == {'FINISHED'}
+    np.testing.assert_allclose(pixels(bpy, "NBF_Plane")[:, :3], 2.0 * driven[:, :3], rtol=1e-3, atol=1e-6)
+    px[np.arange(len(px)) % env.channels < 3] *= 0.5
+    env.pixels.foreach_set(px)
+    assert bpy.ops.nbf.shade() == {'FINISHED'}
+    # other methods always take the exact light: the setting is ignored
+    sc.nbf.method = 'REFERENCE'
     reference = pixels(bpy, "NBF_Plane").copy()
     sc.nbf.light_rotation = 'RESAMPLE'
-    assert np.array_equal(pixels(bpy, "NBF_Plane"), reference)
+    live.forget(sc)
+    assert bpy.ops.nbf.shade() == {'FINISHED'}
+    assert np.allclose(pixels(bpy, "NBF_Plane"), reference, rtol=1e-6, atol=1e-7)
+
+
+def test_the_rotation_network_path_in_the_viewport_gives_what_shade_gives(blender, viewport):
+    bpy = blender
+    live = viewport
+    setup_scene(bpy, size=16, n=16)
+    sc = bpy.context.scene
+    sc.nbf.train_epochs = 3
+    assert bpy.ops.nbf.bake_neural_basis() == {'FINISHED'}
+    sc.nbf.light_rotation = 'NETWORK'
+    sc.nbf.rotation = (0.1, 0.4, -2.0)  # a drag: the interactive light is R's too
+    dragged = pixels(bpy, "NBF_Plane").copy()
+    assert _settle(live, sc) is None  # the settled pass builds R's light in the worker, from the same code
+    settled = pixels(bpy, "NBF_Plane").copy()
+    # the same light but for the rotation's rounding in the exact pass's key (a sun sub-pixel may
+    # land in the next texel)
+    assert np.allclose(settled, dragged, rtol=1e-3, atol=1e-6)
+    assert bpy.ops.nbf.shade() == {'FINISHED'}
+    assert np.allclose(pixels(bpy, "NBF_Plane"), settled, rtol=1e-6, atol=1e-7)
 
 
 def test_handlers_are_registered_once_and_removed(live_scene):
