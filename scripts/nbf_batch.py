@@ -6,6 +6,7 @@ Runs "Bake Neural Basis" on the named objects (every visible mesh occludes): bak
 and shade with NEURAL under the environment and rotation, skipping what did not change; or, with
 --method REFERENCE/PCA/SH/HAAR/SG, bakes and shades with that method. Writes DIR/NBF_<object>.exr
 and DIR/summary.json (with the one-click summary: what ran, what was skipped, timings).
+--light-rotation network lights NEURAL through the rotation network R (lightcode).
 Exit code 0 on success, 2 on bad input with a one-line message. Needs the NBF extension enabled.
 """
 import argparse
@@ -29,6 +30,9 @@ def parse(argv):
     ap.add_argument("--direction-res", type=int, default=None)
     ap.add_argument("--method", default="NEURAL", choices=("NEURAL", "REFERENCE", "PCA", "SH", "HAAR", "SG"))
     ap.add_argument("--epochs", type=int, default=None, help="NEURAL: training epochs (default: the scene's)")
+    ap.add_argument("--light-rotation", choices=("resample", "network"), default=None,
+                    help="NEURAL: encode the rotated environment (resample) or rotate its latent with the "
+                         "rotation network R (network); default: the scene's setting")
     return ap.parse_args(argv)
 
 
@@ -83,6 +87,10 @@ def run(argv) -> int:
         scene.nbf.direction_res = a.direction_res
     if a.epochs is not None:
         scene.nbf.train_epochs = a.epochs
+    if a.light_rotation is not None:
+        if a.method != "NEURAL":
+            return fail("--light-rotation rotates NEURAL's light latent: use it with --method NEURAL")
+        scene.nbf.light_rotation = a.light_rotation.upper()
     for o in scene.objects:
         o.select_set(o.name in a.objects)
     bpy.context.view_layer.objects.active = bpy.data.objects[a.objects[0]]
@@ -114,7 +122,8 @@ def run(argv) -> int:
             os.replace(tmp, final)
         summary = os.path.join(a.out, "summary.json")
         record = {"objects": a.objects, "env": a.env, "rotation": list(scene.nbf.rotation),
-                  "method": scene.nbf.method, "timings_s": timings, "report": scene.nbf.last_report}
+                  "method": scene.nbf.method, "light_rotation": scene.nbf.light_rotation, "timings_s": timings,
+                  "report": scene.nbf.last_report}
         one_click = scene.nbf.last_report.rsplit("summary: ", 1)[-1]  # Bake Neural Basis names its summary
         if a.method == "NEURAL" and os.path.isfile(one_click):
             with open(one_click) as f:

@@ -768,6 +768,16 @@ def test_batch_script_bakes_shades_and_reports_bad_input(blender, tmp_path, caps
 
     summary = json.loads((out / "summary.json").read_text())
     assert summary["method"] == "NEURAL" and summary["bake_neural_basis"]["steps"]["bake"]["baked"] == ["Plane"]
+    assert summary["light_rotation"] == "RESAMPLE"
+    exact = envmap.read_exr(str(out / "NBF_Plane.exr"))
+    assert batch.run(["--objects", "Plane", "--env", env, "--out", str(out), "--texture-size", "8",
+                      "--direction-res", "8", "--epochs", "2", "--light-rotation", "network"]) == 0
+    assert json.loads((out / "summary.json").read_text())["light_rotation"] == "NETWORK"
+    via_r = envmap.read_exr(str(out / "NBF_Plane.exr"))
+    assert not np.array_equal(via_r, exact) and np.abs(via_r - exact).mean() < 0.1 * np.abs(exact).mean()
+    assert batch.run(["--objects", "Plane", "--env", env, "--out", str(out), "--method", "PCA",
+                      "--light-rotation", "network"]) == 2
+    bpy.context.scene.nbf.light_rotation = 'RESAMPLE'
     assert batch.run(["--objects", "Plane", "--env", env, "--out", str(out), "--method", "PCA"]) == 0
     assert batch.run(["--objects", "Nope", "--env", env, "--out", str(out)]) == 2
     assert batch.run(["--objects", "Plane", "--env", str(tmp_path / "x.exr"), "--out", str(out)]) == 2
