@@ -433,7 +433,7 @@ def parser() -> argparse.ArgumentParser:
                                                  "HDRIs only); the shipped one is nbf_addon/data/rotation_base.safetensors")
     r.add_argument("--steps", type=int, default=1000)
     r.add_argument("--seed", type=int, default=0)
-    r.add_argument("--lr", type=float, default=1e-4)
+    r.add_argument("--lr", type=float, default=1e-5)
     r.add_argument("--kernel-only", action="store_true", help="train the kernel g only, not the mixing layer P")
     r.add_argument("--json", action="store_true", help="progress as JSON lines on stdout")
     r.add_argument("--out", default="out/train/rotation.safetensors", help="the model file")

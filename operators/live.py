@@ -103,7 +103,7 @@ def light_code(image_key, n: int, equirect, content, generation=None):
 
 
 def _fast_light(scene, n: int) -> np.ndarray:
-    if uses_network_rotation(scene):  # R costs about what the fast rotation does, and is what Shade uses
+    if uses_network_rotation(scene):  # a few ms more than the fast rotation, and the same light Shade gives
         image = scene.nbf.env_image
         image_key = image_state(image)
         code = _CODES.get((image_key, n))  # cached: a drag reads no pixels (the settled pass checks them)

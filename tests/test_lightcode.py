@@ -151,3 +151,19 @@ def test_rotation_training_is_seeded_keeps_its_best_and_cancels():
     assert a.info["held_out_kept"] == pytest.approx(train_rotation.held_out_error(a, 16, skies=skies), rel=1e-5)
     with pytest.raises(Cancelled):
         train_rotation.fit(steps=4, n=16, skies=skies, cancelled=lambda: True)
+
+
+def test_rotation_training_learns_a_distorted_kernel_back():
+    pytest.importorskip("torch")
+    from nbf_addon import train_rotation
+
+    skies = train_rotation.Skies(16, names=("courtyard",))
+    start = lightcode.RotationModel.initial()
+    w, b = start.layers[-1]
+    start.layers[-1] = (w, b + 0.3)  # the kernel 30% too strong everywhere
+    distorted = train_rotation.held_out_error(start, 16, skies=skies)
+    # 0.116 against 0.029 measured (the held-out error relative to encoding the rotated sky)
+    assert distorted > 2.5 * train_rotation.held_out_error(lightcode.RotationModel.initial(), 16, skies=skies)
+    trained = train_rotation.fit(steps=20, n=16, lr=2e-2, epoch_steps=5, rotations=2, per_rotation=4, skies=skies,
+                                 train_mixing=False, start=start)
+    assert trained.info["held_out_kept"] < distorted / 2.5  # 0.032 after 20 steps: 3.6x lower
