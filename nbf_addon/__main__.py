@@ -329,8 +329,9 @@ def cmd_pretrain_rotation(a) -> int:
     except ImportError as e:
         raise InputError(f"training needs torch and safetensors ({e.name} is missing): in Blender, Install Missing "
                          "Modules in the NBF preferences; from a shell, make setup") from e
-    if a.steps < 1:
-        raise InputError(f"--steps {a.steps}: train at least one step")
+    if a.steps < 1 or a.skies_per_rotation < 1:
+        raise InputError(f"--steps {a.steps}, --skies-per-rotation {a.skies_per_rotation}: train at least one "
+                         "step on at least one sky")
     if a.json:
         def report(d):
             print(json.dumps(d), flush=True)
@@ -342,7 +343,7 @@ def cmd_pretrain_rotation(a) -> int:
             update(d["fraction"])
     try:
         model = train_rotation.fit(steps=a.steps, seed=a.seed, lr=a.lr, progress=report,
-                                   train_mixing=not a.kernel_only)
+                                   train_mixing=not a.kernel_only, per_rotation=a.skies_per_rotation)
     except FloatingPointError as e:
         raise InputError(str(e)) from e
     finally:
@@ -433,7 +434,8 @@ def parser() -> argparse.ArgumentParser:
                                                  "HDRIs only); the shipped one is nbf_addon/data/rotation_base.safetensors")
     r.add_argument("--steps", type=int, default=1000)
     r.add_argument("--seed", type=int, default=0)
-    r.add_argument("--lr", type=float, default=1e-5)
+    r.add_argument("--lr", type=float, default=1e-4)
+    r.add_argument("--skies-per-rotation", type=int, default=4, help="skies rotated by each of a step's 4 rotations")
     r.add_argument("--kernel-only", action="store_true", help="train the kernel g only, not the mixing layer P")
     r.add_argument("--json", action="store_true", help="progress as JSON lines on stdout")
     r.add_argument("--out", default="out/train/rotation.safetensors", help="the model file")

@@ -8,11 +8,10 @@ random longitude crops and random mixtures of two rotated skies so that R sees m
 skies. A sample is a sky S at 64^2 directions (each texel the mean of 4 x 4 lookups of a 256^2 map)
 and its rotation S(Q d); the loss is the relative squared error of the decoded rotated latent,
 K P F(Q) K^+ S, against the encoding of the rotated sky itself, K K^+ S(Q d): what R adds to
-the error of encoding the rotated map directly. Adam, betas (0.5, 0.999), x0.95 every 20 epochs
-of 50 steps, as the supplement says, but lr 1e-5 and 16 skies per rotation (4 rotations a step):
-R starts at the least-squares re-projection, and at the supplement's lr 1e-4 with 4 skies a
-rotation the noisy steps never went below the start (docs/neural-status.md). Seeded: two runs
-give the same weights.
+the error of encoding the rotated map directly. Adam, betas (0.5, 0.999), lr 1e-4, x0.95 every
+20 epochs of 50 steps (the supplement's settings), 4 rotations of 4 skies a step. R starts at the
+least-squares re-projection, and training barely moves it (docs/neural-status.md). Seeded: two
+runs give the same weights.
 """
 from __future__ import annotations
 
@@ -132,7 +131,7 @@ def relative_error(net: TorchR, batch, n: int) -> torch.Tensor:
     return num / den
 
 
-def fit(steps: int = 1500, n: int = 64, seed: int = 0, lr: float = 1e-5, rotations: int = 4, per_rotation: int = 16,
+def fit(steps: int = 1500, n: int = 64, seed: int = 0, lr: float = 1e-4, rotations: int = 4, per_rotation: int = 4,
         epoch_steps: int = 50, decay_epochs: int = 20, decay: float = 0.95, progress=None, cancelled=None,
         skies: Skies | None = None, train_mixing: bool = True,
         start: lightcode.RotationModel | None = None) -> lightcode.RotationModel:
