@@ -65,6 +65,23 @@ def read_exr(path: str) -> np.ndarray:
         raise InputError(f"cannot read {os.path.basename(path)} as OpenEXR: {e}") from e
 
 
+def row_solid_angles(rows: int, cols: int) -> np.ndarray:
+    """(rows,) float64: the exact solid angle of one pixel in each row of a rows x cols equirect map,
+    (2 pi / cols) (sin(lat_top) - sin(lat_bottom))."""
+    lat_edges = np.pi * (0.5 - np.arange(rows + 1) / rows)
+    return (2.0 * np.pi / cols) * (np.sin(lat_edges[:-1]) - np.sin(lat_edges[1:]))
+
+
+def default_supersample(height: int, n: int) -> int:
+    """Sub-pixels a side per equirect pixel when resampling a map `height` rows high to n x n.
+
+    Each sub-pixel lands whole in one texel, so a texel's area is quantised by the sub-pixel
+    grid: aim for 16 sub-pixels across a texel (about 1-2% per-texel error on smooth maps, none
+    on the integral), at 2x2 to 4x4 per pixel to bound the cost."""
+    texel_angle = np.sqrt(sphere.texel_solid_angle(n))
+    return int(np.clip(np.ceil(16.0 * (np.pi / height) / texel_angle), 2, 4))
+
+
 def equirect_to_octahedral(equirect, n: int, rotation_matrix=None, supersample: int | None = None) -> np.ndarray:
     """Resample an equirect map to an n x n octahedral map of radiance, (n*n, 3) float32.
 
@@ -73,18 +90,10 @@ def equirect_to_octahedral(equirect, n: int, rotation_matrix=None, supersample: 
     """
     a = np.asarray(equirect, dtype=np.float32)
     h, w = a.shape[:2]
-    if supersample is None:
-        # Each sub-pixel lands whole in one texel, so a texel's area is quantised by the sub-pixel
-        # grid: aim for 16 sub-pixels across a texel (about 1-2% per-texel error on smooth maps,
-        # none on the integral), at 2x2 to 4x4 per pixel to bound the cost.
-        texel_angle = np.sqrt(sphere.texel_solid_angle(n))
-        supersample = int(np.clip(np.ceil(16.0 * (np.pi / h) / texel_angle), 2, 4))
-    s = supersample
+    s = default_supersample(h, n) if supersample is None else supersample
     rows = h * s
     cols = w * s
-    # exact solid angle of a sub-pixel row: (2 pi / cols) * (sin(lat_top) - sin(lat_bottom))
-    lat_edges = np.pi * (0.5 - np.arange(rows + 1) / rows)
-    row_omega = (2.0 * np.pi / cols) * (np.sin(lat_edges[:-1]) - np.sin(lat_edges[1:]))
+    row_omega = row_solid_angles(rows, cols)  # of one sub-pixel
     u = (np.arange(cols) + 0.5) / cols
     v = 1.0 - (np.arange(rows) + 0.5) / rows
     out = np.zeros((n * n, 3), dtype=np.float64)
@@ -113,8 +122,7 @@ def equirect_integral(equirect) -> np.ndarray:
     """sum over pixels of L * dOmega, (3,) float64: what a resampled map must preserve."""
     a = np.asarray(equirect, dtype=np.float64)
     h, w = a.shape[:2]
-    lat_edges = np.pi * (0.5 - np.arange(h + 1) / h)
-    omega = (2.0 * np.pi / w) * (np.sin(lat_edges[:-1]) - np.sin(lat_edges[1:]))
+    omega = row_solid_angles(h, w)
     return np.einsum("hwc,h->c", a[..., :3], omega)
 
 

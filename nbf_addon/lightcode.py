@@ -162,7 +162,7 @@ class RotationModel:
 
     @classmethod
     def initial(cls, hidden: int = 64) -> "RotationModel":
-        """R before training: exact RBF interpolation (g = 0, P = the Gram inverse)."""
+        """R before training: the least-squares re-projection (g = 0, P = the inverse of h(c_i . c_j))."""
         rng = np.random.default_rng(0)
         layers = [(rng.uniform(-1, 1, (hidden, 1)), np.zeros(hidden)),
                   (rng.uniform(-1, 1, (hidden, hidden)) / math.sqrt(hidden), np.zeros(hidden)),
@@ -253,18 +253,13 @@ def base_model() -> RotationModel:
 
 
 # ---------------------------------------------------------------- the light: sun and sky
-def _row_omega(rows: int, cols: int) -> np.ndarray:
-    lat = np.pi * (0.5 - np.arange(rows + 1) / rows)
-    return (2.0 * np.pi / cols) * (np.sin(lat[:-1]) - np.sin(lat[1:]))
-
-
 def split(equirect) -> tuple[np.ndarray, np.ndarray]:
     """(sky, sun) equirect maps with sky + sun = the map; every sky pixel's luminance is at most
     the threshold, and the sun holds the excess of the pixels above it."""
     a = np.asarray(equirect, np.float32)[..., :3]
     h, w = a.shape[:2]
     lum = a @ LUMINANCE
-    omega = _row_omega(h, w)
+    omega = envmap.row_solid_angles(h, w)
     mean = float((lum * omega[:, None]).sum() / (omega.sum() * w))
     tau = SUN_FACTOR * mean
     count = int(SUN_MAX_FRACTION * h * w)
@@ -290,20 +285,16 @@ class LightCode:
         self.latent = encode(oct_sky / self.scale, n)  # (CENTRES, 3)
         # the sun's sub-pixels, as equirect_to_octahedral splits pixels (its default supersampling)
         h, w = sun.shape[:2]
-        texel_angle = math.sqrt(sphere.texel_solid_angle(n))
-        s = int(np.clip(np.ceil(16.0 * (np.pi / h) / texel_angle), 2, 4))
+        s = envmap.default_supersample(h, n)
         rows, cols = np.nonzero((sun @ LUMINANCE) > 0)
         sub = (np.arange(s) + 0.5) / s
         rr = (rows[:, None, None] + sub[None, :, None]) + 0 * sub[None, None, :]
         cc = (cols[:, None, None] + 0 * sub[None, :, None]) + sub[None, None, :]
         q = sphere.equirect_to_direction(cc.ravel() / w, 1.0 - rr.ravel() / h)
-        omega = _row_omega(h * s, w * s)[np.floor(rr.ravel() * s).astype(np.int64)]
+        omega = envmap.row_solid_angles(h * s, w * s)[np.floor(rr.ravel() * s).astype(np.int64)]
         energy = np.repeat(sun[rows, cols].astype(np.float64), s * s, axis=0) * omega[:, None]
         self.sun_dirs = np.asarray(q, np.float64)
         self.sun_energy = energy / sphere.texel_solid_angle(n)  # radiance over one texel
-
-    def sky_latent(self, rotation_matrix) -> np.ndarray:
-        return self.model.rotate(self.latent, rotation_6d(sphere.nearest_rotation(rotation_matrix)))
 
     def light(self, rotation_matrix) -> np.ndarray:
         r = sphere.nearest_rotation(rotation_matrix)
