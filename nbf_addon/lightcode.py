@@ -195,11 +195,11 @@ class RotationModel:
             self._table = (low, (grid.size - 1) / (1.0 - low), table.astype(np.float32))
         c = centres32()
         low, per, table = self._table
-        x = c @ (np.asarray(matrix, np.float32).T @ c.T)  # c_i . Q^T c_j
-        x -= np.float32(low - 0.5 / per)  # + half a step: the cast below rounds to the nearest entry
-        x *= np.float32(per)
-        np.clip(x, 0.0, len(table) - 1, out=x)
-        return table[x.astype(np.int32)]
+        # per (c_i . Q^T c_j - low) + 1/2, in one product and one add; the cast rounds to the nearest
+        # entry, and take's clip sends every pair beyond the cutoff to entry 0
+        x = c @ ((np.float32(per) * np.asarray(matrix, np.float32).T) @ c.T)
+        x += np.float32(0.5 - low * per)
+        return np.take(table, x.astype(np.int32), mode="clip")
 
     def rotate(self, latent: np.ndarray, six) -> np.ndarray:
         """R: (CENTRES, c) latents and a 6D rotation -> the rotated latents (CENTRES, c)."""

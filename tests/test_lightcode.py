@@ -50,6 +50,20 @@ def test_rotation_network_is_the_identity_at_no_rotation_and_follows_a_rotated_f
     assert np.linalg.norm(field - exact) > 0.5 * np.linalg.norm(exact)  # the rotation is not trivial
 
 
+def test_tabulated_kernel_matrix_is_f_of_every_pair_and_zero_beyond_the_cutoff():
+    model = lightcode.RotationModel.initial()
+    w, b = model.layers[-1]
+    model.layers[-1] = (np.random.default_rng(8).normal(scale=0.2, size=w.shape).astype(np.float32), b)  # g != 0
+    r = datasets.random_rotation(np.random.default_rng(9))
+    a = lightcode.angles(r)
+    exact = model.f(a)
+    table = model.kernel_matrix(r)
+    inside = a < lightcode.CUTOFF - 0.01  # pairs within a table step of the cutoff may round either way
+    assert inside.mean() > 0.1 and (~inside).mean() > 0.5
+    assert np.abs(table - exact)[inside].max() < 1e-3 * np.abs(exact).max()
+    assert not table[a > lightcode.CUTOFF + 0.01].any()
+
+
 def test_rotation_6d_round_trips_and_is_continuous_across_pi():
     r = datasets.random_rotation(np.random.default_rng(4))
     np.testing.assert_allclose(lightcode.matrix_from_6d(lightcode.rotation_6d(r)), r, atol=1e-12)
