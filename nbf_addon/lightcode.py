@@ -159,6 +159,7 @@ class RotationModel:
         self.info = dict(info or {})
         self._table = None
         self._mixing32 = None
+        self._decoded = {}
 
     @classmethod
     def initial(cls, hidden: int = 64) -> "RotationModel":
@@ -207,6 +208,15 @@ class RotationModel:
         if self._mixing32 is None:
             self._mixing32 = np.ascontiguousarray(self.mixing, np.float32)
         return self._mixing32 @ (self.kernel_matrix(q) @ np.asarray(latent, np.float32))
+
+    def decoded_mixing(self, n: int) -> np.ndarray:
+        """The decoder times P, (n^2, CENTRES) float32: a rotated latent's sky is K P (F(Q) z), one
+        product instead of two (`LightCode.light`)."""
+        if n not in self._decoded:
+            m = decoder_matrix(n).astype(np.float64) @ self.mixing
+            m[np.abs(m) < 1e-12 * np.abs(m).max()] = 0.0  # no float32 denormals (see decoder_matrix)
+            self._decoded[n] = np.ascontiguousarray(m, np.float32)
+        return self._decoded[n]
 
     @property
     def hash(self) -> str:
@@ -283,6 +293,8 @@ class LightCode:
         oct_sky = envmap.equirect_to_octahedral(sky, n).astype(np.float64)
         self.scale = np.maximum(oct_sky.mean(axis=0), 1e-30)  # (3,), kept outside the latent
         self.latent = encode(oct_sky / self.scale, n)  # (CENTRES, 3)
+        self._latent32 = self.latent.astype(np.float32)
+        self._scale32 = self.scale.astype(np.float32)
         # the sun's sub-pixels, as equirect_to_octahedral splits pixels (its default supersampling)
         h, w = sun.shape[:2]
         s = envmap.default_supersample(h, n)
@@ -298,8 +310,9 @@ class LightCode:
 
     def light(self, rotation_matrix) -> np.ndarray:
         r = sphere.nearest_rotation(rotation_matrix)
-        z = self.model.rotate(self.latent, rotation_6d(r))
-        light = linalg.tall_skinny(decoder_matrix(self.n), z.astype(np.float32)) * self.scale.astype(np.float32)
+        # R's z' = P F(Q) z, decoded: K P (F(Q) z) with K P one matrix, and the scale on F(Q) z
+        fz = self.model.kernel_matrix(matrix_from_6d(rotation_6d(r))) @ self._latent32
+        light = linalg.tall_skinny(self.model.decoded_mixing(self.n), fz * self._scale32)
         if len(self.sun_dirs):
             # texel d receives the map's light at q = R d: the sun at map direction q lands at R^T q
             target = sphere.direction_to_texel(self.sun_dirs @ r, self.n)
