@@ -342,8 +342,11 @@ def cmd_pretrain_rotation(a) -> int:
         def report(d):
             update(d["fraction"])
     try:
+        names = [x for x in envmap.TRAINING_HDRIS if x != a.validate_on]
+        validation = train_rotation.Skies(names=[a.validate_on]) if a.validate_on != "none" else None
         model = train_rotation.fit(steps=a.steps, seed=a.seed, lr=a.lr, progress=report,
-                                   train_mixing=not a.kernel_only, per_rotation=a.skies_per_rotation)
+                                   train_mixing=not a.kernel_only, per_rotation=a.skies_per_rotation,
+                                   skies=train_rotation.Skies(names=names), validation=validation)
     except FloatingPointError as e:
         raise InputError(str(e)) from e
     finally:
@@ -437,6 +440,9 @@ def parser() -> argparse.ArgumentParser:
     r.add_argument("--lr", type=float, default=1e-4)
     r.add_argument("--skies-per-rotation", type=int, default=4, help="skies rotated by each of a step's 4 rotations")
     r.add_argument("--kernel-only", action="store_true", help="train the kernel g only, not the mixing layer P")
+    r.add_argument("--validate-on", default="studio", choices=tuple(envmap.TRAINING_HDRIS) + ("none",),
+                   help="the training HDRI left out of training, whose rotated sky picks the weights kept "
+                        "(default studio; none: held-out rotations of all five)")
     r.add_argument("--json", action="store_true", help="progress as JSON lines on stdout")
     r.add_argument("--out", default="out/train/rotation.safetensors", help="the model file")
     r.set_defaults(run=cmd_pretrain_rotation)

@@ -26,7 +26,8 @@ R is linear in the latent, as a rotation is, and depends on the rotation only th
 nothing in it can favour an orientation.
 
 Inference is numpy (the UI process never imports torch): f is tabulated once, so a rotation costs
-one 768 x 768 kernel lookup, two small products, the decode and the sun's splat.
+one 768 x 768 kernel lookup, one small product, the decode (with P folded into the decoder) and
+the sun's splat.
 """
 from __future__ import annotations
 

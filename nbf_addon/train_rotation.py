@@ -134,17 +134,19 @@ def relative_error(net: TorchR, batch, n: int) -> torch.Tensor:
 def fit(steps: int = 1500, n: int = 64, seed: int = 0, lr: float = 1e-4, rotations: int = 4, per_rotation: int = 4,
         epoch_steps: int = 50, decay_epochs: int = 20, decay: float = 0.95, progress=None, cancelled=None,
         skies: Skies | None = None, train_mixing: bool = True,
-        start: lightcode.RotationModel | None = None) -> lightcode.RotationModel:
+        start: lightcode.RotationModel | None = None, validation: Skies | None = None) -> lightcode.RotationModel:
     """Train R from `start` (default: its initial form, the least-squares re-projection); returns the numpy model with
-    the lowest error on held-out rotations of the training skies (checked every epoch; step 0, the
-    initial form, counts too). `progress` gets dicts with step, fraction, loss and the held-out
-    error; `cancelled()` is checked between steps and raises Cancelled (nothing is saved)."""
+    the lowest held-out error (checked every epoch; step 0, the initial form, counts too). The
+    held-out set is 8 fixed rotations of 4 skies from `validation` (skies R never trains on, such
+    as a training HDRI left out of `skies`), or from `skies` when it is None. `progress` gets dicts
+    with step, fraction, loss and the held-out error; `cancelled()` is checked between steps and
+    raises Cancelled (nothing is saved)."""
     from .train import set_threads
 
     set_threads()
     torch.manual_seed(seed)
     skies = skies or Skies(n)
-    held_out = _batch(skies, np.random.default_rng(10_000 + seed), 8, 4)  # fixed rotations, never trained on
+    held_out = _batch(validation or skies, np.random.default_rng(10_000 + seed), 8, 4)  # fixed, never trained on
     net = TorchR(start or lightcode.RotationModel.initial())
     params = list(net.g.parameters()) + ([net.mixing] if train_mixing else [])
     opt = torch.optim.Adam(params, lr=lr, betas=(0.5, 0.999))
@@ -181,11 +183,14 @@ def fit(steps: int = 1500, n: int = 64, seed: int = 0, lr: float = 1e-4, rotatio
     model.info = {"trained_steps": steps, "kept_step": kept_step, "seed": seed, "lr": lr, "n": n,
                   "train_mixing": train_mixing, "seconds": round(time.perf_counter() - t0, 1),
                   "held_out_start": start_error, "held_out_end": end_error, "held_out_kept": held,
-                  "hdris": skies.names, "history": history}
+                  "hdris": skies.names, "validation_hdris": validation.names if validation else None,
+                  "history": history}
     return model
 
 
 def held_out_error(model: lightcode.RotationModel, n: int = 64, seed: int = 0, skies: Skies | None = None) -> float:
+    """The held-out error `fit` selects on, over 8 fixed rotations of 4 skies from `skies` (pass
+    fit's `validation`, or its `skies` when it had none)."""
     skies = skies or Skies(n)
     with torch.no_grad():
         return float(relative_error(TorchR(model), _batch(skies, np.random.default_rng(10_000 + seed), 8, 4), n))

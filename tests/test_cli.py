@@ -71,6 +71,18 @@ def test_bad_input_exits_2_with_one_line(tmp_path, args, message):
     assert len(lines) == 1 and message in lines[0] and "Traceback" not in r.stderr
 
 
+def test_pretrain_rotation_leaves_a_training_hdri_out_to_validate_on(tmp_path):
+    out = str(tmp_path / "r.safetensors")
+    r = run("pretrain-rotation", "--steps", "1", "--json", "--validate-on", "forest", "--out", out)
+    assert r.returncode == 0, r.stderr
+    done = json.loads(r.stdout.splitlines()[-1])
+    assert done["done"] and done["held_out_kept"] <= done["held_out_start"]
+    from nbf_addon import lightcode
+
+    info = lightcode.RotationModel.load(out).info
+    assert info["validation_hdris"] == ["forest"] and "forest" not in info["hdris"] and len(info["hdris"]) == 4
+
+
 def test_pretrain_streams_json_progress_and_resumes(tmp_path):
     out = str(tmp_path / "m.safetensors")
     args = ["pretrain", "--n", "16", "--steps", "100", "--batch", "4", "--lights", "4", "--maps", "8", "--json",

@@ -145,7 +145,8 @@ def test_rotation_file_round_trip_and_clear_errors(tmp_path):
 def test_shipped_rotation_network_is_small_and_says_how_it_was_trained():
     assert os.path.getsize(lightcode.BASE_PATH) <= 20 * 2 ** 20
     info = lightcode.base_model().info
-    assert info["hdris"] == list(envmap.TRAINING_HDRIS)  # what its skies were made of: never the evaluation HDRIs
+    # what its skies were made of, and those it was validated on: training HDRIs, never the evaluation ones
+    assert set(info["hdris"]) | set(info.get("validation_hdris") or ()) == set(envmap.TRAINING_HDRIS)
     assert info["trained_steps"] >= 1 and info["held_out_kept"] <= info["held_out_start"]
 
 
@@ -165,6 +166,12 @@ def test_rotation_training_is_seeded_keeps_its_best_and_cancels():
     assert a.info["held_out_kept"] == pytest.approx(train_rotation.held_out_error(a, 16, skies=skies), rel=1e-5)
     with pytest.raises(Cancelled):
         train_rotation.fit(steps=4, n=16, skies=skies, cancelled=lambda: True)
+    # validated on a sky it never trains on: the weights kept are the best there
+    city, studio = train_rotation.Skies(16, names=("city",)), train_rotation.Skies(16, names=("studio",))
+    c = train_rotation.fit(steps=4, n=16, lr=1e-3, epoch_steps=2, skies=city, validation=studio)
+    assert c.info["hdris"] == ["city"] and c.info["validation_hdris"] == ["studio"]
+    assert c.info["held_out_kept"] == pytest.approx(train_rotation.held_out_error(c, 16, skies=studio), rel=1e-5)
+    assert c.info["held_out_kept"] != pytest.approx(train_rotation.held_out_error(c, 16, skies=city), rel=1e-3)
 
 
 def test_rotation_training_learns_a_distorted_kernel_back():
