@@ -1,7 +1,7 @@
 """How much the light latent's resolution costs NEURAL's "rotate the encoded map" path, on the
 training HDRIs only (city, courtyard, forest, interior, studio; 3 seeded rotations each, seed 7):
 
-    .venv/bin/python benchmarks/light_latent_resolution.py [--centres 768 1536] [--out out/bench/light_latent.json]
+    .venv/bin/python benchmarks/light_latent_resolution.py [--centres 768 1536] [--kernel-widths 0.8] [--out out/bench/light_latent.json]
 
 For each number of centres (R in its initial form, the least-squares re-projection, built for that
 many), the exact REFERENCE shading of a 64^2-texel sphere at 64^2 directions, diffuse and GGX glossy
@@ -29,15 +29,17 @@ from nbf_addon.glossy import GlossyReferenceShader  # noqa: E402
 from nbf_addon.shade import ReferenceShader, relative_rmse  # noqa: E402
 
 
-def use_centres(count: int) -> None:
-    lc.CENTRES = count
-    for f in (lc.centres, lc.centres32, lc.decoder_matrix, lc._gram, lc.encoder_matrix):
+def use_centres(count: int, width: float) -> None:
+    lc.CENTRES, lc.KERNEL_WIDTH = count, width
+    for f in (lc.centres, lc.centres32, lc.decoder_matrix, lc._gram, lc.encoder_matrix, lc.neighbours):
         f.cache_clear()
 
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--centres", type=int, nargs="+", default=[lc.CENTRES])
+    ap.add_argument("--kernel-widths", type=float, nargs="+", default=[lc.KERNEL_WIDTH],
+                    help="the RBF kernel's sigma in centre spacings")
     ap.add_argument("--out", default="out/bench/light_latent.json")
     a = ap.parse_args()
     n = 64
@@ -52,8 +54,8 @@ def main():
               for name in envmap.TRAINING_HDRIS}
     rotations = {name: [datasets.random_rotation(rng) for _ in range(3)] for name in images}
     rows = []
-    for count in a.centres:
-        use_centres(count)
+    for count, width in [(c, w) for c in a.centres for w in a.kernel_widths]:
+        use_centres(count, width)
         model = lc.RotationModel.initial()
         errors = {f"{kind}_{light}": [] for kind in shaders for light in ("blur", "r")}
         for name, img in images.items():
@@ -73,7 +75,7 @@ def main():
         t0 = time.perf_counter()
         for _ in range(10):
             code.light(rotations[name][0])
-        row = {"centres": count, "light_ms": round((time.perf_counter() - t0) * 100, 2)}
+        row = {"centres": count, "kernel_width": width, "light_ms": round((time.perf_counter() - t0) * 100, 2)}
         for key, values in errors.items():
             row[key + "_mean"], row[key + "_worst"] = float(np.mean(values)), float(np.max(values))
         rows.append(row)

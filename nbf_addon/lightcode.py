@@ -150,6 +150,43 @@ def angles(matrix) -> np.ndarray:
     return np.arccos(np.clip(cos, -1.0, 1.0)) / spacing()
 
 
+TABLE_SIZE = 65537
+
+
+def table_grid() -> tuple[float, float]:
+    """(low, per): f's table samples cosines from low = cos(cutoff) to 1, per entries a unit."""
+    low = math.cos(CUTOFF * spacing())
+    return low, (TABLE_SIZE - 1) / (1.0 - low)
+
+
+@functools.lru_cache(maxsize=1)
+def neighbours() -> tuple[int, np.ndarray, np.ndarray]:
+    """The blocks of `RotationModel.kernel_product`: (res, index, candidates). The sphere is cut
+    into the res^2 cells of an octahedral map, about 16 centres a cell; index (cells, M) int64
+    lists for each cell every centre within the cutoff of any point in it (padded with CENTRES, a
+    zero entry), and candidates (cells, 3, M) float32 are those centres' directions times per."""
+    res = max(1, round(math.sqrt(CENTRES / 16)))
+    k = 16  # each cell's radius: the farthest of a (k + 1)^2 lattice over it, its borders included
+    a = np.arange(k + 1) / k
+    cols = np.arange(res)
+    u = (cols[None, :, None, None] + a[None, None, None, :]) / res + 0 * a[None, None, :, None]
+    v = (cols[:, None, None, None] + a[None, None, :, None]) / res + 0 * a[None, None, None, :]
+    points = sphere.equal_area_square_to_sphere(u, v).reshape(res * res, -1, 3)
+    middle = sphere.texel_directions(res).astype(np.float64)
+    radius = np.arccos(np.clip(np.einsum("cpk,ck->cp", points, middle), -1.0, 1.0)).max(axis=1)
+    reach = np.minimum(CUTOFF * spacing() + 1.02 * radius + 1e-3, np.pi)  # a margin for the lattice's gaps
+    near = (middle @ centres().T) >= np.cos(reach)[:, None]
+    index = np.full((res * res, near.sum(axis=1).max()), CENTRES, np.int64)
+    for cell, row in enumerate(near):
+        found = np.nonzero(row)[0]
+        index[cell, :len(found)] = found
+    padded = np.vstack([centres32(), np.zeros((1, 3), np.float32)])
+    candidates = np.ascontiguousarray((padded[index] * np.float32(table_grid()[1])).transpose(0, 2, 1))
+    index.setflags(write=False)
+    candidates.setflags(write=False)
+    return res, index, candidates
+
+
 # ---------------------------------------------------------------- the model (numpy inference)
 class RotationModel:
     """R's weights: g's layers [(W (out, in), b (out,))...] (SiLU between them) and P (CENTRES, CENTRES)."""
@@ -185,30 +222,60 @@ class RotationModel:
         out = product_kernel(np.cos(a * spacing())) * (1.0 + self.g(a.ravel()).reshape(a.shape))
         return np.where(a < CUTOFF, out, 0.0)
 
-    def kernel_matrix(self, matrix) -> np.ndarray:
-        """F(Q), (CENTRES, CENTRES), from a table of f over the cosine of the angle: 65537 samples
-        from the cutoff to 1, each pair taking the nearest (within 1.5e-4 of f's peak of 1), 0 beyond
-        the cutoff. No arccos per pair."""
+    def _lookup(self, x: np.ndarray) -> np.ndarray:
+        """f at cosines given as `table_grid`'s per x cosine, from a table of f over the cosine of
+        the angle: 65537 samples from the cutoff to 1, each cosine taking the nearest (within 1.5e-4
+        of f's peak of 1), 0 beyond the cutoff. No arccos per pair. Overwrites x."""
+        low, per = table_grid()
         if self._table is None:
-            low = math.cos(CUTOFF * spacing())
-            grid = np.linspace(low, 1.0, 65537)
+            grid = np.linspace(low, 1.0, TABLE_SIZE)
             table = self.f(np.arccos(np.clip(grid, -1.0, 1.0)) / spacing())
             table[0] = 0.0  # at the cutoff, and every pair beyond it (clipped to this entry)
-            self._table = (low, (grid.size - 1) / (1.0 - low), table.astype(np.float32))
-        c = centres32()
-        low, per, table = self._table
-        # per (c_i . Q^T c_j - low) + 1/2, in one product and one add; the cast rounds to the nearest
-        # entry, and take's clip sends every pair beyond the cutoff to entry 0
-        x = c @ ((np.float32(per) * np.asarray(matrix, np.float32).T) @ c.T)
+            self._table = table.astype(np.float32)
+        # + 1/2 - per low: the cast rounds to the nearest entry, and take's clip sends every pair
+        # beyond the cutoff to entry 0
         x += np.float32(0.5 - low * per)
-        return np.take(table, x.astype(np.int32), mode="clip")
+        return np.take(self._table, x.astype(np.int32), mode="clip")
+
+    def kernel_matrix(self, matrix) -> np.ndarray:
+        """F(Q), (CENTRES, CENTRES), every pair from f's table (`_lookup`)."""
+        c = centres32()
+        per = np.float32(table_grid()[1])
+        return self._lookup(c @ ((per * np.asarray(matrix, np.float32).T) @ c.T))  # per c_i . Q^T c_j
+
+    @staticmethod
+    def blocks(latent: np.ndarray) -> np.ndarray:
+        """A latent (CENTRES, c) as `kernel_product` reads it: (cells, M, c) float32, each cell's
+        candidate centres' entries (0 for the padding)."""
+        index = neighbours()[1]
+        z = np.asarray(latent, np.float32)
+        return np.ascontiguousarray(np.vstack([z, np.zeros((1, z.shape[1]), np.float32)])[index])
+
+    def kernel_product(self, matrix, blocks: np.ndarray) -> np.ndarray:
+        """F(Q) z (CENTRES, c) for z given as `blocks`, equal to kernel_matrix(Q) @ z but over the
+        pairs within the cutoff only: (F(Q) z)_i = sum_j f(Q c_i . c_j) z_j, and the rotated
+        centres Q c_i are grouped by the cell of `neighbours` they fall in, each group against its
+        cell's candidates in one batched product (2 ms instead of 6.5 at 1536 centres)."""
+        res, _, candidates = neighbours()
+        x = centres32() @ np.asarray(matrix, np.float32).T  # rows Q c_i
+        cell = sphere.direction_to_texel(x, res)
+        order = np.argsort(cell, kind="stable")
+        counts = np.bincount(cell, minlength=res * res)
+        ordered = cell[order]
+        slot = np.arange(len(x)) - (np.cumsum(counts) - counts)[ordered]
+        grouped = np.zeros((res * res, counts.max(), 3), np.float32)  # empty slots give outputs nobody reads
+        grouped[ordered, slot] = x[order]
+        out = np.matmul(self._lookup(np.matmul(grouped, candidates)), blocks)
+        fz = np.empty((len(x), blocks.shape[2]), np.float32)
+        fz[order] = out[ordered, slot]
+        return fz
 
     def rotate(self, latent: np.ndarray, six) -> np.ndarray:
         """R: (CENTRES, c) latents and a 6D rotation -> the rotated latents (CENTRES, c)."""
         q = matrix_from_6d(six)
         if self._mixing32 is None:
             self._mixing32 = np.ascontiguousarray(self.mixing, np.float32)
-        return self._mixing32 @ (self.kernel_matrix(q) @ np.asarray(latent, np.float32))
+        return self._mixing32 @ self.kernel_product(q, self.blocks(latent))
 
     def decoded_mixing(self, n: int) -> np.ndarray:
         """The decoder times P, (n^2, CENTRES) float32: a rotated latent's sky is K P (F(Q) z), one
@@ -294,8 +361,7 @@ class LightCode:
         oct_sky = envmap.equirect_to_octahedral(sky, n).astype(np.float64)
         self.scale = np.maximum(oct_sky.mean(axis=0), 1e-30)  # (3,), kept outside the latent
         self.latent = encode(oct_sky / self.scale, n)  # (CENTRES, 3)
-        self._latent32 = self.latent.astype(np.float32)
-        self._scale32 = self.scale.astype(np.float32)
+        self._blocks = self.model.blocks(self.latent * self.scale)  # scaled: K P F(Q) (s z) is the sky
         # the sun's sub-pixels, as equirect_to_octahedral splits pixels (its default supersampling)
         h, w = sun.shape[:2]
         s = envmap.default_supersample(h, n)
@@ -311,9 +377,9 @@ class LightCode:
 
     def light(self, rotation_matrix) -> np.ndarray:
         r = sphere.nearest_rotation(rotation_matrix)
-        # R's z' = P F(Q) z, decoded: K P (F(Q) z) with K P one matrix, and the scale on F(Q) z
-        fz = self.model.kernel_matrix(matrix_from_6d(rotation_6d(r))) @ self._latent32
-        light = linalg.tall_skinny(self.model.decoded_mixing(self.n), fz * self._scale32)
+        # R's z' = P F(Q) z, decoded: K P (F(Q) z) with K P one matrix
+        fz = self.model.kernel_product(matrix_from_6d(rotation_6d(r)), self._blocks)
+        light = linalg.tall_skinny(self.model.decoded_mixing(self.n), fz)
         if len(self.sun_dirs):
             # texel d receives the map's light at q = R d: the sun at map direction q lands at R^T q
             target = sphere.direction_to_texel(self.sun_dirs @ r, self.n)

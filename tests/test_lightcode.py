@@ -62,6 +62,19 @@ def test_tabulated_kernel_matrix_is_f_of_every_pair_and_zero_beyond_the_cutoff()
     assert inside.mean() > 0.1 and (~inside).mean() > 0.5
     assert np.abs(table - exact)[inside].max() < 1e-3 * np.abs(exact).max()
     assert not table[a > lightcode.CUTOFF + 0.01].any()
+    # the blocked product over each cell's neighbours is the same as the whole matrix's, at any rotation
+    z = np.random.default_rng(10).normal(size=(lightcode.CENTRES, 3))
+    res, index, _ = lightcode.neighbours()
+    for q in (r, np.eye(3), datasets.random_rotation(np.random.default_rng(11))):
+        matrix = model.kernel_matrix(q)
+        full = matrix @ z.astype(np.float32)
+        blocked = model.kernel_product(q, model.blocks(z))
+        # the two round a few cosines to the neighbouring table entry (1.6e-4 measured)
+        assert np.abs(blocked - full).max() < 1e-3 * np.abs(full).max()
+        # every pair within the cutoff is among the candidates of the cell its rotated centre is in
+        cells = sphere.direction_to_texel(lightcode.centres() @ q.T, res)
+        for i in range(0, lightcode.CENTRES, 7):
+            assert set(np.nonzero(matrix[i])[0]) <= set(index[cells[i]])
 
 
 def test_rotation_6d_round_trips_and_is_continuous_across_pi():
