@@ -1,10 +1,10 @@
 """How much the light latent's resolution costs NEURAL's "rotate the encoded map" path, on the
 training HDRIs only (city, courtyard, forest, interior, studio; 3 seeded rotations each, seed 7):
 
-    .venv/bin/python benchmarks/light_latent_resolution.py [--centres 768 1536] [--kernel-widths 0.8] [--out out/bench/light_latent.json]
+    .venv/bin/python benchmarks/light_latent_resolution.py [--centres 768 1536] [--kernel-widths 0.8] [--direction-res 64] [--out out/bench/light_latent.json]
 
 For each number of centres (R in its initial form, the least-squares re-projection, built for that
-many), the exact REFERENCE shading of a 64^2-texel sphere at 64^2 directions, diffuse and GGX glossy
+many), the exact REFERENCE shading of a 64^2-texel sphere at 64^2 directions (--direction-res), diffuse and GGX glossy
 at roughness 0.4 toward the benchmark camera, is compared under three lights:
 - the exact rotated map (the reference);
 - "blur": the rotated sky encoded directly on the centres and decoded, plus the exact rotated sun,
@@ -40,9 +40,10 @@ def main():
     ap.add_argument("--centres", type=int, nargs="+", default=[lc.CENTRES])
     ap.add_argument("--kernel-widths", type=float, nargs="+", default=[lc.KERNEL_WIDTH],
                     help="the RBF kernel's sigma in centre spacings")
+    ap.add_argument("--direction-res", type=int, default=64)
     ap.add_argument("--out", default="out/bench/light_latent.json")
     a = ap.parse_args()
-    n = 64
+    n = a.direction_res
     samples, tris = bench.default_scene_samples(64, "sphere")
     m = len(samples.texel_index)
     glossy = BakeJob(samples, tris, np.zeros((m, 3), np.float32), n, glossy_tint=np.ones((m, 3), np.float32),
@@ -65,7 +66,9 @@ def main():
                 exact = envmap.equirect_to_octahedral(img, n, r)
                 sky_r = envmap.equirect_to_octahedral(sky, n, r).astype(np.float64)
                 scale = np.maximum(sky_r.mean(axis=0), 1e-30)
-                blur = (lc.decoder_matrix(n).astype(np.float64) @ lc.encode(sky_r / scale, n)) * scale \
+                fit = max(n, lc.FIT_RES)
+                sky_fit = envmap.equirect_to_octahedral(sky, fit, r).astype(np.float64) / scale
+                blur = (lc.decoder_matrix(n).astype(np.float64) @ lc.encode(sky_fit, fit)) * scale \
                     + envmap.equirect_to_octahedral(sun, n, r)
                 via_r = code.light(r)
                 for kind, shader in shaders.items():
@@ -75,7 +78,7 @@ def main():
         t0 = time.perf_counter()
         for _ in range(10):
             code.light(rotations[name][0])
-        row = {"centres": count, "kernel_width": width, "light_ms": round((time.perf_counter() - t0) * 100, 2)}
+        row = {"centres": count, "kernel_width": width, "direction_res": n, "light_ms": round((time.perf_counter() - t0) * 100, 2)}
         for key, values in errors.items():
             row[key + "_mean"], row[key + "_worst"] = float(np.mean(values)), float(np.max(values))
         rows.append(row)

@@ -273,7 +273,8 @@ def methods_table(rows: list[dict]) -> str:
 def live_bench(size: int = 256, ns=(32, 64), env: str = "city") -> list[dict]:
     """What a rotation drag costs: the fast rotated light plus a PCA-192 or NEURAL relight, warm
     medians; and NEURAL's other path, the light latent rotated by the rotation network R
-    (lightcode.LightCode: R, the decode and the sun's splat) in place of the fast rotation. The
+    (lightcode.LightCode.rotated: R and the sun's splat, projected by the relight without a
+    decode) in place of the fast rotation. The
     NEURAL model here is fitted for one epoch only: its relight cost (192 + K floats a texel) does
     not depend on the weights, and its accuracy is measured in the methods tables."""
     from . import bases, lightcode
@@ -303,9 +304,13 @@ def live_bench(size: int = 256, ns=(32, 64), env: str = "city") -> list[dict]:
             row["neural_total_ms"] = rotate_ms + row["neural_shade_ms"]
             row["neural_cached_floats"] = int(nn.coeffs.shape[1])
         code = lightcode.LightCode(equirect, n)
-        row["r_rotate_ms"] = median_ms(lambda: code.light(rot))
+        # as the live pass runs it: R's rotation, then NEURAL's relight projecting R's output
+        # (RotatedLight.project) instead of a decoded map
+        row["r_rotate_ms"] = median_ms(lambda: code.rotated(rot))
         if "neural_shade_ms" in row:
-            row["neural_r_total_ms"] = row["r_rotate_ms"] + row["neural_shade_ms"]
+            rotated = code.rotated(rot)
+            row["neural_r_shade_ms"] = median_ms(lambda: nn.shade(rotated))
+            row["neural_r_total_ms"] = row["r_rotate_ms"] + row["neural_r_shade_ms"]
         rows.append(row)
     return rows
 

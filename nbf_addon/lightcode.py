@@ -6,18 +6,19 @@ The light is split once per environment (`split`):
   energies, and a rotation turns those directions exactly: a latent of a few hundred floats cannot
   place a 3.5e4 point light to a texel, and a texel off moves every sharp shadow.
 - the **sky**: everything else, each pixel at most that threshold. Each colour of it becomes a
-  latent z of CENTRES (768) floats, the weights of a radial basis function network:
-  sky(d) = s sum_j k(d.c_j) z_j, with 768 Fibonacci centres c_j, a Gaussian kernel
+  latent z of CENTRES (1536) floats, the weights of a radial basis function network:
+  sky(d) = s sum_j k(d.c_j) z_j, with 1536 Fibonacci centres c_j, a Gaussian kernel
   k(t) = exp(kappa (t - 1)), and s the sky's mean kept outside the latent. The light is one map a
   scene, so its latent costs no per-texel storage; 192 centres (the texel latent's size) blur the
-  sky to about 15 degrees, which glossy lobes see (docs/neural-status.md). The encoder is the
-  least-squares fit of z to the octahedral sky (a fixed linear map per direction_res). The decoder
-  works at any direction_res.
+  sky to about 15 degrees and 768 to about 7, which glossy lobes see (docs/neural-status.md). The
+  encoder is the least-squares fit of z to the octahedral sky at FIT_RES^2 directions or more (a
+  fixed linear map per resolution). The decoder works at any direction_res; below FIT_RES a texel
+  is the field's mean over it.
 
 **R** takes a latent and a rotation in the continuous 6D form of Zhou et al. 2019 and returns the
 rotated latent: z' = P F(Q) z, where F(Q)_ij = f(angle(c_i, Q^T c_j)) is a learned kernel of the
 angle between centre i and the rotated centre j (a continuous convolution on the sphere), and P a
-learned 768 x 768 mixing layer. f is h(angle) (1 + g(angle)), h the Gaussian of twice k's variance
+learned 1536 x 1536 mixing layer. f is h(angle) (1 + g(angle)), h the Gaussian of twice k's variance
 and g a small MLP whose last layer starts at zero, and P starts at the inverse of h(c_i . c_j).
 Before training, R is then the least-squares re-projection of the rotated RBF field onto the fixed
 centres (K^+ K_Q z, in Gram form: the correlation of two Gaussians is a Gaussian of twice the
@@ -26,7 +27,8 @@ R is linear in the latent, as a rotation is, and depends on the rotation only th
 nothing in it can favour an orientation.
 
 Inference is numpy (the UI process never imports torch): f is tabulated once, so a rotation costs
-one 768 x 768 kernel lookup, one small product, the decode (with P folded into the decoder) and
+a lookup of the pairs of centres within the cutoff (about 10% of the 1536^2), the decode with P
+folded into the decoder (or, for NEURAL's relight, its projection: `RotatedLight.project`) and
 the sun's splat.
 """
 from __future__ import annotations
@@ -43,7 +45,8 @@ from . import envmap, io, linalg, sphere
 from .errors import InputError
 
 FORMAT = "nbf-rotation-1"
-CENTRES = 768  # floats a colour in the light latent: 4 x the texel latent (the light is one map a scene)
+CENTRES = 1536  # floats a colour in the light latent: 8 x the texel latent (the light is one map a scene)
+FIT_RES = 64  # the sky is fitted at max(direction_res, this)^2 directions: more than CENTRES
 KERNEL_WIDTH = 0.8  # Gaussian sigma in centre spacings (chosen on the training HDRIs' skies)
 CUTOFF = 7.0  # F_ij is zero beyond this many spacings (R's initial kernel there is below 1e-8)
 SUN_FACTOR = 4.0  # a pixel brighter than this many times the mean luminance gives its excess to the sun
@@ -83,8 +86,13 @@ def kernel(cosines) -> np.ndarray:
 
 @functools.lru_cache(maxsize=8)
 def decoder_matrix(n: int) -> np.ndarray:
-    """(n^2, CENTRES) float32: the sky at texel d is s * (K z)_d."""
-    k = kernel(sphere.texel_directions(n).astype(np.float64) @ centres().T)
+    """(n^2, CENTRES) float32: the sky at texel d is s * (K z)_d. Below FIT_RES, K is the mean of
+    the field over each texel (over (FIT_RES / n)^2 sub-texels), as a resampled map's texel is the
+    mean of the map over it."""
+    k = 0.0
+    for d in sphere.sub_texel_directions(n, max(1, -(-FIT_RES // n))):
+        k = k + kernel(d.astype(np.float64) @ centres().T)
+    k = k / max(1, -(-FIT_RES // n)) ** 2
     k[k < 1e-12] = 0.0  # far texels: no float32 denormals (they make the product 10x slower)
     k = k.astype(np.float32)
     k.setflags(write=False)
@@ -93,8 +101,9 @@ def decoder_matrix(n: int) -> np.ndarray:
 
 @functools.lru_cache(maxsize=8)
 def _gram(n: int) -> np.ndarray:
-    """K^T K (CENTRES, CENTRES) float64 at n^2 directions, with a 1e-12 ridge (below 768 texels,
-    at 16^2, the fit is underdetermined and the ridge picks the small solution)."""
+    """K^T K (CENTRES, CENTRES) float64 at n^2 directions, with a 1e-12 ridge (below CENTRES
+    texels the fit is underdetermined and the ridge picks the small solution; LightCode fits at
+    FIT_RES or finer)."""
     k = decoder_matrix(n).astype(np.float64)
     gram = k.T @ k
     gram[np.diag_indices_from(gram)] += 1e-12 * np.trace(gram) / len(gram)
@@ -104,7 +113,7 @@ def _gram(n: int) -> np.ndarray:
 
 def encode(sky: np.ndarray, n: int) -> np.ndarray:
     """(n^2, c) octahedral maps -> their (CENTRES, c) least-squares latents, by the normal
-    equations (0.1 s at 64^2 the first time, for K^T K; then a 768^2 solve)."""
+    equations (K^T K the first time at each resolution; then a CENTRES^2 solve)."""
     k = decoder_matrix(n).astype(np.float64)
     return np.linalg.solve(_gram(n), k.T @ np.asarray(sky, np.float64))
 
@@ -164,7 +173,8 @@ def neighbours() -> tuple[int, np.ndarray, np.ndarray]:
     """The blocks of `RotationModel.kernel_product`: (res, index, candidates). The sphere is cut
     into the res^2 cells of an octahedral map, about 16 centres a cell; index (cells, M) int64
     lists for each cell every centre within the cutoff of any point in it (padded with CENTRES, a
-    zero entry), and candidates (cells, 3, M) float32 are those centres' directions times per."""
+    zero entry), and candidates (cells, 4, M) float32 are those centres' directions times per, with
+    the table's offset as a 4th row: (x, 1) against them gives `_lookup`'s table coordinates."""
     res = max(1, round(math.sqrt(CENTRES / 16)))
     k = 16  # each cell's radius: the farthest of a (k + 1)^2 lattice over it, its borders included
     a = np.arange(k + 1) / k
@@ -180,8 +190,10 @@ def neighbours() -> tuple[int, np.ndarray, np.ndarray]:
     for cell, row in enumerate(near):
         found = np.nonzero(row)[0]
         index[cell, :len(found)] = found
-    padded = np.vstack([centres32(), np.zeros((1, 3), np.float32)])
-    candidates = np.ascontiguousarray((padded[index] * np.float32(table_grid()[1])).transpose(0, 2, 1))
+    low, per = table_grid()
+    padded = np.vstack([centres32() * np.float32(per), np.zeros((1, 3), np.float32)])
+    padded = np.hstack([padded, np.full((len(padded), 1), 0.5 - low * per, np.float32)])
+    candidates = np.ascontiguousarray(padded[index].transpose(0, 2, 1))  # table coordinates, 4th row the offset
     index.setflags(write=False)
     candidates.setflags(write=False)
     return res, index, candidates
@@ -223,25 +235,28 @@ class RotationModel:
         return np.where(a < CUTOFF, out, 0.0)
 
     def _lookup(self, x: np.ndarray) -> np.ndarray:
-        """f at cosines given as `table_grid`'s per x cosine, from a table of f over the cosine of
-        the angle: 65537 samples from the cutoff to 1, each cosine taking the nearest (within 1.5e-4
-        of f's peak of 1), 0 beyond the cutoff. No arccos per pair. Overwrites x."""
+        """f at cosines t given as table coordinates x = per (t - low) + 1/2 (`table_grid`), from a
+        table of f over the cosine of the angle: 65537 samples from the cutoff to 1, each cosine
+        taking the nearest (within 1.5e-4 of f's peak of 1), 0 beyond the cutoff. No arccos per
+        pair. Overwrites x."""
         low, per = table_grid()
         if self._table is None:
             grid = np.linspace(low, 1.0, TABLE_SIZE)
             table = self.f(np.arccos(np.clip(grid, -1.0, 1.0)) / spacing())
             table[0] = 0.0  # at the cutoff, and every pair beyond it (clipped to this entry)
             self._table = table.astype(np.float32)
-        # + 1/2 - per low: the cast rounds to the nearest entry, and take's clip sends every pair
-        # beyond the cutoff to entry 0
-        x += np.float32(0.5 - low * per)
-        return np.take(self._table, x.astype(np.int32), mode="clip")
+        # clipped in place, the cast rounds to the nearest entry (take's own clip mode is slower)
+        np.maximum(x, np.float32(0.0), out=x)
+        np.minimum(x, np.float32(TABLE_SIZE - 1), out=x)
+        return np.take(self._table, x.astype(np.int32), mode="wrap")
 
     def kernel_matrix(self, matrix) -> np.ndarray:
         """F(Q), (CENTRES, CENTRES), every pair from f's table (`_lookup`)."""
         c = centres32()
-        per = np.float32(table_grid()[1])
-        return self._lookup(c @ ((per * np.asarray(matrix, np.float32).T) @ c.T))  # per c_i . Q^T c_j
+        low, per = table_grid()
+        x = c @ ((np.float32(per) * np.asarray(matrix, np.float32).T) @ c.T)  # per c_i . Q^T c_j
+        x += np.float32(0.5 - low * per)
+        return self._lookup(x)
 
     @staticmethod
     def blocks(latent: np.ndarray) -> np.ndarray:
@@ -263,8 +278,8 @@ class RotationModel:
         counts = np.bincount(cell, minlength=res * res)
         ordered = cell[order]
         slot = np.arange(len(x)) - (np.cumsum(counts) - counts)[ordered]
-        grouped = np.zeros((res * res, counts.max(), 3), np.float32)  # empty slots give outputs nobody reads
-        grouped[ordered, slot] = x[order]
+        grouped = np.ones((res * res, counts.max(), 4), np.float32)  # empty slots give outputs nobody reads
+        grouped[ordered, slot, :3] = x[order]  # the 4th coordinate 1 adds the table's offset
         out = np.matmul(self._lookup(np.matmul(grouped, candidates)), blocks)
         fz = np.empty((len(x), blocks.shape[2]), np.float32)
         fz[order] = out[ordered, slot]
@@ -358,10 +373,12 @@ class LightCode:
         self.n = n
         self.model = model or base_model()
         sky, sun = split(equirect)
-        oct_sky = envmap.equirect_to_octahedral(sky, n).astype(np.float64)
+        fit = max(n, FIT_RES)  # at 32^2 directions, 1024 texels would not determine 1536 weights
+        oct_sky = envmap.equirect_to_octahedral(sky, fit).astype(np.float64)
         self.scale = np.maximum(oct_sky.mean(axis=0), 1e-30)  # (3,), kept outside the latent
-        self.latent = encode(oct_sky / self.scale, n)  # (CENTRES, 3)
+        self.latent = encode(oct_sky / self.scale, fit)  # (CENTRES, 3)
         self._blocks = self.model.blocks(self.latent * self.scale)  # scaled: K P F(Q) (s z) is the sky
+        self._projected = []  # [(basis_t, basis_t K P)...], projected_mixing's cache
         # the sun's sub-pixels, as equirect_to_octahedral splits pixels (its default supersampling)
         h, w = sun.shape[:2]
         s = envmap.default_supersample(h, n)
@@ -376,13 +393,51 @@ class LightCode:
         self.sun_energy = energy / sphere.texel_solid_angle(n)  # radiance over one texel
 
     def light(self, rotation_matrix) -> np.ndarray:
+        """The (n^2, 3) octahedral map under the rotation."""
+        return np.asarray(self.rotated(rotation_matrix))
+
+    def rotated(self, rotation_matrix) -> "RotatedLight":
+        """The light under the rotation, kept as R's output F(Q) z and the sun's map until asked
+        for: np.asarray gives the map, and `RotatedLight.project` its projection on a basis
+        without decoding the sky (NEURAL's relight needs only that)."""
         r = sphere.nearest_rotation(rotation_matrix)
-        # R's z' = P F(Q) z, decoded: K P (F(Q) z) with K P one matrix
         fz = self.model.kernel_product(matrix_from_6d(rotation_6d(r)), self._blocks)
-        light = linalg.tall_skinny(self.model.decoded_mixing(self.n), fz)
+        sun = np.zeros((self.n * self.n, 3), np.float32)
         if len(self.sun_dirs):
             # texel d receives the map's light at q = R d: the sun at map direction q lands at R^T q
             target = sphere.direction_to_texel(self.sun_dirs @ r, self.n)
             for c in range(3):
-                light[:, c] += np.bincount(target, weights=self.sun_energy[:, c], minlength=self.n * self.n)
-        return np.ascontiguousarray(light, np.float32)
+                sun[:, c] = np.bincount(target, weights=self.sun_energy[:, c], minlength=self.n * self.n)
+        return RotatedLight(self, fz, sun)
+
+    def projected_mixing(self, basis_t: np.ndarray) -> np.ndarray:
+        """basis_t (k, n^2) times K P, (k, CENTRES) float32, kept for the last few bases."""
+        for b, m in self._projected:
+            if b is basis_t:
+                return m
+        m = np.ascontiguousarray(basis_t.astype(np.float64) @ self.model.decoded_mixing(self.n), np.float32)
+        self._projected = [(basis_t, m)] + self._projected[:3]
+        return m
+
+
+class RotatedLight:
+    """LightCode.rotated's result. The sky is K P (F(Q) z), with K P one matrix (the decoder and R's
+    mixing layer), plus the sun's splat; `project(basis_t)` is basis_t @ that map, computed as
+    (basis_t K P) (F(Q) z) + basis_t @ sun, so NEURAL's relight never decodes the sky."""
+
+    def __init__(self, code: LightCode, fz: np.ndarray, sun: np.ndarray):
+        self.code, self.fz, self.sun = code, fz, sun
+        self.shape = sun.shape
+        self._map = None
+
+    def __array__(self, dtype=None, copy=None):
+        if self._map is None:
+            sky = linalg.tall_skinny(self.code.model.decoded_mixing(self.code.n), self.fz)
+            self._map = np.ascontiguousarray(sky + self.sun, np.float32)
+        return self._map if dtype is None else self._map.astype(dtype)
+
+    def project(self, basis_t: np.ndarray) -> np.ndarray:
+        """basis_t (k, n^2) @ the map, (k, 3) float32."""
+        if basis_t.shape[1] != self.shape[0]:
+            raise InputError(f"a basis of {basis_t.shape[1]} directions cannot project a light of {self.shape[0]}")
+        return self.code.projected_mixing(basis_t) @ self.fz + linalg.tall_skinny(basis_t, self.sun)

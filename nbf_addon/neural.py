@@ -203,11 +203,15 @@ class NeuralShader:
         light's bright texels and the rest by theirs (the scales kept outside, like the latents'
         own), so a 3.5e4 sun or 1e6 radiance never overflows and a dim sky beside it never flushes
         to zero."""
-        light = np.asarray(light, np.float32)
+        # a light rotated by R (lightcode.RotatedLight) projects itself without decoding the sky
+        project = getattr(light, "project", None) if dtype == np.float32 else None
+        if project is None:
+            light = np.asarray(light, np.float32)
         if light.shape != (self.n * self.n, 3):
             raise InputError(f"light map has shape {light.shape}, the bake needs ({self.n * self.n}, 3)")
         if dtype == np.float32:
-            return self.source.albedo * linalg.tall_skinny(self.coeffs, linalg.tall_skinny(self.basis_t, light))
+            code = linalg.tall_skinny(self.basis_t, light) if project is None else project(self.basis_t)
+            return self.source.albedo * linalg.tall_skinny(self.coeffs, code)
         key = "bfloat16" if dtype == "bfloat16" else np.dtype(dtype).name
         if self._half is None or self._half[0] != key:
             c = float(np.abs(self.coeffs).max()) or 1.0

@@ -92,6 +92,18 @@ def texel_directions(n: int) -> np.ndarray:
     return d
 
 
+def sub_texel_directions(n: int, k: int) -> list:
+    """k^2 arrays (n*n, 3) float64: for each of a k x k grid of sub-texels, its centre's direction
+    in every texel of an n x n map (flat index row * n + col). k = 1 gives the texel centres."""
+    out = []
+    for a in range(k):
+        for b in range(k):
+            c = (np.arange(n)[None, :] + (b + 0.5) / k) / n
+            r = (np.arange(n)[:, None] + (a + 0.5) / k) / n
+            out.append(equal_area_square_to_sphere(c + 0 * r, r + 0 * c).reshape(n * n, 3))
+    return out
+
+
 def texel_solid_angle(n: int) -> float:
     """Solid angle of one texel of an n x n equal-area octahedral map: 4 pi / n^2."""
     return FOUR_PI / (n * n)

@@ -112,7 +112,7 @@ def _fast_light(scene, n: int) -> np.ndarray:
 
             pixels = extract.environment_equirect(image)
             code = light_code(image_key, n, pixels, image_content_key(image.name, image.filepath_raw, pixels))
-        return code.light(sphere.euler_xyz_matrix(scene.nbf.rotation))
+        return code.rotated(sphere.euler_xyz_matrix(scene.nbf.rotation))  # NEURAL projects it undecoded
     image = scene.nbf.env_image
     image_key = image_state(image)
     if any(k[0] != image_key for k in _FAST):

@@ -30,7 +30,11 @@ def test_split_keeps_the_map_and_bounds_the_sky():
 def test_encoder_recovers_a_latent_its_decoder_made():
     z = np.random.default_rng(1).normal(size=(lightcode.CENTRES, 3))
     np.testing.assert_allclose(lightcode.encode(_sky_from_latent(z, 64), 64), z, atol=1e-6 * np.abs(z).max())
-    np.testing.assert_allclose(lightcode.encoder_matrix(32) @ _sky_from_latent(z, 32), z, atol=1e-6 * np.abs(z).max())
+    np.testing.assert_allclose(lightcode.encoder_matrix(64) @ _sky_from_latent(z, 64), z, atol=1e-6 * np.abs(z).max())
+    # below FIT_RES a texel is the field's mean over it: 2 x 2 texels of 64^2 make one of 32^2
+    assert lightcode.FIT_RES == 64
+    fine = _sky_from_latent(z, 64).reshape(32, 2, 32, 2, 3).mean(axis=(1, 3)).reshape(32 * 32, 3)
+    np.testing.assert_allclose(_sky_from_latent(z, 32), fine, atol=1e-6 * np.abs(fine).max())  # float32 K
 
 
 def test_rotation_network_is_the_identity_at_no_rotation_and_follows_a_rotated_field():
@@ -39,7 +43,7 @@ def test_rotation_network_is_the_identity_at_no_rotation_and_follows_a_rotated_f
     z = np.random.default_rng(2).normal(size=(lightcode.CENTRES, 2))
     field = _sky_from_latent(z, n)
     same = _sky_from_latent(model.rotate(z, lightcode.rotation_6d(np.eye(3))), n)
-    assert np.linalg.norm(same - field) < 0.005 * np.linalg.norm(field)  # 0.1% measured
+    assert np.linalg.norm(same - field) < 0.005 * np.linalg.norm(field)  # 0.14% measured (1536 centres)
     # a field of the decoder's own under a rotation: decoding R(z) is close to the field evaluated
     # at the rotated directions (the re-projection on fixed centres loses a little)
     r = datasets.random_rotation(np.random.default_rng(3))
@@ -52,15 +56,18 @@ def test_rotation_network_is_the_identity_at_no_rotation_and_follows_a_rotated_f
 
 def test_tabulated_kernel_matrix_is_f_of_every_pair_and_zero_beyond_the_cutoff():
     model = lightcode.RotationModel.initial()
-    w, b = model.layers[-1]
-    model.layers[-1] = (np.random.default_rng(8).normal(scale=0.2, size=w.shape).astype(np.float32), b)  # g != 0
     r = datasets.random_rotation(np.random.default_rng(9))
     a = lightcode.angles(r)
+    # R's initial kernel, the nearest of its table's entries: 1.5e-4 (half a step of its slope; 2.8e-4 a step off)
+    assert np.abs(model.kernel_matrix(r) - model.f(a))[a < lightcode.CUTOFF - 0.01].max() < 2e-4
+    w, b = model.layers[-1]
+    model.layers[-1] = (np.random.default_rng(8).normal(scale=0.2, size=w.shape).astype(np.float32), b)  # g != 0
+    model._table = None
     exact = model.f(a)
     table = model.kernel_matrix(r)
     inside = a < lightcode.CUTOFF - 0.01  # pairs within a table step of the cutoff may round either way
-    assert inside.mean() > 0.1 and (~inside).mean() > 0.5
-    assert np.abs(table - exact)[inside].max() < 1e-3 * np.abs(exact).max()
+    assert inside.mean() > 0.05 and (~inside).mean() > 0.5
+    assert np.abs(table - exact)[inside].max() < 3e-3 * np.abs(exact).max()  # g's slope at 0 angle: 2e-3
     assert not table[a > lightcode.CUTOFF + 0.01].any()
     # the blocked product over each cell's neighbours is the same as the whole matrix's, at any rotation
     z = np.random.default_rng(10).normal(size=(lightcode.CENTRES, 3))
@@ -106,14 +113,27 @@ def test_light_code_matches_the_exact_resample_and_keeps_the_sun():
         exact = envmap.equirect_to_octahedral(img, n, r)
         light = code.light(r)
         assert light.dtype == np.float32 and light.shape == (n * n, 3) and np.isfinite(light).all()
-        np.testing.assert_allclose(light.sum(axis=0) * omega, exact.sum(axis=0) * omega, rtol=0.005)  # 0.12% measured (2026-12-13)
+        np.testing.assert_allclose(light.sum(axis=0) * omega, exact.sum(axis=0) * omega, rtol=0.005)  # 0.03% measured (1536 centres)
         # the sun lands in the texel the exact resample puts it in
         assert np.argmax(light[:, 1]) == np.argmax(exact[:, 1])
         # irradiance of cosine lobes around the sphere (diffuse shading without shadows)
         normals = datasets.random_unit(np.random.default_rng(seed), 64)
         cos = np.maximum(0.0, normals @ d.T) * omega
         e_exact, e_code = cos @ exact, cos @ light
-        assert np.linalg.norm(e_code - e_exact) < 0.005 * np.linalg.norm(e_exact)  # 0.06% and 0.10% measured
+        assert np.linalg.norm(e_code - e_exact) < 0.005 * np.linalg.norm(e_exact)  # 0.02% and 0.02% measured (1536 centres)
+
+
+def test_a_rotated_light_projects_as_its_map_does():
+    code = lightcode.LightCode(datasets._small_equirect("city"), 32)
+    light = code.rotated(datasets.random_rotation(np.random.default_rng(12)))
+    full = np.asarray(light)
+    assert full.shape == (32 * 32, 3) and full.dtype == np.float32 and full.flags.c_contiguous
+    np.testing.assert_array_equal(full, code.light(datasets.random_rotation(np.random.default_rng(12))))
+    basis_t = np.random.default_rng(13).normal(size=(40, 32 * 32)).astype(np.float32)
+    for _ in range(2):  # the second time from projected_mixing's cache
+        np.testing.assert_allclose(light.project(basis_t), basis_t @ full, rtol=1e-4, atol=1e-4 * np.abs(basis_t @ full).max())
+    with pytest.raises(InputError, match="cannot project"):
+        light.project(basis_t[:, :100])
 
 
 def test_light_code_of_a_black_or_extreme_environment_stays_finite():
@@ -196,8 +216,8 @@ def test_rotation_training_learns_a_distorted_kernel_back():
     w, b = start.layers[-1]
     start.layers[-1] = (w, b + 0.3)  # the kernel 30% too strong everywhere
     distorted = train_rotation.held_out_error(start, 16, skies=skies)
-    # 0.116 against 0.029 measured (the held-out error relative to encoding the rotated sky)
+    # 0.113 against 0.026 measured (the held-out error relative to encoding the rotated sky)
     assert distorted > 2.5 * train_rotation.held_out_error(lightcode.RotationModel.initial(), 16, skies=skies)
     trained = train_rotation.fit(steps=20, n=16, lr=2e-2, epoch_steps=5, rotations=2, per_rotation=4, skies=skies,
                                  train_mixing=False, start=start)
-    assert trained.info["held_out_kept"] < distorted / 2.5  # 0.032 after 20 steps: 3.6x lower
+    assert trained.info["held_out_kept"] < distorted / 2.5  # 0.027 after 20 steps: 4.2x lower
