@@ -1,7 +1,7 @@
 """How much the light latent's resolution costs NEURAL's "rotate the encoded map" path, on the
 training HDRIs only (city, courtyard, forest, interior, studio; 3 seeded rotations each, seed 7):
 
-    .venv/bin/python benchmarks/light_latent_resolution.py [--centres 768 1536] [--kernel-widths 0.8] [--direction-res 64] [--out out/bench/light_latent.json]
+    .venv/bin/python benchmarks/light_latent_resolution.py [--centres 768 1536] [--kernel-widths 0.8] [--direction-res 64] [--fit-res 64] [--out out/bench/light_latent.json]
 
 For each number of centres (R in its initial form, the least-squares re-projection, built for that
 many), the exact REFERENCE shading of a 64^2-texel sphere at 64^2 directions (--direction-res), diffuse and GGX glossy
@@ -41,9 +41,12 @@ def main():
     ap.add_argument("--kernel-widths", type=float, nargs="+", default=[lc.KERNEL_WIDTH],
                     help="the RBF kernel's sigma in centre spacings")
     ap.add_argument("--direction-res", type=int, default=64)
+    ap.add_argument("--fit-res", type=int, default=lc.FIT_RES,
+                    help="fit the sky at max(direction_res, this)^2 directions (lightcode.FIT_RES)")
     ap.add_argument("--out", default="out/bench/light_latent.json")
     a = ap.parse_args()
     n = a.direction_res
+    lc.FIT_RES = a.fit_res
     samples, tris = bench.default_scene_samples(64, "sphere")
     m = len(samples.texel_index)
     glossy = BakeJob(samples, tris, np.zeros((m, 3), np.float32), n, glossy_tint=np.ones((m, 3), np.float32),
@@ -78,7 +81,7 @@ def main():
         t0 = time.perf_counter()
         for _ in range(10):
             code.light(rotations[name][0])
-        row = {"centres": count, "kernel_width": width, "direction_res": n, "light_ms": round((time.perf_counter() - t0) * 100, 2)}
+        row = {"centres": count, "kernel_width": width, "direction_res": n, "fit_res": max(n, a.fit_res), "light_ms": round((time.perf_counter() - t0) * 100, 2)}
         for key, values in errors.items():
             row[key + "_mean"], row[key + "_worst"] = float(np.mean(values)), float(np.max(values))
         rows.append(row)

@@ -82,6 +82,25 @@ def default_supersample(height: int, n: int) -> int:
     return int(np.clip(np.ceil(16.0 * (np.pi / height) / texel_angle), 2, 4))
 
 
+def jittered_subpixels(height: int, width: int, s: int):
+    """The sub-pixels `equirect_to_octahedral` resamples a height x width map with, s x s a pixel:
+    yields (r0, r1, u, v) for bands of sub-pixel rows r0..r1, u and v (r1 - r0, width s) their
+    equirect coordinates. Stratified jitter inside each sub-pixel turns the aliasing of the
+    sub-pixel grid against the texel edges into noise that averages out; the seed is fixed, so
+    every caller sees the same sub-pixels (lightcode's sun is resampled exactly so)."""
+    rows, cols = height * s, width * s
+    u = (np.arange(cols) + 0.5) / cols
+    v = 1.0 - (np.arange(rows) + 0.5) / rows
+    band = max(1, 262144 // cols)  # one source row band at a time keeps memory at O(cols * s)
+    rng = np.random.default_rng(0x4E4246)
+    for r0 in range(0, rows, band):
+        r1 = min(rows, r0 + band)
+        uu, vv = np.meshgrid(u, v[r0:r1])
+        uu = uu + (rng.random(uu.shape) - 0.5) / cols
+        vv = vv + (rng.random(vv.shape) - 0.5) / rows
+        yield r0, r1, uu, vv
+
+
 def equirect_to_octahedral(equirect, n: int, rotation_matrix=None, supersample: int | None = None) -> np.ndarray:
     """Resample an equirect map to an n x n octahedral map of radiance, (n*n, 3) float32.
 
@@ -91,23 +110,11 @@ def equirect_to_octahedral(equirect, n: int, rotation_matrix=None, supersample: 
     a = np.asarray(equirect, dtype=np.float32)
     h, w = a.shape[:2]
     s = default_supersample(h, n) if supersample is None else supersample
-    rows = h * s
     cols = w * s
-    row_omega = row_solid_angles(rows, cols)  # of one sub-pixel
-    u = (np.arange(cols) + 0.5) / cols
-    v = 1.0 - (np.arange(rows) + 0.5) / rows
+    row_omega = row_solid_angles(h * s, cols)  # of one sub-pixel
     out = np.zeros((n * n, 3), dtype=np.float64)
     r_t = None if rotation_matrix is None else sphere.nearest_rotation(rotation_matrix).T
-    # one source row band at a time keeps memory at O(cols * s)
-    band = max(1, 262144 // cols)
-    # Stratified jitter inside each sub-pixel turns the aliasing of the sub-pixel grid against the
-    # texel edges into noise that averages out; fixed seed, so resampling is deterministic.
-    rng = np.random.default_rng(0x4E4246)
-    for r0 in range(0, rows, band):
-        r1 = min(rows, r0 + band)
-        uu, vv = np.meshgrid(u, v[r0:r1])
-        uu = uu + (rng.random(uu.shape) - 0.5) / cols
-        vv = vv + (rng.random(vv.shape) - 0.5) / rows
+    for r0, r1, uu, vv in jittered_subpixels(h, w, s):
         q = sphere.equirect_to_direction(uu.ravel(), vv.ravel())
         d = q if r_t is None else q @ r_t.T  # d = R^T q, row-vector form q @ R
         idx = sphere.direction_to_texel(d, n)

@@ -379,17 +379,20 @@ class LightCode:
         self.latent = encode(oct_sky / self.scale, fit)  # (CENTRES, 3)
         self._blocks = self.model.blocks(self.latent * self.scale)  # scaled: K P F(Q) (s z) is the sky
         self._projected = []  # [(basis_t, basis_t K P)...], projected_mixing's cache
-        # the sun's sub-pixels, as equirect_to_octahedral splits pixels (its default supersampling)
+        # the sun's sub-pixels: those equirect_to_octahedral resamples it with (its default
+        # supersampling and the same jittered positions), so the sun splats as the resample does
         h, w = sun.shape[:2]
         s = envmap.default_supersample(h, n)
-        rows, cols = np.nonzero((sun @ LUMINANCE) > 0)
-        sub = (np.arange(s) + 0.5) / s
-        rr = (rows[:, None, None] + sub[None, :, None]) + 0 * sub[None, None, :]
-        cc = (cols[:, None, None] + 0 * sub[None, :, None]) + sub[None, None, :]
-        q = sphere.equirect_to_direction(cc.ravel() / w, 1.0 - rr.ravel() / h)
-        omega = envmap.row_solid_angles(h * s, w * s)[np.floor(rr.ravel() * s).astype(np.int64)]
-        energy = np.repeat(sun[rows, cols].astype(np.float64), s * s, axis=0) * omega[:, None]
-        self.sun_dirs = np.asarray(q, np.float64)
+        omega = envmap.row_solid_angles(h * s, w * s)
+        lit = (sun @ LUMINANCE) > 0
+        dirs, energy = [np.zeros((0, 3))], [np.zeros((0, 3))]
+        for r0, r1, uu, vv in envmap.jittered_subpixels(h, w, s) if lit.any() else ():
+            rows = np.arange(r0, r1) // s
+            ri, ci = np.nonzero(lit[rows][:, np.arange(w * s) // s])
+            dirs.append(sphere.equirect_to_direction(uu[ri, ci], vv[ri, ci]))
+            energy.append(sun[rows[ri], ci // s].astype(np.float64) * omega[r0 + ri][:, None])
+        self.sun_dirs = np.concatenate(dirs).astype(np.float64)
+        energy = np.concatenate(energy)
         self.sun_energy = energy / sphere.texel_solid_angle(n)  # radiance over one texel
 
     def light(self, rotation_matrix) -> np.ndarray:

@@ -114,8 +114,10 @@ def test_light_code_matches_the_exact_resample_and_keeps_the_sun():
         light = code.light(r)
         assert light.dtype == np.float32 and light.shape == (n * n, 3) and np.isfinite(light).all()
         np.testing.assert_allclose(light.sum(axis=0) * omega, exact.sum(axis=0) * omega, rtol=0.005)  # 0.03% measured (1536 centres)
-        # the sun lands in the texel the exact resample puts it in
+        # the sun lands in the texel the exact resample puts it in: its sub-pixels are the resample's
         assert np.argmax(light[:, 1]) == np.argmax(exact[:, 1])
+        sun = lightcode.split(img)[1]
+        np.testing.assert_allclose(code.rotated(r).sun, envmap.equirect_to_octahedral(sun, n, r), rtol=1e-6, atol=0)
         # irradiance of cosine lobes around the sphere (diffuse shading without shadows)
         normals = datasets.random_unit(np.random.default_rng(seed), 64)
         cos = np.maximum(0.0, normals @ d.T) * omega
