@@ -102,7 +102,9 @@ def light_code(image_key, n: int, equirect, content, generation=None):
     return code
 
 
-def _fast_light(scene, n: int) -> np.ndarray:
+def _fast_light(scene, n: int):
+    """The interactive light: an (n^2, 3) map from the fast rotation, or with R a
+    lightcode.RotatedLight, which NEURAL projects without decoding (np.asarray decodes it)."""
     if uses_network_rotation(scene):  # a few ms more than the fast rotation, and the same light Shade gives
         image = scene.nbf.env_image
         image_key = image_state(image)
