@@ -134,10 +134,11 @@ def relative_error(net: TorchR, batch, n: int) -> torch.Tensor:
 def fit(steps: int = 1500, n: int = 64, seed: int = 0, lr: float = 1e-4, rotations: int = 4, per_rotation: int = 4,
         epoch_steps: int = 50, decay_epochs: int = 20, decay: float = 0.95, progress=None, cancelled=None,
         skies: Skies | None = None, train_mixing: bool = True,
-        start: lightcode.RotationModel | None = None, validation: Skies | None = None) -> lightcode.RotationModel:
+        start: lightcode.RotationModel | None = None, validation: Skies | None = None,
+        held_out_rotations: int = 8) -> lightcode.RotationModel:
     """Train R from `start` (default: its initial form, the least-squares re-projection); returns the numpy model with
     the lowest held-out error (checked every epoch; step 0, the initial form, counts too). The
-    held-out set is 8 fixed rotations of 4 skies from `validation` (skies R never trains on, such
+    held-out set is `held_out_rotations` fixed rotations of 4 skies from `validation` (skies R never trains on, such
     as a training HDRI left out of `skies`), or from `skies` when it is None. `progress` gets dicts
     with step, fraction, loss and the held-out error; `cancelled()` is checked between steps and
     raises Cancelled (nothing is saved)."""
@@ -146,7 +147,7 @@ def fit(steps: int = 1500, n: int = 64, seed: int = 0, lr: float = 1e-4, rotatio
     set_threads()
     torch.manual_seed(seed)
     skies = skies or Skies(n)
-    held_out = _batch(validation or skies, np.random.default_rng(10_000 + seed), 8, 4)  # fixed, never trained on
+    held_out = _batch(validation or skies, np.random.default_rng(10_000 + seed), held_out_rotations, 4)  # fixed
     net = TorchR(start or lightcode.RotationModel.initial())
     params = list(net.g.parameters()) + ([net.mixing] if train_mixing else [])
     opt = torch.optim.Adam(params, lr=lr, betas=(0.5, 0.999))
@@ -188,10 +189,12 @@ def fit(steps: int = 1500, n: int = 64, seed: int = 0, lr: float = 1e-4, rotatio
     return model
 
 
-def held_out_error(model: lightcode.RotationModel, n: int = 64, seed: int = 0, skies: Skies | None = None) -> float:
-    """The held-out error `fit` selects on, over 8 fixed rotations of 4 skies from `skies` (pass
-    fit's `validation`, or its `skies` when it had none)."""
+def held_out_error(model: lightcode.RotationModel, n: int = 64, seed: int = 0, skies: Skies | None = None,
+                   rotations: int = 8) -> float:
+    """The held-out error `fit` selects on, over `rotations` fixed rotations of 4 skies from `skies`
+    (pass fit's `validation`, or its `skies` when it had none, and its `held_out_rotations`)."""
     skies = skies or Skies(n)
     with torch.no_grad():
-        return float(relative_error(TorchR(model), _batch(skies, np.random.default_rng(10_000 + seed), 8, 4), n))
+        batch = _batch(skies, np.random.default_rng(10_000 + seed), rotations, 4)
+        return float(relative_error(TorchR(model), batch, n))
 

@@ -57,14 +57,14 @@ def test_rotation_network_is_the_identity_at_no_rotation_and_follows_a_rotated_f
 def test_tabulated_kernel_matrix_is_f_of_every_pair_and_zero_beyond_the_cutoff():
     model = lightcode.RotationModel.initial()
     r = datasets.random_rotation(np.random.default_rng(9))
-    a = lightcode.angles(r)
+    a = lightcode.angles(r)[::8]  # every 8th row: f's MLP over all pairs would take most of the test's time
     # R's initial kernel, the nearest of its table's entries: 1.5e-4 (half a step of its slope; 2.8e-4 a step off)
-    assert np.abs(model.kernel_matrix(r) - model.f(a))[a < lightcode.CUTOFF - 0.01].max() < 2e-4
+    assert np.abs(model.kernel_matrix(r)[::8] - model.f(a))[a < lightcode.CUTOFF - 0.01].max() < 2e-4
     w, b = model.layers[-1]
     model.layers[-1] = (np.random.default_rng(8).normal(scale=0.2, size=w.shape).astype(np.float32), b)  # g != 0
     model._table = None
     exact = model.f(a)
-    table = model.kernel_matrix(r)
+    table = model.kernel_matrix(r)[::8]
     inside = a < lightcode.CUTOFF - 0.01  # pairs within a table step of the cutoff may round either way
     assert inside.mean() > 0.05 and (~inside).mean() > 0.5
     assert np.abs(table - exact)[inside].max() < 3e-3 * np.abs(exact).max()  # g's slope at 0 angle: 2e-3
@@ -193,20 +193,23 @@ def test_rotation_training_is_seeded_keeps_its_best_and_cancels():
     with pytest.raises(InputError, match="evaluation only"):
         train_rotation.Skies(16, names=("city", "sunset"))
     skies = train_rotation.Skies(16, names=("city", "studio"))
-    a = train_rotation.fit(steps=4, n=16, lr=1e-3, epoch_steps=2, skies=skies)
-    b = train_rotation.fit(steps=4, n=16, lr=1e-3, epoch_steps=2, skies=skies)
+    small = dict(n=16, lr=1e-3, epoch_steps=2, rotations=2, held_out_rotations=2)
+    a = train_rotation.fit(steps=4, skies=skies, **small)
+    b = train_rotation.fit(steps=4, skies=skies, **small)
     assert a.hash == b.hash  # the same seed gives the same weights
     assert a.info["hdris"] == ["city", "studio"]
     assert a.info["held_out_kept"] <= a.info["held_out_start"]
-    assert a.info["held_out_kept"] == pytest.approx(train_rotation.held_out_error(a, 16, skies=skies), rel=1e-5)
+    held = train_rotation.held_out_error(a, 16, skies=skies, rotations=2)
+    assert a.info["held_out_kept"] == pytest.approx(held, rel=1e-5)
     with pytest.raises(Cancelled):
         train_rotation.fit(steps=4, n=16, skies=skies, cancelled=lambda: True)
     # validated on a sky it never trains on: the weights kept are the best there
     city, studio = train_rotation.Skies(16, names=("city",)), train_rotation.Skies(16, names=("studio",))
-    c = train_rotation.fit(steps=4, n=16, lr=1e-3, epoch_steps=2, skies=city, validation=studio)
+    c = train_rotation.fit(steps=4, skies=city, validation=studio, **small)
     assert c.info["hdris"] == ["city"] and c.info["validation_hdris"] == ["studio"]
-    assert c.info["held_out_kept"] == pytest.approx(train_rotation.held_out_error(c, 16, skies=studio), rel=1e-5)
-    assert c.info["held_out_kept"] != pytest.approx(train_rotation.held_out_error(c, 16, skies=city), rel=1e-3)
+    on_studio = train_rotation.held_out_error(c, 16, skies=studio, rotations=2)
+    assert c.info["held_out_kept"] == pytest.approx(on_studio, rel=1e-5)
+    assert c.info["held_out_kept"] != pytest.approx(train_rotation.held_out_error(c, 16, skies=city, rotations=2), rel=1e-3)
 
 
 def test_rotation_training_learns_a_distorted_kernel_back():
