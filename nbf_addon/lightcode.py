@@ -27,7 +27,8 @@ R is linear in the latent, as a rotation is, and depends on the rotation only th
 nothing in it can favour an orientation.
 
 Inference is numpy (the UI process never imports torch): f is tabulated once, so a rotation costs
-a lookup of the pairs of centres within the cutoff (about 10% of the 1536^2), the decode with P
+a lookup of each centre's candidate neighbours (about 30% of the 1536^2 pairs, a third of them
+within the cutoff), the decode with P
 folded into the decoder (or, for NEURAL's relight, its projection: `RotatedLight.project`) and
 the sun's splat.
 """
@@ -270,7 +271,7 @@ class RotationModel:
         """F(Q) z (CENTRES, c) for z given as `blocks`, equal to kernel_matrix(Q) @ z but over the
         pairs within the cutoff only: (F(Q) z)_i = sum_j f(Q c_i . c_j) z_j, and the rotated
         centres Q c_i are grouped by the cell of `neighbours` they fall in, each group against its
-        cell's candidates in one batched product (2 ms instead of 6.5 at 1536 centres)."""
+        cell's candidates in one batched product: about 30% of the pairs instead of all."""
         res, _, candidates = neighbours()
         x = centres32() @ np.asarray(matrix, np.float32).T  # rows Q c_i
         cell = sphere.direction_to_texel(x, res)
@@ -378,7 +379,6 @@ class LightCode:
         self.scale = np.maximum(oct_sky.mean(axis=0), 1e-30)  # (3,), kept outside the latent
         self.latent = encode(oct_sky / self.scale, fit)  # (CENTRES, 3)
         self._blocks = self.model.blocks(self.latent * self.scale)  # scaled: K P F(Q) (s z) is the sky
-        self._projected = []  # [(basis_t, basis_t K P)...], projected_mixing's cache
         # the sun's sub-pixels: those equirect_to_octahedral resamples it with (its default
         # supersampling and the same jittered positions), so the sun splats as the resample does
         h, w = sun.shape[:2]
@@ -396,8 +396,8 @@ class LightCode:
         self.sun_energy = energy / sphere.texel_solid_angle(n)  # radiance over one texel
 
     def light(self, rotation_matrix) -> np.ndarray:
-        """The (n^2, 3) octahedral map under the rotation."""
-        return np.asarray(self.rotated(rotation_matrix))
+        """The (n^2, 3) octahedral map under the rotation, float32, the caller's own."""
+        return np.array(self.rotated(rotation_matrix))
 
     def rotated(self, rotation_matrix) -> "RotatedLight":
         """The light under the rotation, kept as R's output F(Q) z and the sun's map until asked
@@ -414,13 +414,9 @@ class LightCode:
         return RotatedLight(self, fz, sun)
 
     def projected_mixing(self, basis_t: np.ndarray) -> np.ndarray:
-        """basis_t (k, n^2) times K P, (k, CENTRES) float32, kept for the last few bases."""
-        for b, m in self._projected:
-            if b is basis_t:
-                return m
-        m = np.ascontiguousarray(basis_t.astype(np.float64) @ self.model.decoded_mixing(self.n), np.float32)
-        self._projected = [(basis_t, m)] + self._projected[:3]
-        return m
+        """basis_t (k, n^2) times K P, (k, CENTRES) float32 (a product of a few tens of ms at 64^2;
+        RotatedLight.project keeps it in its caller's cache)."""
+        return np.ascontiguousarray(basis_t.astype(np.float64) @ self.model.decoded_mixing(self.n), np.float32)
 
 
 class RotatedLight:
@@ -437,10 +433,21 @@ class RotatedLight:
         if self._map is None:
             sky = linalg.tall_skinny(self.code.model.decoded_mixing(self.code.n), self.fz)
             self._map = np.ascontiguousarray(sky + self.sun, np.float32)
-        return self._map if dtype is None else self._map.astype(dtype)
+            self._map.setflags(write=False)  # shared by every caller: np.array() copies it
+        if dtype is not None and np.dtype(dtype) != self._map.dtype:
+            return self._map.astype(dtype)
+        return self._map.copy() if copy else self._map
 
-    def project(self, basis_t: np.ndarray) -> np.ndarray:
-        """basis_t (k, n^2) @ the map, (k, 3) float32."""
+    def project(self, basis_t: np.ndarray, cache: dict | None = None) -> np.ndarray:
+        """basis_t (k, n^2) @ the map, (k, 3) float32. `cache`, a dict the caller keeps with its
+        basis (NeuralShader does), holds basis_t K P for each rotation model it met; without one
+        that product is formed again at every call."""
         if basis_t.shape[1] != self.shape[0]:
             raise InputError(f"a basis of {basis_t.shape[1]} directions cannot project a light of {self.shape[0]}")
-        return self.code.projected_mixing(basis_t) @ self.fz + linalg.tall_skinny(basis_t, self.sun)
+        model = self.code.model
+        hit = None if cache is None else cache.get(id(model))
+        if hit is None or hit[0] is not model or hit[1] is not basis_t:
+            hit = (model, basis_t, self.code.projected_mixing(basis_t))
+            if cache is not None:
+                cache[id(model)] = hit
+        return hit[2] @ self.fz + linalg.tall_skinny(basis_t, self.sun)

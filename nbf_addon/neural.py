@@ -190,6 +190,7 @@ class NeuralShader:
         # of a contiguous matrix by three columns (linalg.tall_skinny), 2.5x faster at 64^2 directions
         self.basis_t = np.ascontiguousarray(np.concatenate([model.basis, model.phi], axis=1).T, np.float32)
         self._half = None
+        self._r_cache: dict = {}  # lightcode.RotatedLight.project's basis K P, per rotation model
 
     @property
     def basis(self) -> np.ndarray:
@@ -210,7 +211,7 @@ class NeuralShader:
         if light.shape != (self.n * self.n, 3):
             raise InputError(f"light map has shape {light.shape}, the bake needs ({self.n * self.n}, 3)")
         if dtype == np.float32:
-            code = linalg.tall_skinny(self.basis_t, light) if project is None else project(self.basis_t)
+            code = linalg.tall_skinny(self.basis_t, light) if project is None else project(self.basis_t, self._r_cache)
             return self.source.albedo * linalg.tall_skinny(self.coeffs, code)
         key = "bfloat16" if dtype == "bfloat16" else np.dtype(dtype).name
         if self._half is None or self._half[0] != key:

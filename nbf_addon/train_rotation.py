@@ -2,8 +2,9 @@
 
     python -m nbf_addon pretrain-rotation --out nbf_addon/data/rotation_base.safetensors
 
-R is trained last and on environment maps only, as the supplement says: skies of the five training
-HDRIs (never sunrise, sunset or night), each colour channel a map, under random rotations, with
+R is trained last and on environment maps only, as the supplement says: skies of the training
+HDRIs (never sunrise, sunset or night; the command line leaves one out to validate on, studio by
+default), each colour channel a map, under random rotations, with
 random longitude crops and random mixtures of two rotated skies so that R sees more than five
 skies. A sample is a sky S at 64^2 directions (each texel the mean of 4 x 4 lookups of a 256^2 map)
 and its rotation S(Q d); the loss is the relative squared error of the decoded rotated latent,

@@ -132,8 +132,13 @@ def test_a_rotated_light_projects_as_its_map_does():
     assert full.shape == (32 * 32, 3) and full.dtype == np.float32 and full.flags.c_contiguous
     np.testing.assert_array_equal(full, code.light(datasets.random_rotation(np.random.default_rng(12))))
     basis_t = np.random.default_rng(13).normal(size=(40, 32 * 32)).astype(np.float32)
-    for _ in range(2):  # the second time from projected_mixing's cache
-        np.testing.assert_allclose(light.project(basis_t), basis_t @ full, rtol=1e-4, atol=1e-4 * np.abs(basis_t @ full).max())
+    cache = {}
+    for _ in range(2):  # the second time from the caller's cache
+        np.testing.assert_allclose(light.project(basis_t, cache), basis_t @ full, rtol=1e-4,
+                                   atol=1e-4 * np.abs(basis_t @ full).max())
+    assert len(cache) == 1
+    np.testing.assert_allclose(light.project(basis_t), basis_t @ full, rtol=1e-4, atol=1e-4 * np.abs(basis_t @ full).max())
+    assert not full.flags.writeable and np.array(light).flags.writeable  # np.array copies the shared map
     with pytest.raises(InputError, match="cannot project"):
         light.project(basis_t[:, :100])
 

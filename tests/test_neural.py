@@ -225,3 +225,19 @@ def test_glossy_texels_seen_from_behind_are_skipped_and_shade_black():
     assert np.all(nn.coeffs[~exact.facing] == 0) and np.any(nn.coeffs[exact.facing] != 0)
     out = nn.shade(_light("city", 16, 3))
     assert np.all(out[~exact.facing] == 0) and np.all(np.isfinite(out))
+
+
+def test_a_light_rotated_by_r_shades_as_its_map_and_each_shader_keeps_its_projection(bake, model, monkeypatch):
+    from nbf_addon import lightcode
+
+    code = lightcode.LightCode(datasets._small_equirect("city"), bake.direction_res)
+    shaders = [neural.NeuralShader(bake, model) for _ in range(6)]  # more bases than a small cache would hold
+    calls = []
+    real = lightcode.LightCode.projected_mixing
+    monkeypatch.setattr(lightcode.LightCode, "projected_mixing", lambda self, b: calls.append(1) or real(self, b))
+    for seed in (1, 2):  # two drag steps: the first forms each shader's projection, the second reuses it
+        light = code.rotated(datasets.random_rotation(np.random.default_rng(seed)))
+        for shader in shaders:
+            via_r = shader.shade(light)
+            np.testing.assert_allclose(via_r, shader.shade(np.asarray(light)), rtol=1e-4, atol=1e-5 * np.abs(via_r).max())
+    assert len(calls) == len(shaders)
