@@ -44,8 +44,9 @@ def scene(name, size, n):
     if "glossy" not in name:
         bake = BakeJob(samples, tris, np.full((m, 3), 0.8, np.float32), n).run()
         return bake, bake, ReferenceShader(bake)
+    roughness = float(name.split("r=")[1]) if "r=" in name else 0.4  # "sphere glossy r=0.2"
     bake = BakeJob(samples, tris, np.zeros((m, 3), np.float32), n, glossy_tint=np.ones((m, 3), np.float32),
-                   roughness=np.full(m, 0.4, np.float32)).run()
+                   roughness=np.full(m, roughness, np.float32)).run()
     exact = GlossyReferenceShader(bake, CAMERA)
     return bake, GlossyTransport(exact), exact
 
@@ -59,6 +60,8 @@ def main():
     ap.add_argument("--features", type=int, default=neural.FitConfig.features)
     ap.add_argument("--hidden", type=int, default=None,
                     help="width of the sine layers (default: the fit's, 512 diffuse and 256 glossy)")
+    ap.add_argument("--core", type=int, default=neural.FitConfig.glossy_core,
+                    help="the glossy model's lobe core, directions a texel kept exactly (0: none)")
     ap.add_argument("--lights", choices=("evaluation", "training"), default="evaluation",
                     help="training: the training HDRIs (city ... studio), the only lights settings are chosen on")
     ap.add_argument("--scenes", nargs="+", default=["default", "sphere", "sphere glossy r=0.4"])
@@ -78,7 +81,7 @@ def main():
                                            a.direction_res) for name in names}
         network_lights = {(env, k): codes[env].light(r)
                           for env, k, r in bench.evaluation_rotations(a.rotations, seed, names)}
-    config = neural.FitConfig(epochs=a.epochs, features=a.features)
+    config = neural.FitConfig(epochs=a.epochs, features=a.features, glossy_core=a.core)
     if a.hidden is not None:
         config.hidden = config.glossy_hidden = a.hidden
     rows = []
@@ -102,7 +105,7 @@ def main():
             rows.append(row)
             print(json.dumps(row), flush=True)
     summary = {"texture_size": a.texture_size, "direction_res": a.direction_res, "epochs": a.epochs,
-               "features": a.features, "hidden": a.hidden, "lights": a.lights,
+               "features": a.features, "hidden": a.hidden, "core": a.core, "lights": a.lights,
                "rotation_model": lightcode.base_model().hash if a.network_rotation else None,
                "machine": bench.machine(), "rows": rows}
     io.atomic_write_json(a.out, summary)

@@ -112,7 +112,8 @@ def _have_torch() -> bool:
 
 
 def _neural_maker(source, kind: str, epochs: int):
-    """NEURAL at its fixed 192 floats: fit the scene model (the per-scene fine-tune), then encode."""
+    """NEURAL at its fixed 192-float latent (glossy: and its lobe core's 32 visibility bits, one
+    float): fit the scene model (the per-scene fine-tune), then encode."""
     if not _have_torch():
         return None
     from . import neural
@@ -212,7 +213,7 @@ def write_figures(rows: list[dict], images: dict, out: str) -> None:
             pts = sorted({(r["floats_per_texel"], r["relight_ms"]) for r in sel})
             err = [np.mean([r["rel_rmse"] for r in sel if r["floats_per_texel"] == f]) for f, _ in pts]
             ax.plot([t for _, t in pts], err, "*" if method == "NEURAL" else "o-", ms=10 if method == "NEURAL" else 6,
-                    label=method + (" (192)" if method == "NEURAL" else ""))
+                    label=method + (f" ({sel[0]['floats_per_texel']})" if method == "NEURAL" else ""))
         ref = [r for r in rows if r["scene"] == scene and r["method"] == "REFERENCE"]
         ax.axvline(ref[0]["relight_ms"], color="k", ls=":", label="REFERENCE")
         ax.set(xscale="log", yscale="log", xlabel="relight ms", ylabel="relative RMSE", title=scene)
@@ -396,6 +397,10 @@ def view_change_bench(size: int = 256, n: int = 32, scene: str = "default") -> d
     pca = bases.PCAShader(GlossyTransport(GlossyReferenceShader(bake, (0.5, -6.0, 4.0))), 192)
     for name, fn in (("REFERENCE", reference), ("NEURAL", neural_reshade), ("PCA 192", pca_reshade)):
         out[f"{name}_ms"] = median_ms(fn, repeat=5, warmup=1)
+    # and a relight of these glossy texels once the view is still: the latent terms and the lobe core
+    held = neural.NeuralShader(GlossyTransport(GlossyReferenceShader(bake, next(cams)), cache=False), model)
+    out["NEURAL_relight_ms"] = median_ms(lambda: held.shade(light))
+    out["NEURAL_core_ms"] = median_ms(lambda: held.core_radiance(light)) if held.core is not None else 0.0
     return out
 
 
@@ -417,12 +422,20 @@ def view_change_pieces(size: int = 256, n: int = 32, camera=(0.5, -6.0, 4.0)) ->
     def rows():
         held["rows"] = GlossyReferenceShader(bake, next(cams)).rows()
 
-    def project():
-        held["z"] = np.concatenate([model.latents(held["rows"][a:a + 2048]) for a in range(0, m, 2048)])
+    def project():  # with the lobe core: its directions, and the latents fitted off them
+        src = GlossyTransport(GlossyReferenceShader(bake, next(cams)), cache=False)
+        held["z"] = np.concatenate([model.latents(held["rows"][a:a + 2048], src.core(a, a + 2048, model.core)[0])
+                                    for a in range(0, len(held["rows"]), 2048)])
 
-    return {name: median_ms(fn, repeat=5, warmup=1) for name, fn in
-            (("ggx_rows_ms", rows), ("projection_ms", project),
-             ("mlp_ms", lambda: model.residual_features(held["z"])))}
+    def core_terms():  # the core's exact values less the decoded ones, for the relight
+        neural.NeuralShader(GlossyTransport(GlossyReferenceShader(bake, next(cams)), cache=False), model, held["z"])
+
+    pieces = {name: median_ms(fn, repeat=5, warmup=1) for name, fn in
+              (("ggx_rows_ms", rows), ("projection_ms", project),
+               ("mlp_ms", lambda: model.residual_features(held["z"])))}
+    if model.core:  # the shader with given latents: the MLP again, then the core's terms
+        pieces["mlp_and_core_terms_ms"] = median_ms(core_terms, repeat=5, warmup=1)
+    return pieces
 
 
 def run_core(quick: bool = False) -> dict:
@@ -517,6 +530,9 @@ def markdown(report: dict) -> str:
                   "| method | ms |", "| --- | --- |"]
         for name in ("REFERENCE", "NEURAL", "PCA 192"):
             lines.append(f"| {name} | {v[f'{name}_ms']:.0f} |")
+        if "NEURAL_relight_ms" in v:
+            lines += ["", f"A NEURAL relight of these glossy texels once the camera is still: "
+                          f"{v['NEURAL_relight_ms']:.1f} ms, of which the lobe cores {v['NEURAL_core_ms']:.1f} ms."]
     if report.get("material_change"):
         m = report["material_change"]
         lines += ["", f"## Full re-shade after a material colour change ({m['texture_size']}² texels, "

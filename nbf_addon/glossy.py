@@ -73,6 +73,26 @@ def ggx_slice_cos(dirs, normals, views, roughness, horizon: bool = True, out=Non
     return out
 
 
+def ggx_pairs_cos(dirs, normals, views, roughness) -> np.ndarray:
+    """rho(w, wo) max(0, n.w) as `ggx_slice_cos` gives it, for per-texel directions: dirs (m, c, 3)
+    unit, normals and views (m, 3), roughness (m,) -> (m, c) float32. A texel seen from behind
+    gives 0; so does every direction below its horizon."""
+    f32 = np.float32
+    w = np.asarray(dirs, np.float64)
+    n, wo = np.asarray(normals, np.float64), _unit64(views)
+    a2 = np.maximum(np.asarray(roughness, f32), f32(1e-3)).astype(np.float64)[:, None] ** 4
+    cos_i = np.einsum("mcx,mx->mc", w, n)
+    cos_o = np.einsum("mx,mx->m", n, wo)[:, None]
+    half = np.maximum(1.0 + np.einsum("mcx,mx->mc", w, wo), 1e-30)
+    x = np.minimum((cos_i + cos_o) ** 2 / half, 2.0)
+    den = (1.0 + x * (a2 - 1.0) * 0.5) ** 2
+    lam = np.sqrt(1.0 - a2 + a2 / np.maximum(cos_i, 1e-7) ** 2) + np.sqrt(
+        1.0 + a2 * (1.0 / np.maximum(cos_o, 1e-7) ** 2 - 1.0))
+    out = a2 / (2.0 * np.pi * np.maximum(cos_o, 1e-6) * den * lam)
+    out[(cos_i <= 0) | (np.broadcast_to(cos_o, cos_i.shape) <= 0)] = 0.0
+    return out.astype(f32)
+
+
 def _unit64(v) -> np.ndarray:
     v = np.asarray(v, np.float64)  # a zero vector (a camera at the texel) stays zero: seen from behind
     return v / np.maximum(np.sqrt(np.einsum("mc,mc->m", v, v)), 1e-300)[:, None]
@@ -124,6 +144,33 @@ class GlossyReferenceShader:
                 block[facing] = rows
         return out
 
+    def core(self, start: int = 0, stop: int | None = None, size: int = 32) -> tuple:
+        """The lobe core of the active texels start..stop: the `size` directions where rho cos is
+        largest, and V rho cos there, as ((m, size) int32 texel indices, (m, size) float32).
+
+        The directions depend on the geometry and the camera only: they are the largest among the
+        8 x size texels nearest to the mirror direction of the view (`sphere.nearest_texels`), so
+        only the visibility there is extra data. For a sharp lobe on a curved surface these few
+        directions hold most of the function's energy, and no fixed basis of a few hundred maps
+        follows them as the lobe turns with the normal (docs/neural-status.md)."""
+        stop = len(self.active) if stop is None else min(stop, len(self.active))
+        d = self.n * self.n
+        size = min(int(size), d)
+        idx = self.active[start:stop]
+        normals = np.asarray(self.bake.normal[idx], np.float64)
+        views = self.views[start:stop]
+        mirror = 2.0 * np.einsum("mc,mc->m", normals, views)[:, None] * normals - views
+        candidates = sphere.nearest_texels(self.n, min(d, 8 * size))[sphere.direction_to_texel(mirror, self.n)]
+        rho = ggx_pairs_cos(self.dirs[candidates], normals, views, self.roughness[idx])
+        top = np.argpartition(-rho, size - 1, axis=1)[:, :size] if size < candidates.shape[1] else \
+            np.broadcast_to(np.arange(size), rho.shape)
+        core = np.take_along_axis(candidates, top, axis=1).astype(np.int32)
+        values = np.take_along_axis(rho, top, axis=1)
+        bits = self.bake.visibility_bits[idx]  # np.packbits order: direction j is bit 7 - j % 8 of byte j // 8
+        values *= (np.take_along_axis(bits, core >> 3, axis=1) >> (7 - (core & 7)).astype(np.uint8)) & 1
+        values[~self.facing[start:stop]] = 0.0
+        return core, values
+
     def shade(self, light: np.ndarray) -> np.ndarray:
         light = np.asarray(light, np.float64)
         if light.shape != (self.n * self.n, 3):
@@ -165,6 +212,10 @@ class GlossyTransport:
         if self.glossy.matrix is not None:
             return self.glossy.matrix[start:stop].astype(dtype, copy=False)
         return self.glossy.rows(start, stop).astype(dtype, copy=False)
+
+    def core(self, start: int = 0, stop: int | None = None, size: int = 32) -> tuple:
+        """GlossyReferenceShader.core of these texels."""
+        return self.glossy.core(start, self.n_texels if stop is None else stop, size)
 
     def scatter(self, radiance: np.ndarray) -> np.ndarray:
         out = np.zeros((self.glossy.bake.n_texels, 3), np.float32)

@@ -12,6 +12,12 @@ Per texel function T (diffuse transport V max(0, n.w) / pi, or glossy V rho cos 
 - TPI      for glossy texels the texel-only product V rho (visibility times the GGX slice toward
   the scene camera) is formed at encode time, so TPI(L, V, rho) = DPI(L, V rho) with the same
   model form, fitted to the glossy rows.
+- lobe core for glossy texels, the k = 32 directions where rho cos is largest (found from the
+  geometry and the camera) are kept exactly: only their visibility bits are data. The latent is
+  fitted to the rest of the row (`masked_latents`), the decoder is trained off the core, and a
+  relight adds sum_j w_j L(core_j) with w the exact values less the decoded ones. A sharp lobe
+  turns with the normal across a curved surface, which no fixed span of a few hundred maps
+  follows; its core does.
 
 Why this form and not the paper's (docs/neural-status.md): a DPI non-linear in both latents re-runs
 the network per texel per relight (about 0.5 s at 256^2 here); a separable form with a *linear*
@@ -58,6 +64,10 @@ class FitConfig:
     # mean, sphere at roughness 0.4), and its MLP, which a camera move re-runs over every glossy
     # texel, about 3.5x cheaper (docs/neural-status.md)
     glossy_hidden: int = 256
+    # The glossy model's lobe core: each glossy texel's `glossy_core` directions of largest rho cos
+    # are kept exactly (their visibility bits), and the latent and the decoder fit the rest
+    # (docs/neural-status.md). 0 turns it off.
+    glossy_core: int = 32
     layers: int = 3
     w0: float = 3.0
     epochs: int = 120
@@ -83,6 +93,7 @@ class SceneModel:
     w0: float = 3.0
     source_hash: str = ""
     info: dict = field(default_factory=dict)
+    core: int = 0  # glossy lobe-core directions kept exactly per texel (0: none)
 
     @property
     def features(self) -> int:
@@ -90,13 +101,20 @@ class SceneModel:
 
     @property
     def hash(self) -> str:
-        h = hashlib.sha256(f"{FORMAT}:{self.direction_res}:{self.kind}:{self.w0}".encode())
+        h = hashlib.sha256((f"{FORMAT}:{self.direction_res}:{self.kind}:{self.w0}"
+                            + (f":core{self.core}" if self.core else "")).encode())
         for a in [self.basis, self.zscale, self.phi] + [x for wb in self.layers for x in wb]:
             h.update(np.ascontiguousarray(a, np.float32).tobytes())
         return h.hexdigest()[:16]
 
-    def latents(self, rows: np.ndarray) -> np.ndarray:
-        """(m, N^2) functions -> (m, 192) latents."""
+    def latents(self, rows: np.ndarray, core: np.ndarray | None = None, projector=None) -> np.ndarray:
+        """(m, N^2) functions -> (m, 192) latents. A model with a lobe core needs each row's core
+        directions (m, core) and fits the latent to the rest of the row (`masked_latents`; give
+        `projector`, U U^T, when encoding in several calls)."""
+        if self.core:
+            if core is None:
+                raise InputError("this glossy model keeps a lobe core: give the rows' core directions")
+            return masked_latents(rows, self.basis, core, projector=projector)
         return np.asarray(rows, np.float32) @ self.basis
 
     def residual_features(self, z: np.ndarray, chunk: int = 4096) -> np.ndarray:
@@ -136,7 +154,7 @@ class SceneModel:
         tensors = {k: np.ascontiguousarray(v, np.float32) for k, v in tensors.items()}
         meta = {"format": FORMAT, "direction_res": str(self.direction_res), "kind": self.kind,
                 "w0": repr(self.w0), "layers": str(len(self.layers)), "source_hash": self.source_hash,
-                "model_hash": self.hash, "info": json.dumps(self.info)}
+                "model_hash": self.hash, "info": json.dumps(self.info), "core": str(self.core)}
         with io.atomic_path(path) as tmp:
             save_file(tensors, tmp, metadata=meta)
 
@@ -151,9 +169,57 @@ class SceneModel:
                                  f"(format {meta.get('format')!r}, this version reads {FORMAT!r}): train again")
             layers = [(t[f"layer{i}.weight"], t[f"layer{i}.bias"]) for i in range(int(meta["layers"]))]
             return cls(int(meta["direction_res"]), meta["kind"], t["basis"], t["zscale"], layers, t["phi"],
-                       float(meta["w0"]), meta.get("source_hash", ""), json.loads(meta.get("info", "{}")))
+                       float(meta["w0"]), meta.get("source_hash", ""), json.loads(meta.get("info", "{}")),
+                       int(meta.get("core", "0")))
 
         return io.load_model_file(path, "neural model", build, "train again")
+
+
+def masked_latents(rows: np.ndarray, basis: np.ndarray, core: np.ndarray, ridge: float = 1e-4,
+                   chunk: int = 1024, projector: np.ndarray | None = None) -> np.ndarray:
+    """The latents z minimising |(T - U z) off the core|^2 + ridge |z|^2, for rows T (m, N^2),
+    orthonormal U (N^2, K) and each row's core directions (m, k): the core is kept exactly
+    elsewhere, so the latent spends nothing on it.
+
+    With y = U^T T', T' the row with its core set to 0, and A = U[core] (k x K a row), the normal
+    matrix is (1 + ridge) I - A^T A, whose inverse by Woodbury needs only a k x k solve a row:
+    z = (y + A^T ((1 + ridge) I - A A^T)^-1 A y) / (1 + ridge). A A^T is read from the projector
+    U U^T (`projector`, (N^2, N^2), formed here when not given) and A y from U y: products, no
+    (m, k, K) gather."""
+    rows = np.asarray(rows, np.float32)
+    basis = np.asarray(basis, np.float32)
+    if projector is None:
+        projector = basis @ basis.T
+    out = np.empty((len(rows), basis.shape[1]), np.float32)
+    k = core.shape[1]
+    for a in range(0, len(rows), chunk):
+        t, c = rows[a:a + chunk].copy(), core[a:a + chunk]
+        np.put_along_axis(t, c, 0.0, axis=1)
+        y = t @ basis
+        ay = np.take_along_axis(y @ basis.T, c, axis=1).astype(np.float64)
+        g = -projector[c[:, :, None], c[:, None, :]].astype(np.float64)
+        g += (1.0 + ridge) * np.eye(k)
+        x = np.zeros_like(t)
+        np.put_along_axis(x, c, _spd_solve(g, ay).astype(np.float32), axis=1)
+        y += x @ basis
+        out[a:a + chunk] = y / np.float32(1.0 + ridge)
+    return out
+
+
+def _spd_solve(g: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """x with g x = b for a stack of small symmetric positive definite g (m, k, k), b (m, k): a
+    Cholesky factor, then the two triangular solves a row at a time across the stack.
+    np.linalg.solve on such stacks runs a threaded LAPACK call a matrix, 10 to 100x slower on two
+    busy cores."""
+    low = np.linalg.cholesky(g)
+    k = g.shape[1]
+    y = np.empty_like(b)
+    for i in range(k):
+        y[:, i] = (b[:, i] - np.einsum("mj,mj->m", low[:, i, :i], y[:, :i])) / low[:, i, i]
+    x = np.empty_like(b)
+    for i in range(k - 1, -1, -1):
+        x[:, i] = (y[:, i] - np.einsum("mj,mj->m", low[:, i + 1:, i], x[:, i + 1:])) / low[:, i, i]
+    return x
 
 
 # ---------------------------------------------------------------- shading (numpy)
@@ -170,7 +236,9 @@ class NeuralShader:
         self.source = source
         self.model = model
         self.n = source.direction_res
-        self.floats_used = LATENT_SIZE
+        # a lobe core stores its directions' visibility bits, 32 a float; the directions come from
+        # the geometry and the camera
+        self.floats_used = LATENT_SIZE + -(-model.core // 32)
         if latents is None:
             latents = encode_source(source, model)
         if latents.shape != (source.n_texels, LATENT_SIZE):
@@ -189,6 +257,9 @@ class NeuralShader:
         # [U, Phi] stored transposed, (192 + K, N^2): the light's projection on it is then a product
         # of a contiguous matrix by three columns (linalg.tall_skinny), 2.5x faster at 64^2 directions
         self.basis_t = np.ascontiguousarray(np.concatenate([model.basis, model.phi], axis=1).T, np.float32)
+        self.core = self.core_weights = None
+        if model.core:
+            self.core, self.core_weights = self._core_terms(source, model.core, omega)
         self._half = None
         self._r_cache: dict = {}  # lightcode.RotatedLight.project's basis K P, per rotation model
 
@@ -196,6 +267,25 @@ class NeuralShader:
     def basis(self) -> np.ndarray:
         """[U, Phi], (N^2, 192 + K)."""
         return self.basis_t.T
+
+    def _core_terms(self, source, size: int, omega, chunk: int = 2048) -> tuple:
+        """Each texel's core directions and the weights that make its decoded function exact there:
+        (T - D(z)) at the core, times the texel solid angle."""
+        core = np.empty((source.n_texels, min(size, self.n * self.n)), np.int32)
+        weights = np.empty(core.shape, np.float32)
+        for a in range(0, source.n_texels, chunk):
+            b = min(source.n_texels, a + chunk)
+            core[a:b], exact = source.core(a, b, size)
+            decoded = np.take_along_axis(self.coeffs[a:b] @ self.basis_t, core[a:b], axis=1)  # D(z) omega
+            weights[a:b] = exact * omega - decoded
+        return core, weights
+
+    def core_radiance(self, light: np.ndarray, chunk: int = 8192) -> np.ndarray:
+        """(n_texels, 3): the lobe cores' exact part of the integral, sum_j w_j L(core_j)."""
+        out = np.empty((len(self.core), 3), np.float32)
+        for a in range(0, len(self.core), chunk):
+            out[a:a + chunk] = np.einsum("mk,mkc->mc", self.core_weights[a:a + chunk], light[self.core[a:a + chunk]])
+        return out
 
     def shade(self, light, dtype=np.float32):
         """dtype float16 or "bfloat16" runs inference as half-precision hardware does: the cached
@@ -212,7 +302,10 @@ class NeuralShader:
             raise InputError(f"light map has shape {light.shape}, the bake needs ({self.n * self.n}, 3)")
         if dtype == np.float32:
             code = linalg.tall_skinny(self.basis_t, light) if project is None else project(self.basis_t, self._r_cache)
-            return self.source.albedo * linalg.tall_skinny(self.coeffs, code)
+            out = linalg.tall_skinny(self.coeffs, code)
+            if self.core is not None:  # the lobe cores, from the map (R's output decoded: one cached product)
+                out += self.core_radiance(light if project is None else np.asarray(light, np.float32))
+            return self.source.albedo * out
         key = "bfloat16" if dtype == "bfloat16" else np.dtype(dtype).name
         if self._half is None or self._half[0] != key:
             c = float(np.abs(self.coeffs).max()) or 1.0
@@ -231,7 +324,10 @@ class NeuralShader:
                 proj += (basis.T @ _quantise(part / np.float32(scale), key)) * np.float32(scale)
         ps = float(np.max(np.abs(proj))) or 1.0
         out = linalg.tall_skinny(coeffs, _quantise(proj / np.float32(ps), key))  # the layer's output, stored in half
-        return self.source.albedo * out * np.float32(ps * cb)
+        out *= np.float32(ps * cb)
+        if self.core is not None:  # the lobe cores' k-term sums stay in fp32
+            out += self.core_radiance(light)
+        return self.source.albedo * out
 
 
 def _quantise(x: np.ndarray, precision: str) -> np.ndarray:
@@ -249,9 +345,11 @@ def _quantise(x: np.ndarray, precision: str) -> np.ndarray:
 def encode_source(source, model: SceneModel, chunk: int = 2048) -> np.ndarray:
     """Every texel's function -> its latent (n_texels, 192)."""
     z = np.empty((source.n_texels, LATENT_SIZE), np.float32)
+    projector = model.basis @ model.basis.T if model.core else None
     for a in range(0, source.n_texels, chunk):
         b = min(source.n_texels, a + chunk)
-        z[a:b] = model.latents(source.transport(a, b))
+        z[a:b] = model.latents(source.transport(a, b), source.core(a, b, model.core)[0] if model.core else None,
+                               projector)
     return z
 
 
@@ -324,16 +422,19 @@ def read_latents(path: str, bake, model: SceneModel) -> np.ndarray:
 
 
 # ---------------------------------------------------------------- fitting (torch; the training worker)
-def _sample_rows(source, count: int, rng, chunk: int = 2048) -> np.ndarray:
+def _sample_rows(source, count: int, rng, chunk: int = 2048, core: int = 0) -> tuple:
+    """(rows, their core directions or None) of `count` random texels."""
     n = source.n_texels
     keep = np.sort(rng.choice(n, size=min(count, n), replace=False))
-    rows = []
+    rows, cores = [], []
     for a in range(0, n, chunk):
         b = min(n, a + chunk)
         sel = keep[(keep >= a) & (keep < b)]
         if len(sel):
             rows.append(source.transport(a, b)[sel - a])
-    return np.concatenate(rows)
+            if core:
+                cores.append(source.core(a, b, core)[0][sel - a])
+    return np.concatenate(rows), (np.concatenate(cores) if core else None)
 
 
 def fit(source, kind: str = "diffuse", config: FitConfig | None = None, checkpoint: str | None = None,
@@ -355,14 +456,20 @@ def fit(source, kind: str = "diffuse", config: FitConfig | None = None, checkpoi
     pca = bases.PCAShader(source, LATENT_SIZE)
     basis = np.zeros((n * n, LATENT_SIZE), np.float32)
     basis[:, :pca.basis.shape[1]] = pca.basis  # fewer texels or directions than 192: zero columns
-    rows = _sample_rows(source, config.max_rows, np.random.default_rng(config.seed))
-    z = rows @ basis
+    # glossy rows keep their lobe cores exactly (the shader adds them): the latent and the decoder
+    # fit the rest of each row, and the loss ignores the cores
+    core_size = min(config.glossy_core, n * n) if kind == "glossy" and hasattr(source, "core") else 0
+    rows, core = _sample_rows(source, config.max_rows, np.random.default_rng(config.seed), core=core_size)
+    z = rows @ basis if core is None else masked_latents(rows, basis, core)
     resid = rows - z @ basis.T
+    if core is not None:
+        np.put_along_axis(resid, core, 0.0, axis=1)
     zscale = np.maximum(z.std(axis=0), 1e-6 * max(float(z.std(axis=0).max()), 1e-30)).astype(np.float32)
     rscale = float(np.sqrt(np.mean(resid.astype(np.float64) ** 2))) or 1.0
     dev = torch.device("cuda" if torch.cuda.is_available() else "cpu")  # CUDA when there is one
     zt = torch.from_numpy(z / zscale).to(dev)
     rt = torch.from_numpy(resid / np.float32(rscale)).to(dev)
+    ct = None if core is None else torch.from_numpy(core.astype(np.int64)).to(dev)
 
     hidden = config.glossy_hidden if kind == "glossy" else config.hidden
     width = [LATENT_SIZE] + [hidden] * config.layers
@@ -415,7 +522,10 @@ def fit(source, kind: str = "diffuse", config: FitConfig | None = None, checkpoi
                 save(boundary)
                 raise Cancelled(f"training cancelled at epoch {epoch}" + (f"; it resumes from {checkpoint}" if checkpoint else ""))
             idx = perm[a:a + config.batch].to(dev)
-            loss = torch.mean((forward(zt[idx]) - rt[idx]) ** 2)
+            pred = forward(zt[idx])
+            if ct is not None:  # the cores are exact in the shader: no loss there
+                pred = pred.scatter(1, ct[idx], 0.0)
+            loss = torch.mean((pred - rt[idx]) ** 2)
             value = float(loss.detach())
             if not math.isfinite(value) or (history and value > config.explode_factor * max(history[0], 1e-12)):
                 with torch.no_grad():
@@ -438,11 +548,11 @@ def fit(source, kind: str = "diffuse", config: FitConfig | None = None, checkpoi
                       "seconds": round(time.perf_counter() - t0, 2)})
     layers = [(m.weight.detach().cpu().numpy().copy(), m.bias.detach().cpu().numpy().copy()) for m in mlp]
     layers.append((head.weight.detach().cpu().numpy().copy(), head.bias.detach().cpu().numpy().copy()))
-    info = {"epochs": epoch, "rows": int(rows_n), "pca_relative_residual": left(1.0),
+    info = {"epochs": epoch, "rows": int(rows_n), "core": core_size, "pca_relative_residual": left(1.0),
             "relative_residual": left(history[-1]) if history else None,
             "fit_seconds": round(time.perf_counter() - t0, 2), "config": asdict(config)}
     return SceneModel(n, kind, basis, zscale, layers, (phi.detach().cpu().numpy() * np.float32(rscale)).copy(), config.w0,
-                      source_hash, info)
+                      source_hash, info, core_size)
 
 
 def _save_fit_checkpoint(path, run_key, weights, moments, epoch, history) -> None:
@@ -512,6 +622,8 @@ def source_key(bake, kind: str, camera=None, config: FitConfig | None = None) ->
     """The key of a fit: the transport it compresses, the kind, the camera (glossy) and the fit
     settings. An existing model with this key is reused; anything else is fitted again."""
     cfg = asdict(config or FitConfig())
+    if kind == "diffuse":  # a glossy setting: diffuse models keep the keys they had before it
+        cfg.pop("glossy_core")
     cam = None if camera is None else [round(float(c), 6) for c in camera]
     text = json.dumps([transport_key(bake, kind), kind, cam if kind == "glossy" else None, cfg], sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()[:16]

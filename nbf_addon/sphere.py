@@ -92,6 +92,22 @@ def texel_directions(n: int) -> np.ndarray:
     return d
 
 
+@functools.lru_cache(maxsize=4)
+def nearest_texels(n: int, count: int) -> np.ndarray:
+    """(n*n, count) int32: for every texel of an n x n map, the `count` texels whose centres are
+    nearest to its centre by angle, nearest first (itself first). Read-only."""
+    d = texel_directions(n)
+    count = min(count, n * n)
+    out = np.empty((n * n, count), np.int32)
+    for a in range(0, n * n, 1024):  # 1024 rows of cosines at a time: 64 MB at 128^2
+        cos = d[a:a + 1024] @ d.T
+        part = np.argpartition(-cos, count - 1, axis=1)[:, :count]
+        order = np.argsort(-np.take_along_axis(cos, part, axis=1), axis=1, kind="stable")
+        out[a:a + 1024] = np.take_along_axis(part, order, axis=1)
+    out.setflags(write=False)
+    return out
+
+
 def sub_texel_directions(n: int, k: int) -> list:
     """k^2 arrays (n*n, 3) float64: for each of a k x k grid of sub-texels, its centre's direction
     in every texel of an n x n map (flat index row * n + col). k = 1 gives the texel centres."""

@@ -21,7 +21,9 @@ def test_quick_core_benchmark_writes_report(tmp_path):
     keys = {"scene", "env", "method", "floats_per_texel", "relight_ms", "precompute_s", "rel_rmse", "dssim", "flip"}
     assert data["methods"] and all(keys <= set(r) for r in data["methods"])
     assert {r["method"] for r in data["methods"]} == {"REFERENCE", "SH", "HAAR", "PCA", "SG", "NEURAL"}
-    assert {r["floats_per_texel"] for r in data["methods"] if r["method"] == "NEURAL"} == {192}
+    # the latent; glossy texels add their lobe core's 32 visibility bits
+    assert {(r["floats_per_texel"], "glossy" in r["scene"]) for r in data["methods"]
+            if r["method"] == "NEURAL"} == {(192, False), (193, True)}
     assert all("neural_shade_ms" in r and r["texture_ms"] > 0 for r in data["live"]) and "NEURAL total ms" in md
     assert {r["env"] for r in data["methods"]} == {"sunrise", "sunset", "night"}
     for name in ("pareto.png", "grid.png"):
@@ -31,4 +33,5 @@ def test_quick_core_benchmark_writes_report(tmp_path):
 def test_view_change_pieces_times_each_piece():
     pytest.importorskip("torch")
     pieces = bench.view_change_pieces(16, 8)
-    assert set(pieces) == {"ggx_rows_ms", "projection_ms", "mlp_ms"} and all(v > 0 for v in pieces.values())
+    assert set(pieces) == {"ggx_rows_ms", "projection_ms", "mlp_ms", "mlp_and_core_terms_ms"}
+    assert all(v > 0 for v in pieces.values())

@@ -241,3 +241,67 @@ def test_a_light_rotated_by_r_shades_as_its_map_and_each_shader_keeps_its_projec
             via_r = shader.shade(light)
             np.testing.assert_allclose(via_r, shader.shade(np.asarray(light)), rtol=1e-4, atol=1e-5 * np.abs(via_r).max())
     assert len(calls) == len(shaders)
+
+
+def test_masked_latents_solve_the_least_squares_off_the_core():
+    rng = np.random.default_rng(3)
+    basis = np.linalg.qr(rng.standard_normal((64, 16)))[0].astype(np.float32)
+    rows = rng.standard_normal((10, 64)).astype(np.float32)
+    core = np.stack([rng.choice(64, 5, replace=False) for _ in range(10)]).astype(np.int32)
+    z = neural.masked_latents(rows, basis, core, ridge=0.0)
+    for t, c, got in zip(rows, core, z):
+        keep = np.setdiff1d(np.arange(64), c)
+        want = np.linalg.lstsq(basis[keep].astype(np.float64), t[keep].astype(np.float64), rcond=None)[0]
+        np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-5)
+    # without a core it is the projection
+    np.testing.assert_allclose(neural.masked_latents(rows, basis, core[:, :0]), rows @ basis / (1 + 1e-4), rtol=1e-5)
+
+
+@pytest.fixture(scope="module")
+def sharp_glossy():
+    from nbf_addon.glossy import GlossyReferenceShader
+
+    rec, occ = scenes.sphere_scene()
+    s = rec[0].rasterize(16)
+    m = len(s.texel_index)
+    bake = BakeJob(s, scenes.all_triangles(rec + occ), np.zeros((m, 3), np.float32), 16,
+                   glossy_tint=np.full((m, 3), 0.9, np.float32), roughness=np.full(m, 0.3, np.float32)).run()
+    return GlossyReferenceShader(bake, (0.5, -6.0, 4.0), chunk=8)
+
+
+def test_a_glossy_lobe_core_is_exact_on_its_directions(sharp_glossy, tmp_path):
+    from nbf_addon.glossy import GlossyTransport, ggx_slice_cos
+
+    exact = sharp_glossy
+    rows = exact.rows()
+    core, values = exact.core(0, None, 8)
+    # V rho cos at the core, as the rows hold it; the largest of the row among them
+    np.testing.assert_allclose(values, np.take_along_axis(rows, core, axis=1), atol=1e-3 * rows.max())
+    facing = exact.facing
+    assert np.all(values[~facing] == 0)
+    # the core is the top of the unshadowed lobe: only its visibility is data
+    lobe = ggx_slice_cos(exact.dirs, exact.bake.normal[exact.active], exact.views, exact.roughness[exact.active])[facing]
+    top = -np.sort(-lobe, axis=1)[:, :8]
+    assert np.sum(np.take_along_axis(lobe, core[facing], axis=1) ** 2) >= 0.999 * np.sum(top ** 2)
+    model = neural.fit(GlossyTransport(exact), "glossy", neural.FitConfig(epochs=2, hidden=16, features=4, glossy_core=8))
+    assert model.core == 8 and model.info["core"] == 8
+    with pytest.raises(InputError, match="core"):
+        model.latents(rows)
+    model.save(str(tmp_path / "g.safetensors"))
+    loaded = neural.SceneModel.load(str(tmp_path / "g.safetensors"))
+    assert loaded.core == 8 and loaded.hash == model.hash
+    nn = neural.NeuralShader(GlossyTransport(exact, cache=False), loaded)
+    assert nn.floats_used == 193  # the latent and 8 visibility bits
+    omega = 4 * np.pi / 256
+    for x in np.nonzero(facing)[0][::7]:
+        d = nn.core[x, 0]  # a light at one core direction: the texel shades exactly
+        light = np.zeros((256, 3), np.float32)
+        light[d] = 1.0
+        np.testing.assert_allclose(nn.shade(light)[x], 0.9 * omega * values[x, 0], rtol=1e-4, atol=1e-7)
+    # without the core the decoder alone is off there (the test can fail)
+    off = neural.SceneModel(**{**loaded.__dict__, "core": 0})
+    plain = neural.NeuralShader(GlossyTransport(exact, cache=False), off, neural.encode_source(GlossyTransport(exact), loaded))
+    x = np.nonzero(facing)[0][0]
+    light = np.zeros((256, 3), np.float32)
+    light[nn.core[x, 0]] = 1.0
+    assert abs(plain.shade(light)[x, 0] - 0.9 * omega * values[x, 0]) > 1e-3 * 0.9 * omega * values[x, 0]
