@@ -271,7 +271,7 @@ class NeuralShader:
     def _core_terms(self, source, size: int, omega, chunk: int = 2048) -> tuple:
         """Each texel's core directions and the weights that make its decoded function exact there:
         (T - D(z)) at the core, times the texel solid angle."""
-        core = np.empty((source.n_texels, min(size, self.n * self.n)), np.int32)
+        core = np.empty((source.n_texels, min(size, self.n * self.n)), np.intp)  # take's own index type
         weights = np.empty(core.shape, np.float32)
         for a in range(0, source.n_texels, chunk):
             b = min(source.n_texels, a + chunk)
@@ -280,11 +280,21 @@ class NeuralShader:
             weights[a:b] = exact * omega - decoded
         return core, weights
 
-    def core_radiance(self, light: np.ndarray, chunk: int = 8192) -> np.ndarray:
-        """(n_texels, 3): the lobe cores' exact part of the integral, sum_j w_j L(core_j)."""
+    def core_radiance(self, light: np.ndarray, chunk: int = 1024) -> np.ndarray:
+        """(n_texels, 3): the lobe cores' exact part of the integral, sum_j w_j L(core_j).
+
+        Each light texel is padded to 4 floats and gathered as one 16-byte element (complex128),
+        several times faster than gathering its 3 floats as a row, and the weighted sums are one
+        batched product a chunk (1024 texels: the gathered block stays in cache)."""
+        padded = np.zeros((len(light), 4), np.float32)
+        padded[:, :3] = light
+        texels = padded.view(np.complex128)[:, 0]
         out = np.empty((len(self.core), 3), np.float32)
         for a in range(0, len(self.core), chunk):
-            out[a:a + chunk] = np.einsum("mk,mkc->mc", self.core_weights[a:a + chunk], light[self.core[a:a + chunk]])
+            core = self.core[a:a + chunk]
+            # "clip": the directions are valid by construction, and take skips its bounds check
+            gathered = texels.take(core, mode="clip").view(np.float32).reshape(len(core), core.shape[1], 4)
+            out[a:a + chunk] = (self.core_weights[a:a + chunk, None, :] @ gathered)[:, 0, :3]
         return out
 
     def shade(self, light, dtype=np.float32):
@@ -642,9 +652,10 @@ def stored_source_key(path: str) -> str | None:
 
 
 # a fit that leaves more than this share of its functions' norm unexplained is reported. At 64^2
-# texels and directions (benchmarks/fit_residuals.py; fit residuals only, no light involved) sharp
-# glossy lobes on a curved surface leave 0.33 (the sphere at roughness 0.2, where the benchmark
-# finds Haar far more accurate), roughness 0.4 leaves 0.006-0.047, diffuse transport 0.033-0.065
+# texels and directions (benchmarks/fit_residuals.py; fit residuals only, no light involved),
+# before glossy models kept a lobe core: sharp glossy lobes on a curved surface left 0.33 (the
+# sphere at roughness 0.2), roughness 0.4 0.006-0.047, diffuse transport 0.033-0.065. A glossy
+# model's residual is now counted off its exact core
 RESIDUAL_WARNING = 0.15
 
 
@@ -654,7 +665,7 @@ def fit_warning(info: dict, name: str, kind: str) -> str | None:
     if left is None or left <= RESIDUAL_WARNING:
         return None
     return (f"'{name}' {kind}: the neural model leaves {100 * left:.0f}% of the {kind} transport unexplained, "
-            "so expect visible error (sharp glossy lobes on curved surfaces are the known case): compare "
+            "so expect visible error: compare "
             "Method Haar Wavelets at the same Budget, or raise Direction Resolution")
 
 
