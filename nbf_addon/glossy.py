@@ -77,13 +77,18 @@ def ggx_pairs_cos(dirs, normals, views, roughness) -> np.ndarray:
     """rho(w, wo) max(0, n.w) as `ggx_slice_cos` gives it, for per-texel directions: dirs (m, c, 3)
     unit, normals and views (m, 3), roughness (m,) -> (m, c) float32. A texel seen from behind
     gives 0; so does every direction below its horizon."""
-    f32 = np.float32
     w = np.asarray(dirs, np.float64)
     n, wo = np.asarray(normals, np.float64), _unit64(views)
+    return _ggx_from_cosines(np.einsum("mcx,mx->mc", w, n), np.einsum("mx,mx->m", n, wo),
+                             np.einsum("mcx,mx->mc", w, wo), roughness)
+
+
+def _ggx_from_cosines(cos_i, cos_o, w_wo, roughness) -> np.ndarray:
+    """ggx_pairs_cos from n.w (m, c), n.wo (m,) and w.wo (m, c), in float64."""
+    f32 = np.float32
     a2 = np.maximum(np.asarray(roughness, f32), f32(1e-3)).astype(np.float64)[:, None] ** 4
-    cos_i = np.einsum("mcx,mx->mc", w, n)
-    cos_o = np.einsum("mx,mx->m", n, wo)[:, None]
-    half = np.maximum(1.0 + np.einsum("mcx,mx->mc", w, wo), 1e-30)
+    cos_o = np.asarray(cos_o, np.float64)[:, None]
+    half = np.maximum(1.0 + w_wo, 1e-30)
     x = np.minimum((cos_i + cos_o) ** 2 / half, 2.0)
     den = (1.0 + x * (a2 - 1.0) * 0.5) ** 2
     lam = np.sqrt(1.0 - a2 + a2 / np.maximum(cos_i, 1e-7) ** 2) + np.sqrt(
@@ -124,6 +129,7 @@ class GlossyReferenceShader:
         # the rows instead and never pays for the 4 bytes per entry.
         self.matrix = None
         self._fits = len(self.active) * self.n ** 2 <= max_entries
+        self._cores: dict = {}  # core(): per size, every active texel's directions and values
 
     def rows(self, start: int = 0, stop: int | None = None) -> np.ndarray:
         """V rho cos of the active texels start..stop, (stop - start, N^2) float32, `chunk` texels at
@@ -146,7 +152,7 @@ class GlossyReferenceShader:
 
     def core(self, start: int = 0, stop: int | None = None, size: int = 32) -> tuple:
         """The lobe core of the active texels start..stop: the `size` directions where rho cos is
-        largest, and V rho cos there, as ((m, size) int32 texel indices, (m, size) float32).
+        largest, and V rho cos there, as ((m, size) intp texel indices, (m, size) float32).
 
         The directions depend on the geometry and the camera only: they are the largest among the
         8 x size texels nearest to the mirror direction of the view (`sphere.nearest_texels`), so
@@ -154,22 +160,35 @@ class GlossyReferenceShader:
         directions hold most of the function's energy, and no fixed basis of a few hundred maps
         follows them as the lobe turns with the normal (docs/neural-status.md)."""
         stop = len(self.active) if stop is None else min(stop, len(self.active))
+        size = min(int(size), self.n * self.n)
+        # worked out once for every texel and kept: an encode and the shader's terms both read it
+        if size not in self._cores:
+            parts = [self._core(a, min(len(self.active), a + 1024), size) for a in range(0, len(self.active), 1024)]
+            self._cores[size] = tuple(np.concatenate([p[i] for p in parts]) if parts else
+                                      np.zeros((0, size), (np.intp, np.float32)[i]) for i in range(2))
+        core, values = self._cores[size]
+        return core[start:stop], values[start:stop]
+
+    def _core(self, start: int, stop: int, size: int) -> tuple:
         d = self.n * self.n
-        size = min(int(size), d)
         idx = self.active[start:stop]
         normals = np.asarray(self.bake.normal[idx], np.float64)
         views = self.views[start:stop]
         mirror = 2.0 * np.einsum("mc,mc->m", normals, views)[:, None] * normals - views
         candidates = sphere.nearest_texels(self.n, min(d, 8 * size))[sphere.direction_to_texel(mirror, self.n)]
-        rho = ggx_pairs_cos(self.dirs[candidates], normals, views, self.roughness[idx])
+        # the cosines from two small products over every direction, then read at the candidates
+        dirs64 = _unit64(self.dirs)
+        rho = _ggx_from_cosines(np.take_along_axis(normals @ dirs64.T, candidates, axis=1),
+                                np.einsum("mc,mc->m", normals, _unit64(views)),
+                                np.take_along_axis(_unit64(views) @ dirs64.T, candidates, axis=1), self.roughness[idx])
         top = np.argpartition(-rho, size - 1, axis=1)[:, :size] if size < candidates.shape[1] else \
             np.broadcast_to(np.arange(size), rho.shape)
-        core = np.take_along_axis(candidates, top, axis=1).astype(np.int32)
+        core = np.take_along_axis(candidates, top, axis=1).astype(np.intp)
         values = np.take_along_axis(rho, top, axis=1)
         bits = self.bake.visibility_bits[idx]  # np.packbits order: direction j is bit 7 - j % 8 of byte j // 8
         values *= (np.take_along_axis(bits, core >> 3, axis=1) >> (7 - (core & 7)).astype(np.uint8)) & 1
         values[~self.facing[start:stop]] = 0.0
-        return core, values
+        return core, values.astype(np.float32)
 
     def shade(self, light: np.ndarray) -> np.ndarray:
         light = np.asarray(light, np.float64)

@@ -176,7 +176,7 @@ class SceneModel:
 
 
 def masked_latents(rows: np.ndarray, basis: np.ndarray, core: np.ndarray, ridge: float = 1e-4,
-                   chunk: int = 1024, projector: np.ndarray | None = None) -> np.ndarray:
+                   chunk: int = 4096, projector: np.ndarray | None = None) -> np.ndarray:
     """The latents z minimising |(T - U z) off the core|^2 + ridge |z|^2, for rows T (m, N^2),
     orthonormal U (N^2, K) and each row's core directions (m, k): the core is kept exactly
     elsewhere, so the latent spends nothing on it.
