@@ -203,14 +203,19 @@ def test_a_poor_fit_is_reported_and_a_good_one_is_not(model, tmp_path):
     assert neural.stored_info(str(tmp_path / "missing.safetensors")) == {}
 
 
-def test_glossy_texels_seen_from_behind_are_skipped_and_shade_black():
-    from nbf_addon.glossy import GlossyReferenceShader, GlossyTransport, ggx_slice_cos
-
+def _glossy_sphere_bake(roughness: float):
+    """The sphere at 16^2 texels and directions as a GGX Glossy BSDF (tint 0.9)."""
     rec, occ = scenes.sphere_scene()
     s = rec[0].rasterize(16)
     m = len(s.texel_index)
-    bake = BakeJob(s, scenes.all_triangles(rec + occ), np.zeros((m, 3), np.float32), 16,
-                   glossy_tint=np.full((m, 3), 0.9, np.float32), roughness=np.full(m, 0.4, np.float32)).run()
+    return BakeJob(s, scenes.all_triangles(rec + occ), np.zeros((m, 3), np.float32), 16,
+                   glossy_tint=np.full((m, 3), 0.9, np.float32), roughness=np.full(m, roughness, np.float32)).run()
+
+
+def test_glossy_texels_seen_from_behind_are_skipped_and_shade_black():
+    from nbf_addon.glossy import GlossyReferenceShader, GlossyTransport, ggx_slice_cos
+
+    bake = _glossy_sphere_bake(0.4)
     camera = (0.5, -6.0, 4.0)
     exact = GlossyReferenceShader(bake, camera, chunk=8)  # chunks that mix facing and hidden texels
     assert 0.2 < exact.facing.mean() < 0.8  # a closed object: about half faces the camera
@@ -261,12 +266,7 @@ def test_masked_latents_solve_the_least_squares_off_the_core():
 def sharp_glossy():
     from nbf_addon.glossy import GlossyReferenceShader
 
-    rec, occ = scenes.sphere_scene()
-    s = rec[0].rasterize(16)
-    m = len(s.texel_index)
-    bake = BakeJob(s, scenes.all_triangles(rec + occ), np.zeros((m, 3), np.float32), 16,
-                   glossy_tint=np.full((m, 3), 0.9, np.float32), roughness=np.full(m, 0.3, np.float32)).run()
-    return GlossyReferenceShader(bake, (0.5, -6.0, 4.0), chunk=8)
+    return GlossyReferenceShader(_glossy_sphere_bake(0.3), (0.5, -6.0, 4.0), chunk=8)
 
 
 def test_a_glossy_lobe_core_is_exact_on_its_directions(sharp_glossy, tmp_path):
