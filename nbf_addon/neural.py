@@ -175,6 +175,16 @@ class SceneModel:
         return io.load_model_file(path, "neural model", build, "train again")
 
 
+# masked_latents reads A A^T from the projector U U^T up to this many directions (64 MB at 64^2);
+# above it (128^2 directions: 1 GB) it gathers A = U[core] a chunk at a time instead
+PROJECTOR_MAX = 4096
+
+
+def projector_for(basis: np.ndarray):
+    """U U^T for masked_latents, or None where it would be too large (`PROJECTOR_MAX`)."""
+    return basis @ basis.T if len(basis) <= PROJECTOR_MAX else None
+
+
 def masked_latents(rows: np.ndarray, basis: np.ndarray, core: np.ndarray, ridge: float = 1e-4,
                    chunk: int = 4096, projector: np.ndarray | None = None) -> np.ndarray:
     """The latents z minimising |(T - U z) off the core|^2 + ridge |z|^2, for rows T (m, N^2),
@@ -184,12 +194,12 @@ def masked_latents(rows: np.ndarray, basis: np.ndarray, core: np.ndarray, ridge:
     With y = U^T T', T' the row with its core set to 0, and A = U[core] (k x K a row), the normal
     matrix is (1 + ridge) I - A^T A, whose inverse by Woodbury needs only a k x k solve a row:
     z = (y + A^T ((1 + ridge) I - A A^T)^-1 A y) / (1 + ridge). A A^T is read from the projector
-    U U^T (`projector`, (N^2, N^2), formed here when not given) and A y from U y: products, no
-    (m, k, K) gather."""
+    U U^T (`projector`, (N^2, N^2), formed here when not given and `projector_for` allows it) and
+    A y from U y: products, no (m, k, K) gather unless the projector would be too large."""
     rows = np.asarray(rows, np.float32)
     basis = np.asarray(basis, np.float32)
     if projector is None:
-        projector = basis @ basis.T
+        projector = projector_for(basis)
     out = np.empty((len(rows), basis.shape[1]), np.float32)
     k = core.shape[1]
     for a in range(0, len(rows), chunk):
@@ -197,7 +207,11 @@ def masked_latents(rows: np.ndarray, basis: np.ndarray, core: np.ndarray, ridge:
         np.put_along_axis(t, c, 0.0, axis=1)
         y = t @ basis
         ay = np.take_along_axis(y @ basis.T, c, axis=1).astype(np.float64)
-        g = -projector[c[:, :, None], c[:, None, :]].astype(np.float64)
+        if projector is not None:
+            g = -projector[c[:, :, None], c[:, None, :]].astype(np.float64)
+        else:
+            gathered = basis[c].astype(np.float64)  # (m, k, K)
+            g = -(gathered @ gathered.transpose(0, 2, 1))
         g += (1.0 + ridge) * np.eye(k)
         x = np.zeros_like(t)
         np.put_along_axis(x, c, _spd_solve(g, ay).astype(np.float32), axis=1)
@@ -355,7 +369,7 @@ def _quantise(x: np.ndarray, precision: str) -> np.ndarray:
 def encode_source(source, model: SceneModel, chunk: int = 2048) -> np.ndarray:
     """Every texel's function -> its latent (n_texels, 192)."""
     z = np.empty((source.n_texels, LATENT_SIZE), np.float32)
-    projector = model.basis @ model.basis.T if model.core else None
+    projector = projector_for(model.basis) if model.core else None
     for a in range(0, source.n_texels, chunk):
         b = min(source.n_texels, a + chunk)
         z[a:b] = model.latents(source.transport(a, b), source.core(a, b, model.core)[0] if model.core else None,

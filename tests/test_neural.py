@@ -248,7 +248,7 @@ def test_a_light_rotated_by_r_shades_as_its_map_and_each_shader_keeps_its_projec
     assert len(calls) == len(shaders)
 
 
-def test_masked_latents_solve_the_least_squares_off_the_core():
+def test_masked_latents_solve_the_least_squares_off_the_core(monkeypatch):
     rng = np.random.default_rng(3)
     basis = np.linalg.qr(rng.standard_normal((64, 16)))[0].astype(np.float32)
     rows = rng.standard_normal((10, 64)).astype(np.float32)
@@ -258,6 +258,9 @@ def test_masked_latents_solve_the_least_squares_off_the_core():
         keep = np.setdiff1d(np.arange(64), c)
         want = np.linalg.lstsq(basis[keep].astype(np.float64), t[keep].astype(np.float64), rcond=None)[0]
         np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-5)
+    # above PROJECTOR_MAX directions A A^T is gathered instead of read from U U^T: the same latents
+    monkeypatch.setattr(neural, "PROJECTOR_MAX", 0)
+    np.testing.assert_allclose(neural.masked_latents(rows, basis, core, ridge=0.0), z, rtol=1e-5, atol=1e-6)
     # without a core it is the projection
     np.testing.assert_allclose(neural.masked_latents(rows, basis, core[:, :0]), rows @ basis / (1 + 1e-4), rtol=1e-5)
 
