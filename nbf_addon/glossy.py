@@ -73,18 +73,10 @@ def ggx_slice_cos(dirs, normals, views, roughness, horizon: bool = True, out=Non
     return out
 
 
-def ggx_pairs_cos(dirs, normals, views, roughness) -> np.ndarray:
-    """rho(w, wo) max(0, n.w) as `ggx_slice_cos` gives it, for per-texel directions: dirs (m, c, 3)
-    unit, normals and views (m, 3), roughness (m,) -> (m, c) float32. A texel seen from behind
-    gives 0; so does every direction below its horizon."""
-    w = np.asarray(dirs, np.float64)
-    n, wo = np.asarray(normals, np.float64), _unit64(views)
-    return _ggx_from_cosines(np.einsum("mcx,mx->mc", w, n), np.einsum("mx,mx->m", n, wo),
-                             np.einsum("mcx,mx->mc", w, wo), roughness)
-
-
 def _ggx_from_cosines(cos_i, cos_o, w_wo, roughness) -> np.ndarray:
-    """ggx_pairs_cos from n.w (m, c), n.wo (m,) and w.wo (m, c), in float64."""
+    """rho(w, wo) max(0, n.w) as `ggx_slice_cos` gives it, for c directions a texel, from n.w
+    (m, c), n.wo (m,) and w.wo (m, c), in float64 -> (m, c) float32. A texel seen from behind
+    gives 0; so does every direction below its horizon."""
     f32 = np.float32
     a2 = np.maximum(np.asarray(roughness, f32), f32(1e-3)).astype(np.float64)[:, None] ** 4
     cos_o = np.asarray(cos_o, np.float64)[:, None]
@@ -173,14 +165,14 @@ class GlossyReferenceShader:
         d = self.n * self.n
         idx = self.active[start:stop]
         normals = np.asarray(self.bake.normal[idx], np.float64)
-        views = self.views[start:stop]
-        mirror = 2.0 * np.einsum("mc,mc->m", normals, views)[:, None] * normals - views
+        views = _unit64(self.views[start:stop])
+        cos_o = np.einsum("mc,mc->m", normals, views)
+        mirror = 2.0 * cos_o[:, None] * normals - views
         candidates = sphere.nearest_texels(self.n, min(d, 8 * size))[sphere.direction_to_texel(mirror, self.n)]
         # the cosines from two small products over every direction, then read at the candidates
         dirs64 = _unit64(self.dirs)
-        rho = _ggx_from_cosines(np.take_along_axis(normals @ dirs64.T, candidates, axis=1),
-                                np.einsum("mc,mc->m", normals, _unit64(views)),
-                                np.take_along_axis(_unit64(views) @ dirs64.T, candidates, axis=1), self.roughness[idx])
+        rho = _ggx_from_cosines(np.take_along_axis(normals @ dirs64.T, candidates, axis=1), cos_o,
+                                np.take_along_axis(views @ dirs64.T, candidates, axis=1), self.roughness[idx])
         top = np.argpartition(-rho, size - 1, axis=1)[:, :size] if size < candidates.shape[1] else \
             np.broadcast_to(np.arange(size), rho.shape)
         core = np.take_along_axis(candidates, top, axis=1).astype(np.intp)
