@@ -406,7 +406,9 @@ def view_change_bench(size: int = 256, n: int = 32, scene: str = "default") -> d
 
 def view_change_pieces(size: int = 256, n: int = 32, camera=(0.5, -6.0, 4.0)) -> dict:
     """Where view_change_bench's NEURAL re-shade goes, each piece timed alone (ms, medians of 5):
-    the V rho cos rows toward a moved camera, their projection on U (the latents), the glossy MLP."""
+    the V rho cos rows toward a moved camera, the lobe cores (their directions and exact values),
+    the latents fitted to the rows off the cores, the glossy MLP, and the core terms the relight
+    adds (the exact values less the decoded ones)."""
     from . import neural
     from .glossy import GlossyReferenceShader, GlossyTransport
 
@@ -417,24 +419,28 @@ def view_change_pieces(size: int = 256, n: int = 32, camera=(0.5, -6.0, 4.0)) ->
     model = neural.fit(GlossyTransport(GlossyReferenceShader(bake, camera)), "glossy",
                        neural.FitConfig(epochs=1, max_rows=4096))
     cams = iter([(camera[0] + 0.01 * i, camera[1], camera[2]) for i in range(100)])
-    held: dict = {}
+    held: dict = {"src": GlossyTransport(GlossyReferenceShader(bake, camera), cache=False)}
 
     def rows():
         held["rows"] = GlossyReferenceShader(bake, next(cams)).rows()
 
-    def project():  # with the lobe core: its directions, and the latents fitted off them
-        src = GlossyTransport(GlossyReferenceShader(bake, next(cams)), cache=False)
-        held["z"] = np.concatenate([model.latents(held["rows"][a:a + 2048], src.core(a, a + 2048, model.core)[0])
-                                    for a in range(0, len(held["rows"]), 2048)])
+    def cores():
+        GlossyReferenceShader(bake, next(cams)).core(size=model.core)
 
-    def core_terms():  # the core's exact values less the decoded ones, for the relight
-        neural.NeuralShader(GlossyTransport(GlossyReferenceShader(bake, next(cams)), cache=False), model, held["z"])
+    def project():  # the latents off the cores, as encode_source fits them
+        src, k = held["src"], model.core
+        projector = neural.projector_for(model.basis) if k else None
+        held["z"] = np.concatenate([model.latents(held["rows"][a:a + 2048], src.core(a, a + 2048, k)[0] if k else None,
+                                                  projector) for a in range(0, len(held["rows"]), 2048)])
 
     pieces = {name: median_ms(fn, repeat=5, warmup=1) for name, fn in
-              (("ggx_rows_ms", rows), ("projection_ms", project),
+              (("ggx_rows_ms", rows), ("core_ms", cores), ("projection_ms", project),
                ("mlp_ms", lambda: model.residual_features(held["z"])))}
-    if model.core:  # the shader with given latents: the MLP again, then the core's terms
-        pieces["mlp_and_core_terms_ms"] = median_ms(core_terms, repeat=5, warmup=1)
+    if model.core:  # the cores are the source's, already worked out
+        shader = neural.NeuralShader(held["src"], model, held["z"])
+        omega = np.float32(sphere.texel_solid_angle(n))
+        pieces["core_terms_ms"] = median_ms(lambda: shader._core_terms(held["src"], model.core, omega),
+                                            repeat=5, warmup=1)
     return pieces
 
 

@@ -73,21 +73,23 @@ def ggx_slice_cos(dirs, normals, views, roughness, horizon: bool = True, out=Non
     return out
 
 
-def _ggx_from_cosines(cos_i, cos_o, w_wo, roughness) -> np.ndarray:
+def _ggx_from_cosines(cos_i, cos_o, half, roughness) -> np.ndarray:
     """rho(w, wo) max(0, n.w) as `ggx_slice_cos` gives it, for c directions a texel, from n.w
-    (m, c), n.wo (m,) and w.wo (m, c), in float64 -> (m, c) float32. A texel seen from behind
-    gives 0; so does every direction below its horizon."""
+    (m, c), n.wo (m,) and 1 + w.wo (m, c), in float32 and in ggx_slice_cos's order of operations
+    (1 + w.wo formed in float64 by the caller, as there) -> (m, c) float32. A texel seen from
+    behind gives 0; so does every direction below its horizon."""
     f32 = np.float32
-    a2 = np.maximum(np.asarray(roughness, f32), f32(1e-3)).astype(np.float64)[:, None] ** 4
-    cos_o = np.asarray(cos_o, np.float64)[:, None]
-    half = np.maximum(1.0 + w_wo, 1e-30)
-    x = np.minimum((cos_i + cos_o) ** 2 / half, 2.0)
-    den = (1.0 + x * (a2 - 1.0) * 0.5) ** 2
-    lam = np.sqrt(1.0 - a2 + a2 / np.maximum(cos_i, 1e-7) ** 2) + np.sqrt(
-        1.0 + a2 * (1.0 / np.maximum(cos_o, 1e-7) ** 2 - 1.0))
-    out = a2 / (2.0 * np.pi * np.maximum(cos_o, 1e-6) * den * lam)
+    cos_i = np.asarray(cos_i, f32)
+    a2 = (np.maximum(np.asarray(roughness, f32), f32(1e-3)) ** 4)[:, None]
+    cos_o = np.asarray(cos_o, f32)[:, None]
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        x = np.minimum((cos_i + cos_o) ** 2 / np.maximum(np.asarray(half, f32), f32(1e-30)), f32(2.0))
+        den = (x * ((a2 - f32(1.0)) * f32(0.5)) + f32(1.0)) ** 2
+        lam = np.sqrt(a2 / np.maximum(cos_i, f32(1e-7)) ** 2 + (f32(1.0) - a2)) + np.sqrt(
+            f32(1.0) + a2 * (f32(1.0) / np.maximum(cos_o, f32(1e-7)) ** 2 - f32(1.0)))
+        out = (a2 / (f32(2.0 * np.pi) * np.maximum(cos_o, f32(1e-6)))) / (lam * den)
     out[(cos_i <= 0) | (np.broadcast_to(cos_o, cos_i.shape) <= 0)] = 0.0
-    return out.astype(f32)
+    return out
 
 
 def _unit64(v) -> np.ndarray:
@@ -144,7 +146,8 @@ class GlossyReferenceShader:
 
     def core(self, start: int = 0, stop: int | None = None, size: int = 32) -> tuple:
         """The lobe core of the active texels start..stop: the `size` directions where rho cos is
-        largest, and V rho cos there, as ((m, size) intp texel indices, (m, size) float32).
+        largest, and V rho cos there, as ((m, size) intp texel indices, ascending along each row,
+        (m, size) float32).
 
         The directions depend on the geometry and the camera only: they are the largest among the
         8 x size texels nearest to the mirror direction of the view (`sphere.nearest_texels`), so
@@ -169,14 +172,23 @@ class GlossyReferenceShader:
         cos_o = np.einsum("mc,mc->m", normals, views)
         mirror = 2.0 * cos_o[:, None] * normals - views
         candidates = sphere.nearest_texels(self.n, min(d, 8 * size))[sphere.direction_to_texel(mirror, self.n)]
-        # the cosines from two small products over every direction, then read at the candidates
+        # the cosines from two small products over every direction, then read at the candidates:
+        # n.w in float32 and 1 + w.wo in float64, as the rows form them
         dirs64 = _unit64(self.dirs)
-        rho = _ggx_from_cosines(np.take_along_axis(normals @ dirs64.T, candidates, axis=1), cos_o,
-                                np.take_along_axis(views @ dirs64.T, candidates, axis=1), self.roughness[idx])
-        top = np.argpartition(-rho, size - 1, axis=1)[:, :size] if size < candidates.shape[1] else \
-            np.broadcast_to(np.arange(size), rho.shape)
-        core = np.take_along_axis(candidates, top, axis=1).astype(np.intp)
-        values = np.take_along_axis(rho, top, axis=1)
+        cos_i = np.asarray(self.bake.normal[idx], np.float32) @ dirs64.astype(np.float32).T
+        at = candidates + (np.arange(len(idx)) * d)[:, None]  # flat indices: take is faster than take_along_axis
+        rho = _ggx_from_cosines(cos_i.reshape(-1).take(at, mode="clip"), cos_o,
+                                1.0 + (views @ dirs64.T).reshape(-1).take(at, mode="clip"), self.roughness[idx])
+        if size < candidates.shape[1]:
+            top = np.argpartition(-rho, size - 1, axis=1)[:, :size]
+            core = np.take_along_axis(candidates, top, axis=1).astype(np.intp)
+            values = np.take_along_axis(rho, top, axis=1)
+        else:
+            core, values = candidates.astype(np.intp), rho
+        # ascending directions: texels with the same set then have the same row (masked_latents and
+        # the shader's core terms share work between them), and a relight's gathers run forward
+        order = np.argsort(core, axis=1)
+        core, values = np.take_along_axis(core, order, axis=1), np.take_along_axis(values, order, axis=1)
         bits = self.bake.visibility_bits[idx]  # np.packbits order: direction j is bit 7 - j % 8 of byte j // 8
         values *= (np.take_along_axis(bits, core >> 3, axis=1) >> (7 - (core & 7)).astype(np.uint8)) & 1
         values[~self.facing[start:stop]] = 0.0

@@ -180,44 +180,106 @@ class SceneModel:
 PROJECTOR_MAX = 4096
 
 
+# where texels share their lobe core's directions this many to a set on average (or more), the
+# work a set is done for all of them at once in products (masked_latents, the shader's core terms)
+SHARED_SET_ROWS = 16
+
+
 def projector_for(basis: np.ndarray):
     """U U^T for masked_latents, or None where it would be too large (`PROJECTOR_MAX`)."""
     return basis @ basis.T if len(basis) <= PROJECTOR_MAX else None
 
 
 def masked_latents(rows: np.ndarray, basis: np.ndarray, core: np.ndarray, ridge: float = 1e-4,
-                   chunk: int = 4096, projector: np.ndarray | None = None) -> np.ndarray:
+                   chunk: int = 1024, projector: np.ndarray | None = None) -> np.ndarray:
     """The latents z minimising |(T - U z) off the core|^2 + ridge |z|^2, for rows T (m, N^2),
     orthonormal U (N^2, K) and each row's core directions (m, k): the core is kept exactly
     elsewhere, so the latent spends nothing on it.
 
     With y = U^T T', T' the row with its core set to 0, and A = U[core] (k x K a row), the normal
     matrix is (1 + ridge) I - A^T A, whose inverse by Woodbury needs only a k x k solve a row:
-    z = (y + A^T ((1 + ridge) I - A A^T)^-1 A y) / (1 + ridge). A A^T is read from the projector
-    U U^T (`projector`, (N^2, N^2), formed here when not given and `projector_for` allows it) and
-    A y from U y: products, no (m, k, K) gather unless the projector would be too large."""
+    z = (y + A^T ((1 + ridge) I - A A^T)^-1 A y) / (1 + ridge). One product U^T T' a chunk; the
+    rest reads A, gathered (k x K a row): A y and A^T times the solve are k-term sums, not
+    products over every direction.
+
+    The k x k matrix depends on the core's set of directions only, and neighbouring texels often
+    share it (a plane under a distant camera: about one set in a hundred texels). Where at most
+    half the rows have a set of their own, each set's matrix is inverted once and the rows
+    multiply by it; where sets average 16 rows or more, each set's rows are fitted together in
+    products, with one A; otherwise each row is solved by its own Cholesky factor. A A^T is read from
+    the projector U U^T (`projector`, (N^2, N^2), formed here when not given and `projector_for`
+    allows it), else formed from A."""
     rows = np.asarray(rows, np.float32)
     basis = np.asarray(basis, np.float32)
+    core = np.sort(np.asarray(core, np.intp), axis=1)  # the solve does not depend on the order
     if projector is None:
         projector = projector_for(basis)
     out = np.empty((len(rows), basis.shape[1]), np.float32)
     k = core.shape[1]
+    eye = (1.0 + ridge) * np.eye(k)
+
+    def grams(c):  # A A^T for each row of directions c, float64
+        if projector is not None:
+            return projector.ravel().take(c[:, :, None] * len(projector) + c[:, None, :]).astype(np.float64)
+        gathered = basis.take(c, axis=0).astype(np.float64)
+        return gathered @ gathered.transpose(0, 2, 1)
+
+    sets, which = _distinct_rows(core)
+    shared = None
+    if k and 2 * len(sets) <= len(core):  # each set's normal matrix inverted once
+        shared = np.empty((len(sets), k, k))  # float64: the ridge lets the inverse reach 1e4
+        for a in range(0, len(sets), chunk):
+            shared[a:a + chunk] = np.linalg.inv(eye - grams(sets[a:a + chunk]))
+    if shared is not None and SHARED_SET_ROWS * len(sets) <= len(core):
+        # many rows a set: each set's rows together, with one A (k x K) for all of them, in products
+        for a in range(0, len(rows), chunk):  # U^T T' in large products (small ones run 3x slower)
+            t = rows[a:a + chunk].copy()
+            np.put_along_axis(t, core[a:a + chunk], 0.0, axis=1)
+            out[a:a + chunk] = t @ basis
+        for c, idx, j in _set_members(sets, which):
+            y, A = out[idx], basis[c]
+            y += ((y @ A.T).astype(np.float64) @ shared[j]).astype(np.float32) @ A  # the inverse is symmetric
+            out[idx] = y / np.float32(1.0 + ridge)
+        return out
+    gathered = np.empty((min(chunk, len(rows)), k, basis.shape[1]), np.float32)  # reused: no page faults a chunk
     for a in range(0, len(rows), chunk):
         t, c = rows[a:a + chunk].copy(), core[a:a + chunk]
+        # the core zeroed before the product, not its share subtracted after: a sharp lobe's core
+        # holds most of U^T T, and the difference would cancel to float32 rounding
         np.put_along_axis(t, c, 0.0, axis=1)
-        y = t @ basis
-        ay = np.take_along_axis(y @ basis.T, c, axis=1).astype(np.float64)
-        if projector is not None:
-            g = -projector[c[:, :, None], c[:, None, :]].astype(np.float64)
+        y = t @ basis  # U^T T'
+        A = np.take(basis, c, axis=0, out=gathered[:len(c)], mode="clip")  # (m, k, K), a row at a time
+        ay = (A @ y[:, :, None]).astype(np.float64)
+        if shared is not None:
+            s = (shared[which[a:a + chunk]] @ ay)[:, :, 0]
         else:
-            gathered = basis[c].astype(np.float64)  # (m, k, K)
-            g = -(gathered @ gathered.transpose(0, 2, 1))
-        g += (1.0 + ridge) * np.eye(k)
-        x = np.zeros_like(t)
-        np.put_along_axis(x, c, _spd_solve(g, ay).astype(np.float32), axis=1)
-        y += x @ basis
+            s = _spd_solve(eye - grams(c), ay[:, :, 0])
+        y += (s.astype(np.float32)[:, None, :] @ A)[:, 0]  # z (1 + ridge) = U^T T' + A^T s
         out[a:a + chunk] = y / np.float32(1.0 + ridge)
     return out
+
+
+def _distinct_rows(a: np.ndarray) -> tuple:
+    """The distinct rows of an integer array (m, k) and each row's index among them: (rows, (m,)).
+    Rows are told apart by a 64-bit hash of their entries, checked against the rows themselves
+    (np.unique over rows, ten times slower at 65536 rows of 32, only if two differ under one hash)."""
+    if a.shape[1] == 0:
+        return a[:min(1, len(a))], np.zeros(len(a), np.intp)
+    weights = np.random.default_rng(0).integers(1, 2 ** 63, a.shape[1], dtype=np.uint64) | np.uint64(1)
+    keys = (a.astype(np.uint64) * weights).sum(axis=1)  # wraps modulo 2^64
+    _, first, which = np.unique(keys, return_index=True, return_inverse=True)
+    if not np.array_equal(a[first][which], a):
+        _, first, which = np.unique(a, axis=0, return_index=True, return_inverse=True)
+    return a[first], which.reshape(-1)
+
+
+def _set_members(sets: np.ndarray, which: np.ndarray):
+    """For each distinct row of `_distinct_rows`: (the row, the indices of the rows equal to it, its
+    number)."""
+    order = np.argsort(which, kind="stable")
+    bounds = np.searchsorted(which[order], np.arange(len(sets) + 1))
+    for j, c in enumerate(sets):
+        yield c, order[bounds[j]:bounds[j + 1]], j
 
 
 def _spd_solve(g: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -282,16 +344,26 @@ class NeuralShader:
         """[U, Phi], (N^2, 192 + K)."""
         return self.basis_t.T
 
-    def _core_terms(self, source, size: int, omega, chunk: int = 2048) -> tuple:
+    def _core_terms(self, source, size: int, omega, chunk: int = 512) -> tuple:
         """Each texel's core directions and the weights that make its decoded function exact there:
-        (T - D(z)) at the core, times the texel solid angle."""
-        core = np.empty((source.n_texels, min(size, self.n * self.n)), np.intp)  # take's own index type
-        weights = np.empty(core.shape, np.float32)
+        (T - D(z)) at the core, times the texel solid angle. D(z) is read at the core only: the
+        core's rows of [U, Phi] ((k, 192 + K) a texel) times the texel's terms. Where texels
+        share their core's directions (16 or more a set on average), one product a set; else the
+        rows are gathered a texel at a time."""
+        core, exact = source.core(0, source.n_texels, size)
+        core = np.asarray(core, np.intp)  # take's own index type
+        weights = exact * omega
+        basis = np.ascontiguousarray(self.basis_t.T)  # (N^2, 192 + K): a direction's row is contiguous
+        sets, which = _distinct_rows(core)
+        if SHARED_SET_ROWS * len(sets) <= len(core):
+            for c, idx, _ in _set_members(sets, which):
+                weights[idx] -= self.coeffs[idx] @ basis[c].T
+            return core, weights
+        rows = np.empty((min(chunk, source.n_texels), core.shape[1], basis.shape[1]), np.float32)  # reused
         for a in range(0, source.n_texels, chunk):
             b = min(source.n_texels, a + chunk)
-            core[a:b], exact = source.core(a, b, size)
-            decoded = np.take_along_axis(self.coeffs[a:b] @ self.basis_t, core[a:b], axis=1)  # D(z) omega
-            weights[a:b] = exact * omega - decoded
+            rows_b = np.take(basis, core[a:b], axis=0, out=rows[:b - a], mode="clip")
+            weights[a:b] -= (rows_b @ self.coeffs[a:b, :, None])[:, :, 0]  # D(z) omega at the core
         return core, weights
 
     def core_radiance(self, light: np.ndarray, chunk: int = 1024) -> np.ndarray:

@@ -265,6 +265,30 @@ def test_masked_latents_solve_the_least_squares_off_the_core(monkeypatch):
     np.testing.assert_allclose(neural.masked_latents(rows, basis, core[:, :0]), rows @ basis / (1 + 1e-4), rtol=1e-5)
 
 
+def test_masked_latents_invert_a_shared_core_once_and_give_the_same_latents():
+    rng = np.random.default_rng(4)
+    basis = np.linalg.qr(rng.standard_normal((64, 16)))[0].astype(np.float32)
+    rows = rng.standard_normal((12, 64)).astype(np.float32)
+    sets = np.stack([rng.choice(64, 5, replace=False) for _ in range(3)])
+    # four rows a set, each row listing its set in its own order: 3 sets for 12 rows, so each
+    # set's matrix is inverted once
+    core = np.stack([rng.permutation(sets[i // 4]) for i in range(12)])
+    found, which = neural._distinct_rows(np.sort(core, axis=1))
+    assert len(found) == 3 and np.array_equal(found[which], np.sort(core, axis=1))
+    z = neural.masked_latents(rows, basis, core, ridge=0.0)
+    for t, c, got in zip(rows, core, z):
+        keep = np.setdiff1d(np.arange(64), c)
+        want = np.linalg.lstsq(basis[keep].astype(np.float64), t[keep].astype(np.float64), rcond=None)[0]
+        np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-5)
+    # 48 rows over the same 3 sets, 16 a set: each set's rows are fitted together, in products
+    many = np.repeat(core, 4, axis=0)[rng.permutation(48)]
+    more = rng.standard_normal((48, 64)).astype(np.float32)
+    for t, c, got in zip(more, many, neural.masked_latents(more, basis, many, ridge=0.0)):
+        keep = np.setdiff1d(np.arange(64), c)
+        want = np.linalg.lstsq(basis[keep].astype(np.float64), t[keep].astype(np.float64), rcond=None)[0]
+        np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-5)
+
+
 @pytest.fixture(scope="module")
 def sharp_glossy():
     from nbf_addon.glossy import GlossyReferenceShader
@@ -272,7 +296,7 @@ def sharp_glossy():
     return GlossyReferenceShader(_glossy_sphere_bake(0.3), (0.5, -6.0, 4.0), chunk=8)
 
 
-def test_a_glossy_lobe_core_is_exact_on_its_directions(sharp_glossy, tmp_path):
+def test_a_glossy_lobe_core_is_exact_on_its_directions(sharp_glossy, tmp_path, monkeypatch):
     from nbf_addon.glossy import GlossyTransport, ggx_slice_cos
 
     exact = sharp_glossy
@@ -301,6 +325,15 @@ def test_a_glossy_lobe_core_is_exact_on_its_directions(sharp_glossy, tmp_path):
         light = np.zeros((256, 3), np.float32)
         light[d] = 1.0
         np.testing.assert_allclose(nn.shade(light)[x], 0.9 * omega * values[x, 0], rtol=1e-4, atol=1e-7)
+    # the texels that share a core's directions are fitted and weighted together, in products, or
+    # one at a time: the same latents and core weights either way
+    shaders = []
+    for rows_a_set in (1, 10 ** 9):
+        monkeypatch.setattr(neural, "SHARED_SET_ROWS", rows_a_set)
+        shaders.append(neural.NeuralShader(GlossyTransport(exact, cache=False), loaded))
+    np.testing.assert_allclose(shaders[0].latents, shaders[1].latents, rtol=1e-4, atol=1e-5 * np.abs(shaders[1].latents).max())
+    np.testing.assert_allclose(shaders[0].core_weights, shaders[1].core_weights, rtol=1e-4,
+                               atol=1e-5 * np.abs(shaders[1].core_weights).max())
     # without the core the decoder alone is off there (the test can fail)
     off = neural.SceneModel(**{**loaded.__dict__, "core": 0})
     plain = neural.NeuralShader(GlossyTransport(exact, cache=False), off, neural.encode_source(GlossyTransport(exact), loaded))
