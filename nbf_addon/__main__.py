@@ -252,8 +252,10 @@ def cmd_train(a) -> int:
     """Fit the scene model to a bake (the per-scene fine-tune); the training worker of nbf.train."""
     from . import neural
 
+    if not 0 <= a.glossy_core <= 256:
+        raise InputError(f"--glossy-core {a.glossy_core}: use 0 to 256")
     bake = BakeResult.load(a.bake)
-    config = neural.FitConfig(epochs=a.epochs, seed=a.seed)
+    config = neural.FitConfig(epochs=a.epochs, seed=a.seed, glossy_core=a.glossy_core)
     if a.config:  # the whole fit configuration, as nbf.train passes it
         try:
             fields = json.loads(a.config)
@@ -364,6 +366,12 @@ def neural_epochs() -> int:
     return FitConfig.epochs
 
 
+def neural_glossy_core() -> int:
+    from .neural import FitConfig
+
+    return FitConfig.glossy_core
+
+
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m nbf_addon", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="command", required=True)
@@ -413,10 +421,12 @@ def parser() -> argparse.ArgumentParser:
     f.add_argument("--camera", type=float, nargs=3, metavar=("X", "Y", "Z"), help="glossy: the camera position")
     f.add_argument("--epochs", type=int, default=neural_epochs())
     f.add_argument("--seed", type=int, default=0)
+    f.add_argument("--glossy-core", type=int, default=neural_glossy_core(),
+                   help="glossy: directions of each texel's lobe kept exactly (0: none)")
     f.add_argument("--json", action="store_true", help="progress as JSON lines on stdout")
     f.add_argument("--cancel-file", help="stop (keeping a checkpoint) as soon as this file exists")
     f.add_argument("--checkpoint", help="checkpoint path (default: OUT.checkpoint); resumed when present")
-    f.add_argument("--config", help="the fit configuration as JSON (neural.FitConfig fields); overrides --epochs/--seed")
+    f.add_argument("--config", help="the fit configuration as JSON (neural.FitConfig fields); overrides --epochs/--seed/--glossy-core")
     f.add_argument("--out", default="out/train/scene.safetensors", help="the model file")
     f.set_defaults(run=cmd_train)
 

@@ -65,7 +65,7 @@ def kinds_of(bake) -> list[str]:
 
 
 def fit_config(scene) -> neural.FitConfig:
-    return neural.FitConfig(epochs=int(scene.nbf.train_epochs))
+    return neural.FitConfig(epochs=int(scene.nbf.train_epochs), glossy_core=int(scene.nbf.glossy_core))
 
 
 def camera_for(scene, obj, kind):

@@ -52,6 +52,10 @@ class NBF_SceneSettings(bpy.types.PropertyGroup):
     train_epochs: IntProperty(name="Training Epochs", default=120, min=1, max=10000,
                               description="Epochs of the per-scene fit (Train); more is slower and a little more "
                                           "accurate")
+    glossy_core: IntProperty(name="Lobe Core", default=32, min=0, max=256,
+                             description="NEURAL: directions of each glossy texel's reflection lobe kept exactly "
+                                         "(their visibility bits, 32 a float). Sharp highlights on curved surfaces "
+                                         "need them; 0 keeps none, for a faster camera move and relight")
     cache_dir: StringProperty(name="Cache", subtype='DIR_PATH', default="//nbf_cache/", options=_RELATIVE,
                               description="Where bakes are stored; '//' is beside the .blend "
                                           "(a temporary folder while the file is unsaved)")

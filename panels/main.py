@@ -25,6 +25,7 @@ class NBF_PT_main(bpy.types.Panel):
         col.prop(settings, "texture_size")
         col.prop(settings, "direction_res")
         col.prop(settings, "train_epochs")
+        col.prop(settings, "glossy_core")
         col.prop(settings, "cache_dir")
         col.separator()
         col.operator("nbf.bake_neural_basis", icon='RENDER_STILL')

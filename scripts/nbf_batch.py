@@ -30,6 +30,9 @@ def parse(argv):
     ap.add_argument("--direction-res", type=int, default=None)
     ap.add_argument("--method", default="NEURAL", choices=("NEURAL", "REFERENCE", "PCA", "SH", "HAAR", "SG"))
     ap.add_argument("--epochs", type=int, default=None, help="NEURAL: training epochs (default: the scene's)")
+    ap.add_argument("--glossy-core", type=int, default=None,
+                    help="NEURAL: directions of each glossy texel's lobe kept exactly, 0 for none "
+                         "(default: the scene's Lobe Core)")
     ap.add_argument("--light-rotation", choices=("resample", "network"), default=None,
                     help="NEURAL: encode the rotated environment (resample) or rotate its latent with the "
                          "rotation network R (network); default: the scene's setting")
@@ -65,6 +68,8 @@ def run(argv) -> int:
         return fail(f"--direction-res {a.direction_res}: use a multiple of 4, 8 or more")
     if a.epochs is not None and a.epochs < 1:
         return fail(f"--epochs {a.epochs}: use 1 or more")
+    if a.glossy_core is not None and not 0 <= a.glossy_core <= 256:
+        return fail(f"--glossy-core {a.glossy_core}: use 0 to 256")
     try:  # the output folder is checked before minutes of baking, not after
         os.makedirs(a.out, exist_ok=True)
         probe = os.path.join(a.out, ".nbf-write-test")
@@ -87,6 +92,8 @@ def run(argv) -> int:
         scene.nbf.direction_res = a.direction_res
     if a.epochs is not None:
         scene.nbf.train_epochs = a.epochs
+    if a.glossy_core is not None:
+        scene.nbf.glossy_core = a.glossy_core
     if a.light_rotation is not None:
         if a.method != "NEURAL":
             return fail("--light-rotation rotates NEURAL's light latent: use it with --method NEURAL")

@@ -347,6 +347,17 @@ def test_bake_neural_basis_glossy_trains_a_tpi_model_toward_the_camera(blender):
     moved_neural, moved_ref = shaded('NEURAL'), shaded('REFERENCE')
     assert not np.allclose(moved_ref, ref_px)  # the highlights moved
     assert rel(moved_neural, moved_ref) < 0.05
+    # the panel's Lobe Core is the fit's default; changing it re-trains the glossy model only
+    from nbf_addon import neural
+
+    assert sc.nbf.glossy_core == neural.FitConfig().glossy_core
+    assert neural.SceneModel.load(bpy.path.abspath(plane.nbf.glossy_model_file)).core == sc.nbf.glossy_core
+    diffuse = os.stat(bpy.path.abspath(plane.nbf.model_file)).st_mtime_ns
+    sc.nbf.glossy_core = 0
+    assert bpy.ops.nbf.bake_neural_basis() == {'FINISHED'}
+    assert neural.SceneModel.load(bpy.path.abspath(plane.nbf.glossy_model_file)).core == 0
+    assert os.stat(bpy.path.abspath(plane.nbf.model_file)).st_mtime_ns == diffuse
+    assert rel(shaded('NEURAL'), moved_ref) < 0.05
 
 
 def test_neural_shade_refuses_latents_of_another_model(blender):
@@ -795,6 +806,7 @@ def test_batch_script_bakes_shades_and_reports_bad_input(blender, tmp_path, caps
     bpy.data.objects["Plane"].hide_render = False
     assert batch.run(["--objects", "Plane", "--env", env, "--out", str(out), "--direction-res", "10"]) == 2
     assert batch.run(["--objects", "Plane", "--env", env, "--out", str(out), "--epochs", "0"]) == 2
+    assert batch.run(["--objects", "Plane", "--env", env, "--out", str(out), "--glossy-core", "-1"]) == 2
     blocker = tmp_path / "a_file"
     blocker.write_text("")
     assert batch.run(["--objects", "Plane", "--env", env, "--out", str(blocker / "sub")]) == 2
@@ -802,7 +814,8 @@ def test_batch_script_bakes_shades_and_reports_bad_input(blender, tmp_path, caps
     assert err[0] == "nbf: hidden or disabled for rendering: Plane: show them and enable them for rendering"
     assert err[1] == "nbf: --direction-res 10: use a multiple of 4, 8 or more"
     assert err[2] == "nbf: --epochs 0: use 1 or more"
-    assert err[3].startswith(f"nbf: cannot write to {blocker / 'sub'}")
+    assert err[3] == "nbf: --glossy-core -1: use 0 to 256"
+    assert err[4].startswith(f"nbf: cannot write to {blocker / 'sub'}")
 
 
 def test_bvhtree_fallback_bakes_the_same_visibility(blender):

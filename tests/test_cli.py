@@ -51,6 +51,7 @@ def test_bake_then_shade(tmp_path):
     (["shade", "BAKE", "--method", "NEURAL"], "needs --model"),
     (["shade", "BAKE", "--method", "NEURAL", "--model", "BAKE"], "cannot read neural model"),
     (["train", "BAKE", "--kind", "glossy"], "has no glossy texels"),
+    (["train", "BAKE", "--kind", "glossy", "--glossy-core", "-1"], "--glossy-core -1: use 0 to 256"),
     (["pretrain", "--n", "24"], "must be 16, 32, 64 or 128"),
     (["pretrain-rotation", "--steps", "0"], "at least one step"),
     (["shade", "BAKE", "--light-rotation", "network"], "use it with --method NEURAL"),
