@@ -147,7 +147,7 @@ class GlossyReferenceShader:
     def core(self, start: int = 0, stop: int | None = None, size: int = 32) -> tuple:
         """The lobe core of the active texels start..stop: the `size` directions where rho cos is
         largest, and V rho cos there, as ((m, size) intp texel indices, ascending along each row,
-        (m, size) float32).
+        (m, size) float32). A texel seen from behind gets the first `size` directions and 0.
 
         The directions depend on the geometry and the camera only: they are the largest among the
         8 x size texels nearest to the mirror direction of the view (`sphere.nearest_texels`), so
@@ -165,10 +165,21 @@ class GlossyReferenceShader:
         return core[start:stop], values[start:stop]
 
     def _core(self, start: int, stop: int, size: int) -> tuple:
+        facing = self.facing[start:stop]
+        if facing.all():
+            return self._core_of(np.arange(start, stop), size)
+        # a texel seen from behind reflects nothing: its directions are the first `size`, its values 0
+        core = np.broadcast_to(np.arange(size, dtype=np.intp), (stop - start, size)).copy()
+        values = np.zeros(core.shape, np.float32)
+        core[facing], values[facing] = self._core_of(np.nonzero(facing)[0] + start, size)
+        return core, values
+
+    def _core_of(self, rows: np.ndarray, size: int) -> tuple:
+        """The cores of the active texels at positions `rows` (all facing the camera)."""
         d = self.n * self.n
-        idx = self.active[start:stop]
+        idx = self.active[rows]
         normals = np.asarray(self.bake.normal[idx], np.float64)
-        views = _unit64(self.views[start:stop])
+        views = _unit64(self.views[rows])
         cos_o = np.einsum("mc,mc->m", normals, views)
         mirror = 2.0 * cos_o[:, None] * normals - views
         candidates = sphere.nearest_texels(self.n, min(d, 8 * size))[sphere.direction_to_texel(mirror, self.n)]
@@ -191,7 +202,6 @@ class GlossyReferenceShader:
         core, values = np.take_along_axis(core, order, axis=1), np.take_along_axis(values, order, axis=1)
         bits = self.bake.visibility_bits[idx]  # np.packbits order: direction j is bit 7 - j % 8 of byte j // 8
         values *= (np.take_along_axis(bits, core >> 3, axis=1) >> (7 - (core & 7)).astype(np.uint8)) & 1
-        values[~self.facing[start:stop]] = 0.0
         return core, values.astype(np.float32)
 
     def shade(self, light: np.ndarray) -> np.ndarray:

@@ -211,6 +211,11 @@ def masked_latents(rows: np.ndarray, basis: np.ndarray, core: np.ndarray, ridge:
     allows it), else formed from A."""
     rows = np.asarray(rows, np.float32)
     basis = np.asarray(basis, np.float32)
+    live = rows.any(axis=1)  # a row of zeros (a glossy texel seen from behind) has the latent 0
+    if not live.all():
+        out = np.zeros((len(rows), basis.shape[1]), np.float32)
+        out[live] = masked_latents(rows[live], basis, core[live], ridge, chunk, projector)
+        return out
     core = np.sort(np.asarray(core, np.intp), axis=1)  # the solve does not depend on the order
     if projector is None:
         projector = projector_for(basis)
@@ -353,17 +358,20 @@ class NeuralShader:
         core, exact = source.core(0, source.n_texels, size)
         core = np.asarray(core, np.intp)  # take's own index type
         weights = exact * omega
+        # texels seen from behind have no terms and no exact values: their weights stay 0
+        seen = getattr(source, "facing", None)
+        seen = np.arange(source.n_texels) if seen is None else np.nonzero(seen)[0]
         basis = np.ascontiguousarray(self.basis_t.T)  # (N^2, 192 + K): a direction's row is contiguous
-        sets, which = _distinct_rows(core)
-        if SHARED_SET_ROWS * len(sets) <= len(core):
+        sets, which = _distinct_rows(core[seen])
+        if SHARED_SET_ROWS * len(sets) <= len(seen):
             for c, idx, _ in _set_members(sets, which):
-                weights[idx] -= self.coeffs[idx] @ basis[c].T
+                weights[seen[idx]] -= self.coeffs[seen[idx]] @ basis[c].T
             return core, weights
-        rows = np.empty((min(chunk, source.n_texels), core.shape[1], basis.shape[1]), np.float32)  # reused
-        for a in range(0, source.n_texels, chunk):
-            b = min(source.n_texels, a + chunk)
-            rows_b = np.take(basis, core[a:b], axis=0, out=rows[:b - a], mode="clip")
-            weights[a:b] -= (rows_b @ self.coeffs[a:b, :, None])[:, :, 0]  # D(z) omega at the core
+        rows = np.empty((min(chunk, len(seen)), core.shape[1], basis.shape[1]), np.float32)  # reused
+        for a in range(0, len(seen), chunk):
+            at = seen[a:a + chunk]
+            rows_b = np.take(basis, core[at], axis=0, out=rows[:len(at)], mode="clip")
+            weights[at] -= (rows_b @ self.coeffs[at, :, None])[:, :, 0]  # D(z) omega at the core
         return core, weights
 
     def core_radiance(self, light: np.ndarray, chunk: int = 1024) -> np.ndarray:

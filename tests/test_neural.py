@@ -263,6 +263,11 @@ def test_masked_latents_solve_the_least_squares_off_the_core(monkeypatch):
     np.testing.assert_allclose(neural.masked_latents(rows, basis, core, ridge=0.0), z, rtol=1e-5, atol=1e-6)
     # without a core it is the projection
     np.testing.assert_allclose(neural.masked_latents(rows, basis, core[:, :0]), rows @ basis / (1 + 1e-4), rtol=1e-5)
+    # a row of zeros (a texel seen from behind) has the latent 0, and the others are as they were
+    rows[3] = 0.0
+    with_zero = neural.masked_latents(rows, basis, core, ridge=0.0)
+    assert not with_zero[3].any()
+    np.testing.assert_allclose(np.delete(with_zero, 3, axis=0), np.delete(z, 3, axis=0), rtol=1e-5, atol=1e-6)
 
 
 def test_masked_latents_invert_a_shared_core_once_and_give_the_same_latents():
