@@ -364,11 +364,12 @@ def equal_error_bench(texture_size: int = 64, n: int = 64, rotations: int = 3, n
     return rows
 
 
-def view_change_bench(size: int = 256, n: int = 32, scene: str = "default") -> dict:
+def view_change_bench(size: int = 256, n: int = 32, scene: str = "default", glossy_core: int | None = None) -> dict:
     """A full re-shade after a camera move, glossy texels (GGX r = 0.4) at size^2: the V rho cos
     rows toward the new view, their latents and features (NEURAL) or projections (PCA), and the
     shade. The models are fitted for one epoch: the cost does not depend on the weights. scene
-    "sphere" is a closed receiver, about half of whose texels face away from the camera."""
+    "sphere" is a closed receiver, about half of whose texels face away from the camera.
+    glossy_core: NEURAL's lobe core (default FitConfig's; 0: none)."""
     from . import bases, neural
     from .glossy import GlossyReferenceShader, GlossyTransport
 
@@ -377,10 +378,12 @@ def view_change_bench(size: int = 256, n: int = 32, scene: str = "default") -> d
     bake = BakeJob(samples, tris, np.zeros((m, 3), np.float32), n, glossy_tint=np.ones((m, 3), np.float32),
                    roughness=np.full(m, 0.4, np.float32)).run()
     light = evaluation_lights(n, 1)[0][2]
-    model = neural.fit(GlossyTransport(GlossyReferenceShader(bake, (0.5, -6.0, 4.0))), "glossy",
-                       neural.FitConfig(epochs=1, max_rows=4096))
+    config = neural.FitConfig(epochs=1, max_rows=4096)
+    if glossy_core is not None:
+        config = neural.FitConfig(epochs=1, max_rows=4096, glossy_core=glossy_core)
+    model = neural.fit(GlossyTransport(GlossyReferenceShader(bake, (0.5, -6.0, 4.0))), "glossy", config)
     cams = iter([(0.5 + 0.01 * i, -6.0, 4.0) for i in range(1000)])
-    out = {"scene": scene, "texture_size": size, "direction_res": n, "texels": m}
+    out = {"scene": scene, "texture_size": size, "direction_res": n, "texels": m, "glossy_core": model.core}
 
     def reference():
         GlossyReferenceShader(bake, next(cams)).shade(light)
