@@ -409,9 +409,10 @@ def view_change_bench(size: int = 256, n: int = 32, scene: str = "default", glos
 
 def view_change_pieces(size: int = 256, n: int = 32, camera=(0.5, -6.0, 4.0)) -> dict:
     """Where view_change_bench's NEURAL re-shade goes, each piece timed alone (ms, medians of 5):
-    the V rho cos rows toward a moved camera, the lobe cores (their directions and exact values),
-    the latents fitted to the rows off the cores, the glossy MLP, and the core terms the relight
-    adds (the exact values less the decoded ones)."""
+    the V rho cos rows toward a moved camera, alone and with the lobe cores worked out from them
+    (their directions and exact values, as an encode reads them), the latents fitted to the rows
+    off the cores, the glossy MLP, and the core terms the relight adds (the exact values less the
+    decoded ones)."""
     from . import neural
     from .glossy import GlossyReferenceShader, GlossyTransport
 
@@ -427,8 +428,8 @@ def view_change_pieces(size: int = 256, n: int = 32, camera=(0.5, -6.0, 4.0)) ->
     def rows():
         held["rows"] = GlossyReferenceShader(bake, next(cams)).rows()
 
-    def cores():
-        GlossyReferenceShader(bake, next(cams)).core(size=model.core)
+    def rows_with_cores():  # as an encode reads them: the cores from the same GGX values
+        GlossyReferenceShader(bake, next(cams)).rows(core=model.core)
 
     def project():  # the latents off the cores, as encode_source fits them
         src, k = held["src"], model.core
@@ -437,7 +438,7 @@ def view_change_pieces(size: int = 256, n: int = 32, camera=(0.5, -6.0, 4.0)) ->
                                                   projector) for a in range(0, len(held["rows"]), 2048)])
 
     pieces = {name: median_ms(fn, repeat=5, warmup=1) for name, fn in
-              (("ggx_rows_ms", rows), ("core_ms", cores), ("projection_ms", project),
+              (("ggx_rows_ms", rows), ("rows_with_cores_ms", rows_with_cores), ("projection_ms", project),
                ("mlp_ms", lambda: model.residual_features(held["z"])))}
     if model.core:  # the cores are the source's, already worked out
         shader = neural.NeuralShader(held["src"], model, held["z"])

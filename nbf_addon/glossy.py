@@ -24,9 +24,9 @@ def roughness_floor(n: int) -> float:
     return float(np.sqrt(np.sqrt(sphere.texel_solid_angle(n))))
 
 
-def ggx_slice_cos(dirs, normals, views, roughness, horizon: bool = True, out=None):
+def ggx_slice_cos(dirs, normals, views, roughness, horizon: bool = True, out=None, cosines: bool = False):
     """rho(w, wo) max(0, n.w) for every direction w (D,3) and texel (normals, views (m,3); roughness (m,)),
-    (m, D) float32, written into `out` when given.
+    (m, D) float32, written into `out` when given; with `cosines`, (that, n.w (m, D)).
 
     The half vector is never formed: (n.h)^2 = (n.w + n.wo)^2 / |w + wo|^2 with |w + wo|^2 =
     2 (1 + w.wo) for unit vectors, so the cosines come from matrix products and the rest is
@@ -70,7 +70,7 @@ def ggx_slice_cos(dirs, normals, views, roughness, horizon: bool = True, out=Non
     if horizon:
         np.copyto(out, f32(0.0), where=cos_i <= 0)  # below the horizon (also where w = -wo gave 0/0)
     out[cos_o <= 0] = 0.0  # a texel seen from behind
-    return out
+    return (out, cos_i) if cosines else out
 
 
 def _ggx_from_cosines(cos_i, cos_o, half, roughness) -> np.ndarray:
@@ -125,23 +125,44 @@ class GlossyReferenceShader:
         self._fits = len(self.active) * self.n ** 2 <= max_entries
         self._cores: dict = {}  # core(): per size, every active texel's directions and values
 
-    def rows(self, start: int = 0, stop: int | None = None) -> np.ndarray:
+    def rows(self, start: int = 0, stop: int | None = None, core: int = 0) -> np.ndarray:
         """V rho cos of the active texels start..stop, (stop - start, N^2) float32, `chunk` texels at
         a time, so each elementwise pass stays in the core's cache (64 texels: 15% faster than 256
-        at 32^2 directions; threads gain nothing on this 2-core machine)."""
+        at 32^2 directions; threads gain nothing on this 2-core machine).
+
+        core: also work out these texels' lobe cores of that size (`core()`) from the same GGX
+        values, before the visibility multiplies them, instead of evaluating GGX again."""
         stop = len(self.active) if stop is None else min(stop, len(self.active))
         out = np.empty((max(0, stop - start), self.n ** 2), np.float32)
+        size = min(int(core), self.n * self.n)
+        pending = np.zeros(0, np.intp)
+        if size:  # the facing texels of the range whose cores are not known yet
+            done = self._core_cache(size)[2]
+            pending = np.nonzero(~done[start:stop] & self.facing[start:stop])[0] + start
+        if len(pending):
+            candidates = self._candidates(pending, size)
+            lobe = np.empty(candidates.shape, np.float32)  # rho cos at the candidates, 0 below the horizon
+            slot = np.full(stop - start, -1, np.intp)
+            slot[pending - start] = np.arange(len(pending))
         for a in range(start, stop, self.chunk):
             b = min(stop, a + self.chunk)
             block, facing = out[a - start:b - start], self.facing[a:b]
             seen = slice(a, b) if facing.all() else np.nonzero(facing)[0] + a
             idx = self.active[seen]
-            rows = ggx_slice_cos(self.dirs, self.bake.normal[idx], self.views[seen], self.roughness[idx],
-                                 horizon=False, out=block if facing.all() else None)
+            rows, cos_i = ggx_slice_cos(self.dirs, self.bake.normal[idx], self.views[seen], self.roughness[idx],
+                                        horizon=False, out=block if facing.all() else None, cosines=True)
+            if len(pending):
+                at = slot[np.arange(a, b)[facing] - start]
+                mine = at >= 0
+                if mine.any():
+                    flat = candidates[at[mine]] + (np.nonzero(mine)[0] * self.n ** 2)[:, None]
+                    lobe[at[mine]] = np.where(cos_i.reshape(-1).take(flat) > 0, rows.reshape(-1).take(flat), 0.0)
             rows *= np.unpackbits(self.bake.visibility_bits[idx], axis=1, count=self.n * self.n)  # 0 below n.w = 0
             if not facing.all():
                 block[:] = 0.0
                 block[facing] = rows
+        if len(pending):
+            self._store_core(pending, *self._pick(pending, candidates, lobe, size))
         return out
 
     def core(self, start: int = 0, stop: int | None = None, size: int = 32) -> tuple:
@@ -153,43 +174,46 @@ class GlossyReferenceShader:
         8 x size texels nearest to the mirror direction of the view (`sphere.nearest_texels`), so
         only the visibility there is extra data. For a sharp lobe on a curved surface these few
         directions hold most of the function's energy, and no fixed basis of a few hundred maps
-        follows them as the lobe turns with the normal (docs/neural-status.md)."""
+        follows them as the lobe turns with the normal (docs/neural-status.md).
+
+        Worked out once a texel and kept (an encode and the shader's terms both read it), here or
+        by `rows(..., core=size)`."""
         stop = len(self.active) if stop is None else min(stop, len(self.active))
         size = min(int(size), self.n * self.n)
-        # worked out once for every texel and kept: an encode and the shader's terms both read it
-        if size not in self._cores:
-            parts = [self._core(a, min(len(self.active), a + 1024), size) for a in range(0, len(self.active), 1024)]
-            self._cores[size] = tuple(np.concatenate([p[i] for p in parts]) if parts else
-                                      np.zeros((0, size), (np.intp, np.float32)[i]) for i in range(2))
-        core, values = self._cores[size]
+        core, values, done = self._core_cache(size)
+        pending = np.nonzero(~done[start:stop])[0] + start
+        for a in range(0, len(pending), 1024):
+            at = pending[a:a + 1024]
+            at = at[self.facing[at]]  # the others keep the cache's first directions and 0
+            if len(at):
+                self._store_core(at, *self._core_of(at, size))
+        done[pending] = True
         return core[start:stop], values[start:stop]
 
-    def _core(self, start: int, stop: int, size: int) -> tuple:
-        facing = self.facing[start:stop]
-        if facing.all():
-            return self._core_of(np.arange(start, stop), size)
-        # a texel seen from behind reflects nothing: its directions are the first `size`, its values 0
-        core = np.broadcast_to(np.arange(size, dtype=np.intp), (stop - start, size)).copy()
-        values = np.zeros(core.shape, np.float32)
-        core[facing], values[facing] = self._core_of(np.nonzero(facing)[0] + start, size)
-        return core, values
+    def _core_cache(self, size: int) -> tuple:
+        """Per core size: (directions (n, size), values (n, size), worked out (n,)) of the active
+        texels; a texel seen from behind has the first `size` directions and 0, and is worked out."""
+        if size not in self._cores:
+            m = len(self.active)
+            self._cores[size] = (np.broadcast_to(np.arange(size, dtype=np.intp), (m, size)).copy(),
+                                 np.zeros((m, size), np.float32), ~self.facing.copy())
+        return self._cores[size]
 
-    def _core_of(self, rows: np.ndarray, size: int) -> tuple:
-        """The cores of the active texels at positions `rows` (all facing the camera)."""
-        d = self.n * self.n
-        idx = self.active[rows]
-        normals = np.asarray(self.bake.normal[idx], np.float64)
-        views = _unit64(self.views[rows])
-        cos_o = np.einsum("mc,mc->m", normals, views)
-        mirror = 2.0 * cos_o[:, None] * normals - views
-        candidates = sphere.nearest_texels(self.n, min(d, 8 * size))[sphere.direction_to_texel(mirror, self.n)]
-        # the cosines from two small products over every direction, then read at the candidates:
-        # n.w in float32 and 1 + w.wo in float64, as the rows form them
-        dirs64 = _unit64(self.dirs)
-        cos_i = np.asarray(self.bake.normal[idx], np.float32) @ dirs64.astype(np.float32).T
-        at = candidates + (np.arange(len(idx)) * d)[:, None]  # flat indices: take is faster than take_along_axis
-        rho = _ggx_from_cosines(cos_i.reshape(-1).take(at, mode="clip"), cos_o,
-                                1.0 + (views @ dirs64.T).reshape(-1).take(at, mode="clip"), self.roughness[idx])
+    def _store_core(self, at: np.ndarray, core: np.ndarray, values: np.ndarray) -> None:
+        cache = self._core_cache(core.shape[1])
+        cache[0][at], cache[1][at] = core, values
+        cache[2][at] = True
+
+    def _candidates(self, at: np.ndarray, size: int) -> np.ndarray:
+        """The 8 x size texel directions nearest to the mirror direction of the view, for the active
+        texels at positions `at`: (len(at), 8 size) int32."""
+        normals = np.asarray(self.bake.normal[self.active[at]], np.float64)
+        views = _unit64(self.views[at])
+        mirror = 2.0 * np.einsum("mc,mc->m", normals, views)[:, None] * normals - views
+        return sphere.nearest_texels(self.n, min(self.n * self.n, 8 * size))[sphere.direction_to_texel(mirror, self.n)]
+
+    def _pick(self, at: np.ndarray, candidates: np.ndarray, rho: np.ndarray, size: int) -> tuple:
+        """The `size` candidates of largest rho cos, ascending, and V rho cos there."""
         if size < candidates.shape[1]:
             top = np.argpartition(-rho, size - 1, axis=1)[:, :size]
             core = np.take_along_axis(candidates, top, axis=1).astype(np.intp)
@@ -200,9 +224,27 @@ class GlossyReferenceShader:
         # the shader's core terms share work between them), and a relight's gathers run forward
         order = np.argsort(core, axis=1)
         core, values = np.take_along_axis(core, order, axis=1), np.take_along_axis(values, order, axis=1)
-        bits = self.bake.visibility_bits[idx]  # np.packbits order: direction j is bit 7 - j % 8 of byte j // 8
+        bits = self.bake.visibility_bits[self.active[at]]  # np.packbits order: direction j is bit 7 - j % 8 of byte j // 8
         values *= (np.take_along_axis(bits, core >> 3, axis=1) >> (7 - (core & 7)).astype(np.uint8)) & 1
         return core, values.astype(np.float32)
+
+    def _core_of(self, at: np.ndarray, size: int) -> tuple:
+        """The cores of the active texels at positions `at` (all facing the camera), GGX evaluated
+        at their candidates."""
+        d = self.n * self.n
+        idx = self.active[at]
+        normals = np.asarray(self.bake.normal[idx], np.float64)
+        views = _unit64(self.views[at])
+        cos_o = np.einsum("mc,mc->m", normals, views)
+        candidates = self._candidates(at, size)
+        # the cosines from two small products over every direction, then read at the candidates:
+        # n.w in float32 and 1 + w.wo in float64, as the rows form them
+        dirs64 = _unit64(self.dirs)
+        cos_i = np.asarray(self.bake.normal[idx], np.float32) @ dirs64.astype(np.float32).T
+        flat = candidates + (np.arange(len(idx)) * d)[:, None]  # take is faster than take_along_axis
+        rho = _ggx_from_cosines(cos_i.reshape(-1).take(flat, mode="clip"), cos_o,
+                                1.0 + (views @ dirs64.T).reshape(-1).take(flat, mode="clip"), self.roughness[idx])
+        return self._pick(at, candidates, rho, size)
 
     def shade(self, light: np.ndarray) -> np.ndarray:
         light = np.asarray(light, np.float64)
@@ -238,13 +280,15 @@ class GlossyTransport:
         self.facing = glossy.facing  # the rows of the other texels are 0
         self.has_diffuse = True
 
-    def transport(self, start: int = 0, stop: int | None = None, dtype=np.float32) -> np.ndarray:
+    def transport(self, start: int = 0, stop: int | None = None, dtype=np.float32, core: int = 0) -> np.ndarray:
+        """The rows start..stop; core: a streamed read also works out their lobe cores of that size
+        from the same GGX values (`GlossyReferenceShader.rows`)."""
         stop = self.n_texels if stop is None else stop
         if self.glossy.matrix is None and self.cache and self.glossy._fits:
             self.glossy.matrix = self.glossy.rows()
         if self.glossy.matrix is not None:
             return self.glossy.matrix[start:stop].astype(dtype, copy=False)
-        return self.glossy.rows(start, stop).astype(dtype, copy=False)
+        return self.glossy.rows(start, stop, core).astype(dtype, copy=False)
 
     def core(self, start: int = 0, stop: int | None = None, size: int = 32) -> tuple:
         """GlossyReferenceShader.core of these texels."""

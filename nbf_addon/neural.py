@@ -452,8 +452,11 @@ def encode_source(source, model: SceneModel, chunk: int = 2048) -> np.ndarray:
     projector = projector_for(model.basis) if model.core else None
     for a in range(0, source.n_texels, chunk):
         b = min(source.n_texels, a + chunk)
-        z[a:b] = model.latents(source.transport(a, b), source.core(a, b, model.core)[0] if model.core else None,
-                               projector)
+        if model.core:  # a glossy source works the cores out with the rows
+            rows = source.transport(a, b, core=model.core)
+            z[a:b] = model.latents(rows, source.core(a, b, model.core)[0], projector)
+        else:
+            z[a:b] = model.latents(source.transport(a, b), None, projector)
     return z
 
 

@@ -33,5 +33,5 @@ def test_quick_core_benchmark_writes_report(tmp_path):
 def test_view_change_pieces_times_each_piece():
     pytest.importorskip("torch")
     pieces = bench.view_change_pieces(16, 8)
-    assert set(pieces) == {"ggx_rows_ms", "core_ms", "projection_ms", "mlp_ms", "core_terms_ms"}
+    assert set(pieces) == {"ggx_rows_ms", "rows_with_cores_ms", "projection_ms", "mlp_ms", "core_terms_ms"}
     assert all(v > 0 for v in pieces.values())

@@ -302,7 +302,7 @@ def sharp_glossy():
 
 
 def test_a_glossy_lobe_core_is_exact_on_its_directions(sharp_glossy, tmp_path, monkeypatch):
-    from nbf_addon.glossy import GlossyTransport, ggx_slice_cos
+    from nbf_addon.glossy import GlossyReferenceShader, GlossyTransport, ggx_slice_cos
 
     exact = sharp_glossy
     rows = exact.rows()
@@ -311,6 +311,13 @@ def test_a_glossy_lobe_core_is_exact_on_its_directions(sharp_glossy, tmp_path, m
     np.testing.assert_allclose(values, np.take_along_axis(rows, core, axis=1), atol=1e-3 * rows.max())
     facing = exact.facing
     assert np.all(values[~facing] == 0)
+    # worked out with the rows, from the same GGX values: the same directions, and exactly the rows'
+    with_rows = GlossyReferenceShader(exact.bake, exact.camera_position, chunk=8)
+    streamed = with_rows.rows(0, None, core=8)
+    core2, values2 = with_rows.core(0, None, 8)
+    np.testing.assert_array_equal(core2, core)
+    np.testing.assert_array_equal(values2, np.take_along_axis(streamed, core2, axis=1))
+    np.testing.assert_allclose(values2, values, atol=1e-5 * values.max())
     # the core is the top of the unshadowed lobe: only its visibility is data
     lobe = ggx_slice_cos(exact.dirs, exact.bake.normal[exact.active], exact.views, exact.roughness[exact.active])[facing]
     top = -np.sort(-lobe, axis=1)[:, :8]
