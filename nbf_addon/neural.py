@@ -203,7 +203,7 @@ def masked_latents(rows: np.ndarray, basis: np.ndarray, core: np.ndarray, ridge:
     products over every direction.
 
     The k x k matrix depends on the core's set of directions only, and neighbouring texels often
-    share it (a plane under a distant camera: about one set in a hundred texels). Where at most
+    share it (on a plane under a distant camera, many texels share one set). Where at most
     half the rows have a set of their own, each set's matrix is inverted once and the rows
     multiply by it; where sets average 16 rows or more, each set's rows are fitted together in
     products, with one A; otherwise each row is solved by its own Cholesky factor. A A^T is read from
