@@ -203,12 +203,12 @@ def masked_latents(rows: np.ndarray, basis: np.ndarray, core: np.ndarray, ridge:
     products over every direction.
 
     The k x k matrix depends on the core's set of directions only, and neighbouring texels often
-    share it (on a plane under a distant camera, many texels share one set). Where at most
-    half the rows have a set of their own, each set's matrix is inverted once and the rows
-    multiply by it; where sets average 16 rows or more, each set's rows are fitted together in
-    products, with one A; otherwise each row is solved by its own Cholesky factor. A A^T is read from
-    the projector U U^T (`projector`, (N^2, N^2), formed here when not given and `projector_for`
-    allows it), else formed from A."""
+    share it (on a plane under a distant camera, many texels share one set). Where there are at
+    most half as many sets as rows, each set's matrix is inverted once and its rows multiply by
+    the inverse; where sets average SHARED_SET_ROWS rows or more, each set's rows are fitted
+    together in products, with one A; otherwise each row is solved by its own Cholesky factor.
+    A A^T is read from the projector U U^T (`projector`, (N^2, N^2), formed here when not given
+    and `projector_for` allows it), else formed from A. Rows of zeros get the latent 0."""
     rows = np.asarray(rows, np.float32)
     basis = np.asarray(basis, np.float32)
     live = rows.any(axis=1)  # a row of zeros (a glossy texel seen from behind) has the latent 0
