@@ -378,9 +378,8 @@ def view_change_bench(size: int = 256, n: int = 32, scene: str = "default", glos
     bake = BakeJob(samples, tris, np.zeros((m, 3), np.float32), n, glossy_tint=np.ones((m, 3), np.float32),
                    roughness=np.full(m, 0.4, np.float32)).run()
     light = evaluation_lights(n, 1)[0][2]
-    config = neural.FitConfig(epochs=1, max_rows=4096)
-    if glossy_core is not None:
-        config = neural.FitConfig(epochs=1, max_rows=4096, glossy_core=glossy_core)
+    config = neural.FitConfig(epochs=1, max_rows=4096,
+                              **({} if glossy_core is None else {"glossy_core": glossy_core}))
     model = neural.fit(GlossyTransport(GlossyReferenceShader(bake, (0.5, -6.0, 4.0))), "glossy", config)
     cams = iter([(0.5 + 0.01 * i, -6.0, 4.0) for i in range(1000)])
     out = {"scene": scene, "texture_size": size, "direction_res": n, "texels": m, "glossy_core": model.core}

@@ -42,11 +42,24 @@ def ggx_slice_cos(dirs, normals, views, roughness, horizon: bool = True, out=Non
     a2 = np.maximum(np.asarray(roughness, f32), f32(1e-3)) ** 4  # alpha^2, alpha = roughness^2
     cos_o = np.einsum("mc,mc->m", normals, views)
     cos_i = normals @ dirs.T  # (m, D)
+    # 1 + w.wo in float64, then stored in float32
+    half = np.add(views64 @ dirs64.T, 1.0, out=np.empty(cos_i.shape, f32), casting="same_kind")
+    out = _ggx_cos(cos_i, cos_o, half, a2, out)
+    if horizon:
+        np.copyto(out, f32(0.0), where=cos_i <= 0)  # below the horizon (also where w = -wo gave 0/0)
+    out[cos_o <= 0] = 0.0  # a texel seen from behind
+    return (out, cos_i) if cosines else out
+
+
+def _ggx_cos(cos_i, cos_o, half, a2, out=None) -> np.ndarray:
+    """rho cos from n.w (m, D), n.wo (m,), 1 + w.wo (m, D) and alpha^2 (m,), all float32,
+    elementwise and in place: `half` is overwritten, the result goes to `out` (or `half`). The
+    horizon and texels seen from behind are the caller's (ggx_slice_cos, the lobe cores)."""
+    f32 = np.float32
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         # (n.h)^2 clamped to 1 (rounding can push it past 1 when w and wo both graze), as
         # x = 2 (n.h)^2 = (n.w + n.wo)^2 / (1 + w.wo)
-        half = np.add(views64 @ dirs64.T, 1.0, out=np.empty(cos_i.shape, f32), casting="same_kind")
-        np.maximum(half, f32(1e-30), out=half)  # w = -wo: 0 / tiny, the horizon test below zeroes it
+        np.maximum(half, f32(1e-30), out=half)  # w = -wo: 0 / tiny, the horizon test zeroes it
         x = np.add(cos_i, cos_o[:, None])
         np.multiply(x, x, out=x)
         np.divide(x, half, out=x)
@@ -66,30 +79,7 @@ def ggx_slice_cos(dirs, normals, views, roughness, horizon: bool = True, out=Non
         # rho cos = D G2 / (4 n.wo) = alpha^2 / (2 pi den^2 lam n.wo): rho's (n.w) cancels the cosine
         lam *= x
         scale = a2 / (f32(2.0 * np.pi) * np.maximum(cos_o, f32(1e-6)))
-        out = np.divide(scale[:, None], lam, out=lam if out is None else out)
-    if horizon:
-        np.copyto(out, f32(0.0), where=cos_i <= 0)  # below the horizon (also where w = -wo gave 0/0)
-    out[cos_o <= 0] = 0.0  # a texel seen from behind
-    return (out, cos_i) if cosines else out
-
-
-def _ggx_from_cosines(cos_i, cos_o, half, roughness) -> np.ndarray:
-    """rho(w, wo) max(0, n.w) as `ggx_slice_cos` gives it, for c directions a texel, from n.w
-    (m, c), n.wo (m,) and 1 + w.wo (m, c), in float32 and in ggx_slice_cos's order of operations
-    (1 + w.wo formed in float64 by the caller, as there) -> (m, c) float32. A texel seen from
-    behind gives 0; so does every direction below its horizon."""
-    f32 = np.float32
-    cos_i = np.asarray(cos_i, f32)
-    a2 = (np.maximum(np.asarray(roughness, f32), f32(1e-3)) ** 4)[:, None]
-    cos_o = np.asarray(cos_o, f32)[:, None]
-    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        x = np.minimum((cos_i + cos_o) ** 2 / np.maximum(np.asarray(half, f32), f32(1e-30)), f32(2.0))
-        den = (x * ((a2 - f32(1.0)) * f32(0.5)) + f32(1.0)) ** 2
-        lam = np.sqrt(a2 / np.maximum(cos_i, f32(1e-7)) ** 2 + (f32(1.0) - a2)) + np.sqrt(
-            f32(1.0) + a2 * (f32(1.0) / np.maximum(cos_o, f32(1e-7)) ** 2 - f32(1.0)))
-        out = (a2 / (f32(2.0 * np.pi) * np.maximum(cos_o, f32(1e-6)))) / (lam * den)
-    out[(cos_i <= 0) | (np.broadcast_to(cos_o, cos_i.shape) <= 0)] = 0.0
-    return out
+        return np.divide(scale[:, None], lam, out=lam if out is None else out)
 
 
 def _unit64(v) -> np.ndarray:
@@ -204,11 +194,12 @@ class GlossyReferenceShader:
         cache[0][at], cache[1][at] = core, values
         cache[2][at] = True
 
-    def _candidates(self, at: np.ndarray, size: int) -> np.ndarray:
+    def _candidates(self, at: np.ndarray, size: int, normals=None, views=None) -> np.ndarray:
         """The 8 x size texel directions nearest to the mirror direction of the view, for the active
-        texels at positions `at`: (len(at), 8 size) int32."""
-        normals = np.asarray(self.bake.normal[self.active[at]], np.float64)
-        views = _unit64(self.views[at])
+        texels at positions `at` (their float64 normals and unit views, when the caller has them):
+        (len(at), 8 size) int32."""
+        normals = np.asarray(self.bake.normal[self.active[at]], np.float64) if normals is None else normals
+        views = _unit64(self.views[at]) if views is None else views
         mirror = 2.0 * np.einsum("mc,mc->m", normals, views)[:, None] * normals - views
         return sphere.nearest_texels(self.n, min(self.n * self.n, 8 * size))[sphere.direction_to_texel(mirror, self.n)]
 
@@ -230,20 +221,22 @@ class GlossyReferenceShader:
 
     def _core_of(self, at: np.ndarray, size: int) -> tuple:
         """The cores of the active texels at positions `at` (all facing the camera), GGX evaluated
-        at their candidates."""
+        at their candidates as the rows evaluate it."""
+        f32 = np.float32
         d = self.n * self.n
         idx = self.active[at]
-        normals = np.asarray(self.bake.normal[idx], np.float64)
-        views = _unit64(self.views[at])
-        cos_o = np.einsum("mc,mc->m", normals, views)
-        candidates = self._candidates(at, size)
+        normals64, views64 = np.asarray(self.bake.normal[idx], np.float64), _unit64(self.views[at])
+        candidates = self._candidates(at, size, normals64, views64)
         # the cosines from two small products over every direction, then read at the candidates:
-        # n.w in float32 and 1 + w.wo in float64, as the rows form them
+        # n.w in float32 and 1 + w.wo in float64, as ggx_slice_cos forms them
         dirs64 = _unit64(self.dirs)
-        cos_i = np.asarray(self.bake.normal[idx], np.float32) @ dirs64.astype(np.float32).T
+        normals = np.asarray(self.bake.normal[idx], f32)
         flat = candidates + (np.arange(len(idx)) * d)[:, None]  # take is faster than take_along_axis
-        rho = _ggx_from_cosines(cos_i.reshape(-1).take(flat, mode="clip"), cos_o,
-                                1.0 + (views @ dirs64.T).reshape(-1).take(flat, mode="clip"), self.roughness[idx])
+        cos_i = (normals @ dirs64.astype(f32).T).reshape(-1).take(flat, mode="clip")
+        half = (1.0 + (views64 @ dirs64.T).reshape(-1).take(flat, mode="clip")).astype(f32)
+        a2 = np.maximum(np.asarray(self.roughness[idx], f32), f32(1e-3)) ** 4
+        rho = _ggx_cos(cos_i, np.einsum("mc,mc->m", normals, views64.astype(f32)), half, a2)
+        rho[cos_i <= 0] = 0.0  # below the horizon
         return self._pick(at, candidates, rho, size)
 
     def shade(self, light: np.ndarray) -> np.ndarray:
