@@ -206,18 +206,19 @@ class HaarShader(BasisShader):
         n2 = self.n * self.n
         self.k = max(1, min(n2, floats // 2))
         self.floats_used = 2 * self.k
-        self.index = np.empty((bake.n_texels, self.k), np.int32)
-        self.value = np.empty((bake.n_texels, self.k), np.float32)
+        index = np.empty((bake.n_texels, self.k), np.int32)
+        value = np.empty((bake.n_texels, self.k), np.float32)
         for a, b in self._chunks(1024):
             c = haar2d(bake.transport(a, b).reshape(-1, self.n, self.n)).reshape(b - a, n2)
             top = np.argpartition(-np.abs(c), self.k - 1, axis=1)[:, :self.k]
-            self.index[a:b] = top
-            self.value[a:b] = np.take_along_axis(c, top, axis=1) * self.omega
+            index[a:b] = top
+            value[a:b] = np.take_along_axis(c, top, axis=1) * self.omega
+        self.sparse = linalg.SparseRows(value, index)  # each texel's kept coefficients; rows of zeros skipped
 
     def shade(self, light):
         light = self._check(light)
         lc = haar2d(light.T.reshape(3, self.n, self.n)).reshape(3, -1).T.astype(np.float32)  # (N^2, 3)
-        return self.bake.albedo * linalg.gather_dot(self.value, self.index, lc)
+        return self.bake.albedo * self.sparse.dot(lc)
 
 
 class SGShader(BasisShader):
@@ -243,13 +244,13 @@ class SGShader(BasisShader):
         order, c0 = state
         idx = order[:, :self.k]
         gram = atoms @ atoms.T
-        self.index = idx.astype(np.int32)
-        self.amplitude = np.empty((bake.n_texels, self.k), np.float32)
+        amplitude = np.empty((bake.n_texels, self.k), np.float32)
         ridge = 1e-6 * np.eye(self.k)  # the pursuit may pick a lobe twice
         for a, b in self._chunks(max(1, (1 << 24) // (self.k * self.k))):
             g = gram[idx[a:b, :, None], idx[a:b, None, :]] + ridge
             rhs = np.take_along_axis(c0[a:b], idx[a:b], axis=1)
-            self.amplitude[a:b] = np.linalg.solve(g, rhs[..., None])[..., 0] * self.omega
+            amplitude[a:b] = np.linalg.solve(g, rhs[..., None])[..., 0] * self.omega
+        self.sparse = linalg.SparseRows(amplitude, idx.astype(np.int32))  # lobes; rows of zeros skipped
         self.atoms = atoms.astype(np.float32)
 
     @staticmethod
@@ -282,7 +283,7 @@ class SGShader(BasisShader):
 
     def shade(self, light):
         projected = linalg.tall_skinny(self.atoms, self._check(light))  # (A, 3): each lobe against the light
-        return self.bake.albedo * linalg.gather_dot(self.amplitude, self.index, projected)
+        return self.bake.albedo * self.sparse.dot(projected)
 
 
 METHODS = {"SH": SHShader, "PCA": PCAShader, "HAAR": HaarShader, "SG": SGShader}

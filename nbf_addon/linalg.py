@@ -40,15 +40,50 @@ def tall_skinny(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 def gather_dot(values: np.ndarray, index: np.ndarray, table: np.ndarray, step: int = 1024) -> np.ndarray:
     """out[t] = sum_k values[t, k] * table[index[t, k]], the relight of the sparse bases (Haar's kept
-    coefficients, SG's lobes): (t, k), (t, k) ints, (D, c) -> (t, c) float32.
+    coefficients, SG's lobes, NEURAL's lobe cores): (t, k), (t, k) ints, valid indices of table,
+    (D, c) -> (t, c) float32.
 
     Each block of texels gathers its (step, k, c) rows and contracts them in one batched product:
     6.7x faster than an einsum over the gathered rows at 4096 texels x 96 coefficients
-    (benchmarks/products.py)."""
+    (benchmarks/products.py). A table of up to 4 columns is padded to 4 floats a row and gathered
+    as one 16-byte element (complex128), several times faster than gathering rows of 3 floats."""
     values = np.asarray(values, np.float32)
     table = np.asarray(table, np.float32)
-    out = np.empty((values.shape[0], 1, table.shape[1]), np.float32)
+    c = table.shape[1]
+    packed = None
+    if c <= 4:
+        padded = np.zeros((len(table), 4), np.float32)
+        padded[:, :c] = table
+        packed = padded.view(np.complex128)[:, 0]
+    out = np.empty((values.shape[0], 1, 4 if packed is not None else c), np.float32)
     for start in range(0, values.shape[0], step):
         stop = min(values.shape[0], start + step)
-        np.matmul(values[start:stop, None, :], np.take(table, index[start:stop], axis=0), out=out[start:stop])
-    return out[:, 0]
+        if packed is None:
+            rows = np.take(table, index[start:stop], axis=0)
+        else:  # "clip": the indices are valid, and take skips its bounds check
+            rows = packed.take(index[start:stop], mode="clip").view(np.float32).reshape(stop - start, -1, 4)
+        np.matmul(values[start:stop, None, :], rows, out=out[start:stop])
+    return out[:, 0, :c]
+
+
+class SparseRows:
+    """A sparse relight, out[t] = sum_k values[t, k] * table[index[t, k]] (`gather_dot`), that
+    skips the rows whose values are all 0: glossy texels seen from behind, whose functions are 0.
+    They shade 0 and gather nothing. `rows` lists the others (None: every row), and `values` and
+    `index` hold theirs only."""
+
+    def __init__(self, values: np.ndarray, index: np.ndarray):
+        live = np.any(values != 0, axis=1)
+        self.n_rows = len(values)
+        self.rows = None if live.all() else np.nonzero(live)[0]
+        self.values = values if self.rows is None else np.ascontiguousarray(values[self.rows])
+        self.index = index if self.rows is None else np.ascontiguousarray(index[self.rows])
+
+    def dot(self, table: np.ndarray) -> np.ndarray:
+        """(n_rows, c) float32."""
+        part = gather_dot(self.values, self.index, table)
+        if self.rows is None:
+            return part
+        out = np.zeros((self.n_rows, part.shape[1]), np.float32)
+        out[self.rows] = part
+        return out

@@ -339,8 +339,12 @@ class NeuralShader:
         # of a contiguous matrix by three columns (linalg.tall_skinny), 2.5x faster at 64^2 directions
         self.basis_t = np.ascontiguousarray(np.concatenate([model.basis, model.phi], axis=1).T, np.float32)
         self.core = self.core_weights = None
+        self._core_groups = None  # (sets, bounds, sorted weights, where each texel's sum lies)
+        self._core_rows = None  # or the texels' weights a texel at a time (linalg.SparseRows)
         if model.core:
             self.core, self.core_weights = self._core_terms(source, model.core, omega)
+            if self._core_groups is None:
+                self._core_rows = linalg.SparseRows(self.core_weights, self.core)
         self._half = None
         self._r_cache: dict = {}  # lightcode.RotatedLight.project's basis K P, per rotation model
 
@@ -366,6 +370,7 @@ class NeuralShader:
         if SHARED_SET_ROWS * len(sets) <= len(seen):
             for c, idx, _ in _set_members(sets, which):
                 weights[seen[idx]] -= self.coeffs[seen[idx]] @ basis[c].T
+            self._group_core(weights, seen, sets, which)
             return core, weights
         rows = np.empty((min(chunk, len(seen)), core.shape[1], basis.shape[1]), np.float32)  # reused
         for a in range(0, len(seen), chunk):
@@ -374,22 +379,36 @@ class NeuralShader:
             weights[at] -= (rows_b @ self.coeffs[at, :, None])[:, :, 0]  # D(z) omega at the core
         return core, weights
 
-    def core_radiance(self, light: np.ndarray, chunk: int = 1024) -> np.ndarray:
+    def _group_core(self, weights, seen, sets, which) -> None:
+        """Keep the weights of texels that share a core's directions together, a set after another,
+        so that a relight sums a set's texels in one product with the light at its k directions
+        (`core_radiance`)."""
+        order = np.argsort(which, kind="stable")
+        bounds = np.searchsorted(which[order], np.arange(len(sets) + 1)).tolist()
+        where = np.full(len(weights), len(seen), np.intp)  # texels seen from behind: the zero row at the end
+        where[seen[order]] = np.arange(len(seen))
+        self._core_groups = (np.asarray(sets, np.intp), bounds, np.ascontiguousarray(weights[seen[order]]), where)
+
+    def core_radiance(self, light: np.ndarray) -> np.ndarray:
         """(n_texels, 3): the lobe cores' exact part of the integral, sum_j w_j L(core_j).
 
-        Each light texel is padded to 4 floats and gathered as one 16-byte element (complex128),
-        several times faster than gathering its 3 floats as a row, and the weighted sums are one
-        batched product a chunk (1024 texels: the gathered block stays in cache)."""
+        Where texels share their core's directions (`_group_core`), each set's texels are summed in
+        one product with the light at the set's directions: a Python step a set, and at 256^2
+        texels on a plane (657 sets) 2.1 ms against 5.7 ms a texel at a time. Otherwise a sparse
+        relight a texel at a time (`linalg.SparseRows`: texels seen from behind skipped, each
+        light texel gathered as one 16-byte element)."""
+        if self._core_groups is None:
+            return self._core_rows.dot(light)
         padded = np.zeros((len(light), 4), np.float32)
         padded[:, :3] = light
-        texels = padded.view(np.complex128)[:, 0]
-        out = np.empty((len(self.core), 3), np.float32)
-        for a in range(0, len(self.core), chunk):
-            core = self.core[a:a + chunk]
-            # "clip": the directions are valid by construction, and take skips its bounds check
-            gathered = texels.take(core, mode="clip").view(np.float32).reshape(len(core), core.shape[1], 4)
-            out[a:a + chunk] = (self.core_weights[a:a + chunk, None, :] @ gathered)[:, 0, :3]
-        return out
+        sets, bounds, weights, where = self._core_groups
+        at_sets = padded[sets]  # (sets, k, 4): the light at each set's directions
+        sums = np.empty((len(weights) + 1, 4), np.float32)
+        sums[-1] = 0.0
+        for s, (a, b) in enumerate(zip(bounds[:-1], bounds[1:])):
+            np.matmul(weights[a:b], at_sets[s], out=sums[a:b])
+        # back to texel order, a texel's 4 floats gathered as one element
+        return sums.view(np.complex128)[:, 0].take(where, mode="clip").view(np.float32).reshape(-1, 4)[:, :3]
 
     def shade(self, light, dtype=np.float32):
         """dtype float16 or "bfloat16" runs inference as half-precision hardware does: the cached
@@ -408,7 +427,7 @@ class NeuralShader:
             code = linalg.tall_skinny(self.basis_t, light) if project is None else project(self.basis_t, self._r_cache)
             out = linalg.tall_skinny(self.coeffs, code)
             if self.core is not None:  # the lobe cores, from the map (R's output decoded: one cached product)
-                out += self.core_radiance(light if project is None else np.asarray(light, np.float32))
+                _add_rows(out, self.core_radiance(light if project is None else np.asarray(light, np.float32)))
             return self.source.albedo * out
         key = "bfloat16" if dtype == "bfloat16" else np.dtype(dtype).name
         if self._half is None or self._half[0] != key:
@@ -430,8 +449,15 @@ class NeuralShader:
         out = linalg.tall_skinny(coeffs, _quantise(proj / np.float32(ps), key))  # the layer's output, stored in half
         out *= np.float32(ps * cb)
         if self.core is not None:  # the lobe cores' k-term sums stay in fp32
-            out += self.core_radiance(light)
+            _add_rows(out, self.core_radiance(light))
         return self.source.albedo * out
+
+
+def _add_rows(out: np.ndarray, add: np.ndarray) -> None:
+    """out += add for (m, 3) arrays, iterated in the layout of `out`'s transpose: the products
+    (linalg.tall_skinny) return the transposed view of a (3, m) array, and the core sums are a
+    strided view of (m, 4) rows. So added, the 256^2 texels take 0.09 ms instead of 0.76."""
+    out.T[...] += add.T
 
 
 def _quantise(x: np.ndarray, precision: str) -> np.ndarray:

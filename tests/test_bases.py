@@ -95,7 +95,7 @@ def test_sg_reproduces_a_transport_made_of_its_own_lobes(scene_bake, light):
             return rows[a:b]
 
     sg = bases.SGShader(Synthetic(), 4)  # one lobe
-    assert np.array_equal(sg.index[:, 0], pick)
+    assert sg.sparse.rows is None and np.array_equal(sg.sparse.index[:, 0], pick)
     ref = scene_bake.albedo * (rows @ light * np.float32(4 * np.pi / 256))
     assert relative_rmse(sg.shade(light), ref) < 1e-3
 

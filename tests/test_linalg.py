@@ -34,3 +34,20 @@ def test_gather_dot_matches_einsum():
     want = np.einsum("tk,tkc->tc", values.astype(np.float64), table[index])
     assert got.shape == (2500, 3)
     np.testing.assert_allclose(got, want, rtol=0, atol=1e-4 * np.sqrt(96))
+    wide = rng.standard_normal((4096, 5)).astype(np.float32)  # more than 4 columns: rows gathered as they are
+    np.testing.assert_allclose(linalg.gather_dot(values, index, wide), np.einsum("tk,tkc->tc", values, wide[index]),
+                               rtol=0, atol=1e-4 * np.sqrt(96))
+
+
+def test_sparse_rows_skip_rows_of_zeros_and_shade_them_zero():
+    rng = np.random.default_rng(3)
+    table = rng.standard_normal((512, 3)).astype(np.float32)
+    index = rng.integers(0, 512, (300, 16))
+    values = rng.standard_normal((300, 16)).astype(np.float32)
+    values[::3] = 0.0  # a third of the rows: texels seen from behind
+    sparse = linalg.SparseRows(values, index)
+    assert np.array_equal(sparse.rows, np.nonzero(np.arange(300) % 3)[0]) and len(sparse.values) == 200
+    got = sparse.dot(table)
+    assert got.shape == (300, 3) and not got[::3].any()
+    np.testing.assert_allclose(got, np.einsum("tk,tkc->tc", values, table[index]), rtol=0, atol=1e-4 * 4)
+    assert linalg.SparseRows(values[1:3], index[1:3]).rows is None  # no row of zeros: every row, not copied

@@ -346,6 +346,12 @@ def test_a_glossy_lobe_core_is_exact_on_its_directions(sharp_glossy, tmp_path, m
     np.testing.assert_allclose(shaders[0].latents, shaders[1].latents, rtol=1e-4, atol=1e-5 * np.abs(shaders[1].latents).max())
     np.testing.assert_allclose(shaders[0].core_weights, shaders[1].core_weights, rtol=1e-4,
                                atol=1e-5 * np.abs(shaders[1].core_weights).max())
+    # and a relight sums the cores a set at a time or a texel at a time to the same radiance
+    assert shaders[0]._core_groups is not None and shaders[1]._core_groups is None
+    light = np.random.default_rng(3).random((256, 3)).astype(np.float32)
+    sums = [sh.core_radiance(light) for sh in shaders]
+    assert np.abs(sums[1]).max() > 0 and not sums[1][~facing].any()
+    np.testing.assert_allclose(sums[0], sums[1], rtol=1e-4, atol=1e-5 * np.abs(sums[1]).max())
     # without the core the decoder alone is off there (the test can fail)
     off = neural.SceneModel(**{**loaded.__dict__, "core": 0})
     plain = neural.NeuralShader(GlossyTransport(exact, cache=False), off, neural.encode_source(GlossyTransport(exact), loaded))
