@@ -411,7 +411,8 @@ def view_change_pieces(size: int = 256, n: int = 32, camera=(0.5, -6.0, 4.0)) ->
     the V rho cos rows toward a moved camera, alone and with the lobe cores worked out from them
     (their directions and exact values, as an encode reads them), the latents fitted to the rows
     off the cores, the glossy MLP, and the core terms the relight adds (the exact values less the
-    decoded ones)."""
+    decoded ones; on this plane, whose texels share their cores' sets, also their grouping a set
+    at a time for the relight)."""
     from . import neural
     from .glossy import GlossyReferenceShader, GlossyTransport
 

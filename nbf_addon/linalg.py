@@ -40,13 +40,14 @@ def tall_skinny(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 def gather_dot(values: np.ndarray, index: np.ndarray, table: np.ndarray, step: int = 1024) -> np.ndarray:
     """out[t] = sum_k values[t, k] * table[index[t, k]], the relight of the sparse bases (Haar's kept
-    coefficients, SG's lobes, NEURAL's lobe cores): (t, k), (t, k) ints, valid indices of table,
-    (D, c) -> (t, c) float32.
+    coefficients, SG's lobes, NEURAL's lobe cores): (t, k), (t, k) ints, valid indices of table
+    (a table of up to 4 columns does not check them), (D, c) -> (t, c) float32.
 
     Each block of texels gathers its (step, k, c) rows and contracts them in one batched product:
     6.7x faster than an einsum over the gathered rows at 4096 texels x 96 coefficients
-    (benchmarks/products.py). A table of up to 4 columns is padded to 4 floats a row and gathered
-    as one 16-byte element (complex128), several times faster than gathering rows of 3 floats."""
+    (benchmarks/products.py, before the packing below). A table of up to 4 columns is padded to 4
+    floats a row and gathered as one 16-byte element (complex128), (step, k, 4) a block, several
+    times faster than gathering rows of 3 floats."""
     values = np.asarray(values, np.float32)
     table = np.asarray(table, np.float32)
     c = table.shape[1]

@@ -455,8 +455,9 @@ class NeuralShader:
 
 def _add_rows(out: np.ndarray, add: np.ndarray) -> None:
     """out += add for (m, 3) arrays, iterated in the layout of `out`'s transpose: the products
-    (linalg.tall_skinny) return the transposed view of a (3, m) array, and the core sums are a
-    strided view of (m, 4) rows. So added, the 256^2 texels take 0.09 ms instead of 0.76."""
+    (linalg.tall_skinny) return the transposed view of a (3, m) array, and the core sums summed a
+    set at a time are a strided view of (m, 4) rows. So added, the plane's 256^2 texels take
+    0.09 ms instead of 0.76."""
     out.T[...] += add.T
 
 
