@@ -122,6 +122,19 @@ class BasisShader:
         for a in range(0, self.bake.n_texels, size):
             yield a, min(self.bake.n_texels, a + size)
 
+    def _project(self, basis: np.ndarray) -> "linalg.DenseRows":
+        """Each texel's transport projected on basis (N^2, K), times dOmega, for a dense relight
+        that skips the texels whose coefficients are all 0 (`linalg.DenseRows`)."""
+        coeffs = np.empty((self.bake.n_texels, basis.shape[1]), np.float32)
+        for a, b in self._chunks():
+            coeffs[a:b] = self.bake.transport(a, b) @ basis * np.float32(self.omega)
+        return linalg.DenseRows(coeffs)
+
+    @property
+    def coeffs(self) -> np.ndarray:
+        """The dense bases' coefficients of every texel (n_texels, K)."""
+        return self.dense.full()
+
 
 class SHShader(BasisShader):
     method = "SH"
@@ -132,14 +145,12 @@ class SHShader(BasisShader):
         self.floats_used = (self.order + 1) ** 2
         self.basis = real_sh(self.order, sphere.texel_directions(self.n)).astype(np.float32)  # (N^2, K)
         self.basis_t = np.ascontiguousarray(self.basis.T)
-        self.coeffs = np.empty((bake.n_texels, self.floats_used), np.float32)
-        for a, b in self._chunks():
-            self.coeffs[a:b] = bake.transport(a, b) @ self.basis * np.float32(self.omega)
+        self.dense = self._project(self.basis)
 
     def shade(self, light):
         # both projections carry dOmega: Y is orthonormal over the sphere, not over texels
         light_coeffs = linalg.tall_skinny(self.basis_t, self._check(light)) * np.float32(self.omega)  # (K, 3)
-        return self.bake.albedo * linalg.tall_skinny(self.coeffs, light_coeffs)
+        return self.bake.albedo * self.dense.dot(light_coeffs)
 
 
 class PCAShader(BasisShader):
@@ -158,9 +169,7 @@ class PCAShader(BasisShader):
         self.basis = np.ascontiguousarray(v[:, :k], dtype=np.float32)  # (N^2, K) orthonormal
         self.basis_t = np.ascontiguousarray(self.basis.T)  # the relight projects the light with it
         self.floats_used = k
-        self.coeffs = np.empty((bake.n_texels, k), np.float32)
-        for a, b in self._chunks():
-            self.coeffs[a:b] = bake.transport(a, b) @ self.basis * np.float32(self.omega)
+        self.dense = self._project(self.basis)
 
     def _exact(self, bake) -> np.ndarray:
         """All eigenvectors of the N^2 x N^2 Gram matrix, largest first (N^2 <= 4096: seconds)."""
@@ -190,7 +199,7 @@ class PCAShader(BasisShader):
         return (q @ u[:, ::-1])[:, :k]
 
     def shade(self, light):
-        return self.bake.albedo * linalg.tall_skinny(self.coeffs, linalg.tall_skinny(self.basis_t, self._check(light)))
+        return self.bake.albedo * self.dense.dot(linalg.tall_skinny(self.basis_t, self._check(light)))
 
 
 class HaarShader(BasisShader):

@@ -67,24 +67,71 @@ def gather_dot(values: np.ndarray, index: np.ndarray, table: np.ndarray, step: i
     return out[:, 0, :c]
 
 
-class SparseRows:
+# the row-skipping relights skip rows of zeros only where they are at least this share of the rows:
+# putting the results back among zeros costs about as much as 5% of the rows' products (on the
+# 256^2 plane, whose fully shadowed texels are 4.5% of its rows, PCA's relight took 0.6 ms longer
+# for skipping them); a closed glossy object has about half its texels seen from behind
+SKIP_SHARE = 0.25
+
+
+def _live_rows(values: np.ndarray):
+    """The indices of the rows that are not all 0, or None (every row) when fewer than SKIP_SHARE
+    of the rows are all 0."""
+    live = np.any(values != 0, axis=1)
+    return None if np.count_nonzero(~live) < SKIP_SHARE * len(live) else np.nonzero(live)[0]
+
+
+class _Rows:
+    """What the row-skipping relights share: `rows`, the rows kept (None: every row), and their
+    results put back among the others' zeros."""
+
+    rows: np.ndarray | None
+    n_rows: int
+
+    def scatter(self, part: np.ndarray) -> np.ndarray:
+        """The kept rows' results (len(rows), c) -> (n_rows, c), 0 elsewhere; as `tall_skinny`
+        returns its products, the transposed view of a (c, n_rows) array."""
+        if self.rows is None:
+            return part
+        out = np.zeros((part.shape[1], self.n_rows), np.float32).T
+        out[self.rows] = part
+        return out
+
+
+class SparseRows(_Rows):
     """A sparse relight, out[t] = sum_k values[t, k] * table[index[t, k]] (`gather_dot`), that
-    skips the rows whose values are all 0: glossy texels seen from behind, whose functions are 0.
-    They shade 0 and gather nothing. `rows` lists the others (None: every row), and `values` and
-    `index` hold theirs only."""
+    skips the rows whose values are all 0 where they are many (`SKIP_SHARE`): glossy texels seen
+    from behind, whose functions are 0. They shade 0 and gather nothing. `rows` lists the others
+    (None: every row), and `values` and `index` hold theirs only."""
 
     def __init__(self, values: np.ndarray, index: np.ndarray):
-        live = np.any(values != 0, axis=1)
         self.n_rows = len(values)
-        self.rows = None if live.all() else np.nonzero(live)[0]
+        self.rows = _live_rows(values)
         self.values = values if self.rows is None else np.ascontiguousarray(values[self.rows])
         self.index = index if self.rows is None else np.ascontiguousarray(index[self.rows])
 
     def dot(self, table: np.ndarray) -> np.ndarray:
         """(n_rows, c) float32."""
-        part = gather_dot(self.values, self.index, table)
+        return self.scatter(gather_dot(self.values, self.index, table))
+
+
+class DenseRows(_Rows):
+    """A dense relight, out = coeffs @ b (`tall_skinny`), that skips the rows of coeffs that are all
+    0 (glossy texels seen from behind) as SparseRows does. `values` holds the other rows only."""
+
+    def __init__(self, coeffs: np.ndarray):
+        self.n_rows = len(coeffs)
+        self.rows = _live_rows(coeffs)
+        self.values = coeffs if self.rows is None else np.ascontiguousarray(coeffs[self.rows])
+
+    def dot(self, b: np.ndarray) -> np.ndarray:
+        """(n_rows, c) float32."""
+        return self.scatter(tall_skinny(self.values, b))
+
+    def full(self) -> np.ndarray:
+        """The coefficients of every row, (n_rows, k), the skipped ones 0."""
         if self.rows is None:
-            return part
-        out = np.zeros((self.n_rows, part.shape[1]), np.float32)
-        out[self.rows] = part
+            return self.values
+        out = np.zeros((self.n_rows, self.values.shape[1]), self.values.dtype)
+        out[self.rows] = self.values
         return out

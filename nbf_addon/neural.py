@@ -330,11 +330,11 @@ class NeuralShader:
         # their terms are 0, as their functions are, and the network skips them
         seen = getattr(source, "facing", None)
         if seen is None or seen.all():
-            self.coeffs = np.concatenate([self.latents, model.residual_features(self.latents)], axis=1) * omega
+            coeffs = np.concatenate([self.latents, model.residual_features(self.latents)], axis=1) * omega
         else:
-            self.coeffs = np.zeros((source.n_texels, LATENT_SIZE + model.features), np.float32)
+            coeffs = np.zeros((source.n_texels, LATENT_SIZE + model.features), np.float32)
             z = self.latents[seen]
-            self.coeffs[seen] = np.concatenate([z, model.residual_features(z)], axis=1) * omega
+            coeffs[seen] = np.concatenate([z, model.residual_features(z)], axis=1) * omega
         # [U, Phi] stored transposed, (192 + K, N^2): the light's projection on it is then a product
         # of a contiguous matrix by three columns (linalg.tall_skinny), 2.5x faster at 64^2 directions
         self.basis_t = np.ascontiguousarray(np.concatenate([model.basis, model.phi], axis=1).T, np.float32)
@@ -342,9 +342,11 @@ class NeuralShader:
         self._core_groups = None  # (sets, bounds, sorted weights, where each texel's sum lies)
         self._core_rows = None  # or the texels' weights a texel at a time (linalg.SparseRows)
         if model.core:
-            self.core, self.core_weights = self._core_terms(source, model.core, omega)
+            self.core, self.core_weights = self._core_terms(source, model.core, omega, coeffs)
             if self._core_groups is None:
                 self._core_rows = linalg.SparseRows(self.core_weights, self.core)
+        # the relight's dot products skip the texels whose terms are all 0 (seen from behind)
+        self.dense = linalg.DenseRows(coeffs)
         self._half = None
         self._r_cache: dict = {}  # lightcode.RotatedLight.project's basis K P, per rotation model
 
@@ -353,10 +355,16 @@ class NeuralShader:
         """[U, Phi], (N^2, 192 + K)."""
         return self.basis_t.T
 
-    def _core_terms(self, source, size: int, omega, chunk: int = 512) -> tuple:
+    @property
+    def coeffs(self) -> np.ndarray:
+        """Every texel's cached terms [z, h(z)] times the texel solid angle, (n_texels, 192 + K)."""
+        return self.dense.full()
+
+    def _core_terms(self, source, size: int, omega, coeffs, chunk: int = 512) -> tuple:
         """Each texel's core directions and the weights that make its decoded function exact there:
         (T - D(z)) at the core, times the texel solid angle. D(z) is read at the core only: the
-        core's rows of [U, Phi] ((k, 192 + K) a texel) times the texel's terms. Where texels
+        core's rows of [U, Phi] ((k, 192 + K) a texel) times the texel's terms (`coeffs`, every
+        texel's). Where texels
         share their core's directions (16 or more a set on average), one product a set; else the
         rows are gathered a texel at a time."""
         core, exact = source.core(0, source.n_texels, size)
@@ -369,14 +377,14 @@ class NeuralShader:
         sets, which = _distinct_rows(core[seen])
         if SHARED_SET_ROWS * len(sets) <= len(seen):
             for c, idx, _ in _set_members(sets, which):
-                weights[seen[idx]] -= self.coeffs[seen[idx]] @ basis[c].T
+                weights[seen[idx]] -= coeffs[seen[idx]] @ basis[c].T
             self._group_core(weights, seen, sets, which)
             return core, weights
         rows = np.empty((min(chunk, len(seen)), core.shape[1], basis.shape[1]), np.float32)  # reused
         for a in range(0, len(seen), chunk):
             at = seen[a:a + chunk]
             rows_b = np.take(basis, core[at], axis=0, out=rows[:len(at)], mode="clip")
-            weights[at] -= (rows_b @ self.coeffs[at, :, None])[:, :, 0]  # D(z) omega at the core
+            weights[at] -= (rows_b @ coeffs[at, :, None])[:, :, 0]  # D(z) omega at the core
         return core, weights
 
     def _group_core(self, weights, seen, sets, which) -> None:
@@ -425,15 +433,17 @@ class NeuralShader:
             raise InputError(f"light map has shape {light.shape}, the bake needs ({self.n * self.n}, 3)")
         if dtype == np.float32:
             code = linalg.tall_skinny(self.basis_t, light) if project is None else project(self.basis_t, self._r_cache)
-            out = linalg.tall_skinny(self.coeffs, code)
+            out = self.dense.dot(code)
             if self.core is not None:  # the lobe cores, from the map (R's output decoded: one cached product)
                 _add_rows(out, self.core_radiance(light if project is None else np.asarray(light, np.float32)))
             return self.source.albedo * out
         key = "bfloat16" if dtype == "bfloat16" else np.dtype(dtype).name
         if self._half is None or self._half[0] != key:
-            c = float(np.abs(self.coeffs).max()) or 1.0
+            terms = self.dense.values  # the texels seen from behind left out, as in fp32
+            c = float(np.abs(terms).max()) if terms.size else 1.0
+            c = c or 1.0
             b = float(np.abs(self.basis).max()) or 1.0
-            self._half = (key, _quantise(self.coeffs / c, key), _quantise(self.basis / b, key), c * b)
+            self._half = (key, _quantise(terms / c, key), _quantise(self.basis / b, key), c * b)
         _, coeffs, basis, cb = self._half
         # the light in two parts, each with its own scale: the bright texels (a sun) and the rest.
         # One scale for both would push a dim sky under half precision's smallest values whenever
@@ -446,7 +456,8 @@ class NeuralShader:
             if scale > 0:  # products in fp32 (the accumulator), inputs in half
                 proj += (basis.T @ _quantise(part / np.float32(scale), key)) * np.float32(scale)
         ps = float(np.max(np.abs(proj))) or 1.0
-        out = linalg.tall_skinny(coeffs, _quantise(proj / np.float32(ps), key))  # the layer's output, stored in half
+        # the layer's output, stored in half
+        out = self.dense.scatter(linalg.tall_skinny(coeffs, _quantise(proj / np.float32(ps), key)))
         out *= np.float32(ps * cb)
         if self.core is not None:  # the lobe cores' k-term sums stay in fp32
             _add_rows(out, self.core_radiance(light))

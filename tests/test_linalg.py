@@ -51,3 +51,21 @@ def test_sparse_rows_skip_rows_of_zeros_and_shade_them_zero():
     assert got.shape == (300, 3) and not got[::3].any()
     np.testing.assert_allclose(got, np.einsum("tk,tkc->tc", values, table[index]), rtol=0, atol=1e-4 * 4)
     assert linalg.SparseRows(values[1:3], index[1:3]).rows is None  # no row of zeros: every row, not copied
+
+
+def test_dense_rows_skip_rows_of_zeros_and_give_the_full_product():
+    rng = np.random.default_rng(4)
+    coeffs = rng.standard_normal((3000, 64)).astype(np.float32)
+    coeffs[1::2] = 0.0  # half the rows: texels seen from behind
+    b = rng.standard_normal((64, 3)).astype(np.float32)
+    dense = linalg.DenseRows(coeffs)
+    assert len(dense.values) == 1500 and np.array_equal(dense.full(), coeffs)
+    got = dense.dot(b)
+    assert got.shape == (3000, 3) and not got[1::2].any()
+    np.testing.assert_allclose(got, coeffs @ b, rtol=1e-5, atol=1e-4)
+    every = linalg.DenseRows(coeffs[::2])  # no row of zeros: the array itself, the product as it is
+    assert every.rows is None and np.shares_memory(every.values, coeffs) and every.full() is every.values
+    few = coeffs[:8].copy()  # one row of zeros in eight: below SKIP_SHARE, every row is multiplied
+    few[1::2] = 1.0
+    few[3] = 0.0
+    assert linalg.DenseRows(few).rows is None and not linalg.DenseRows(few).dot(b)[3].any()
