@@ -303,7 +303,7 @@ def live_bench(size: int = 256, ns=(32, 64), env: str = "city") -> list[dict]:
             nn = neural.NeuralShader(result, model)
             row["neural_shade_ms"] = median_ms(lambda: nn.shade(light))
             row["neural_total_ms"] = rotate_ms + row["neural_shade_ms"]
-            row["neural_cached_floats"] = int(nn.coeffs.shape[1])
+            row["neural_cached_floats"] = int(nn.dense.values.shape[1])
         code = lightcode.LightCode(equirect, n)
         # as the live pass runs it: R's rotation, then NEURAL's relight projecting R's output
         # (RotatedLight.project) instead of a decoded map
@@ -442,8 +442,8 @@ def view_change_pieces(size: int = 256, n: int = 32, camera=(0.5, -6.0, 4.0)) ->
                ("mlp_ms", lambda: model.residual_features(held["z"])))}
     if model.core:  # the cores are the source's, already worked out
         shader = neural.NeuralShader(held["src"], model, held["z"])
-        omega = np.float32(sphere.texel_solid_angle(n))
-        pieces["core_terms_ms"] = median_ms(lambda: shader._core_terms(held["src"], model.core, omega),
+        omega, terms = np.float32(sphere.texel_solid_angle(n)), shader.coeffs
+        pieces["core_terms_ms"] = median_ms(lambda: shader._core_terms(held["src"], model.core, omega, terms),
                                             repeat=5, warmup=1)
     return pieces
 
