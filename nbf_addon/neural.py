@@ -364,9 +364,8 @@ class NeuralShader:
         """Each texel's core directions and the weights that make its decoded function exact there:
         (T - D(z)) at the core, times the texel solid angle. D(z) is read at the core only: the
         core's rows of [U, Phi] ((k, 192 + K) a texel) times the texel's terms (`coeffs`, every
-        texel's). Where texels
-        share their core's directions (16 or more a set on average), one product a set; else the
-        rows are gathered a texel at a time."""
+        texel's). Where texels share their core's directions (16 or more a set on average), one
+        product a set; else the rows are gathered a texel at a time."""
         core, exact = source.core(0, source.n_texels, size)
         core = np.asarray(core, np.intp)  # take's own index type
         weights = exact * omega
