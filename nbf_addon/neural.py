@@ -278,11 +278,17 @@ def _distinct_rows(a: np.ndarray) -> tuple:
     return a[first], which.reshape(-1)
 
 
-def _set_members(sets: np.ndarray, which: np.ndarray):
-    """For each distinct row of `_distinct_rows`: (the row, the indices of the rows equal to it, its
-    number)."""
+def _set_order(sets: np.ndarray, which: np.ndarray) -> tuple:
+    """The rows of `_distinct_rows` ordered by their set, and where each set's run starts and ends
+    in that order: (order (m,), bounds, a list of len(sets) + 1)."""
     order = np.argsort(which, kind="stable")
-    bounds = np.searchsorted(which[order], np.arange(len(sets) + 1))
+    return order, np.searchsorted(which[order], np.arange(len(sets) + 1)).tolist()
+
+
+def _set_members(sets: np.ndarray, which: np.ndarray, ordered: tuple | None = None):
+    """For each distinct row of `_distinct_rows`: (the row, the indices of the rows equal to it, its
+    number); `ordered`, `_set_order`'s result when the caller has it."""
+    order, bounds = _set_order(sets, which) if ordered is None else ordered
     for j, c in enumerate(sets):
         yield c, order[bounds[j]:bounds[j + 1]], j
 
@@ -375,9 +381,10 @@ class NeuralShader:
         basis = np.ascontiguousarray(self.basis_t.T)  # (N^2, 192 + K): a direction's row is contiguous
         sets, which = _distinct_rows(core[seen])
         if SHARED_SET_ROWS * len(sets) <= len(seen):
-            for c, idx, _ in _set_members(sets, which):
+            ordered = _set_order(sets, which)
+            for c, idx, _ in _set_members(sets, which, ordered):
                 weights[seen[idx]] -= coeffs[seen[idx]] @ basis[c].T
-            self._group_core(weights, seen, sets, which)
+            self._group_core(weights, seen, sets, ordered)
             return core, weights
         rows = np.empty((min(chunk, len(seen)), core.shape[1], basis.shape[1]), np.float32)  # reused
         for a in range(0, len(seen), chunk):
@@ -386,12 +393,11 @@ class NeuralShader:
             weights[at] -= (rows_b @ coeffs[at, :, None])[:, :, 0]  # D(z) omega at the core
         return core, weights
 
-    def _group_core(self, weights, seen, sets, which) -> None:
-        """Keep the weights of texels that share a core's directions together, a set after another,
-        so that a relight sums a set's texels in one product with the light at its k directions
-        (`core_radiance`)."""
-        order = np.argsort(which, kind="stable")
-        bounds = np.searchsorted(which[order], np.arange(len(sets) + 1)).tolist()
+    def _group_core(self, weights, seen, sets, ordered) -> None:
+        """Keep the weights of texels that share a core's directions together, a set after another
+        (`ordered`: `_set_order`'s), so that a relight sums a set's texels in one product with the
+        light at its k directions (`core_radiance`)."""
+        order, bounds = ordered
         where = np.full(len(weights), len(seen), np.intp)  # texels seen from behind: the zero row at the end
         where[seen[order]] = np.arange(len(seen))
         self._core_groups = (np.asarray(sets, np.intp), bounds, np.ascontiguousarray(weights[seen[order]]), where)
@@ -439,8 +445,7 @@ class NeuralShader:
         key = "bfloat16" if dtype == "bfloat16" else np.dtype(dtype).name
         if self._half is None or self._half[0] != key:
             terms = self.dense.values  # the texels seen from behind left out, as in fp32
-            c = float(np.abs(terms).max()) if terms.size else 1.0
-            c = c or 1.0
+            c = float(np.abs(terms).max(initial=0.0)) or 1.0
             b = float(np.abs(self.basis).max()) or 1.0
             self._half = (key, _quantise(terms / c, key), _quantise(self.basis / b, key), c * b)
         _, coeffs, basis, cb = self._half
