@@ -310,22 +310,86 @@ def _spd_solve(g: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 # ---------------------------------------------------------------- shading (numpy)
+# The diffuse relight's sun core: a light's SUN_CORE brightest directions are integrated exactly
+# from each texel's visibility bits and normal, and the network integrates the rest of the light
+# (docs/neural-status.md). Chosen on the training HDRIs: 16 took the default plane's worst
+# rotation from 4.11% to 0.54%. 0 turns it off.
+SUN_CORE = 16
+LUMINANCE = np.array([0.2126, 0.7152, 0.0722], np.float32)
+
+
+def brightest(light, k: int) -> tuple:
+    """(directions (j,), their radiance (j, 3)) of the k texels of largest luminance in `light`
+    that hold any light (j <= k). A light rotated by R (lightcode.RotatedLight) gives its exact
+    sun's splat, so the sky is never decoded for it."""
+    sun = getattr(light, "sun", None)
+    light = np.asarray(light if sun is None else sun, np.float32)
+    lum = light @ LUMINANCE
+    k = min(k, len(lum))
+    top = np.argpartition(-lum, k - 1)[:k] if k < len(lum) else np.arange(len(lum))
+    top = np.sort(top[lum[top] > 0])
+    return top, light[top]
+
+
+class SunCore:
+    """The exact diffuse transport V max(0, n.w) / pi of every texel at a few directions: a light's
+    brightest texels (its sun), which no few hundred basis maps resolve. The visibility bits are
+    kept a direction at a time (each direction's bit over every texel, contiguous), so k directions
+    read k short rows instead of k bits scattered over each texel's row. They are the bake's own
+    bits: direction_res^2 / 32 floats a texel, as REFERENCE stores."""
+
+    def __init__(self, bits: np.ndarray, normal: np.ndarray, n: int):
+        self.n, self.m = n, len(bits)
+        self.normal_t = np.ascontiguousarray(np.asarray(normal, np.float32).T)  # (3, m)
+        self.dirs = sphere.texel_directions(n)
+        self.planes = None
+        self._bits = bits
+
+    def _planes(self) -> np.ndarray:
+        """(N^2, ceil(m / 8)) uint8: direction d's visibility over the texels, packed. Built at the
+        first relight that needs it (0.1 s at 256^2 texels and 32^2 directions)."""
+        if self.planes is None:
+            self.planes, self._bits = linalg.transpose_bits(self._bits, self.n * self.n), None
+        return self.planes
+
+    def radiance(self, dirs: np.ndarray, values: np.ndarray) -> np.ndarray:
+        """(m, 3) sum_j T(w_j) L_j dOmega for directions `dirs` (texel indices) and their light."""
+        if len(dirs) == 0:
+            return np.zeros((self.m, 3), np.float32)
+        cos = self.dirs[dirs] @ self.normal_t  # (j, m)
+        np.maximum(cos, 0.0, out=cos)
+        cos *= np.unpackbits(self._planes()[dirs], axis=1, count=self.m)
+        scale = np.float32(sphere.texel_solid_angle(self.n) / np.pi)
+        return (np.ascontiguousarray(values.T * scale) @ cos).T  # (3, m) transposed, as _add_rows adds
+
+
+def sun_core_for(source):
+    """A diffuse source's SunCore (a bake, or its diffuse texels), or None: glossy rows depend on
+    the camera and roughness too, and their lobe core holds the sharp part."""
+    if isinstance(source, DiffuseRows):
+        return SunCore(source.bake.visibility_bits[source.active], source.bake.normal[source.active],
+                       source.direction_res)
+    bits = getattr(source, "visibility_bits", None)
+    return None if bits is None else SunCore(bits, source.normal, source.direction_res)
+
+
 class NeuralShader:
     """shade(light (N^2, 3)) -> (n_texels, 3): one projection of the light on [U, Phi] and one dot
     product per texel with the cached [z, h(z)]. `source` is a BakeResult or a GlossyTransport."""
 
     method = "NEURAL"
 
-    def __init__(self, source, model: SceneModel, latents: np.ndarray | None = None):
+    def __init__(self, source, model: SceneModel, latents: np.ndarray | None = None, sun_core: int = SUN_CORE):
         if model.direction_res != source.direction_res:
             raise InputError(f"the neural model works at direction_res {model.direction_res}, the bake at "
                              f"{source.direction_res}: train again")
         self.source = source
         self.model = model
         self.n = source.direction_res
-        # a lobe core stores its directions' visibility bits, 32 a float; the directions come from
-        # the geometry and the camera
-        self.floats_used = LATENT_SIZE + -(-model.core // 32)
+        # a diffuse relight integrates the light's `sun_core` brightest texels exactly (SunCore);
+        # the attribute may change between relights, the terms stay
+        self.sun_core = int(sun_core)
+        self._sun = sun_core_for(source) if model.kind == "diffuse" else None
         if latents is None:
             latents = encode_source(source, model)
         if latents.shape != (source.n_texels, LATENT_SIZE):
@@ -355,6 +419,21 @@ class NeuralShader:
         self.dense = linalg.DenseRows(coeffs)
         self._half = None
         self._r_cache: dict = {}  # lightcode.RotatedLight.project's basis K P, per rotation model
+
+    @property
+    def floats_used(self) -> int:
+        """Storage a texel: the latent; a lobe core's visibility bits at its directions (32 a float;
+        the directions come from the geometry and the camera); with a sun core, every direction's
+        visibility bit (the bake's, as REFERENCE stores)."""
+        sun = self.n * self.n // 32 if self.sun_core and self._sun is not None else 0
+        return LATENT_SIZE + -(-self.model.core // 32) + sun
+
+    def _sun_terms(self, light):
+        """(directions, radiance) of the light's sun core, or None."""
+        if not self.sun_core or self._sun is None:
+            return None
+        dirs, values = brightest(light, self.sun_core)
+        return (dirs, values) if len(dirs) else None
 
     @property
     def basis(self) -> np.ndarray:
@@ -436,12 +515,20 @@ class NeuralShader:
             light = np.asarray(light, np.float32)
         if light.shape != (self.n * self.n, 3):
             raise InputError(f"light map has shape {light.shape}, the bake needs ({self.n * self.n}, 3)")
+        sun = self._sun_terms(light)
         if dtype == np.float32:
             code = linalg.tall_skinny(self.basis_t, light) if project is None else project(self.basis_t, self._r_cache)
+            if sun is not None:  # the network integrates the light less its sun core
+                code -= self.basis_t[:, sun[0]] @ sun[1]
             out = self.dense.dot(code)
             if self.core is not None:  # the lobe cores, from the map (R's output decoded: one cached product)
                 _add_rows(out, self.core_radiance(light if project is None else np.asarray(light, np.float32)))
+            if sun is not None:
+                _add_rows(out, self._sun.radiance(*sun))
             return self.source.albedo * out
+        if sun is not None:
+            light = np.array(light, np.float32)
+            light[sun[0]] -= sun[1]
         key = "bfloat16" if dtype == "bfloat16" else np.dtype(dtype).name
         if self._half is None or self._half[0] != key:
             terms = self.dense.values  # the texels seen from behind left out, as in fp32
@@ -465,6 +552,8 @@ class NeuralShader:
         out *= np.float32(ps * cb)
         if self.core is not None:  # the lobe cores' k-term sums stay in fp32
             _add_rows(out, self.core_radiance(light))
+        if sun is not None:  # so does the sun core
+            _add_rows(out, self._sun.radiance(*sun))
         return self.source.albedo * out
 
 

@@ -69,3 +69,13 @@ def test_dense_rows_skip_rows_of_zeros_and_give_the_full_product():
     few[1::2] = 1.0
     few[3] = 0.0
     assert linalg.DenseRows(few).rows is None and not linalg.DenseRows(few).dot(b)[3].any()
+
+
+@pytest.mark.parametrize("rows, count", [(1, 8), (37, 64), (1000, 1024), (4103, 4096)])
+def test_transpose_bits_is_packbits_of_the_transpose(rows, count):
+    v = np.random.default_rng(rows).integers(0, 2, (rows, count), dtype=np.uint8)
+    got = linalg.transpose_bits(np.packbits(v, axis=1), count)
+    assert got.shape == (count, -(-rows // 8)) and got.dtype == np.uint8
+    assert np.array_equal(got, np.packbits(v.T, axis=1))
+    with pytest.raises(ValueError):
+        linalg.transpose_bits(np.packbits(v, axis=1), count + 8)

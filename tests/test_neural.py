@@ -6,7 +6,7 @@ import pytest
 
 pytest.importorskip("torch")
 
-from nbf_addon import bases, datasets, envmap, neural, scenes, shade  # noqa: E402
+from nbf_addon import bases, datasets, envmap, neural, scenes, shade, sphere  # noqa: E402
 from nbf_addon.bake import BakeJob  # noqa: E402
 from nbf_addon.errors import Cancelled, InputError  # noqa: E402
 
@@ -35,7 +35,8 @@ def test_fit_learns_a_residual_pca_cannot_hold(model):
 
 
 def test_neural_shading_beats_pca_at_the_same_budget_on_training_lights(bake, model):
-    ref, pca, nn = shade.ReferenceShader(bake), bases.PCAShader(bake, 192), neural.NeuralShader(bake, model)
+    # the network alone (no sun core), at PCA's storage
+    ref, pca, nn = shade.ReferenceShader(bake), bases.PCAShader(bake, 192), neural.NeuralShader(bake, model, sun_core=0)
     assert nn.floats_used == pca.floats_used == 192
     for i, name in enumerate(envmap.TRAINING_HDRIS):
         light = _light(name, 32, i)
@@ -236,7 +237,8 @@ def test_a_light_rotated_by_r_shades_as_its_map_and_each_shader_keeps_its_projec
     from nbf_addon import lightcode
 
     code = lightcode.LightCode(datasets._small_equirect("city"), bake.direction_res)
-    shaders = [neural.NeuralShader(bake, model) for _ in range(6)]  # more bases than a small cache would hold
+    # more bases than a small cache would hold; no sun core, which R's light takes from its splat (below)
+    shaders = [neural.NeuralShader(bake, model, sun_core=0) for _ in range(6)]
     calls = []
     real = lightcode.LightCode.projected_mixing
     monkeypatch.setattr(lightcode.LightCode, "projected_mixing", lambda self, b: calls.append(1) or real(self, b))
@@ -246,6 +248,66 @@ def test_a_light_rotated_by_r_shades_as_its_map_and_each_shader_keeps_its_projec
             via_r = shader.shade(light)
             np.testing.assert_allclose(via_r, shader.shade(np.asarray(light)), rtol=1e-4, atol=1e-5 * np.abs(via_r).max())
     assert len(calls) == len(shaders)
+
+
+def test_the_sun_core_integrates_its_directions_exactly(bake, model):
+    n = bake.direction_res
+    light = _light("studio", n, 3)
+    ref = shade.ReferenceShader(bake).shade(light)
+    plain = neural.NeuralShader(bake, model, sun_core=0)
+    whole = neural.NeuralShader(bake, model, sun_core=n * n)  # every direction: the exact integral
+    np.testing.assert_allclose(whole.shade(light), ref, rtol=1e-4, atol=1e-5 * np.abs(ref).max())
+    assert shade.relative_rmse(plain.shade(light), ref) > 1e-3  # which the network alone is not
+    assert whole.floats_used == plain.floats_used + n * n // 32  # every direction's visibility bit
+    np.testing.assert_allclose(whole.shade(light, np.float16), ref, rtol=2e-3, atol=1e-4 * np.abs(ref).max())
+    plain.sun_core = n * n  # a shade-time setting: the same terms
+    np.testing.assert_allclose(plain.shade(light), ref, rtol=1e-4, atol=1e-5 * np.abs(ref).max())
+
+
+def test_a_sharp_sun_is_shaded_by_the_sun_core(bake, model):
+    n = bake.direction_res
+    dirs = sphere.texel_directions(n)
+    light = np.full((n * n, 3), 0.05, np.float32)
+    sun = int(np.argmax(dirs @ np.array([0.6, 0.3, 0.4]) / np.linalg.norm([0.6, 0.3, 0.4])))
+    light[sun] = 3.5e4  # a bundled map's sun, low over the plane: the sphere's long shadow
+    ref = shade.ReferenceShader(bake).shade(light)
+    assert sun in neural.brightest(light, neural.SUN_CORE)[0] and neural.brightest(light, 1)[0].tolist() == [sun]
+    errors = {k: shade.relative_rmse(neural.NeuralShader(bake, model, sun_core=k).shade(light), ref) for k in (0, 1)}
+    assert errors[0] > 0.01 and errors[1] < 0.05 * errors[0]
+    for k in (0, 1):  # half precision: the sun leaves the network's range
+        assert shade.relative_rmse(neural.NeuralShader(bake, model, sun_core=k).shade(light, np.float16), ref) < 2 * errors[0] + 1e-3
+
+
+def test_brightest_takes_the_lit_texels_and_r_lights_their_splat():
+    from nbf_addon import lightcode
+
+    light = np.zeros((64, 3), np.float32)
+    light[[3, 9, 40]] = [[1, 1, 1], [5, 5, 5], [2, 0, 0]]
+    dirs, values = neural.brightest(light, 2)
+    assert dirs.tolist() == [3, 9]  # luminances 5 and 1 beat the red texel's 0.43
+    assert np.array_equal(values, light[dirs])
+    assert neural.brightest(light, 10)[0].tolist() == [3, 9, 40]  # no unlit texels
+    code = lightcode.LightCode(datasets._small_equirect("studio"), 16)
+    rotated = code.rotated(np.eye(3))
+    lit = set(np.nonzero(rotated.sun @ neural.LUMINANCE)[0].tolist())
+    d, v = neural.brightest(rotated, 4)
+    assert 0 < len(d) and set(d.tolist()) <= lit and np.array_equal(v, rotated.sun[d])
+
+
+def test_a_mixed_objects_sun_core_reads_its_diffuse_texels():
+    import dataclasses
+
+    rec, occ = scenes.default_scene()
+    s = rec[0].rasterize(16)
+    bake = BakeJob(s, scenes.all_triangles(rec + occ), np.full((len(s.texel_index), 3), 0.8, np.float32), 16).run()
+    mixed = dataclasses.replace(bake, albedo=bake.albedo.copy())
+    mixed.albedo[::3] = 0.0
+    rows = neural.fit_source(mixed, "diffuse")
+    model = neural.fit(rows, config=neural.FitConfig(epochs=1, hidden=16, features=4))
+    light = _light("city", 16, 5)
+    want = rows.albedo * (rows.transport() @ (light * np.float32(sphere.texel_solid_angle(16))))
+    got = neural.NeuralShader(rows, model, sun_core=256).shade(light)
+    np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-5 * np.abs(want).max())
 
 
 def test_masked_latents_solve_the_least_squares_off_the_core(monkeypatch):
