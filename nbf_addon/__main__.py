@@ -98,7 +98,8 @@ def cmd_bake(a) -> int:
 
 
 def shade_bake(bake: BakeResult, equirect: np.ndarray, rotation, method: str = "REFERENCE",
-               budget: int = 192, model=None, latents=None, light_rotation: str = "RESAMPLE") -> np.ndarray:
+               budget: int = 192, model=None, latents=None, light_rotation: str = "RESAMPLE",
+               sun_core: int | None = None) -> np.ndarray:
     from . import bases, neural
 
     matrix = sphere.euler_xyz_matrix(rotation)
@@ -113,7 +114,7 @@ def shade_bake(bake: BakeResult, equirect: np.ndarray, rotation, method: str = "
     if method == "NEURAL":
         if model is None:
             raise InputError("--method NEURAL needs --model (a model from `python -m nbf_addon train`)")
-        shader = neural.NeuralShader(bake, model, latents)
+        shader = neural.NeuralShader(bake, model, latents, **({} if sun_core is None else {"sun_core": sun_core}))
     else:
         shader = ReferenceShader(bake) if method == "REFERENCE" else bases.make_shader(method, bake, budget)
     return shader.shade(light)
@@ -143,7 +144,10 @@ def cmd_shade(a) -> int:
             raise InputError(f"{os.path.basename(a.model)} was trained on another bake: train it again on this one")
     latents = neural.read_latents(a.latents, bake, model) if a.latents and model is not None else None
     t0 = time.perf_counter()
-    radiance = shade_bake(bake, equirect, a.rotation, a.method, a.budget, model, latents, a.light_rotation.upper())
+    if not 0 <= a.sun_core <= 256:
+        raise InputError(f"--sun-core {a.sun_core}: use 0 to 256")
+    radiance = shade_bake(bake, equirect, a.rotation, a.method, a.budget, model, latents, a.light_rotation.upper(),
+                          a.sun_core)
     ms = (time.perf_counter() - t0) * 1e3
     stem = f"{bake.object_name}_shaded"
     write_outputs(a.out, stem, bake, radiance)
@@ -372,6 +376,12 @@ def neural_glossy_core() -> int:
     return FitConfig.glossy_core
 
 
+def neural_sun_core() -> int:
+    from .neural import SUN_CORE
+
+    return SUN_CORE
+
+
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m nbf_addon", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="command", required=True)
@@ -399,6 +409,9 @@ def parser() -> argparse.ArgumentParser:
     s.add_argument("--light-rotation", choices=("resample", "network"), default="resample",
                    help="NEURAL: encode the rotated environment (resample, exact) or rotate its latent with "
                         "the rotation network R (network)")
+    s.add_argument("--sun-core", type=int, default=neural_sun_core(),
+                   help="NEURAL: the environment's brightest directions integrated exactly from the visibility "
+                        "(default %(default)s; 0: none)")
     s.add_argument("--out", default="out/shade", help="output folder")
     s.set_defaults(run=cmd_shade)
 

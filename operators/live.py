@@ -1,7 +1,7 @@
 """The driver pass: re-shade the baked objects whenever the light changes.
 
-- Property update callbacks on scene.nbf's env_image, rotation, method and budget (the N-panel and
-  Python assignments).
+- Property update callbacks on scene.nbf's env_image, rotation, method, budget, light rotation and
+  sun core (the N-panel and Python assignments).
 - A frame_change_post handler for keyframes and drivers, which the animation system writes without
   calling update callbacks: F12 and `blender -b -a` render each frame under its own rotation.
 - A depsgraph_update_post handler notices camera moves. Once nothing has changed for SETTLE_S, a
@@ -11,8 +11,8 @@
   What takes long there (the exact light resample, glossy shaders toward a moved camera) is built
   by a worker thread first, so the viewport stays responsive; until then the last glossy shader
   stands in.
-- A key of everything that decides the light (environment, rotation, method, budget, and the camera
-  when an object is glossy) is kept per scene: when nothing changed, nothing is recomputed.
+- A key of everything that decides the light (environment, rotation, method, budget, NEURAL's sun
+  core, and the camera when an object is glossy) is kept per scene: when nothing changed, nothing is recomputed.
 
 Interactive updates use envmap.FastRotation (a few ms a rotation, shading within a few percent of the
 exact resample); background runs and renders use the exact resample. With NEURAL and Light Rotation
@@ -72,8 +72,9 @@ def light_key(scene):
     # the camera position matters to glossy highlights only: a diffuse scene ignores camera moves
     camera = camera_position(scene) if has_glossy(scene) else None
     budget = int(s.budget) if s.method in BUDGET_METHODS else None  # NEURAL and REFERENCE have no budget
+    sun_core = int(s.sun_core) if s.method == "NEURAL" else None
     return (image_key, tuple(round(float(a), 7) for a in s.rotation), s.method, budget, camera,
-            uses_network_rotation(scene))
+            uses_network_rotation(scene), sun_core)
 
 
 def uses_network_rotation(scene) -> bool:
@@ -141,7 +142,7 @@ def reshade(scene, exact: bool, stale_glossy: bool = False) -> bool:
         STATS["skipped"] += 1
         return False
     for obj in objects:
-        shader = shade_op.shader_for(obj, scene.nbf.method, int(scene.nbf.budget))
+        shader = shade_op.shader_for(obj, scene.nbf.method, int(scene.nbf.budget), int(scene.nbf.sun_core))
         light = shade_op.light_map(scene, shader.n)[0] if exact else _fast_light(scene, shader.n)
         radiance = shade_op.object_radiance(obj, scene, shader, light, stale_glossy=stale_glossy and not exact)
         common.write_result_image(obj, to_texture(shader.bake, radiance), pack=False)

@@ -131,9 +131,10 @@ def _neural_shader(obj, bake):
     return shader
 
 
-def shader_for(obj, method: str = "REFERENCE", budget: int = 192):
+def shader_for(obj, method: str = "REFERENCE", budget: int = 192, sun_core: int | None = None):
     """The shader of obj's bake for a method, cached until the bake file, the model or latent files
-    (NEURAL) or the settings change."""
+    (NEURAL) or the settings change. sun_core: NEURAL's (scene.nbf.sun_core; None: the default),
+    set on the cached shader, whose terms do not depend on it."""
     path, bake = bake_of(obj)
     mtime = _BAKES[path][0]
     if method == "NEURAL":
@@ -147,6 +148,8 @@ def shader_for(obj, method: str = "REFERENCE", budget: int = 192):
         else:
             made = ReferenceShader(bake) if method == "REFERENCE" else bases.make_shader(method, bake, budget)
         shader = _SHADERS[(path, method)] = (key, made)
+    if method == "NEURAL" and hasattr(shader[1], "sun_core"):
+        shader[1].sun_core = neural.SUN_CORE if sun_core is None else int(sun_core)
     return shader[1]
 
 
@@ -298,7 +301,7 @@ def shade_objects(context, objects) -> tuple[str, list[str]]:
     method = scene.nbf.method
     # everything is computed first, so a failure leaves every earlier result untouched
     t0 = time.perf_counter()
-    shaders = [(obj, shader_for(obj, method, int(scene.nbf.budget))) for obj in objects]
+    shaders = [(obj, shader_for(obj, method, int(scene.nbf.budget), int(scene.nbf.sun_core))) for obj in objects]
     notes = []
     results = []
     notes += stale_notes(context, objects)

@@ -20,6 +20,7 @@ class NBF_PT_main(bpy.types.Panel):
             col.prop(settings, "budget")
         if settings.method == 'NEURAL':
             col.prop(settings, "light_rotation")
+            col.prop(settings, "sun_core")
         col.prop(settings, "follow_camera")
         col.separator()
         col.prop(settings, "texture_size")

@@ -33,6 +33,9 @@ def parse(argv):
     ap.add_argument("--glossy-core", type=int, default=None,
                     help="NEURAL: directions of each glossy texel's lobe kept exactly, 0 for none "
                          "(default: the scene's Lobe Core)")
+    ap.add_argument("--sun-core", type=int, default=None,
+                    help="NEURAL: the environment's brightest directions integrated exactly from the baked "
+                         "visibility, 0 for none (default: the scene's Sun Core)")
     ap.add_argument("--light-rotation", choices=("resample", "network"), default=None,
                     help="NEURAL: encode the rotated environment (resample) or rotate its latent with the "
                          "rotation network R (network); default: the scene's setting")
@@ -70,6 +73,8 @@ def run(argv) -> int:
         return fail(f"--epochs {a.epochs}: use 1 or more")
     if a.glossy_core is not None and not 0 <= a.glossy_core <= 256:
         return fail(f"--glossy-core {a.glossy_core}: use 0 to 256")
+    if a.sun_core is not None and not 0 <= a.sun_core <= 256:
+        return fail(f"--sun-core {a.sun_core}: use 0 to 256")
     try:  # the output folder is checked before minutes of baking, not after
         os.makedirs(a.out, exist_ok=True)
         probe = os.path.join(a.out, ".nbf-write-test")
@@ -94,6 +99,8 @@ def run(argv) -> int:
         scene.nbf.train_epochs = a.epochs
     if a.glossy_core is not None:
         scene.nbf.glossy_core = a.glossy_core
+    if a.sun_core is not None:
+        scene.nbf.sun_core = a.sun_core
     if a.light_rotation is not None:
         if a.method != "NEURAL":
             return fail("--light-rotation rotates NEURAL's light latent: use it with --method NEURAL")
@@ -129,7 +136,8 @@ def run(argv) -> int:
             os.replace(tmp, final)
         summary = os.path.join(a.out, "summary.json")
         record = {"objects": a.objects, "env": a.env, "rotation": list(scene.nbf.rotation),
-                  "method": scene.nbf.method, "light_rotation": scene.nbf.light_rotation, "timings_s": timings,
+                  "method": scene.nbf.method, "light_rotation": scene.nbf.light_rotation,
+                  "sun_core": int(scene.nbf.sun_core), "timings_s": timings,
                   "report": scene.nbf.last_report}
         one_click = scene.nbf.last_report.rsplit("summary: ", 1)[-1]  # Bake Neural Basis names its summary
         if a.method == "NEURAL" and os.path.isfile(one_click):

@@ -662,11 +662,11 @@ def test_panel_and_preferences_draw(blender):
     assert {"nbf.bake_neural_basis", "nbf.bake_transport", "nbf.train", "nbf.encode", "nbf.shade"} <= set(ops)
     props = [a[1] for n, a, k in fake.layout.calls if n == "prop"]
     assert {"rotation", "method", "texture_size", "direction_res", "progress", "follow_camera"} <= set(props)
-    assert "light_rotation" not in props  # REFERENCE: the light is always resampled exactly
+    assert "light_rotation" not in props and "sun_core" not in props  # REFERENCE: exact, whatever the light
     bpy.context.scene.nbf.method = 'NEURAL'
     fake_neural = type("P", (), {"layout": RecordingLayout()})()
     panel_cls.draw(fake_neural, bpy.context)
-    assert "light_rotation" in [a[1] for n, a, k in fake_neural.layout.calls if n == "prop"]
+    assert {"light_rotation", "sun_core"} <= {a[1] for n, a, k in fake_neural.layout.calls if n == "prop"}
     warned = [k.get("text") for n, a, k in fake.layout.calls if n == "label" and k.get("icon") == 'ERROR']
     assert warned == ["first warning", "second warning"]
     prefs = next(c for c in bpy.types.AddonPreferences.__subclasses__() if c.__name__ == "NBF_AddonPreferences")
@@ -779,8 +779,13 @@ def test_batch_script_bakes_shades_and_reports_bad_input(blender, tmp_path, caps
 
     summary = json.loads((out / "summary.json").read_text())
     assert summary["method"] == "NEURAL" and summary["bake_neural_basis"]["steps"]["bake"]["baked"] == ["Plane"]
-    assert summary["light_rotation"] == "RESAMPLE"
+    assert summary["light_rotation"] == "RESAMPLE" and summary["sun_core"] == 16
     exact = envmap.read_exr(str(out / "NBF_Plane.exr"))
+    assert batch.run(["--objects", "Plane", "--env", env, "--out", str(out), "--sun-core", "300"]) == 2
+    assert batch.run(["--objects", "Plane", "--env", env, "--out", str(out), "--texture-size", "8",
+                      "--direction-res", "8", "--epochs", "2", "--sun-core", "0"]) == 0
+    assert json.loads((out / "summary.json").read_text())["sun_core"] == 0
+    bpy.context.scene.nbf.sun_core = 16
     assert batch.run(["--objects", "Plane", "--env", env, "--out", str(out), "--texture-size", "8",
                       "--direction-res", "8", "--epochs", "2", "--light-rotation", "network"]) == 0
     assert json.loads((out / "summary.json").read_text())["light_rotation"] == "NETWORK"

@@ -121,6 +121,14 @@ def test_train_encode_shade_neural(tmp_path):
     via_r = envmap.read_exr(str(tmp_path / "Plane_shaded.exr"))
     assert not np.array_equal(via_r, exact)  # the light latent through R: another light, near the exact one
     assert np.sqrt(np.mean((via_r - exact) ** 2) / np.mean(exact ** 2)) < 0.05
+    r = run("shade", bake, "--method", "REFERENCE", "--rotation", "0.3", "-1.1", "2.0", "--out", str(tmp_path))
+    reference = envmap.read_exr(str(tmp_path / "Plane_shaded.exr"))
+    r = run("shade", bake, "--method", "NEURAL", "--model", model, "--latents", latents, "--sun-core", "256",
+            "--rotation", "0.3", "-1.1", "2.0", "--out", str(tmp_path))
+    assert r.returncode == 0, r.stderr  # every one of the 16^2 directions exact: REFERENCE's texture
+    np.testing.assert_allclose(envmap.read_exr(str(tmp_path / "Plane_shaded.exr")), reference, rtol=1e-3, atol=1e-5)
+    r = run("shade", bake, "--method", "NEURAL", "--model", model, "--sun-core", "-1", "--out", str(tmp_path))
+    assert r.returncode == 2 and "--sun-core -1" in r.stderr
 
 
 def test_neural_files_that_do_not_belong_are_refused_by_the_command_line(tmp_path):

@@ -111,6 +111,13 @@ def test_the_rotation_network_path_reshades_and_stays_near_the_exact_light(blend
     assert np.sqrt(np.mean((via_r - exact) ** 2) / np.mean(exact ** 2)) < 0.05
     sc.nbf.rotation = (0.3, -0.2, 2.0)
     assert live.STATS["reshades"] == count + 2
+    sc.nbf.sun_core = 0  # the sun through the network too: shaded again, and differently
+    assert live.STATS["reshades"] == count + 3
+    no_sun = pixels(bpy, "NBF_Plane")[:, :3].copy()
+    sc.nbf.sun_core = 16
+    assert live.STATS["reshades"] == count + 4 and not np.array_equal(pixels(bpy, "NBF_Plane")[:, :3], no_sun)
+    sc.nbf.sun_core = 16  # the same value: nothing to redo
+    assert live.STATS["reshades"] == count + 4
     driven = pixels(bpy, "NBF_Plane").copy()
     assert bpy.ops.nbf.shade() == {'FINISHED'}  # Shade uses R too, and gives what the driver pass gave
     assert np.allclose(pixels(bpy, "NBF_Plane"), driven, rtol=1e-6, atol=1e-7)
