@@ -18,8 +18,16 @@ seeded rotations), never on the evaluation HDRIs:
 --network-rotation adds the "rotate the encoded map" path: NEURAL lit by the light latent rotated
 with the shipped rotation network R (lightcode.LightCode), column neural_r, beside neural (the
 rotated map, resampled exactly and then encoded).
+
+On diffuse scenes, column neural is NEURAL with its default sun core (neural.SUN_CORE: the light's
+brightest directions integrated exactly from the visibility bits), neural_sun0 the network alone,
+and pca192_sun PCA with the same sun core, so that what the core does is seen apart from what the
+network does. --sun-cores adds a column neural_sun<k> for each k (chosen with --lights training):
+
+    .venv/bin/python benchmarks/neural_eval.py --lights training --scenes default sphere --sun-cores 0 4 8 16 32 64 --out F.json
 """
 import argparse
+import copy
 import json
 import os
 import sys
@@ -70,6 +78,8 @@ def main():
     ap.add_argument("--skip-neural", action="store_true", help="PCA only: no fit")
     ap.add_argument("--network-rotation", action="store_true",
                     help="also shade NEURAL with the light latent rotated by R (column neural_r)")
+    ap.add_argument("--sun-cores", type=int, nargs="+", default=[0],
+                    help="diffuse scenes: also NEURAL with these sun cores (columns neural_sun<k>)")
     ap.add_argument("--out", default="out/bench/neural.json")
     a = ap.parse_args()
     names = envmap.EVALUATION_HDRIS if a.lights == "evaluation" else envmap.TRAINING_HDRIS
@@ -91,7 +101,12 @@ def main():
         model = None if a.skip_neural else neural.fit(source, "glossy" if "glossy" in name else "diffuse", config)
         fit_s = time.perf_counter() - t0
         shader = None if model is None else neural.NeuralShader(source, model)
+        diffuse = "glossy" not in name
+        suns = {} if shader is None or not diffuse else {k: copy.copy(shader) for k in a.sun_cores}
+        for size, s in suns.items():
+            s.sun_core = size
         pcas = {k: bases.PCAShader(source, k) for k in a.pca_ranks}
+        sun_core = neural.sun_core_for(source) if diffuse else None
         scatter = getattr(source, "scatter", lambda r: r)
         for env, k, light in lights:
             ref = exact.shade(light)
@@ -100,12 +115,21 @@ def main():
                 row.update(fit_s=round(fit_s, 1), neural=relative_rmse(scatter(shader.shade(light)), ref))
                 if network_lights:
                     row["neural_r"] = relative_rmse(scatter(shader.shade(network_lights[(env, k)])), ref)
+                for size, s in suns.items():
+                    row[f"neural_sun{size}"] = relative_rmse(s.shade(light), ref)
             for rank, pca in pcas.items():
                 row[f"pca{rank}"] = relative_rmse(scatter(pca.shade(light)), ref)
+            if sun_core is not None and 192 in pcas:  # PCA-192 with NEURAL's default sun core
+                dirs, values = neural.brightest(light, neural.SUN_CORE)
+                rest = light.copy()
+                rest[dirs] -= values
+                row["pca192_sun"] = relative_rmse(pcas[192].shade(rest) + source.albedo * sun_core.radiance(dirs, values),
+                                                  ref)
             rows.append(row)
             print(json.dumps(row), flush=True)
     summary = {"texture_size": a.texture_size, "direction_res": a.direction_res, "epochs": a.epochs,
                "features": a.features, "hidden": a.hidden, "core": a.core, "lights": a.lights,
+               "sun_core": neural.SUN_CORE, "sun_cores": a.sun_cores,
                "rotation_model": lightcode.base_model().hash if a.network_rotation else None,
                "machine": bench.machine(), "rows": rows}
     io.atomic_write_json(a.out, summary)

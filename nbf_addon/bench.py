@@ -5,6 +5,7 @@
 """
 from __future__ import annotations
 
+import copy
 import os
 import platform
 import statistics
@@ -113,7 +114,8 @@ def _have_torch() -> bool:
 
 def _neural_maker(source, kind: str, epochs: int):
     """NEURAL at its fixed 192-float latent (glossy: and its lobe core's 32 visibility bits, one
-    float): fit the scene model (the per-scene fine-tune), then encode."""
+    float; diffuse: and its sun core's visibility bits, direction_res^2 / 32 floats): fit the scene
+    model (the per-scene fine-tune), then encode."""
     if not _have_torch():
         return None
     from . import neural
@@ -143,10 +145,17 @@ def _method_rows(scene: str, bake, exact, make, lights, budgets, keep_images: di
     runs = [(m, b) for m in ("SH", "HAAR", "PCA", "SG") for b in budgets]
     if neural_make is not None:
         runs.append(("NEURAL", 192))
+    shaders = []
     for method, budget in runs:
         t0 = time.perf_counter()
         shader = neural_make() if method == "NEURAL" else make(method, budget)
-        precompute = time.perf_counter() - t0
+        shaders.append((method, budget, shader, time.perf_counter() - t0))
+        if method == "NEURAL" and getattr(shader, "_sun", None) is not None and shader.sun_core:
+            # the same model without its sun core: the network alone, at 192 floats
+            plain = copy.copy(shader)
+            plain.sun_core = 0
+            shaders.append((method, budget, plain, shaders[-1][3]))
+    for method, budget, shader, precompute in shaders:
         ms = median_ms(lambda: shader.shade(lights[0][2]), repeat=10)
         for i, ((name, k, light), ref) in enumerate(zip(lights, refs)):
             est = shader.shade(light)
@@ -155,8 +164,8 @@ def _method_rows(scene: str, bake, exact, make, lights, budgets, keep_images: di
                          "floats_per_texel": shader.floats_used, "relight_ms": ms, "precompute_s": precompute,
                          "rel_rmse": relative_rmse(est, ref), "dssim": metrics.dssim(tex, ref_tex[i]),
                          "flip": metrics.flip(tex, ref_tex[i])})
-            if keep_images is not None and i == 0 and budget == 192:
-                keep_images[(scene, method)] = tex
+            if keep_images is not None and i == 0 and budget == 192 and (scene, method) not in keep_images:
+                keep_images[(scene, method)] = tex  # NEURAL's: the default's (the first)
     return rows
 
 
@@ -213,7 +222,7 @@ def write_figures(rows: list[dict], images: dict, out: str) -> None:
             pts = sorted({(r["floats_per_texel"], r["relight_ms"]) for r in sel})
             err = [np.mean([r["rel_rmse"] for r in sel if r["floats_per_texel"] == f]) for f, _ in pts]
             ax.plot([t for _, t in pts], err, "*" if method == "NEURAL" else "o-", ms=10 if method == "NEURAL" else 6,
-                    label=method + (f" ({sel[0]['floats_per_texel']})" if method == "NEURAL" else ""))
+                    label=method + (f" ({', '.join(str(f) for f, _ in pts)})" if method == "NEURAL" else ""))
         ref = [r for r in rows if r["scene"] == scene and r["method"] == "REFERENCE"]
         ax.axvline(ref[0]["relight_ms"], color="k", ls=":", label="REFERENCE")
         ax.set(xscale="log", yscale="log", xlabel="relight ms", ylabel="relative RMSE", title=scene)
@@ -303,6 +312,9 @@ def live_bench(size: int = 256, ns=(32, 64), env: str = "city") -> list[dict]:
             nn = neural.NeuralShader(result, model)
             row["neural_shade_ms"] = median_ms(lambda: nn.shade(light))
             row["neural_total_ms"] = rotate_ms + row["neural_shade_ms"]
+            plain = copy.copy(nn)
+            plain.sun_core = 0  # the network alone: what the sun core costs
+            row["neural_no_sun_shade_ms"] = median_ms(lambda: plain.shade(light))
             row["neural_cached_floats"] = int(nn.dense.values.shape[1])
         code = lightcode.LightCode(equirect, n)
         # as the live pass runs it: R's rotation, then NEURAL's relight projecting R's output
@@ -522,11 +534,12 @@ def markdown(report: dict) -> str:
                           f"re-encoded {len(u['steps']['encode']['encoded'])})."]
     if report.get("live"):
         lines += ["", "## Live rotation (fast rotated light + relight, warm, median of 15)", "",
-                  "| texels | directions | rotate ms | PCA-192 shade ms | PCA total ms | NEURAL shade ms | NEURAL total ms "
-                  "| R rotate ms | NEURAL total with R ms | texture ms |",
+                  "| texels | directions | rotate ms | PCA-192 shade ms | PCA total ms | NEURAL shade ms (Sun Core 0) "
+                  "| NEURAL total ms | R rotate ms | NEURAL total with R ms | texture ms |",
                   "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
         for r in report["live"]:
-            nn = (f"{r['neural_shade_ms']:.1f} | {r['neural_total_ms']:.1f}" if "neural_shade_ms" in r else "— | —")
+            nn = (f"{r['neural_shade_ms']:.1f} ({r.get('neural_no_sun_shade_ms', float('nan')):.1f}) | "
+                  f"{r['neural_total_ms']:.1f}" if "neural_shade_ms" in r else "— | —")
             texels = f"{r['texture_size']}²" + (f" ({r['texels'] / 1e3:.0f}k)" if r['texture_size'] > 256 else "")
             with_r = (f"{r['r_rotate_ms']:.1f} | " + (f"{r['neural_r_total_ms']:.1f}" if "neural_r_total_ms" in r else "—")
                       if "r_rotate_ms" in r else "— | —")
