@@ -39,7 +39,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from . import io, linalg, sphere
+from . import envmap, io, linalg, sphere
 from .errors import Cancelled, InputError
 
 FORMAT = "nbf-scene-model-1"
@@ -315,7 +315,6 @@ def _spd_solve(g: np.ndarray, b: np.ndarray) -> np.ndarray:
 # (docs/neural-status.md). Chosen on the training HDRIs: 16 took the default plane's worst
 # rotation from 4.11% to 0.54%. 0 turns it off.
 SUN_CORE = 16
-LUMINANCE = np.array([0.2126, 0.7152, 0.0722], np.float32)
 
 
 def brightest(light, k: int) -> tuple:
@@ -324,7 +323,7 @@ def brightest(light, k: int) -> tuple:
     sun's splat, so the sky is never decoded for it."""
     sun = getattr(light, "sun", None)
     light = np.asarray(light if sun is None else sun, np.float32)
-    lum = light @ LUMINANCE
+    lum = light @ envmap.LUMINANCE
     k = min(k, len(lum))
     top = np.argpartition(-lum, k - 1)[:k] if k < len(lum) else np.arange(len(lum))
     top = np.sort(top[lum[top] > 0])
@@ -352,15 +351,23 @@ class SunCore:
             self.planes, self._bits = linalg.transpose_bits(self._bits, self.n * self.n), None
         return self.planes
 
-    def radiance(self, dirs: np.ndarray, values: np.ndarray) -> np.ndarray:
-        """(m, 3) sum_j T(w_j) L_j dOmega for directions `dirs` (texel indices) and their light."""
+    def radiance(self, dirs: np.ndarray, values: np.ndarray, block: int = 4096) -> np.ndarray:
+        """(m, 3) sum_j T(w_j) L_j dOmega for directions `dirs` (texel indices) and their light.
+
+        V is 0 below a texel's horizon (the bake traces only above it), so n.w needs no clamp. The
+        texels are taken `block` at a time, so that each block's products stay in cache: 0.8 ms
+        instead of 1.2 at 256^2 texels and 16 directions."""
+        out = np.zeros((3, self.m), np.float32)
         if len(dirs) == 0:
-            return np.zeros((self.m, 3), np.float32)
-        cos = self.dirs[dirs] @ self.normal_t  # (j, m)
-        np.maximum(cos, 0.0, out=cos)
-        cos *= np.unpackbits(self._planes()[dirs], axis=1, count=self.m)
-        scale = np.float32(sphere.texel_solid_angle(self.n) / np.pi)
-        return (np.ascontiguousarray(values.T * scale) @ cos).T  # (3, m) transposed, as _add_rows adds
+            return out.T
+        weights = np.ascontiguousarray(values.T * np.float32(sphere.texel_solid_angle(self.n) / np.pi))  # (3, j)
+        at, rows = self.dirs[dirs], self._planes()[dirs]
+        for a in range(0, self.m, block):  # block is a multiple of 8: whole bytes of the planes
+            b = min(self.m, a + block)
+            t = at @ self.normal_t[:, a:b]  # (j, b - a)
+            t *= np.unpackbits(rows[:, a // 8:(b + 7) // 8], axis=1, count=b - a)
+            np.matmul(weights, t, out=out[:, a:b])
+        return out.T  # a transposed view, as _add_rows adds
 
 
 def sun_core_for(source):
