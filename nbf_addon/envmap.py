@@ -14,6 +14,8 @@ import numpy as np
 from . import sphere
 from .errors import InputError
 
+LUMINANCE = np.array([0.2126, 0.7152, 0.0722], np.float32)  # Rec. 709, linear RGB
+
 
 @dataclass
 class Sanitized:
@@ -188,7 +190,7 @@ class FastRotation:
         self.n = n
         self.fine_n = n * oversample
         fine = equirect_to_octahedral(equirect, self.fine_n)
-        luminance = fine @ np.array([0.2126, 0.7152, 0.0722], np.float32)
+        luminance = fine @ LUMINANCE
         m = max(1, int(bright_fraction * len(fine)))
         self.bright_index = np.argpartition(-luminance, m - 1)[:m]
         self.bright_dirs = sphere.texel_directions(self.fine_n)[self.bright_index].astype(np.float64)

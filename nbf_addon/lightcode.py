@@ -52,7 +52,7 @@ KERNEL_WIDTH = 0.8  # Gaussian sigma in centre spacings (chosen on the training 
 CUTOFF = 7.0  # F_ij is zero beyond this many spacings (R's initial kernel there is below 1e-8)
 SUN_FACTOR = 4.0  # a pixel brighter than this many times the mean luminance gives its excess to the sun
 SUN_MAX_FRACTION = 0.01
-LUMINANCE = np.array([0.2126, 0.7152, 0.0722], np.float32)
+LUMINANCE = envmap.LUMINANCE
 BASE_PATH = os.path.join(os.path.dirname(os.path.abspath(__file__)), "data", "rotation_base.safetensors")
 
 

@@ -289,7 +289,7 @@ def test_brightest_takes_the_lit_texels_and_r_lights_their_splat():
     assert neural.brightest(light, 10)[0].tolist() == [3, 9, 40]  # no unlit texels
     code = lightcode.LightCode(datasets._small_equirect("studio"), 16)
     rotated = code.rotated(np.eye(3))
-    lit = set(np.nonzero(rotated.sun @ neural.LUMINANCE)[0].tolist())
+    lit = set(np.nonzero(rotated.sun @ envmap.LUMINANCE)[0].tolist())
     d, v = neural.brightest(rotated, 4)
     assert 0 < len(d) and set(d.tolist()) <= lit and np.array_equal(v, rotated.sun[d])
 
