@@ -81,8 +81,10 @@ def cycles_rebake(size: int, samples_list, env: str = "night", rotation=(0.5, -0
 
         t0 = time.perf_counter()
         model = neural.fit(bake, config=neural.FitConfig(epochs=neural_epochs))
-        shaders.append(("NEURAL 192", neural.NeuralShader(bake, model)))
+        nn = neural.NeuralShader(bake, model)  # with its default sun core
         fit_s = time.perf_counter() - t0
+        plain = neural.NeuralShader(bake, model, nn.latents, sun_core=0)  # the network alone
+        shaders += [(f"NEURAL {nn.floats_used}", nn), (f"NEURAL {plain.floats_used} (Sun Core 0)", plain)]
     for name, shader in shaders:
         out = shader.shade(light)
         rows.append({"method": name, "seconds": bench.median_ms(lambda: shader.shade(light)) / 1e3,
@@ -90,6 +92,7 @@ def cycles_rebake(size: int, samples_list, env: str = "night", rotation=(0.5, -0
                      "rel_rmse_vs_reference": relative_rmse(out, exact)})
         if name.startswith("NEURAL"):
             rows[-1]["precompute_s"] = fit_s
+        if shader is nn:
             # what a rotation drag costs: the fast rotated light (the live pass) and the relight
             fast = envmap.FastRotation(img, n)
             rot = sphere.euler_xyz_matrix(rotation)
