@@ -144,7 +144,7 @@ def transpose_bits(bits: np.ndarray, count: int) -> np.ndarray:
     """The transpose of a bit matrix packed along its rows (np.packbits(v, axis=1) of an (m, count)
     v): np.packbits(v.T, axis=1), (count, ceil(m / 8)) uint8, without unpacking it. Each 8 x 8
     block of bits, read as one 64-bit word, is transposed by three masked swaps (Hacker's Delight,
-    7-3); at 65536 x 4096 bits that takes about 0.5 s against 2.2 s unpacked."""
+    7-3), a few times faster than unpacking, transposing and packing again."""
     m, width = bits.shape
     if width * 8 < count:
         raise ValueError(f"{width} bytes a row hold {width * 8} bits, not {count}")

@@ -346,17 +346,16 @@ class SunCore:
 
     def _planes(self) -> np.ndarray:
         """(N^2, ceil(m / 8)) uint8: direction d's visibility over the texels, packed. Built at the
-        first relight that needs it (0.1 s at 256^2 texels and 32^2 directions)."""
+        first relight that needs it; a second thread racing it only builds the same array again."""
         if self.planes is None:
-            self.planes, self._bits = linalg.transpose_bits(self._bits, self.n * self.n), None
+            self.planes = linalg.transpose_bits(self._bits, self.n * self.n)
         return self.planes
 
     def radiance(self, dirs: np.ndarray, values: np.ndarray, block: int = 4096) -> np.ndarray:
         """(m, 3) sum_j T(w_j) L_j dOmega for directions `dirs` (texel indices) and their light.
 
         V is 0 below a texel's horizon (the bake traces only above it), so n.w needs no clamp. The
-        texels are taken `block` at a time, so that each block's products stay in cache: 0.8 ms
-        instead of 1.2 at 256^2 texels and 16 directions."""
+        texels are taken `block` at a time, so that each block's products stay in cache."""
         out = np.zeros((3, self.m), np.float32)
         if len(dirs) == 0:
             return out.T
@@ -382,7 +381,8 @@ def sun_core_for(source):
 
 class NeuralShader:
     """shade(light (N^2, 3)) -> (n_texels, 3): one projection of the light on [U, Phi] and one dot
-    product per texel with the cached [z, h(z)]. `source` is a BakeResult or a GlossyTransport."""
+    product per texel with the cached [z, h(z)], plus the exact cores. `source` is a BakeResult,
+    its DiffuseRows or a GlossyTransport."""
 
     method = "NEURAL"
 
