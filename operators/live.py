@@ -12,7 +12,8 @@
   by a worker thread first, so the viewport stays responsive; until then the last glossy shader
   stands in.
 - A key of everything that decides the light (environment, rotation, method, budget, NEURAL's sun
-  core, and the camera when an object is glossy) is kept per scene: when nothing changed, nothing is recomputed.
+  core, and the camera when an object is glossy) is kept per scene: when nothing changed, nothing
+  is recomputed.
 
 Interactive updates use envmap.FastRotation (a few ms a rotation, shading within a few percent of the
 exact resample); background runs and renders use the exact resample. With NEURAL and Light Rotation
