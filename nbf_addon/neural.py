@@ -337,18 +337,22 @@ class SunCore:
     read k short rows instead of k bits scattered over each texel's row. They are the bake's own
     bits: direction_res^2 / 32 floats a texel, as REFERENCE stores."""
 
-    def __init__(self, bits: np.ndarray, normal: np.ndarray, n: int):
-        self.n, self.m = n, len(bits)
+    def __init__(self, bits: np.ndarray, normal: np.ndarray, n: int, rows: np.ndarray | None = None):
+        """bits (texels, N^2 / 8) and normal (texels, 3): the bake's; rows, the texels to shade (all
+        when None), taken from the bits only when the planes are first built."""
+        self.n, self.m = n, len(bits) if rows is None else len(rows)
+        normal = normal if rows is None else normal[rows]
         self.normal_t = np.ascontiguousarray(np.asarray(normal, np.float32).T)  # (3, m)
         self.dirs = sphere.texel_directions(n)
         self.planes = None
-        self._bits = bits
+        self._bits, self._rows = bits, rows
 
     def _planes(self) -> np.ndarray:
         """(N^2, ceil(m / 8)) uint8: direction d's visibility over the texels, packed. Built at the
         first relight that needs it; a second thread racing it only builds the same array again."""
         if self.planes is None:
-            self.planes = linalg.transpose_bits(self._bits, self.n * self.n)
+            bits = self._bits if self._rows is None else self._bits[self._rows]
+            self.planes = linalg.transpose_bits(bits, self.n * self.n)
         return self.planes
 
     def radiance(self, dirs: np.ndarray, values: np.ndarray, block: int = 4096) -> np.ndarray:
@@ -373,8 +377,7 @@ def sun_core_for(source):
     """A diffuse source's SunCore (a bake, or its diffuse texels), or None: glossy rows depend on
     the camera and roughness too, and their lobe core holds the sharp part."""
     if isinstance(source, DiffuseRows):
-        return SunCore(source.bake.visibility_bits[source.active], source.bake.normal[source.active],
-                       source.direction_res)
+        return SunCore(source.bake.visibility_bits, source.bake.normal, source.direction_res, source.active)
     bits = getattr(source, "visibility_bits", None)
     return None if bits is None else SunCore(bits, source.normal, source.direction_res)
 
