@@ -1,7 +1,8 @@
 """Procedural spherical functions for training, on N x N octahedral maps (numpy, float32).
 
 - visibility from random occluders: a tilted horizon plus spherical caps and boxes in direction space;
-- diffuse transport V max(0, n.w)/pi for a random normal;
+- diffuse transport V max(0, n.w)/pi for a random normal, and receivers with a normal uniform on
+  the sphere and occluders above their surface (diffuse and GGX glossy rows, for the transport base);
 - GGX BRDF slices (single scatter, Schlick Fresnel) times the cosine, over the roughness range;
 - training-list HDRIs (city, courtyard, forest, interior, studio) under random rotations, crops
   and exposures. The evaluation HDRIs (sunrise, sunset, night) are refused here by name.
@@ -24,29 +25,67 @@ def random_unit(rng, count, upper=False):
     return d
 
 
+def _blocked(dirs: np.ndarray, rng) -> np.ndarray:
+    """(m,) bool: the directions `dirs` (m, 3), in a frame whose +z is the surface normal, that a
+    tilted horizon and 1-8 caps or boxes block."""
+    tilt = random_unit(rng, 1)[0] * rng.uniform(0, 0.4) + np.array([0, 0, 1.0])
+    tilt /= np.linalg.norm(tilt)
+    blocked = dirs @ tilt < rng.uniform(-0.3, 0.25)
+    for _ in range(rng.integers(1, 9)):
+        c = random_unit(rng, 1, upper=True)[0]
+        if rng.random() < 0.5:
+            blocked |= dirs @ c > np.cos(np.radians(rng.uniform(3, 45)))
+        else:  # a box in the tangent frame of c
+            t = np.cross(c, [0.0, 0.0, 1.0] if abs(c[2]) < 0.9 else [1.0, 0.0, 0.0])
+            t /= np.linalg.norm(t)
+            b = np.cross(c, t)
+            fwd = dirs @ c
+            with np.errstate(divide="ignore", invalid="ignore"):
+                x, y = (dirs @ t) / fwd, (dirs @ b) / fwd
+            w, h = rng.uniform(0.05, 0.9, 2)
+            blocked |= (fwd > 0) & (np.abs(x) < w) & (np.abs(y) < h)
+    return blocked
+
+
 def random_visibility(n: int, count: int, rng) -> np.ndarray:
     """(count, n*n) float32 in {0, 1}: a tilted horizon and 1-8 caps or boxes."""
     dirs = sphere.texel_directions(n).astype(np.float64)
     out = np.ones((count, n * n), dtype=np.float32)
     for i in range(count):
-        tilt = random_unit(rng, 1)[0] * rng.uniform(0, 0.4) + np.array([0, 0, 1.0])
-        tilt /= np.linalg.norm(tilt)
-        blocked = dirs @ tilt < rng.uniform(-0.3, 0.25)
-        for _ in range(rng.integers(1, 9)):
-            c = random_unit(rng, 1, upper=True)[0]
-            if rng.random() < 0.5:
-                blocked |= dirs @ c > np.cos(np.radians(rng.uniform(3, 45)))
-            else:  # a box in the tangent frame of c
-                t = np.cross(c, [0.0, 0.0, 1.0] if abs(c[2]) < 0.9 else [1.0, 0.0, 0.0])
-                t /= np.linalg.norm(t)
-                b = np.cross(c, t)
-                fwd = dirs @ c
-                with np.errstate(divide="ignore", invalid="ignore"):
-                    x, y = (dirs @ t) / fwd, (dirs @ b) / fwd
-                w, h = rng.uniform(0.05, 0.9, 2)
-                blocked |= (fwd > 0) & (np.abs(x) < w) & (np.abs(y) < h)
-        out[i, blocked] = 0.0
+        out[i, _blocked(dirs, rng)] = 0.0
     return out
+
+
+def random_frame(rng) -> np.ndarray:
+    """(3, 3) orthonormal columns (t, b, n), n uniform on the sphere."""
+    nrm = random_unit(rng, 1)[0]
+    t = np.cross(nrm, [0.0, 0.0, 1.0] if abs(nrm[2]) < 0.9 else [1.0, 0.0, 0.0])
+    t /= np.linalg.norm(t)
+    return np.stack([t, np.cross(nrm, t), nrm], axis=1)
+
+
+def random_receivers(n: int, count: int, rng, glossy: bool = False) -> tuple:
+    """Procedural rows shaped like a bake's, for the transport base (`transport_base.py`): each row
+    has a normal uniform on the sphere and random occluders above its surface (`_blocked` in the
+    normal's frame).
+
+    Diffuse: (rows V max(0, n.w)/pi, None). Glossy: (rows V rho cos, the rho cos without V), with
+    rho a GGX slice (roughness uniform in 0.15-1) toward a view in the upper hemisphere."""
+    dirs = sphere.texel_directions(n).astype(np.float64)
+    rows = np.empty((count, n * n), np.float32)
+    lobes = np.empty((count, n * n), np.float32) if glossy else None
+    for i in range(count):
+        frame = random_frame(rng)
+        local = dirs @ frame
+        seen = ~_blocked(local, rng)
+        if glossy:
+            view = random_unit(rng, 1, upper=True)[0]
+            view[2] = max(view[2], 0.05)
+            lobes[i] = ggx_slice(n, rng.uniform(0.15, 1.0), frame @ view, frame[:, 2])
+            rows[i] = lobes[i] * seen
+        else:
+            rows[i] = seen * np.maximum(local[:, 2], 0.0) / np.pi
+    return rows, lobes
 
 
 def transport(visibility: np.ndarray, normals: np.ndarray) -> np.ndarray:
