@@ -25,6 +25,9 @@ and pca192_sun PCA with the same sun core, so that what the core does is seen ap
 network does. --sun-cores adds a column neural_sun<k> for each k (chosen with --lights training):
 
     .venv/bin/python benchmarks/neural_eval.py --lights training --scenes default sphere --sun-cores 0 4 8 16 32 64 --out F.json
+
+The fit starts from the shipped transport base (nbf_addon/transport_base.py) unless --no-base, which
+starts it at PCA with Phi = 0; each fit's start and end residual are printed and kept under "fits".
 """
 import argparse
 import copy
@@ -80,6 +83,8 @@ def main():
                     help="also shade NEURAL with the light latent rotated by R (column neural_r)")
     ap.add_argument("--sun-cores", type=int, nargs="+", default=[0],
                     help="diffuse scenes: also NEURAL with these sun cores (columns neural_sun<k>)")
+    ap.add_argument("--no-base", action="store_true",
+                    help="fit from PCA with Phi = 0, not from the shipped transport base (FitConfig.base = False)")
     ap.add_argument("--out", default="out/bench/neural.json")
     a = ap.parse_args()
     names = envmap.EVALUATION_HDRIS if a.lights == "evaluation" else envmap.TRAINING_HDRIS
@@ -91,15 +96,18 @@ def main():
                                            a.direction_res) for name in names}
         network_lights = {(env, k): codes[env].light(r)
                           for env, k, r in bench.evaluation_rotations(a.rotations, seed, names)}
-    config = neural.FitConfig(epochs=a.epochs, features=a.features, glossy_core=a.core)
+    config = neural.FitConfig(epochs=a.epochs, features=a.features, glossy_core=a.core, base=not a.no_base)
     if a.hidden is not None:
         config.hidden = config.glossy_hidden = a.hidden
-    rows = []
+    rows, fits = [], {}
     for name in a.scenes:
         bake, source, exact = scene(name, a.texture_size, a.direction_res)
         t0 = time.perf_counter()
         model = None if a.skip_neural else neural.fit(source, "glossy" if "glossy" in name else "diffuse", config)
         fit_s = time.perf_counter() - t0
+        if model is not None:
+            fits[name] = {k: model.info.get(k) for k in ("base", "pca_relative_residual", "relative_residual")}
+            print(json.dumps({"scene": name, "fit_s": round(fit_s, 1), **fits[name]}), flush=True)
         shader = None if model is None else neural.NeuralShader(source, model)
         diffuse = "glossy" not in name
         suns = {} if shader is None or not diffuse else {k: copy.copy(shader) for k in a.sun_cores}
@@ -129,7 +137,7 @@ def main():
             print(json.dumps(row), flush=True)
     summary = {"texture_size": a.texture_size, "direction_res": a.direction_res, "epochs": a.epochs,
                "features": a.features, "hidden": a.hidden, "core": a.core, "lights": a.lights,
-               "sun_core": neural.SUN_CORE, "sun_cores": a.sun_cores,
+               "sun_core": neural.SUN_CORE, "sun_cores": a.sun_cores, "base": not a.no_base, "fits": fits,
                "rotation_model": lightcode.base_model().hash if a.network_rotation else None,
                "machine": bench.machine(), "rows": rows}
     io.atomic_write_json(a.out, summary)

@@ -1,4 +1,4 @@
-"""Command line: python -m nbf_addon {bake,train,encode,shade,demo,bench,pretrain,pretrain-rotation} --help.
+"""Command line: python -m nbf_addon {bake,train,encode,shade,demo,bench,pretrain,pretrain-rotation,pretrain-transport} --help.
 
 Exit codes: 0 success, 2 bad input (one line on stderr), 130 cancelled with Ctrl-C.
 """
@@ -259,7 +259,7 @@ def cmd_train(a) -> int:
     if not 0 <= a.glossy_core <= 256:
         raise InputError(f"--glossy-core {a.glossy_core}: use 0 to 256")
     bake = BakeResult.load(a.bake)
-    config = neural.FitConfig(epochs=a.epochs, seed=a.seed, glossy_core=a.glossy_core)
+    config = neural.FitConfig(epochs=a.epochs, seed=a.seed, glossy_core=a.glossy_core, base=not a.no_base)
     if a.config:  # the whole fit configuration, as nbf.train passes it
         try:
             fields = json.loads(a.config)
@@ -364,6 +364,45 @@ def cmd_pretrain_rotation(a) -> int:
     return 0
 
 
+def cmd_pretrain_transport(a) -> int:
+    """Train the transport base of NEURAL's decoder on procedural receivers (transport_base.py)."""
+    try:
+        from . import neural, transport_base
+        import torch  # noqa: F401
+    except ImportError as e:
+        raise InputError(f"training needs torch and safetensors ({e.name} is missing): in Blender, Install Missing "
+                         "Modules in the NBF preferences; from a shell, make setup") from e
+    if a.rows < 256 or a.epochs < 1:
+        raise InputError(f"--rows {a.rows}, --epochs {a.epochs}: train at least one epoch on at least 256 rows")
+    config = neural.FitConfig(epochs=a.epochs, max_rows=a.rows, seed=a.seed, base=False)
+    if a.json:
+        def report(d):
+            print(json.dumps(d), flush=True)
+        close = lambda: None  # noqa: E731
+    else:
+        update, close = _progress(f"pretrain transport ({a.kind})")
+
+        def report(d):
+            update(d["fraction"])
+    checkpoint = a.out + ".checkpoint"
+    t0 = time.perf_counter()
+    try:
+        model = transport_base.pretrain(a.kind, config, a.rows, a.seed, checkpoint, progress=report)
+    except neural.TrainingDiverged as e:
+        raise InputError(str(e)) from e
+    finally:
+        close()
+    model.save(a.out, half=True)  # float16 but for the basis: the two shipped bases take 10 MB, not 14
+    if os.path.exists(checkpoint):
+        os.unlink(checkpoint)
+    print(json.dumps({"done": True, "out": a.out, "kind": a.kind, "model_hash": model.rounded_to_half().hash,
+                      "trained_hash": model.hash,
+                      "seconds": round(time.perf_counter() - t0, 1), "fit_seconds": model.info["fit_seconds"],
+                      "pca_relative_residual": model.info["pca_relative_residual"],
+                      "relative_residual": model.info["relative_residual"]}), flush=True)
+    return 0
+
+
 def neural_epochs() -> int:
     from .neural import FitConfig
 
@@ -428,7 +467,7 @@ def parser() -> argparse.ArgumentParser:
     e.add_argument("--out", default="out/bench-core", help="output folder (make bench writes out/bench)")
     e.set_defaults(run=cmd_bench)
 
-    f = sub.add_parser("train", help="fit the scene model to a bake (per-scene fine-tune); resumes")
+    f = sub.add_parser("train", help="fit the scene model to a bake (the per-scene fine-tune of the shipped transport base); resumes")
     f.add_argument("bake", help="a .nbfbake.npz file")
     f.add_argument("--kind", choices=("diffuse", "glossy"), default="diffuse")
     f.add_argument("--camera", type=float, nargs=3, metavar=("X", "Y", "Z"), help="glossy: the camera position")
@@ -436,10 +475,12 @@ def parser() -> argparse.ArgumentParser:
     f.add_argument("--seed", type=int, default=0)
     f.add_argument("--glossy-core", type=int, default=neural_glossy_core(),
                    help="glossy: directions of each texel's lobe kept exactly (0: none)")
+    f.add_argument("--no-base", action="store_true",
+                   help="start at the scene's PCA with Phi = 0, not from the shipped transport base")
     f.add_argument("--json", action="store_true", help="progress as JSON lines on stdout")
     f.add_argument("--cancel-file", help="stop (keeping a checkpoint) as soon as this file exists")
     f.add_argument("--checkpoint", help="checkpoint path (default: OUT.checkpoint); resumed when present")
-    f.add_argument("--config", help="the fit configuration as JSON (neural.FitConfig fields); overrides --epochs/--seed/--glossy-core")
+    f.add_argument("--config", help="the fit configuration as JSON (neural.FitConfig fields); overrides --epochs/--seed/--glossy-core/--no-base")
     f.add_argument("--out", default="out/train/scene.safetensors", help="the model file")
     f.set_defaults(run=cmd_train)
 
@@ -469,6 +510,16 @@ def parser() -> argparse.ArgumentParser:
     r.add_argument("--json", action="store_true", help="progress as JSON lines on stdout")
     r.add_argument("--out", default="out/train/rotation.safetensors", help="the model file")
     r.set_defaults(run=cmd_pretrain_rotation)
+
+    b = sub.add_parser("pretrain-transport", help="train the transport base that train fine-tunes, on procedural "
+                                                  "receivers; the shipped ones are nbf_addon/data/transport_base_*.safetensors")
+    b.add_argument("--kind", choices=("diffuse", "glossy"), default="diffuse")
+    b.add_argument("--rows", type=int, default=16384, help="procedural receivers (rows of 64^2 directions)")
+    b.add_argument("--epochs", type=int, default=neural_epochs())
+    b.add_argument("--seed", type=int, default=0)
+    b.add_argument("--json", action="store_true", help="progress as JSON lines on stdout")
+    b.add_argument("--out", default="out/train/transport_base.safetensors", help="the base file (resumes from OUT.checkpoint)")
+    b.set_defaults(run=cmd_pretrain_transport)
 
     u = sub.add_parser("encode", help="write the latent texture of a bake under a scene model")
     u.add_argument("bake", help="a .nbfbake.npz file")

@@ -77,6 +77,9 @@ class FitConfig:
     decay_epochs: int = 20
     decay: float = 0.95
     max_rows: int = 16384
+    # start from the shipped transport base (transport_base.py) where one fits this configuration;
+    # False starts at PCA with Phi = 0
+    base: bool = True
     seed: int = 0
     checkpoint_every: int = 10
     explode_factor: float = 1e4
@@ -144,17 +147,32 @@ class SceneModel:
         """(m, 192) latents -> (m, N^2) reconstructed functions."""
         return z @ self.basis.T + self.residual_features(z) @ self.phi.T
 
+    def rounded_to_half(self) -> "SceneModel":
+        """A copy whose weights are the nearest float16 values (held as float32): what a file saved
+        with half=True loads as, with the same hash. The basis stays float32: the lobe core's masked
+        latents need its columns orthonormal to float32 precision (float16 makes I - A A^T indefinite)."""
+        def r(a):
+            return np.asarray(a, np.float16).astype(np.float32)
+
+        return SceneModel(self.direction_res, self.kind, np.asarray(self.basis, np.float32), r(self.zscale),
+                          [(r(w), r(b)) for w, b in self.layers], r(self.phi), self.w0, self.source_hash,
+                          dict(self.info), self.core)
+
     # -- file: safetensors (numpy), metadata strings
-    def save(self, path: str) -> None:
+    def save(self, path: str, half: bool = False) -> None:
+        """float32, or with half=True float16 but for the basis (the model is rounded first, so the
+        file's hash is that of `rounded_to_half()`, and it loads as float32)."""
         from safetensors.numpy import save_file
 
-        tensors = {"basis": self.basis, "zscale": self.zscale, "phi": self.phi}
-        for i, (w, b) in enumerate(self.layers):
+        model = self.rounded_to_half() if half else self
+        tensors = {"basis": model.basis, "zscale": model.zscale, "phi": model.phi}
+        for i, (w, b) in enumerate(model.layers):
             tensors[f"layer{i}.weight"], tensors[f"layer{i}.bias"] = w, b
-        tensors = {k: np.ascontiguousarray(v, np.float32) for k, v in tensors.items()}
+        dtype = np.float16 if half else np.float32
+        tensors = {k: np.ascontiguousarray(v, np.float32 if k == "basis" else dtype) for k, v in tensors.items()}
         meta = {"format": FORMAT, "direction_res": str(self.direction_res), "kind": self.kind,
                 "w0": repr(self.w0), "layers": str(len(self.layers)), "source_hash": self.source_hash,
-                "model_hash": self.hash, "info": json.dumps(self.info), "core": str(self.core)}
+                "model_hash": model.hash, "info": json.dumps(self.info), "core": str(self.core)}
         with io.atomic_path(path) as tmp:
             save_file(tensors, tmp, metadata=meta)
 
@@ -167,6 +185,7 @@ class SceneModel:
             if meta.get("format") != FORMAT:
                 raise InputError(f"{os.path.basename(path)} is not an NBF scene model "
                                  f"(format {meta.get('format')!r}, this version reads {FORMAT!r}): train again")
+            t = {k: np.asarray(v, np.float32) for k, v in t.items()}  # float16 files load as float32
             layers = [(t[f"layer{i}.weight"], t[f"layer{i}.bias"]) for i in range(int(meta["layers"]))]
             return cls(int(meta["direction_res"]), meta["kind"], t["basis"], t["zscale"], layers, t["phi"],
                        float(meta["w0"]), meta.get("source_hash", ""), json.loads(meta.get("info", "{}")),
@@ -731,14 +750,17 @@ def fit(source, kind: str = "diffuse", config: FitConfig | None = None, checkpoi
     head = torch.nn.Linear(hidden, config.features).to(dev)
     phi = torch.nn.Parameter(torch.zeros(n * n, config.features, device=dev))  # starts exactly at PCA
     params = [p for m in mlp + [head] for p in m.parameters()] + [phi]
-    opt = torch.optim.Adam(params, lr=config.lr, betas=config.betas)
 
     def forward(x):
         for lin in mlp:
             x = torch.sin(config.w0 * lin(x))
         return head(x) @ phi.T
 
-    run_key = hashlib.sha256(json.dumps([asdict(config), source_hash, kind, n]).encode()).hexdigest()[:16]
+    base_info = _start_from_base(config, kind, hidden, n, basis, zscale, z, mlp + [head], phi, rscale, forward,
+                                 zt, rt, ct) if config.base else {"used": False, "reason": "base off"}
+    opt = torch.optim.Adam(params, lr=config.lr, betas=config.betas)
+    run_key = hashlib.sha256(json.dumps([asdict(config), source_hash, kind, n,
+                                         base_info.get("hash")]).encode()).hexdigest()[:16]
     epoch, history = 0, []
     if checkpoint and os.path.isfile(checkpoint):
         epoch, history = _load_fit_checkpoint(checkpoint, run_key, params, opt)
@@ -796,11 +818,46 @@ def fit(source, kind: str = "diffuse", config: FitConfig | None = None, checkpoi
                       "seconds": round(time.perf_counter() - t0, 2)})
     layers = [(m.weight.detach().cpu().numpy().copy(), m.bias.detach().cpu().numpy().copy()) for m in mlp]
     layers.append((head.weight.detach().cpu().numpy().copy(), head.bias.detach().cpu().numpy().copy()))
+    if base_info.get("start_loss") is not None:
+        base_info["start_relative_residual"] = left(base_info.pop("start_loss"))
     info = {"epochs": epoch, "rows": int(rows_n), "core": core_size, "pca_relative_residual": left(1.0),
+            "base": base_info,
             "relative_residual": left(history[-1]) if history else None,
             "fit_seconds": round(time.perf_counter() - t0, 2), "config": asdict(config)}
     return SceneModel(n, kind, basis, zscale, layers, (phi.detach().cpu().numpy() * np.float32(rscale)).copy(), config.w0,
                       source_hash, info, core_size)
+
+
+def _start_from_base(config, kind, hidden, n, basis, zscale, z, linears, phi, rscale, forward, zt, rt, ct) -> dict:
+    """Load the shipped transport base into a fit's layers and Phi (transport_base.py), its
+    correction scaled by its least-squares gain on the fit's rows, so the start is never worse
+    than PCA. -> what the fit's info records: used, the base's hash, gain, start loss (or why not)."""
+    import torch
+
+    from . import transport_base
+
+    base = transport_base.load(kind)
+    reason = transport_base.compatible(base, kind, hidden, config.layers, config.features, config.w0)
+    if reason:
+        return {"used": False, "reason": reason}
+    layers, phi0 = transport_base.start_from_base(base, basis, zscale, z, n)
+    with torch.no_grad():
+        for lin, (w, b) in zip(linears, layers):
+            lin.weight.copy_(torch.from_numpy(w))
+            lin.bias.copy_(torch.from_numpy(b))
+        phi.copy_(torch.from_numpy(phi0 / np.float32(rscale)))
+        num = den = 0.0
+        for a in range(0, len(zt), 4096):
+            c = forward(zt[a:a + 4096])
+            if ct is not None:
+                c = c.scatter(1, ct[a:a + 4096], 0.0)
+            num += float(torch.sum(c.double() * rt[a:a + 4096].double()))
+            den += float(torch.sum(c.double() ** 2))
+        gain = max(num / den, 0.0) if den > 0 else 0.0
+        phi.mul_(gain)
+    # the loss at the start (PCA's is mean r^2 = 1): mean of (gain c - r)^2 = (|r|^2 - gain^2 |c|^2) / size
+    start = (float(torch.sum(rt.double() ** 2)) - gain * gain * den) / max(rt.numel(), 1)
+    return {"used": True, "hash": base.hash, "gain": gain, "start_loss": start}
 
 
 def _save_fit_checkpoint(path, run_key, weights, moments, epoch, history) -> None:
