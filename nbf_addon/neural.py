@@ -760,7 +760,7 @@ def fit(source, kind: str = "diffuse", config: FitConfig | None = None, checkpoi
                                  zt, rt, ct) if config.base else {"used": False, "reason": "base off"}
     opt = torch.optim.Adam(params, lr=config.lr, betas=config.betas)
     run_key = hashlib.sha256(json.dumps([asdict(config), source_hash, kind, n,
-                                         base_info.get("hash")]).encode()).hexdigest()[:16]
+                                         base_info.get("used") and base_info["hash"]]).encode()).hexdigest()[:16]
     epoch, history = 0, []
     if checkpoint and os.path.isfile(checkpoint):
         epoch, history = _load_fit_checkpoint(checkpoint, run_key, params, opt)
@@ -831,7 +831,9 @@ def fit(source, kind: str = "diffuse", config: FitConfig | None = None, checkpoi
 def _start_from_base(config, kind, hidden, n, basis, zscale, z, linears, phi, rscale, forward, zt, rt, ct) -> dict:
     """Load the shipped transport base into a fit's layers and Phi (transport_base.py), its
     correction scaled by its least-squares gain on the fit's rows, so the start is never worse
-    than PCA. -> what the fit's info records: used, the base's hash, gain, start loss (or why not)."""
+    than PCA. Where that lowers the start's loss by less than transport_base.MIN_START_DROP, the
+    fit keeps its own initialisation (PCA, Phi = 0) instead. -> what the fit's info records: used,
+    the base's hash, gain, start loss, or why it was not used."""
     import torch
 
     from . import transport_base
@@ -841,6 +843,7 @@ def _start_from_base(config, kind, hidden, n, basis, zscale, z, linears, phi, rs
     if reason:
         return {"used": False, "reason": reason}
     layers, phi0 = transport_base.start_from_base(base, basis, zscale, z, n)
+    own = [(lin.weight.detach().clone(), lin.bias.detach().clone()) for lin in linears]
     with torch.no_grad():
         for lin, (w, b) in zip(linears, layers):
             lin.weight.copy_(torch.from_numpy(w))
@@ -855,9 +858,20 @@ def _start_from_base(config, kind, hidden, n, basis, zscale, z, linears, phi, rs
             den += float(torch.sum(c.double() ** 2))
         gain = max(num / den, 0.0) if den > 0 else 0.0
         phi.mul_(gain)
-    # the loss at the start (PCA's is mean r^2 = 1): mean of (gain c - r)^2 = (|r|^2 - gain^2 |c|^2) / size
-    start = (float(torch.sum(rt.double() ** 2)) - gain * gain * den) / max(rt.numel(), 1)
-    return {"used": True, "hash": base.hash, "gain": gain, "start_loss": start}
+    # the loss at the start against PCA's (mean r^2): mean of (gain c - r)^2 = (|r|^2 - gain^2 |c|^2) / size
+    total = float(torch.sum(rt.double() ** 2))
+    drop = gain * gain * den / total if total > 0 else 0.0
+    if drop < transport_base.MIN_START_DROP:
+        with torch.no_grad():  # its weights would only replace SIREN's initialisation: keep that
+            for lin, (w, b) in zip(linears, own):
+                lin.weight.copy_(w)
+                lin.bias.copy_(b)
+            phi.zero_()
+        return {"used": False, "hash": base.hash, "gain": gain, "start_drop": drop,
+                "reason": f"the base lowers the start's loss by {drop:.2%}, under {transport_base.MIN_START_DROP:.0%}: "
+                          "the fit starts at PCA"}
+    return {"used": True, "hash": base.hash, "gain": gain, "start_drop": drop,
+            "start_loss": (total - gain * gain * den) / max(rt.numel(), 1)}
 
 
 def _save_fit_checkpoint(path, run_key, weights, moments, epoch, history) -> None:

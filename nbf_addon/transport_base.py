@@ -15,7 +15,8 @@ latent z0 = U0^T T, which for the scene's rows is close to A z with A = U0^T U (
 resampled to the scene's directions); so the scene's first sine layer starts as the base's times
 A, and the other layers and the K feature maps start as the base's, the maps taken off U. The
 base's correction is then scaled by its least-squares gain on the scene's rows (never below 0):
-the fit starts no worse than PCA, and at PCA exactly where the base does not help.
+the fit starts no worse than PCA. Where the base lowers the start's loss by less than
+MIN_START_DROP, the fit starts at PCA from its own initialisation, as with `FitConfig.base` off.
 """
 from __future__ import annotations
 
@@ -29,6 +30,11 @@ from . import datasets, sphere
 DATA = os.path.join(os.path.dirname(os.path.abspath(__file__)), "data")
 BASE_RES = 64  # the base's direction resolution; other resolutions resample its maps
 BASE_ROWS = 16384
+# a fit starts from the base only where the base lowers its starting loss (the squared residual
+# off the scene's PCA) by at least this share. Below it the base's weights would only replace
+# SIREN's initialisation, which measured better: started from the base anyway (the gain near 0),
+# the four benchmark scenes ended with fit residuals 0.2% to 6% higher (docs/neural-status.md)
+MIN_START_DROP = 0.01
 
 
 def base_path(kind: str) -> str:

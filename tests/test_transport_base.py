@@ -55,7 +55,7 @@ def test_a_fit_started_from_its_own_base_starts_where_the_base_ended(tiny_base, 
     monkeypatch.setattr(transport_base, "load", lambda kind: base)
     start = neural.fit(src, "diffuse", neural.FitConfig(epochs=0, **SMALL))
     b = start.info["base"]
-    assert b["used"] and b["hash"] == base.hash
+    assert b["used"] and b["hash"] == base.hash and b["start_drop"] > transport_base.MIN_START_DROP
     # the same rows, so the same PCA: the moved weights decode as the base does (the gain, about 1,
     # and taking the correction off U can only lower the residual)
     ended = np.linalg.norm(src.rows - base.decode(base.latents(src.rows))) / np.linalg.norm(src.rows)
@@ -72,6 +72,7 @@ def test_a_base_carries_to_the_same_receivers_at_other_direction_resolutions(mon
     base = neural.fit(src, "diffuse", neural.FitConfig(epochs=15, base=False, **SMALL))
     base.info["latent_rms"] = transport_base.latent_rms(src, base)
     monkeypatch.setattr(transport_base, "load", lambda kind: base)
+    monkeypatch.setattr(transport_base, "MIN_START_DROP", 0.0)  # the transfer itself, however small
     for n in (24, 40):
         b = neural.fit(transport_base.ProceduralRows("diffuse", n, 1024, seed=0), "diffuse",
                        neural.FitConfig(epochs=0, **SMALL)).info
@@ -79,7 +80,7 @@ def test_a_base_carries_to_the_same_receivers_at_other_direction_resolutions(mon
         assert b["base"]["start_relative_residual"] < (1 - 1e-3) * b["pca_relative_residual"]
 
 
-def test_a_base_never_starts_a_fit_above_pca_on_other_rows_or_resolutions(tiny_base, monkeypatch):
+def test_a_base_never_starts_a_fit_above_pca_and_one_that_barely_helps_is_not_used(tiny_base, monkeypatch):
     _, base = tiny_base
     monkeypatch.setattr(transport_base, "load", lambda kind: base)
     rng = np.random.default_rng(3)
@@ -88,9 +89,19 @@ def test_a_base_never_starts_a_fit_above_pca_on_other_rows_or_resolutions(tiny_b
     # other receivers (at 24^2 the base's maps are resampled), and rows the base knows nothing of
     for source in (transport_base.ProceduralRows("diffuse", 16, 1024, seed=5),
                    transport_base.ProceduralRows("diffuse", 24, 1024, seed=5), noise):
-        b = neural.fit(source, "diffuse", neural.FitConfig(epochs=0, **SMALL)).info
-        assert b["base"]["used"] and b["base"]["gain"] >= 0
-        assert b["base"]["start_relative_residual"] <= b["pca_relative_residual"] * (1 + 1e-6)
+        for drop in (0.0, transport_base.MIN_START_DROP):
+            monkeypatch.setattr(transport_base, "MIN_START_DROP", drop)
+            b = neural.fit(source, "diffuse", neural.FitConfig(epochs=0, **SMALL)).info
+            assert b["base"]["gain"] >= 0 and b["base"]["start_drop"] >= 0
+            if b["base"]["used"]:
+                assert b["base"]["start_relative_residual"] <= b["pca_relative_residual"] * (1 + 1e-6)
+            else:
+                assert drop > 0 and b["base"]["start_drop"] < drop and "starts at PCA" in b["base"]["reason"]
+    # a base that is not used leaves the fit exactly as without one
+    cfg = dict(epochs=2, **SMALL)
+    tried = neural.fit(noise, "diffuse", neural.FitConfig(**cfg))
+    assert not tried.info["base"]["used"]
+    assert tried.hash == neural.fit(noise, "diffuse", neural.FitConfig(base=False, **cfg)).hash
 
 
 def test_a_base_of_another_shape_is_not_used_and_the_reason_is_kept(tiny_base, monkeypatch):
