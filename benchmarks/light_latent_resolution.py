@@ -1,11 +1,12 @@
 """How much the light latent's resolution costs NEURAL's "rotate the encoded map" path, on the
 training HDRIs only (city, courtyard, forest, interior, studio; 3 seeded rotations each, seed 7):
 
-    .venv/bin/python benchmarks/light_latent_resolution.py [--centres 768 1536] [--kernel-widths 0.8] [--direction-res 64] [--fit-res 64] [--out out/bench/light_latent.json]
+    .venv/bin/python benchmarks/light_latent_resolution.py [--centres 768 1536] [--kernel-widths 0.8] [--direction-res 64] [--fit-res 64]
+        [--roughness 0.4] [--sun-factors 4] [--sun-fractions 0.01] [--out out/bench/light_latent.json]
 
 For each number of centres (R in its initial form, the least-squares re-projection, built for that
 many), the exact REFERENCE shading of a 64^2-texel sphere at 64^2 directions (--direction-res), diffuse and GGX glossy
-at roughness 0.4 toward the benchmark camera, is compared under three lights:
+at roughness 0.4 (--roughness) toward the benchmark camera, is compared under three lights:
 - the exact rotated map (the reference);
 - "blur": the rotated sky encoded directly on the centres and decoded, plus the exact rotated sun,
   which is what the latent's resolution alone loses;
@@ -43,6 +44,11 @@ def main():
     ap.add_argument("--direction-res", type=int, default=64)
     ap.add_argument("--fit-res", type=int, default=lc.FIT_RES,
                     help="fit the sky at max(direction_res, this)^2 directions (lightcode.FIT_RES)")
+    ap.add_argument("--roughness", type=float, default=0.4, help="the glossy sphere's GGX roughness")
+    ap.add_argument("--sun-factors", type=float, nargs="+", default=[lc.SUN_FACTOR],
+                    help="lightcode.SUN_FACTOR: a pixel above this many times the mean luminance gives its excess to the sun")
+    ap.add_argument("--sun-fractions", type=float, nargs="+", default=[lc.SUN_MAX_FRACTION],
+                    help="lightcode.SUN_MAX_FRACTION: the sun takes at most this share of the pixels")
     ap.add_argument("--out", default="out/bench/light_latent.json")
     a = ap.parse_args()
     n = a.direction_res
@@ -50,7 +56,7 @@ def main():
     samples, tris = bench.default_scene_samples(64, "sphere")
     m = len(samples.texel_index)
     glossy = BakeJob(samples, tris, np.zeros((m, 3), np.float32), n, glossy_tint=np.ones((m, 3), np.float32),
-                     roughness=np.full(m, 0.4, np.float32)).run()
+                     roughness=np.full(m, a.roughness, np.float32)).run()
     diffuse = BakeJob(samples, tris, np.full((m, 3), 0.8, np.float32), n).run()
     shaders = {"glossy": GlossyReferenceShader(glossy, (0.5, -6.0, 4.0)), "diffuse": ReferenceShader(diffuse)}
     rng = np.random.default_rng(7)
@@ -58,8 +64,10 @@ def main():
               for name in envmap.TRAINING_HDRIS}
     rotations = {name: [datasets.random_rotation(rng) for _ in range(3)] for name in images}
     rows = []
-    for count, width in [(c, w) for c in a.centres for w in a.kernel_widths]:
+    for count, width, factor, fraction in [(c, w, f, q) for c in a.centres for w in a.kernel_widths
+                                           for f in a.sun_factors for q in a.sun_fractions]:
         use_centres(count, width)
+        lc.SUN_FACTOR, lc.SUN_MAX_FRACTION = factor, fraction
         model = lc.RotationModel.initial()
         errors = {f"{kind}_{light}": [] for kind in shaders for light in ("blur", "r")}
         for name, img in images.items():
@@ -81,7 +89,8 @@ def main():
         t0 = time.perf_counter()
         for _ in range(10):
             code.light(rotations[name][0])
-        row = {"centres": count, "kernel_width": width, "direction_res": n, "fit_res": max(n, a.fit_res), "light_ms": round((time.perf_counter() - t0) * 100, 2)}
+        row = {"centres": count, "kernel_width": width, "sun_factor": factor, "sun_fraction": fraction,
+               "roughness": a.roughness, "direction_res": n, "fit_res": max(n, a.fit_res), "light_ms": round((time.perf_counter() - t0) * 100, 2)}
         for key, values in errors.items():
             row[key + "_mean"], row[key + "_worst"] = float(np.mean(values)), float(np.max(values))
         rows.append(row)
