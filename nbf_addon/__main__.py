@@ -40,6 +40,21 @@ def _progress(desc: str, total: int = 1000):
     return update, bar.close
 
 
+def _reporter(json_lines: bool, desc: str, quiet: bool = False):
+    """(report(progress dict), close()): JSON lines on stdout, a progress bar on stderr, or nothing."""
+    if json_lines:
+        return (lambda d: print(json.dumps(d), flush=True)), (lambda: None)
+    if quiet:
+        return None, (lambda: None)
+    update, close = _progress(desc)
+    return (lambda d: update(d["fraction"])), close
+
+
+def _torch_missing(e: ImportError) -> InputError:
+    return InputError(f"training needs torch and safetensors ({e.name} is missing): in Blender, Install Missing "
+                      "Modules in the NBF preferences; from a shell, make setup")
+
+
 def _load_env(spec: str) -> np.ndarray:
     ext = os.path.splitext(spec)[1].lower()
     if ext and ext != ".exr":
@@ -216,7 +231,7 @@ def _fit(bake, kind, camera, config, out, checkpoint=None, json_lines=False, can
         from . import neural
         import torch  # noqa: F401
     except ImportError as e:
-        raise InputError(f"training needs torch and safetensors ({e.name} is missing): in Blender, Install Missing Modules in the NBF preferences; from a shell, make setup") from e
+        raise _torch_missing(e) from e
     key = neural.source_key(bake, kind, camera, config)
     if os.path.isfile(out) and neural.stored_source_key(out) == key:
         model = neural.SceneModel.load(out)
@@ -226,17 +241,7 @@ def _fit(bake, kind, camera, config, out, checkpoint=None, json_lines=False, can
     source = neural.fit_source(bake, kind, camera)
     if source.n_texels == 0:
         raise InputError(f"'{bake.object_name}' has no {kind} texels: nothing to train")
-    if json_lines:
-        def report(d):
-            print(json.dumps(d), flush=True)
-        close = lambda: None  # noqa: E731
-    elif quiet:
-        report, close = None, lambda: None
-    else:
-        update, close = _progress(f"train {kind}")
-
-        def report(d):
-            update(d["fraction"])
+    report, close = _reporter(json_lines, f"train {kind}", quiet)
     cancelled = (lambda: os.path.exists(cancel_file)) if cancel_file else None
     checkpoint = checkpoint or out + ".checkpoint"
     try:
@@ -298,7 +303,7 @@ def cmd_pretrain(a) -> int:
     try:
         from . import datasets, train
     except ImportError as e:
-        raise InputError(f"training needs torch and safetensors ({e.name} is missing): in Blender, Install Missing Modules in the NBF preferences; from a shell, make setup") from e
+        raise _torch_missing(e) from e
     if a.n not in (16, 32, 64, 128):
         raise InputError(f"--n {a.n}: maps must be 16, 32, 64 or 128 texels a side")
     rng = np.random.default_rng(a.seed)
@@ -307,15 +312,7 @@ def cmd_pretrain(a) -> int:
                         transport=datasets.transport(vis, datasets.random_unit(rng, a.maps, upper=True)),
                         brdf=datasets.random_ggx(a.n, a.maps, rng))
     config = train.TrainConfig(n=a.n, mode=a.mode, steps=a.steps, batch=a.batch, lr=a.lr, seed=a.seed)
-    if a.json:
-        def report(d):
-            print(json.dumps(d), flush=True)
-        close = lambda: None  # noqa: E731
-    else:
-        update, close = _progress(f"pretrain {a.mode}")
-
-        def report(d):
-            update(d["fraction"])
+    report, close = _reporter(a.json, f"pretrain {a.mode}")
     try:
         model, state = train.train(pools, config, a.out, progress=report)
     except train.TrainingDiverged as e:
@@ -333,20 +330,11 @@ def cmd_pretrain_rotation(a) -> int:
     try:
         from . import train_rotation
     except ImportError as e:
-        raise InputError(f"training needs torch and safetensors ({e.name} is missing): in Blender, Install Missing "
-                         "Modules in the NBF preferences; from a shell, make setup") from e
+        raise _torch_missing(e) from e
     if a.steps < 1 or a.skies_per_rotation < 1:
         raise InputError(f"--steps {a.steps}, --skies-per-rotation {a.skies_per_rotation}: train at least one "
                          "step on at least one sky")
-    if a.json:
-        def report(d):
-            print(json.dumps(d), flush=True)
-        close = lambda: None  # noqa: E731
-    else:
-        update, close = _progress("pretrain rotation")
-
-        def report(d):
-            update(d["fraction"])
+    report, close = _reporter(a.json, "pretrain rotation")
     try:
         names = [x for x in envmap.TRAINING_HDRIS if x != a.validate_on]
         validation = train_rotation.Skies(names=[a.validate_on]) if a.validate_on != "none" else None
@@ -370,20 +358,11 @@ def cmd_pretrain_transport(a) -> int:
         from . import neural, transport_base
         import torch  # noqa: F401
     except ImportError as e:
-        raise InputError(f"training needs torch and safetensors ({e.name} is missing): in Blender, Install Missing "
-                         "Modules in the NBF preferences; from a shell, make setup") from e
+        raise _torch_missing(e) from e
     if a.rows < 256 or a.epochs < 1:
         raise InputError(f"--rows {a.rows}, --epochs {a.epochs}: train at least one epoch on at least 256 rows")
     config = neural.FitConfig(epochs=a.epochs, max_rows=a.rows, seed=a.seed, base=False)
-    if a.json:
-        def report(d):
-            print(json.dumps(d), flush=True)
-        close = lambda: None  # noqa: E731
-    else:
-        update, close = _progress(f"pretrain transport ({a.kind})")
-
-        def report(d):
-            update(d["fraction"])
+    report, close = _reporter(a.json, f"pretrain transport ({a.kind})")
     checkpoint = a.out + ".checkpoint"
     t0 = time.perf_counter()
     try:
