@@ -77,8 +77,9 @@ class FitConfig:
     decay_epochs: int = 20
     decay: float = 0.95
     max_rows: int = 16384
-    # start from the shipped transport base (transport_base.py) where one fits this configuration;
-    # False starts at PCA with Phi = 0
+    # try the shipped transport base (transport_base.py) where one fits this configuration, and
+    # start from it where it lowers the start's loss by transport_base.MIN_START_DROP or more;
+    # False, like a base that does not, starts at PCA with Phi = 0
     base: bool = True
     seed: int = 0
     checkpoint_every: int = 10
@@ -850,11 +851,11 @@ def _start_from_base(config, kind, hidden, n, basis, zscale, z, linears, phi, rs
             lin.bias.copy_(torch.from_numpy(b))
         phi.copy_(torch.from_numpy(phi0 / np.float32(rscale)))
         num = den = 0.0
-        for a in range(0, len(zt), 4096):
-            c = forward(zt[a:a + 4096])
+        for a in range(0, len(zt), 1024):  # 64 MB of rows at a time at 128^2 directions
+            c = forward(zt[a:a + 1024])
             if ct is not None:
-                c = c.scatter(1, ct[a:a + 4096], 0.0)
-            num += float(torch.sum(c.double() * rt[a:a + 4096].double()))
+                c = c.scatter(1, ct[a:a + 1024], 0.0)
+            num += float(torch.sum(c.double() * rt[a:a + 1024].double()))
             den += float(torch.sum(c.double() ** 2))
         gain = max(num / den, 0.0) if den > 0 else 0.0
         phi.mul_(gain)

@@ -7,7 +7,10 @@ horizons above each surface, and for the glossy base GGX slices over roughness 0
 views in the upper hemisphere. No HDRI enters a transport base (the light side's base is R,
 `rotation_base.safetensors`).
 
-    .venv/bin/python -m nbf_addon pretrain-transport --kind diffuse --out nbf_addon/data/transport_base_diffuse.safetensors
+    .venv/bin/python -m nbf_addon pretrain-transport --kind diffuse --json --out out/train/transport_base_diffuse.safetensors
+
+(then copied into nbf_addon/data/; the shipped files' commands, times and hashes are in
+docs/neural-status.md).
 
 How a scene starts from it (`neural.fit`, `start_from_base`): the scene keeps its own PCA basis
 U (the latent is the scene's projection, as without a base). The base's MLP h0 reads its own
