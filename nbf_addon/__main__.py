@@ -363,6 +363,8 @@ def cmd_pretrain_transport(a) -> int:
         raise InputError(f"--rows {a.rows}, --epochs {a.epochs}: train at least one epoch on at least 256 rows")
     config = neural.FitConfig(epochs=a.epochs, max_rows=a.rows, seed=a.seed, base=False)
     report, close = _reporter(a.json, f"pretrain transport ({a.kind})")
+    a.out = a.out or os.path.join("out", "train", f"transport_base_{a.kind}.safetensors")
+    _output_folder(os.path.dirname(a.out) or ".")
     checkpoint = a.out + ".checkpoint"
     t0 = time.perf_counter()
     try:
@@ -371,10 +373,16 @@ def cmd_pretrain_transport(a) -> int:
         raise InputError(str(e)) from e
     finally:
         close()
-    model.save(a.out, half=True)  # float16 but for the basis: the two shipped bases take 10 MB, not 14
+    try:
+        model.save(a.out, half=True)  # float16 but for the basis and zscale: the two bases take 10 MB, not 14
+        half = True
+    except InputError:  # a short run's small weights would be lost in float16
+        model.save(a.out)
+        half = False
     if os.path.exists(checkpoint):
         os.unlink(checkpoint)
-    print(json.dumps({"done": True, "out": a.out, "kind": a.kind, "model_hash": model.rounded_to_half().hash,
+    print(json.dumps({"done": True, "out": a.out, "kind": a.kind, "float16": half,
+                      "model_hash": model.rounded_to_half().hash if half else model.hash,
                       "trained_hash": model.hash,
                       "seconds": round(time.perf_counter() - t0, 1), "fit_seconds": model.info["fit_seconds"],
                       "pca_relative_residual": model.info["pca_relative_residual"],
@@ -446,7 +454,8 @@ def parser() -> argparse.ArgumentParser:
     e.add_argument("--out", default="out/bench-core", help="output folder (make bench writes out/bench)")
     e.set_defaults(run=cmd_bench)
 
-    f = sub.add_parser("train", help="fit the scene model to a bake (the per-scene fine-tune of the shipped transport base); resumes")
+    f = sub.add_parser("train", help="fit the scene model to a bake (the per-scene fine-tune; it tries the shipped "
+                                      "transport base first); resumes")
     f.add_argument("bake", help="a .nbfbake.npz file")
     f.add_argument("--kind", choices=("diffuse", "glossy"), default="diffuse")
     f.add_argument("--camera", type=float, nargs=3, metavar=("X", "Y", "Z"), help="glossy: the camera position")
@@ -455,7 +464,8 @@ def parser() -> argparse.ArgumentParser:
     f.add_argument("--glossy-core", type=int, default=neural_glossy_core(),
                    help="glossy: directions of each texel's lobe kept exactly (0: none)")
     f.add_argument("--no-base", action="store_true",
-                   help="start at the scene's PCA with Phi = 0, not from the shipped transport base")
+                   help="do not try the shipped transport base: start at the scene's PCA with Phi = 0 (what "
+                        "the fit also does where the base lowers its start by less than 1%%)")
     f.add_argument("--json", action="store_true", help="progress as JSON lines on stdout")
     f.add_argument("--cancel-file", help="stop (keeping a checkpoint) as soon as this file exists")
     f.add_argument("--checkpoint", help="checkpoint path (default: OUT.checkpoint); resumed when present")
@@ -490,14 +500,14 @@ def parser() -> argparse.ArgumentParser:
     r.add_argument("--out", default="out/train/rotation.safetensors", help="the model file")
     r.set_defaults(run=cmd_pretrain_rotation)
 
-    b = sub.add_parser("pretrain-transport", help="train the transport base that train fine-tunes, on procedural "
+    b = sub.add_parser("pretrain-transport", help="train the transport base that train tries first, on procedural "
                                                   "receivers; the shipped ones are nbf_addon/data/transport_base_*.safetensors")
     b.add_argument("--kind", choices=("diffuse", "glossy"), default="diffuse")
     b.add_argument("--rows", type=int, default=16384, help="procedural receivers (rows of 64^2 directions)")
     b.add_argument("--epochs", type=int, default=neural_epochs())
     b.add_argument("--seed", type=int, default=0)
     b.add_argument("--json", action="store_true", help="progress as JSON lines on stdout")
-    b.add_argument("--out", default="out/train/transport_base.safetensors", help="the base file (resumes from OUT.checkpoint)")
+    b.add_argument("--out", help="the base file, resumed from OUT.checkpoint (default out/train/transport_base_KIND.safetensors)")
     b.set_defaults(run=cmd_pretrain_transport)
 
     u = sub.add_parser("encode", help="write the latent texture of a bake under a scene model")

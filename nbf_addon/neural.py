@@ -150,19 +150,27 @@ class SceneModel:
 
     def rounded_to_half(self) -> "SceneModel":
         """A copy whose weights are the nearest float16 values (held as float32): what a file saved
-        with half=True loads as, with the same hash. The basis stays float32: the lobe core's masked
-        latents need its columns orthonormal to float32 precision (float16 makes I - A A^T indefinite)."""
+        with half=True loads as, with the same hash. The basis and zscale stay float32: the lobe
+        core's masked latents need the basis orthonormal to float32 precision (float16 makes
+        I - A A^T indefinite), and the MLP divides by zscale, whose smallest entries float16 loses."""
         def r(a):
-            return np.asarray(a, np.float16).astype(np.float32)
+            a = np.asarray(a, np.float32)
+            with np.errstate(over="ignore"):  # an overflow is refused below
+                h = a.astype(np.float16).astype(np.float32)
+            # weights far below the largest may round to 0, not the others, and none may overflow
+            if not np.all(np.isfinite(h)) or np.any((h == 0) & (np.abs(a) > 1e-4 * np.abs(a).max())):
+                raise InputError("these weights do not fit in float16 (too large, or small ones lost): save in float32")
+            return h
 
-        return SceneModel(self.direction_res, self.kind, np.asarray(self.basis, np.float32), r(self.zscale),
+        f32 = np.float32  # the basis and zscale (192 floats; the MLP divides by it) stay float32
+        return SceneModel(self.direction_res, self.kind, np.asarray(self.basis, f32), np.asarray(self.zscale, f32),
                           [(r(w), r(b)) for w, b in self.layers], r(self.phi), self.w0, self.source_hash,
                           dict(self.info), self.core)
 
     # -- file: safetensors (numpy), metadata strings
     def save(self, path: str, half: bool = False) -> None:
-        """float32, or with half=True float16 but for the basis (the model is rounded first, so the
-        file's hash is that of `rounded_to_half()`, and it loads as float32)."""
+        """float32, or with half=True float16 but for the basis and zscale (the model is rounded
+        first, so the file's hash is that of `rounded_to_half()`, and it loads as float32)."""
         from safetensors.numpy import save_file
 
         model = self.rounded_to_half() if half else self
@@ -170,7 +178,8 @@ class SceneModel:
         for i, (w, b) in enumerate(model.layers):
             tensors[f"layer{i}.weight"], tensors[f"layer{i}.bias"] = w, b
         dtype = np.float16 if half else np.float32
-        tensors = {k: np.ascontiguousarray(v, np.float32 if k == "basis" else dtype) for k, v in tensors.items()}
+        tensors = {k: np.ascontiguousarray(v, np.float32 if k in ("basis", "zscale") else dtype)
+                   for k, v in tensors.items()}
         meta = {"format": FORMAT, "direction_res": str(self.direction_res), "kind": self.kind,
                 "w0": repr(self.w0), "layers": str(len(self.layers)), "source_hash": self.source_hash,
                 "model_hash": model.hash, "info": json.dumps(self.info), "core": str(self.core)}
@@ -944,6 +953,9 @@ def source_key(bake, kind: str, camera=None, config: FitConfig | None = None) ->
     cfg = asdict(config or FitConfig())
     if kind == "diffuse":  # a glossy setting: diffuse models keep the keys they had before it
         cfg.pop("glossy_core")
+    # whether the fit tries the transport base: models trained before it existed keep their keys
+    # (on every scene measured the base is not used, and the fit is then the same either way)
+    cfg.pop("base", None)
     cam = None if camera is None else [round(float(c), 6) for c in camera]
     text = json.dumps([transport_key(bake, kind), kind, cam if kind == "glossy" else None, cfg], sort_keys=True)
     return hashlib.sha256(text.encode()).hexdigest()[:16]

@@ -1,5 +1,5 @@
 """The pretrained transport base: NEURAL's decoder trained on procedural receivers, which
-`neural.fit` fine-tunes on each scene's baked functions (the paper's per-scene fine-tuning).
+`neural.fit` tries as the start of each scene's fit (the paper fine-tunes its base per scene).
 
 A base is a `neural.SceneModel` fitted, exactly as a scene is, to procedural rows
 (`datasets.random_receivers`): normals uniform on the sphere, random caps, boxes and tilted
@@ -93,10 +93,11 @@ def load(kind: str):
 
 
 def resample(maps: np.ndarray, n_from: int, n_to: int, k: int = 4) -> np.ndarray:
-    """(n_from^2, c) octahedral maps -> (n_to^2, c): each target texel the mean of k x k sub-texel
-    samples of the nearest source texel (an area mean where n_to < n_from)."""
+    """(n_from^2, c) octahedral maps -> (n_to^2, c), a new array: each target texel the mean of
+    k x k sub-texel samples of the nearest source texel (the area mean where n_from is n_to times
+    1 to k, the grids nesting)."""
     if n_from == n_to:
-        return np.asarray(maps, np.float32)
+        return np.array(maps, np.float32)
     out = np.zeros((n_to * n_to, maps.shape[1]), np.float64)
     for d in sphere.sub_texel_directions(n_to, k):
         out += maps[sphere.direction_to_texel(d, n_from)]

@@ -38,7 +38,8 @@ def test_resample_is_the_area_mean_on_nested_grids_and_keeps_constants():
     blocks = fine.reshape(16, 2, 16, 2, 3).mean(axis=(1, 3)).reshape(256, 3)
     assert np.allclose(coarse, blocks, atol=1e-6)
     assert np.allclose(transport_base.resample(np.ones((256, 1)), 16, 40), 1.0)
-    assert transport_base.resample(fine, 32, 32) is not None and np.array_equal(transport_base.resample(fine, 32, 32), fine)
+    same = transport_base.resample(fine, 32, 32)
+    assert np.array_equal(same, fine) and same is not fine  # a copy: the cached base is never changed
 
 
 @pytest.fixture(scope="module")
@@ -89,19 +90,62 @@ def test_a_base_never_starts_a_fit_above_pca_and_one_that_barely_helps_is_not_us
     # other receivers (at 24^2 the base's maps are resampled), and rows the base knows nothing of
     for source in (transport_base.ProceduralRows("diffuse", 16, 1024, seed=5),
                    transport_base.ProceduralRows("diffuse", 24, 1024, seed=5), noise):
+        rows = source.transport()
         for drop in (0.0, transport_base.MIN_START_DROP):
             monkeypatch.setattr(transport_base, "MIN_START_DROP", drop)
-            b = neural.fit(source, "diffuse", neural.FitConfig(epochs=0, **SMALL)).info
+            started = neural.fit(source, "diffuse", neural.FitConfig(epochs=0, **SMALL))
+            b = started.info
             assert b["base"]["gain"] >= 0 and b["base"]["start_drop"] >= 0
+            # the model the fit starts from, decoded: never above PCA, and what the info says
+            actual = np.linalg.norm(rows - started.decode(started.latents(rows))) / np.linalg.norm(rows)
+            assert actual <= b["pca_relative_residual"] * (1 + 1e-4)
             if b["base"]["used"]:
-                assert b["base"]["start_relative_residual"] <= b["pca_relative_residual"] * (1 + 1e-6)
+                assert actual == pytest.approx(b["base"]["start_relative_residual"], rel=1e-3)
             else:
                 assert drop > 0 and b["base"]["start_drop"] < drop and "starts at PCA" in b["base"]["reason"]
+                assert actual == pytest.approx(b["pca_relative_residual"], rel=1e-4)
     # a base that is not used leaves the fit exactly as without one
     cfg = dict(epochs=2, **SMALL)
     tried = neural.fit(noise, "diffuse", neural.FitConfig(**cfg))
     assert not tried.info["base"]["used"]
     assert tried.hash == neural.fit(noise, "diffuse", neural.FitConfig(base=False, **cfg)).hash
+
+
+def test_a_glossy_base_with_a_lobe_core_starts_its_own_rows_where_it_ended(monkeypatch):
+    src = transport_base.ProceduralRows("glossy", 16, 768, seed=0)
+    cfg = dict(batch=128, glossy_hidden=64, features=16, glossy_core=8)
+    base = neural.fit(src, "glossy", neural.FitConfig(epochs=10, base=False, **cfg))
+    base.info["latent_rms"] = transport_base.latent_rms(src, base)
+    monkeypatch.setattr(transport_base, "load", lambda kind: base)
+    b = neural.fit(src, "glossy", neural.FitConfig(epochs=0, **cfg)).info["base"]
+    core = src.core(0, src.n_texels, 8)[0]
+    resid = src.rows - base.decode(base.latents(src.rows, core))
+    np.put_along_axis(resid, core, 0.0, axis=1)  # the cores are exact: off the loss
+    masked = src.rows.copy()
+    np.put_along_axis(masked, core, 0.0, axis=1)
+    ended = np.linalg.norm(resid) / np.linalg.norm(src.rows)
+    assert b["used"] and 0.8 < b["gain"] < 1.5
+    assert ended * 0.99 < b["start_relative_residual"] <= ended * (1 + 1e-3)
+
+
+def test_a_model_too_large_for_float16_is_refused(tiny_base, tmp_path):
+    import dataclasses
+
+    _, base = tiny_base
+    big = dataclasses.replace(base, phi=base.phi * np.float32(1e5) / np.abs(base.phi).max())  # 1e5 > 65504
+    with pytest.raises(neural.InputError, match="float16"):
+        big.save(str(tmp_path / "big.safetensors"), half=True)
+    assert not os.path.exists(tmp_path / "big.safetensors")
+
+
+def test_models_trained_before_the_base_keep_their_keys(monkeypatch):
+    # their stored config has no "base"; loaded back it is FitConfig's default, and the key must
+    # not change with it (or every existing model would be refused and trained again)
+    monkeypatch.setattr(neural, "transport_key", lambda bake, kind: "the same transport")
+    for kind in ("diffuse", "glossy"):
+        keys = {neural.source_key(None, kind, (0, -6, 4), neural.FitConfig(base=flag)) for flag in (True, False)}
+        assert len(keys) == 1
+        assert keys != {neural.source_key(None, kind, (0, -6, 4), neural.FitConfig(epochs=7))}
 
 
 def test_a_base_of_another_shape_is_not_used_and_the_reason_is_kept(tiny_base, monkeypatch):
@@ -149,8 +193,8 @@ def test_a_half_precision_file_loads_as_its_rounded_model(tiny_base, tmp_path):
     from safetensors.numpy import load_file
 
     stored = load_file(half)
-    assert stored["basis"].dtype == np.float32  # the masked latents need it orthonormal to float32
-    assert all(v.dtype == np.float16 for k, v in stored.items() if k != "basis")
+    assert stored["basis"].dtype == stored["zscale"].dtype == np.float32
+    assert all(v.dtype == np.float16 for k, v in stored.items() if k not in ("basis", "zscale"))
     assert os.path.getsize(half) < os.path.getsize(full) - base.phi.nbytes // 2
     assert np.abs(back.phi - base.phi).max() <= 1e-3 * np.abs(base.phi).max()
     assert neural.SceneModel.load(full).hash == base.hash
