@@ -26,8 +26,10 @@ network does. --sun-cores adds a column neural_sun<k> for each k (chosen with --
 
     .venv/bin/python benchmarks/neural_eval.py --lights training --scenes default sphere --sun-cores 0 4 8 16 32 64 --out F.json
 
-The fit starts from the shipped transport base (nbf_addon/transport_base.py) unless --no-base, which
-starts it at PCA with Phi = 0; each fit's start and end residual are printed and kept under "fits".
+The fit tries the shipped transport base first (nbf_addon/transport_base.py) and starts from it
+where it lowers the start's loss by 1% or more, else at PCA with Phi = 0; --no-base skips the
+trial. What each fit did with the base, and its start and end residuals, are printed and kept
+under "fits".
 """
 import argparse
 import copy
