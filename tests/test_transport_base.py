@@ -121,8 +121,6 @@ def test_a_glossy_base_with_a_lobe_core_starts_its_own_rows_where_it_ended(monke
     core = src.core(0, src.n_texels, 8)[0]
     resid = src.rows - base.decode(base.latents(src.rows, core))
     np.put_along_axis(resid, core, 0.0, axis=1)  # the cores are exact: off the loss
-    masked = src.rows.copy()
-    np.put_along_axis(masked, core, 0.0, axis=1)
     ended = np.linalg.norm(resid) / np.linalg.norm(src.rows)
     assert b["used"] and 0.8 < b["gain"] < 1.5
     assert ended * 0.99 < b["start_relative_residual"] <= ended * (1 + 1e-3)
