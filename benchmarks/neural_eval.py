@@ -86,7 +86,7 @@ def main():
     ap.add_argument("--sun-cores", type=int, nargs="+", default=[0],
                     help="diffuse scenes: also NEURAL with these sun cores (columns neural_sun<k>)")
     ap.add_argument("--no-base", action="store_true",
-                    help="fit from PCA with Phi = 0, not from the shipped transport base (FitConfig.base = False)")
+                    help="do not try the shipped transport base: fit from PCA with Phi = 0 (FitConfig.base = False)")
     ap.add_argument("--out", default="out/bench/neural.json")
     a = ap.parse_args()
     names = envmap.EVALUATION_HDRIS if a.lights == "evaluation" else envmap.TRAINING_HDRIS

@@ -362,9 +362,9 @@ def cmd_pretrain_transport(a) -> int:
     if a.rows < 256 or a.epochs < 1:
         raise InputError(f"--rows {a.rows}, --epochs {a.epochs}: train at least one epoch on at least 256 rows")
     config = neural.FitConfig(epochs=a.epochs, max_rows=a.rows, seed=a.seed, base=False)
-    report, close = _reporter(a.json, f"pretrain transport ({a.kind})")
     a.out = a.out or os.path.join("out", "train", f"transport_base_{a.kind}.safetensors")
     _output_folder(os.path.dirname(a.out) or ".")
+    report, close = _reporter(a.json, f"pretrain transport ({a.kind})")
     checkpoint = a.out + ".checkpoint"
     t0 = time.perf_counter()
     try:

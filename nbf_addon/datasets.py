@@ -36,9 +36,7 @@ def _blocked(dirs: np.ndarray, rng) -> np.ndarray:
         if rng.random() < 0.5:
             blocked |= dirs @ c > np.cos(np.radians(rng.uniform(3, 45)))
         else:  # a box in the tangent frame of c
-            t = np.cross(c, [0.0, 0.0, 1.0] if abs(c[2]) < 0.9 else [1.0, 0.0, 0.0])
-            t /= np.linalg.norm(t)
-            b = np.cross(c, t)
+            t, b, _ = frame_of(c).T
             fwd = dirs @ c
             with np.errstate(divide="ignore", invalid="ignore"):
                 x, y = (dirs @ t) / fwd, (dirs @ b) / fwd
@@ -56,12 +54,16 @@ def random_visibility(n: int, count: int, rng) -> np.ndarray:
     return out
 
 
-def random_frame(rng) -> np.ndarray:
-    """(3, 3) orthonormal columns (t, b, n), n uniform on the sphere."""
-    nrm = random_unit(rng, 1)[0]
+def frame_of(nrm: np.ndarray) -> np.ndarray:
+    """(3, 3) orthonormal columns (t, b, n) around the unit vector n."""
     t = np.cross(nrm, [0.0, 0.0, 1.0] if abs(nrm[2]) < 0.9 else [1.0, 0.0, 0.0])
     t /= np.linalg.norm(t)
     return np.stack([t, np.cross(nrm, t), nrm], axis=1)
+
+
+def random_frame(rng) -> np.ndarray:
+    """(3, 3) orthonormal columns (t, b, n), n uniform on the sphere."""
+    return frame_of(random_unit(rng, 1)[0])
 
 
 def random_receivers(n: int, count: int, rng, glossy: bool = False) -> tuple:

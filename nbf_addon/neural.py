@@ -848,7 +848,10 @@ def _start_from_base(config, kind, hidden, n, basis, zscale, z, linears, phi, rs
 
     from . import transport_base
 
-    base = transport_base.load(kind)
+    try:
+        base = transport_base.load(kind)
+    except InputError as e:  # a damaged install: train without the base, and say why
+        return {"used": False, "reason": str(e)}
     reason = transport_base.compatible(base, kind, hidden, config.layers, config.features, config.w0)
     if reason:
         return {"used": False, "reason": reason}

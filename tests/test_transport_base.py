@@ -196,3 +196,15 @@ def test_a_half_precision_file_loads_as_its_rounded_model(tiny_base, tmp_path):
     assert os.path.getsize(half) < os.path.getsize(full) - base.phi.nbytes // 2
     assert np.abs(back.phi - base.phi).max() <= 1e-3 * np.abs(base.phi).max()
     assert neural.SceneModel.load(full).hash == base.hash
+
+
+def test_a_damaged_base_file_does_not_stop_training(tiny_base, monkeypatch):
+    src, _ = tiny_base
+
+    def damaged(kind):
+        raise neural.InputError("transport_base_diffuse.safetensors is corrupted (its weights do not match its hash)")
+
+    monkeypatch.setattr(transport_base, "load", damaged)
+    info = neural.fit(src, "diffuse", neural.FitConfig(epochs=1, **SMALL)).info
+    assert not info["base"]["used"] and "corrupted" in info["base"]["reason"]
+    assert info["relative_residual"] is not None
