@@ -30,15 +30,17 @@ Inference is numpy (the UI process never imports torch): f is tabulated once, so
 a lookup of each centre's candidate neighbours (about 30% of the 1536^2 pairs, a third of them
 within the cutoff), the decode with P
 folded into the decoder (or, for NEURAL's relight, its projection: `RotatedLight.project`) and
-the sun's splat.
+the sun's splat, which runs on a helper thread beside R's lookup.
 """
 from __future__ import annotations
 
+import concurrent.futures
 import functools
 import hashlib
 import json
 import math
 import os
+import threading
 
 import numpy as np
 
@@ -209,6 +211,7 @@ class RotationModel:
         self.mixing = np.asarray(mixing, np.float64)
         self.info = dict(info or {})
         self._table = None
+        self._local = threading.local()  # kernel_product's buffers
         self._mixing32 = None
         self._decoded = {}
 
@@ -235,21 +238,33 @@ class RotationModel:
         out = product_kernel(np.cos(a * spacing())) * (1.0 + self.g(a.ravel()).reshape(a.shape))
         return np.where(a < CUTOFF, out, 0.0)
 
-    def _lookup(self, x: np.ndarray) -> np.ndarray:
+    def _lookup(self, x: np.ndarray, index: np.ndarray | None = None, out: np.ndarray | None = None) -> np.ndarray:
         """f at cosines t given as table coordinates x = per (t - low) + 1/2 (`table_grid`), from a
         table of f over the cosine of the angle: 65537 samples from the cutoff to 1, each cosine
         taking the nearest (within 1.5e-4 of f's peak of 1), 0 beyond the cutoff. No arccos per
-        pair. Overwrites x."""
-        low, per = table_grid()
+        pair. `index` (int32) and `out` (float32, x itself allowed), buffers of x's shape."""
         if self._table is None:
+            low, _ = table_grid()
             grid = np.linspace(low, 1.0, TABLE_SIZE)
             table = self.f(np.arccos(np.clip(grid, -1.0, 1.0)) / spacing())
             table[0] = 0.0  # at the cutoff, and every pair beyond it (clipped to this entry)
             self._table = table.astype(np.float32)
-        # clipped in place, the cast rounds to the nearest entry (take's own clip mode is slower)
-        np.maximum(x, np.float32(0.0), out=x)
-        np.minimum(x, np.float32(TABLE_SIZE - 1), out=x)
-        return np.take(self._table, x.astype(np.int32), mode="wrap")
+        # the cast truncates toward 0, so x >= 0 takes its nearest entry and x in (-1, 0) entry 0;
+        # take's clip mode sends the pairs beyond the cutoff (x < 0) to entry 0 and cosines
+        # rounded past 1 to the last: two passes fewer than clipping x first
+        if index is None:
+            index = np.empty(x.shape, np.int32)
+        np.copyto(index, x, casting="unsafe")
+        return np.take(self._table, index, mode="clip", out=out)
+
+    def _buffers(self, size: int) -> tuple:
+        """Two flat buffers (float32, int32) of at least `size` entries for kernel_product, kept a
+        thread (the live pass and the settled pass may rotate at once): fresh arrays of a few MB
+        cost their page faults at every rotation, about 0.4 ms."""
+        held = getattr(self._local, "buffers", None)
+        if held is None or len(held[0]) < size:
+            held = self._local.buffers = (np.empty(size, np.float32), np.empty(size, np.int32))
+        return held
 
     def kernel_matrix(self, matrix) -> np.ndarray:
         """F(Q), (CENTRES, CENTRES), every pair from f's table (`_lookup`)."""
@@ -279,9 +294,14 @@ class RotationModel:
         counts = np.bincount(cell, minlength=res * res)
         ordered = cell[order]
         slot = np.arange(len(x)) - (np.cumsum(counts) - counts)[ordered]
-        grouped = np.ones((res * res, counts.max(), 4), np.float32)  # empty slots give outputs nobody reads
-        grouped[ordered, slot, :3] = x[order]  # the 4th coordinate 1 adds the table's offset
-        out = np.matmul(self._lookup(np.matmul(grouped, candidates)), blocks)
+        # an empty slot, (0, 0, 0, 1), meets every candidate beyond the cutoff: its outputs are 0
+        grouped = np.zeros((res * res, counts.max(), 4), np.float32)
+        grouped[:, :, 3] = 1.0  # the 4th coordinate 1 adds the table's offset
+        grouped[ordered, slot, :3] = x[order]
+        shape = grouped.shape[:2] + candidates.shape[2:]
+        floats, ints = self._buffers(math.prod(shape))
+        pairs = np.matmul(grouped, candidates, out=floats[:math.prod(shape)].reshape(shape))
+        out = np.matmul(self._lookup(pairs, ints[:pairs.size].reshape(shape), out=pairs), blocks)
         fz = np.empty((len(x), blocks.shape[2]), np.float32)
         fz[order] = out[ordered, slot]
         return fz
@@ -341,6 +361,13 @@ class RotationModel:
 
 
 @functools.lru_cache(maxsize=1)
+def _helper() -> concurrent.futures.ThreadPoolExecutor:
+    """The one thread that splats the sun while R runs (`LightCode.rotated`), started at the first
+    rotation."""
+    return concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="nbf-sun")
+
+
+@functools.lru_cache(maxsize=1)
 def base_model() -> RotationModel:
     """The shipped, pretrained R (nbf_addon/data/rotation_base.safetensors)."""
     return RotationModel.load(BASE_PATH)
@@ -394,6 +421,7 @@ class LightCode:
         self.sun_dirs = np.concatenate(dirs).astype(np.float64)
         energy = np.concatenate(energy)
         self.sun_energy = energy / sphere.texel_solid_angle(n)  # radiance over one texel
+        self._sun_rows = np.ascontiguousarray(self.sun_energy.T)  # a colour's weights contiguous for bincount
 
     def light(self, rotation_matrix) -> np.ndarray:
         """The (n^2, 3) octahedral map under the rotation, float32, the caller's own."""
@@ -404,14 +432,19 @@ class LightCode:
         for: np.asarray gives the map, and `RotatedLight.project` its projection on a basis
         without decoding the sky (NEURAL's relight needs only that)."""
         r = sphere.nearest_rotation(rotation_matrix)
+        # the sun's splat runs beside R's kernel product, which releases the GIL in its take and
+        # its products: on two cores the splat then costs the rotation almost nothing
+        pending = _helper().submit(self._sun_map, r) if len(self.sun_dirs) else None
         fz = self.model.kernel_product(matrix_from_6d(rotation_6d(r)), self._blocks)
-        sun = np.zeros((self.n * self.n, 3), np.float32)
-        if len(self.sun_dirs):
-            # texel d receives the map's light at q = R d: the sun at map direction q lands at R^T q
-            target = sphere.direction_to_texel(self.sun_dirs @ r, self.n)
-            for c in range(3):
-                sun[:, c] = np.bincount(target, weights=self.sun_energy[:, c], minlength=self.n * self.n)
+        sun = np.zeros((self.n * self.n, 3), np.float32) if pending is None else pending.result()
         return RotatedLight(self, fz, sun)
+
+    def _sun_map(self, r: np.ndarray) -> np.ndarray:
+        """The sun's sub-pixels splatted under the rotation r, (n^2, 3) float32: texel d receives
+        the map's light at q = R d, so the sun at map direction q lands at R^T q."""
+        target = sphere.direction_to_texel(self.sun_dirs @ r, self.n)
+        return np.stack([np.bincount(target, weights=w, minlength=self.n * self.n) for w in self._sun_rows],
+                        axis=1).astype(np.float32)
 
     def projected_mixing(self, basis_t: np.ndarray) -> np.ndarray:
         """basis_t (k, n^2) times K P, (k, CENTRES) float32 (a product of a few tens of ms at 64^2;

@@ -125,6 +125,22 @@ def test_light_code_matches_the_exact_resample_and_keeps_the_sun():
         assert np.linalg.norm(e_code - e_exact) < 0.005 * np.linalg.norm(e_exact)  # 0.02% and 0.02% measured (1536 centres)
 
 
+def test_rotations_in_two_threads_at_once_give_what_one_at_a_time_gives():
+    """The live pass and the settled pass may rotate one light code at once: R's buffers are kept
+    a thread, and the sun's splat runs on a helper thread beside R."""
+    import concurrent.futures
+
+    code = lightcode.LightCode(datasets._small_equirect("city"), 16)
+    rotations = [datasets.random_rotation(np.random.default_rng(s)) for s in range(8)]
+    alone = [(code.rotated(r).fz.copy(), code.rotated(r).sun.copy()) for r in rotations]
+    with concurrent.futures.ThreadPoolExecutor(2) as pool:
+        for _ in range(5):
+            both = list(pool.map(lambda r: code.rotated(r), rotations))
+            for light, (fz, sun) in zip(both, alone):
+                np.testing.assert_array_equal(light.fz, fz)
+                np.testing.assert_array_equal(light.sun, sun)
+
+
 def test_a_rotated_light_projects_as_its_map_does():
     code = lightcode.LightCode(datasets._small_equirect("city"), 32)
     light = code.rotated(datasets.random_rotation(np.random.default_rng(12)))
