@@ -17,6 +17,12 @@ from .bake import BakeResult
 from .errors import InputError
 
 
+# GlossyReferenceShader.rows evaluates GGX only at a chunk's live directions (above some texel's
+# horizon) where they are at most this share of all: putting them in place among zeros costs about
+# as much as the GGX passes it saves on a few more
+LIVE_SHARE = 0.7
+
+
 def roughness_floor(n: int) -> float:
     """The lowest roughness an n x n direction map resolves: alpha = roughness^2 of about one texel's
     angular width, so the lobe spans a few texels. Below it a lobe falls between texel centres and
@@ -24,9 +30,11 @@ def roughness_floor(n: int) -> float:
     return float(np.sqrt(np.sqrt(sphere.texel_solid_angle(n))))
 
 
-def ggx_slice_cos(dirs, normals, views, roughness, horizon: bool = True, out=None, cosines: bool = False):
+def ggx_slice_cos(dirs, normals, views, roughness, horizon: bool = True, out=None, cosines: bool = False,
+                  unit_dirs=None):
     """rho(w, wo) max(0, n.w) for every direction w (D,3) and texel (normals, views (m,3); roughness (m,)),
-    (m, D) float32, written into `out` when given; with `cosines`, (that, n.w (m, D)).
+    (m, D) float32, written into `out` when given; with `cosines`, (that, n.w (m, D)). `unit_dirs`,
+    the caller's `_unit64(dirs)` when it has them (a shader's chunks share one).
 
     The half vector is never formed: (n.h)^2 = (n.w + n.wo)^2 / |w + wo|^2 with |w + wo|^2 =
     2 (1 + w.wo) for unit vectors, so the cosines come from matrix products and the rest is
@@ -37,7 +45,7 @@ def ggx_slice_cos(dirs, normals, views, roughness, horizon: bool = True, out=Non
     f32 = np.float32
     # unit length in float64 (float32 texel directions are off by up to 6e-8, which 1 + w.wo
     # would amplify where light and view both graze)
-    dirs64, views64 = _unit64(dirs), _unit64(views)
+    dirs64, views64 = (_unit64(dirs) if unit_dirs is None else unit_dirs), _unit64(views)
     dirs, normals, views = dirs64.astype(f32), np.asarray(normals, f32), views64.astype(f32)
     a2 = np.maximum(np.asarray(roughness, f32), f32(1e-3)) ** 4  # alpha^2, alpha = roughness^2
     cos_o = np.einsum("mc,mc->m", normals, views)
@@ -107,6 +115,7 @@ class GlossyReferenceShader:
         self.facing = np.einsum("mc,mc->m", np.asarray(bake.normal[self.active], np.float32),
                                 self.views.astype(np.float32)) > 0
         self.dirs = sphere.texel_directions(self.n)
+        self._dirs64 = _unit64(self.dirs)  # as ggx_slice_cos forms them, once for every chunk
         self.chunk = chunk
         # for a fixed camera the product V rho cos is a matrix: held when it fits, so a relight is one
         # product. Built at the first shade(): a one-pass user (an encode toward a new view) streams
@@ -118,7 +127,9 @@ class GlossyReferenceShader:
     def rows(self, start: int = 0, stop: int | None = None, core: int = 0) -> np.ndarray:
         """V rho cos of the active texels start..stop, (stop - start, N^2) float32, `chunk` texels at
         a time, so each elementwise pass stays in the core's cache (64 texels: 15% faster than 256
-        at 32^2 directions; threads gain nothing on this 2-core machine).
+        at 32^2 directions; threads gain nothing on this 2-core machine). A chunk whose texels'
+        horizons leave out enough directions (`LIVE_SHARE`: a plane's chunks keep a hemisphere)
+        evaluates GGX at the others only; the rows are the same, bit for bit.
 
         core: also work out these texels' lobe cores of that size (`core()`) from the same GGX
         values, before the visibility multiplies them, instead of evaluating GGX again."""
@@ -134,19 +145,36 @@ class GlossyReferenceShader:
             lobe = np.empty(candidates.shape, np.float32)  # rho cos at the candidates, 0 below the horizon
             slot = np.full(stop - start, -1, np.intp)
             slot[pending - start] = np.arange(len(pending))
+        d = self.n ** 2
+        # GGX only where the light can reach a texel of the chunk: beyond every texel's horizon V
+        # is 0 (the bake traces above it), so those entries are 0 and are not evaluated
+        live_sets = self._live(start, stop)
+        spread = None  # the flat positions of the last live set's entries in a chunk's rows
         for a in range(start, stop, self.chunk):
             b = min(stop, a + self.chunk)
             block, facing = out[a - start:b - start], self.facing[a:b]
             seen = slice(a, b) if facing.all() else np.nonzero(facing)[0] + a
             idx = self.active[seen]
-            rows, cos_i = ggx_slice_cos(self.dirs, self.bake.normal[idx], self.views[seen], self.roughness[idx],
-                                        horizon=False, out=block if facing.all() else None, cosines=True)
-            if len(pending):
+            normals = self.bake.normal[idx]
+            live = np.nonzero(live_sets[(a - start) // self.chunk])[0]
+            target = block if facing.all() else np.empty((len(idx), d), np.float32)
+            if len(live) > LIVE_SHARE * d:  # too few to skip: putting them in place would cost more
+                rows = ggx_slice_cos(self.dirs, normals, self.views[seen], self.roughness[idx], horizon=True,
+                                     out=target, unit_dirs=self._dirs64)
+            else:  # the live directions, then put in place among zeros
+                packed = ggx_slice_cos(self.dirs[live], normals, self.views[seen], self.roughness[idx],
+                                       horizon=True, unit_dirs=self._dirs64[live])
+                if spread is None or spread[0] != len(idx) or not np.array_equal(spread[1], live):
+                    spread = (len(idx), live, (np.arange(len(idx))[:, None] * d + live).ravel())
+                target.fill(0.0)
+                target.reshape(-1)[spread[2]] = packed.reshape(-1)
+                rows = target
+            if len(pending):  # rho cos at the candidates, 0 below the horizon, before V multiplies
                 at = slot[np.arange(a, b)[facing] - start]
                 mine = at >= 0
                 if mine.any():
                     flat = candidates[at[mine]] + (np.nonzero(mine)[0] * self.n ** 2)[:, None]
-                    lobe[at[mine]] = np.where(cos_i.reshape(-1).take(flat) > 0, rows.reshape(-1).take(flat), 0.0)
+                    lobe[at[mine]] = rows.reshape(-1).take(flat)
             rows *= np.unpackbits(self.bake.visibility_bits[idx], axis=1, count=self.n * self.n)  # 0 below n.w = 0
             if not facing.all():
                 block[:] = 0.0
@@ -154,6 +182,29 @@ class GlossyReferenceShader:
         if len(pending):
             self._store_core(pending, *self._pick(pending, candidates, lobe, size))
         return out
+
+    def _live(self, start: int, stop: int) -> np.ndarray:
+        """(chunks, N^2) bool, for each `chunk` of the active texels start..stop: the directions
+        above the horizon of at least one of its texels, from a cone around their mean normal that
+        holds them all (a few directions just below every horizon may be kept; they evaluate to
+        0); every direction where a chunk's normals spread over a hemisphere."""
+        n = np.asarray(self.bake.normal[self.active[start:stop]], np.float64)
+        chunks = -(-len(n) // self.chunk)
+        pad = np.concatenate([n, np.repeat(n[-1:], chunks * self.chunk - len(n), axis=0)]).reshape(chunks, self.chunk, 3)
+        # texels seen from behind have no row: their normals count for nothing (a chunk with none
+        # seen gets every direction, and no GGX is evaluated for it)
+        seen = np.concatenate([self.facing[start:stop], np.zeros(chunks * self.chunk - len(n), bool)])
+        seen = seen.reshape(chunks, self.chunk)
+        pad = np.where(seen[:, :, None], pad, 0.0)
+        mean = pad.sum(axis=1)
+        norm = np.maximum(np.linalg.norm(mean, axis=1), 1e-300)
+        mean /= norm[:, None]
+        lowest = np.where(seen, np.einsum("ckx,cx->ck", pad, mean), 1.0).min(axis=1)  # the widest seen normal's cos
+        # a direction more than 90 degrees plus that angle from the mean is below every horizon
+        bound = -np.sqrt(np.maximum(0.0, 1.0 - lowest * lowest)) - 1e-4
+        live = (mean @ self._dirs64.T) > bound[:, None]
+        live[(lowest <= 0.0) | (norm < 1e-6)] = True
+        return live
 
     def core(self, start: int = 0, stop: int | None = None, size: int = 32) -> tuple:
         """The lobe core of the active texels start..stop: the `size` directions where rho cos is
@@ -282,6 +333,20 @@ class GlossyTransport:
         if self.glossy.matrix is not None:
             return self.glossy.matrix[start:stop].astype(dtype, copy=False)
         return self.glossy.rows(start, stop, core).astype(dtype, copy=False)
+
+    def _live(self, normals) -> np.ndarray:
+        """The directions (ascending texel indices) above the horizon of at least one of these
+        texels, from a cone around their mean normal that holds them all (a few directions just
+        below every horizon may be kept; they evaluate to 0); every direction where the normals
+        spread over a hemisphere."""
+        n = np.asarray(normals, np.float64)
+        mean = n.sum(axis=0)
+        norm = float(np.linalg.norm(mean))
+        lowest = float(np.min(n @ mean)) / norm if norm > 1e-6 else -1.0  # the widest normal's cos from the mean
+        if lowest <= 0.0:
+            return np.arange(len(self._dirs64))
+        # a direction more than 90 degrees plus that angle from the mean is below every horizon
+        return np.nonzero(self._dirs64 @ (mean / norm) > -np.sqrt(max(0.0, 1.0 - lowest * lowest)) - 1e-4)[0]
 
     def core(self, start: int = 0, stop: int | None = None, size: int = 32) -> tuple:
         """GlossyReferenceShader.core of these texels."""

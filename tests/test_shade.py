@@ -146,3 +146,34 @@ def test_ggx_slice_equals_the_textbook_formula_to_float32_precision():
     with np.errstate(all="raise"):
         at = ggx_slice_cos(d, up, np.zeros((1, 3)), np.array([0.5]))
     assert np.all(at == 0)
+
+
+@pytest.mark.parametrize("scene", ["default", "sphere"])
+def test_glossy_rows_over_the_live_directions_equal_ggx_everywhere(scene):
+    """GlossyReferenceShader.rows evaluates GGX only above some texel's horizon in each chunk: the
+    rows equal GGX over every direction times V, on the plane (every chunk one hemisphere) and on
+    the sphere (chunks of spread normals, some seen from behind), with the lobe cores the same."""
+    from nbf_addon import glossy
+
+    receivers, occluders = scenes.default_scene() if scene == "default" else scenes.sphere_scene()
+    s = receivers[0].rasterize(24)
+    m = len(s.texel_index)
+    bake = BakeJob(s, scenes.all_triangles(receivers + occluders), np.zeros((m, 3), np.float32), 16,
+                   glossy_tint=np.full((m, 3), 0.9, np.float32), roughness=np.full(m, 0.3, np.float32)).run()
+    camera = (0.5, -6.0, 4.0)
+    g = glossy.GlossyReferenceShader(bake, camera, chunk=8)
+    live = g._live(0, len(g.active)).sum(axis=1)
+    assert np.any(live <= glossy.LIVE_SHARE * 256)  # the path under test is taken
+    if scene == "default":
+        assert np.all(live < 0.6 * 256)  # one normal: a hemisphere and the margin
+    else:
+        assert np.any(live > glossy.LIVE_SHARE * 256) and 0.2 < g.facing.mean() < 0.8
+    want = glossy.ggx_slice_cos(g.dirs, bake.normal[g.active], g.views, g.roughness[g.active])
+    want *= np.unpackbits(bake.visibility_bits[g.active], axis=1, count=256)
+    rows = g.rows(core=8)
+    np.testing.assert_array_equal(rows, want)  # the same float32 operations on each entry
+    # the cores worked out from those rows equal the cores worked out from GGX at the candidates
+    core, values = g.core(size=8)
+    again = glossy.GlossyReferenceShader(bake, camera).core(size=8)
+    np.testing.assert_array_equal(core, again[0])
+    np.testing.assert_allclose(values, again[1], rtol=1e-5, atol=1e-6 * values.max())
