@@ -90,6 +90,14 @@ def _ggx_cos(cos_i, cos_o, half, a2, out=None) -> np.ndarray:
         return np.divide(scale[:, None], lam, out=lam if out is None else out)
 
 
+def _along_rows(a: np.ndarray, index: np.ndarray) -> np.ndarray:
+    """np.take_along_axis(a, index, axis=1) for a 2-D `a`, as one flat take (several times faster
+    over 65536 rows: take_along_axis broadcasts an index array a dimension)."""
+    a = np.ascontiguousarray(a)
+    flat = index + (np.arange(len(a)) * a.shape[1])[:, None]
+    return a.reshape(-1).take(flat, mode="clip")
+
+
 def _unit64(v) -> np.ndarray:
     v = np.asarray(v, np.float64)  # a zero vector (a camera at the texel) stays zero: seen from behind
     return v / np.maximum(np.sqrt(np.einsum("mc,mc->m", v, v)), 1e-300)[:, None]
@@ -258,16 +266,15 @@ class GlossyReferenceShader:
         """The `size` candidates of largest rho cos, ascending, and V rho cos there."""
         if size < candidates.shape[1]:
             top = np.argpartition(-rho, size - 1, axis=1)[:, :size]
-            core = np.take_along_axis(candidates, top, axis=1).astype(np.intp)
-            values = np.take_along_axis(rho, top, axis=1)
+            core, values = _along_rows(candidates, top).astype(np.intp), _along_rows(rho, top)
         else:
             core, values = candidates.astype(np.intp), rho
         # ascending directions: texels with the same set then have the same row (masked_latents and
         # the shader's core terms share work between them), and a relight's gathers run forward
         order = np.argsort(core, axis=1)
-        core, values = np.take_along_axis(core, order, axis=1), np.take_along_axis(values, order, axis=1)
+        core, values = _along_rows(core, order), _along_rows(values, order)
         bits = self.bake.visibility_bits[self.active[at]]  # np.packbits order: direction j is bit 7 - j % 8 of byte j // 8
-        values *= (np.take_along_axis(bits, core >> 3, axis=1) >> (7 - (core & 7)).astype(np.uint8)) & 1
+        values *= (_along_rows(bits, core >> 3) >> (7 - (core & 7)).astype(np.uint8)) & 1
         return core, values.astype(np.float32)
 
     def _core_of(self, at: np.ndarray, size: int) -> tuple:
