@@ -17,7 +17,9 @@ seeded rotations), never on the evaluation HDRIs:
 
 --network-rotation adds the "rotate the encoded map" path: NEURAL lit by the light latent rotated
 with the shipped rotation network R (lightcode.LightCode), column neural_r, beside neural (the
-rotated map, resampled exactly and then encoded).
+rotated map, resampled exactly and then encoded), and neural_encoded: the rotated map encoded
+directly into R's light latent (lightcode.encoded_rotated), so that neural_r - neural_encoded is
+what R itself adds and neural_encoded - neural what that latent cannot hold.
 
 On diffuse scenes, column neural is NEURAL with its default sun core (neural.SUN_CORE: the light's
 brightest directions integrated exactly from the visibility bits), neural_sun0 the network alone,
@@ -98,6 +100,11 @@ def main():
                                            a.direction_res) for name in names}
         network_lights = {(env, k): codes[env].light(r)
                           for env, k, r in bench.evaluation_rotations(a.rotations, seed, names)}
+        # the rotated map encoded directly into the same light latent: what R alone adds is
+        # neural_r - neural_encoded; neural_encoded - neural is what the latent cannot hold
+        encoded_lights = {(env, k): lightcode.encoded_rotated(
+            envmap.sanitize(envmap.read_exr(envmap.bundled_hdri(env))).radiance, a.direction_res, r)
+            for env, k, r in bench.evaluation_rotations(a.rotations, seed, names)}
     config = neural.FitConfig(epochs=a.epochs, features=a.features, glossy_core=a.core, base=not a.no_base)
     if a.hidden is not None:
         config.hidden = config.glossy_hidden = a.hidden
@@ -125,6 +132,7 @@ def main():
                 row.update(fit_s=round(fit_s, 1), neural=relative_rmse(scatter(shader.shade(light)), ref))
                 if network_lights:
                     row["neural_r"] = relative_rmse(scatter(shader.shade(network_lights[(env, k)])), ref)
+                    row["neural_encoded"] = relative_rmse(scatter(shader.shade(encoded_lights[(env, k)])), ref)
                 for size, s in suns.items():
                     row[f"neural_sun{size}"] = relative_rmse(s.shade(light), ref)
             for rank, pca in pcas.items():

@@ -452,6 +452,20 @@ class LightCode:
         return np.ascontiguousarray(basis_t.astype(np.float64) @ self.model.decoded_mixing(self.n), np.float32)
 
 
+def encoded_rotated(equirect, n: int, rotation_matrix) -> np.ndarray:
+    """The light R's output is measured against: the rotated map encoded directly into the same
+    light latent (its sky resampled under the rotation and fitted with `encode`, then decoded; its
+    sun splatted exactly, as LightCode.rotated splats it), (n^2, 3) float32. R's own error is the
+    difference between this and LightCode(equirect, n).light(rotation_matrix); what the latent
+    cannot hold (its sky's blur) is in both."""
+    sky, sun = split(equirect)
+    fit = max(n, FIT_RES)
+    oct_sky = envmap.equirect_to_octahedral(sky, fit, rotation_matrix).astype(np.float64)
+    scale = np.maximum(oct_sky.mean(axis=0), 1e-30)
+    decoded = decoder_matrix(n).astype(np.float64) @ (encode(oct_sky / scale, fit) * scale)
+    return (decoded + envmap.equirect_to_octahedral(sun, n, rotation_matrix)).astype(np.float32)
+
+
 class RotatedLight:
     """LightCode.rotated's result. The sky is K P (F(Q) z), with K P one matrix (the decoder and R's
     mixing layer), plus the sun's splat; `project(basis_t)` is basis_t @ that map, computed as

@@ -141,6 +141,26 @@ def test_rotations_in_two_threads_at_once_give_what_one_at_a_time_gives():
                 np.testing.assert_array_equal(light.sun, sun)
 
 
+def test_the_rotated_map_encoded_directly_is_what_r_is_measured_against():
+    """lightcode.encoded_rotated: the rotated sky fitted into R's light latent without R, plus the
+    exact sun. The shipped R at no rotation gives nearly the same light; at a rotation both are
+    near the exact map, and the sun is the exact resample's."""
+    img = datasets._small_equirect("city")
+    n = 32
+    same = lightcode.encoded_rotated(img, n, np.eye(3))
+    assert same.dtype == np.float32 and same.shape == (n * n, 3)
+    code = lightcode.LightCode(img, n)
+    assert np.linalg.norm(code.light(np.eye(3)) - same) < 0.002 * np.linalg.norm(same)  # 0.014% measured
+    r = datasets.random_rotation(np.random.default_rng(12))
+    exact = envmap.equirect_to_octahedral(img, n, r)
+    direct = lightcode.encoded_rotated(img, n, r)
+    sun = envmap.equirect_to_octahedral(lightcode.split(img)[1], n, r)
+    sky = direct - sun  # what the latent holds of the rotated sky, against the sky resampled exactly
+    assert np.linalg.norm(sky - (exact - sun)) < 0.06 * np.linalg.norm(exact - sun)  # 3.0% measured: the blur
+    assert np.linalg.norm(code.light(r) - direct) < 0.02 * np.linalg.norm(direct)  # 0.39% measured: R's own
+    np.testing.assert_allclose(direct.sum(axis=0), exact.sum(axis=0), rtol=1e-4)  # the sun's energy and the sky's
+
+
 def test_a_rotated_light_projects_as_its_map_does():
     code = lightcode.LightCode(datasets._small_equirect("city"), 32)
     light = code.rotated(datasets.random_rotation(np.random.default_rng(12)))
