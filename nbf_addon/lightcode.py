@@ -163,6 +163,7 @@ def angles(matrix) -> np.ndarray:
 
 
 TABLE_SIZE = 65537
+PAIRS_A_BATCH = 1 << 16  # kernel_product's pairs looked up at a time: 256 KB of cosines, 256 KB of indices
 
 
 def table_grid() -> tuple[float, float]:
@@ -298,10 +299,16 @@ class RotationModel:
         grouped = np.zeros((res * res, counts.max(), 4), np.float32)
         grouped[:, :, 3] = 1.0  # the 4th coordinate 1 adds the table's offset
         grouped[ordered, slot, :3] = x[order]
-        shape = grouped.shape[:2] + candidates.shape[2:]
-        floats, ints = self._buffers(math.prod(shape))
-        pairs = np.matmul(grouped, candidates, out=floats[:math.prod(shape)].reshape(shape))
-        out = np.matmul(self._lookup(pairs, ints[:pairs.size].reshape(shape), out=pairs), blocks)
+        # a few cells at a time, so that a batch's pairs (in buffers reused across batches) stay in
+        # cache with the table while they are looked up and summed
+        step = max(1, PAIRS_A_BATCH // (grouped.shape[1] * candidates.shape[2]))
+        out = np.empty((len(grouped), grouped.shape[1], blocks.shape[2]), np.float32)
+        for a in range(0, len(grouped), step):
+            b = min(len(grouped), a + step)
+            shape = (b - a, grouped.shape[1], candidates.shape[2])
+            floats, ints = self._buffers(math.prod(shape))
+            pairs = np.matmul(grouped[a:b], candidates[a:b], out=floats[:math.prod(shape)].reshape(shape))
+            np.matmul(self._lookup(pairs, ints[:pairs.size].reshape(shape), out=pairs), blocks[a:b], out=out[a:b])
         fz = np.empty((len(x), blocks.shape[2]), np.float32)
         fz[order] = out[ordered, slot]
         return fz
