@@ -1,0 +1,146 @@
+"""This checkout's light rotation or glossy rows against another checkout's, interleaved in one
+process, so both are timed in the same machine state (this machine's memory-bound timings move
+by half between runs; see docs/benchmarks.md, *Run-to-run variation*).
+
+    .venv/bin/python benchmarks/interleaved.py --old DIR rotation
+    .venv/bin/python benchmarks/interleaved.py --old DIR rows [--scene default|sphere]
+    .venv/bin/python benchmarks/interleaved.py --old DIR camera [--scene default|sphere]
+
+DIR is a checkout of the older commit (`git worktree add DIR COMMIT`); its nbf_addon/lightcode.py
+or nbf_addon/glossy.py is loaded beside this checkout's, and the rest of the package is this
+checkout's. Each comparison first checks that both give the same result, bit for bit, then
+alternates them (the order flipped every round) and prints medians in ms:
+- rotation: NEURAL's "rotate the encoded map" light (`LightCode.rotated`) under *city* at 32^2 and
+  64^2 directions: rotations back to back; each after a NEURAL relight of 256^2 texels, which
+  flushes the caches as a rotation drag does; and the path, the rotation and that relight;
+- rows: the V rho cos rows and lobe cores toward a moved camera (`GlossyReferenceShader.rows`,
+  256^2 glossy texels at roughness 0.4, 32^2 directions);
+- camera: NEURAL's whole re-shade after a camera move, as `bench.view_change_bench` times it.
+"""
+import argparse
+import importlib.util
+import json
+import os
+import statistics
+import sys
+import time
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+
+import numpy as np  # noqa: E402
+
+
+def _old_module(old: str, name: str):
+    """The older checkout's nbf_addon/<name>.py, importing the rest of this checkout's package."""
+    path = os.path.join(old, "nbf_addon", f"{name}.py")
+    spec = importlib.util.spec_from_file_location(f"nbf_addon._old_{name}", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _alternate(fns: dict, rounds: int, repeat: int = 1) -> dict:
+    times = {k: [] for k in fns}
+    names = list(fns)
+    for i in range(rounds):
+        for k in (names if i % 2 else names[::-1]):
+            for _ in range(repeat):
+                t0 = time.perf_counter()
+                fns[k]()
+                times[k].append((time.perf_counter() - t0) * 1e3)
+    return {k: round(statistics.median(v), 2) for k, v in times.items()}
+
+
+def rotation(old: str) -> dict:
+    from nbf_addon import bench, envmap, lightcode, neural, sphere
+
+    before = _old_module(old, "lightcode")
+    equirect = envmap.sanitize(envmap.read_exr(envmap.bundled_hdri("city"))).radiance
+    rot = sphere.euler_xyz_matrix((0.4, -0.3, 1.2))
+    out = {}
+    for n in (32, 64):
+        _, result = bench.bake_once(256, n, threads=2)
+        nn = neural.NeuralShader(result, neural.fit(result, config=neural.FitConfig(epochs=1, max_rows=4096)))
+        codes = {"old": before.LightCode(equirect, n, before.RotationModel.load(lightcode.BASE_PATH)),
+                 "new": lightcode.LightCode(equirect, n)}
+        a, b = (codes[k].rotated(rot) for k in ("old", "new"))
+        if not (np.array_equal(a.fz, b.fz) and np.array_equal(a.sun, b.sun)):
+            raise SystemExit("the two checkouts rotate the light differently")
+
+        def after_relight(code):
+            nn.shade(code.rotated(rot))  # flushes the caches, as a drag's relight does
+            t0 = time.perf_counter()
+            code.rotated(rot)
+            return (time.perf_counter() - t0) * 1e3
+
+        cold = {k: [] for k in codes}
+        for i in range(30):
+            for k in (("old", "new") if i % 2 else ("new", "old")):
+                cold[k].append(after_relight(codes[k]))
+        out[n] = {"back_to_back_ms": _alternate({k: (lambda c=c: c.rotated(rot)) for k, c in codes.items()}, 30, 10),
+                  "after_a_relight_ms": {k: round(statistics.median(v), 2) for k, v in cold.items()},
+                  "rotation_and_relight_ms": _alternate({k: (lambda c=c: nn.shade(c.rotated(rot)))
+                                                         for k, c in codes.items()}, 30)}
+    return out
+
+
+def _glossy_bake(scene: str):
+    from nbf_addon import bench
+    from nbf_addon.bake import BakeJob
+
+    samples, tris = bench.default_scene_samples(256, scene)
+    m = len(samples.texel_index)
+    return BakeJob(samples, tris, np.zeros((m, 3), np.float32), 32, glossy_tint=np.ones((m, 3), np.float32),
+                   roughness=np.full(m, 0.4, np.float32)).run()
+
+
+def rows(old: str, scene: str) -> dict:
+    from nbf_addon import glossy
+
+    modules = {"old": _old_module(old, "glossy"), "new": glossy}
+    bake = _glossy_bake(scene)
+    got = [modules[k].GlossyReferenceShader(bake, (0.5, -6.0, 4.0)) for k in ("old", "new")]
+    if not (np.array_equal(got[0].rows(core=32), got[1].rows(core=32))
+            and all(np.array_equal(x, y) for x, y in zip(got[0].core(size=32), got[1].core(size=32)))):
+        raise SystemExit("the two checkouts give different rows or cores")
+    cams = iter([(0.5 + 0.001 * i, -6.0, 4.0) for i in range(10000)])
+    return _alternate({k: (lambda m=m: m.GlossyReferenceShader(bake, next(cams)).rows(core=32))
+                       for k, m in modules.items()}, 12)
+
+
+def camera(old: str, scene: str) -> dict:
+    from nbf_addon import bench, glossy, neural
+
+    modules = {"old": _old_module(old, "glossy"), "new": glossy}
+    bake = _glossy_bake(scene)
+    light = bench.evaluation_lights(32, 1)[0][2]
+    model = neural.fit(glossy.GlossyTransport(glossy.GlossyReferenceShader(bake, (0.5, -6.0, 4.0))), "glossy",
+                       neural.FitConfig(epochs=1, max_rows=4096))
+
+    def reshade(module, cam):
+        source = module.GlossyTransport(module.GlossyReferenceShader(bake, cam), cache=False)
+        return neural.NeuralShader(source, model).shade(light)
+
+    if not np.array_equal(reshade(modules["old"], (0.6, -6.0, 4.0)), reshade(modules["new"], (0.6, -6.0, 4.0))):
+        raise SystemExit("the two checkouts shade differently")
+    cams = iter([(0.5 + 0.001 * i, -6.0, 4.0) for i in range(10000)])
+    return _alternate({k: (lambda m=m: reshade(m, next(cams))) for k, m in modules.items()}, 8)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--old", required=True, help="a checkout of the older commit")
+    ap.add_argument("what", choices=("rotation", "rows", "camera"))
+    ap.add_argument("--scene", choices=("default", "sphere"), default="default")
+    a = ap.parse_args()
+    import torch
+
+    torch.set_num_threads(os.cpu_count() or 1)
+    result = rotation(a.old) if a.what == "rotation" else (rows if a.what == "rows" else camera)(a.old, a.scene)
+    print(json.dumps({"what": a.what, "scene": a.scene, "old": a.old, "ms": result}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
