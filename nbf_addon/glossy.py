@@ -341,20 +341,6 @@ class GlossyTransport:
             return self.glossy.matrix[start:stop].astype(dtype, copy=False)
         return self.glossy.rows(start, stop, core).astype(dtype, copy=False)
 
-    def _live(self, normals) -> np.ndarray:
-        """The directions (ascending texel indices) above the horizon of at least one of these
-        texels, from a cone around their mean normal that holds them all (a few directions just
-        below every horizon may be kept; they evaluate to 0); every direction where the normals
-        spread over a hemisphere."""
-        n = np.asarray(normals, np.float64)
-        mean = n.sum(axis=0)
-        norm = float(np.linalg.norm(mean))
-        lowest = float(np.min(n @ mean)) / norm if norm > 1e-6 else -1.0  # the widest normal's cos from the mean
-        if lowest <= 0.0:
-            return np.arange(len(self._dirs64))
-        # a direction more than 90 degrees plus that angle from the mean is below every horizon
-        return np.nonzero(self._dirs64 @ (mean / norm) > -np.sqrt(max(0.0, 1.0 - lowest * lowest)) - 1e-4)[0]
-
     def core(self, start: int = 0, stop: int | None = None, size: int = 32) -> tuple:
         """GlossyReferenceShader.core of these texels."""
         return self.glossy.core(start, self.n_texels if stop is None else stop, size)
