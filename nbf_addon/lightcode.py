@@ -374,6 +374,14 @@ def _helper() -> concurrent.futures.ThreadPoolExecutor:
     return concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="nbf-sun")
 
 
+def stop_helper() -> None:
+    """Shut the sun-splat thread down, if it was started (the extension's unregister does); the
+    next rotation starts another."""
+    if _helper.cache_info().currsize:
+        _helper().shutdown(wait=True)
+        _helper.cache_clear()
+
+
 @functools.lru_cache(maxsize=1)
 def base_model() -> RotationModel:
     """The shipped, pretrained R (nbf_addon/data/rotation_base.safetensors)."""

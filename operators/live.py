@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import functools
 import os
+import sys
 import threading
 import time
 
@@ -354,3 +355,7 @@ def unregister_handlers():
         bpy.app.timers.unregister(settled)
     _PENDING.clear()
     _BUILDS.clear()  # a running build still fills the caches; no timer applies it
+    # R's sun-splat thread, if a rotation started it (the module is not imported otherwise)
+    lightcode = sys.modules.get(__package__.rpartition(".")[0] + ".nbf_addon.lightcode")
+    if lightcode is not None:
+        lightcode.stop_helper()

@@ -141,6 +141,25 @@ def test_rotations_in_two_threads_at_once_give_what_one_at_a_time_gives():
                 np.testing.assert_array_equal(light.sun, sun)
 
 
+def test_the_sun_splat_thread_stops_and_a_later_rotation_starts_another():
+    import threading
+
+    code = lightcode.LightCode(datasets._small_equirect("city"), 16)
+    r = datasets.random_rotation(np.random.default_rng(13))
+    first = code.rotated(r)
+
+    def helpers():
+        return [t for t in threading.enumerate() if t.name.startswith("nbf-sun") and t.is_alive()]
+
+    assert helpers()
+    lightcode.stop_helper()
+    assert not helpers()
+    lightcode.stop_helper()  # twice is harmless
+    again = code.rotated(r)
+    np.testing.assert_array_equal(again.sun, first.sun)
+    np.testing.assert_array_equal(again.fz, first.fz)
+
+
 def test_the_rotated_map_encoded_directly_is_what_r_is_measured_against():
     """lightcode.encoded_rotated: the rotated sky fitted into R's light latent without R, plus the
     exact sun. The shipped R at no rotation gives nearly the same light; at a rotation both are

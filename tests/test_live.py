@@ -140,6 +140,17 @@ def test_the_rotation_network_path_reshades_and_stays_near_the_exact_light(blend
     live.forget(sc)
     assert bpy.ops.nbf.shade() == {'FINISHED'}
     assert np.allclose(pixels(bpy, "NBF_Plane"), reference, rtol=1e-6, atol=1e-7)
+    # R's rotations started the extension's sun-splat thread; unregistering stops it
+    ext = conftest.extension_module()
+    splat = ext.nbf_addon.lightcode._helper
+    assert splat.cache_info().currsize == 1
+    thread_names = [t.name for t in splat()._threads]
+    ext.unregister()
+    assert splat.cache_info().currsize == 0
+    import threading
+
+    assert not [t for t in threading.enumerate() if t.name in thread_names and t.is_alive()]
+    ext.register()
 
 
 def test_the_rotation_network_path_in_the_viewport_gives_what_shade_gives(blender, viewport):
