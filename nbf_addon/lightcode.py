@@ -449,9 +449,17 @@ class LightCode:
         r = sphere.nearest_rotation(rotation_matrix)
         # the sun's splat runs beside R's kernel product, which releases the GIL in its take and
         # its products: on two cores the splat then costs the rotation almost nothing
-        pending = _helper().submit(self._sun_map, r) if len(self.sun_dirs) else None
+        pending = None
+        if len(self.sun_dirs):
+            try:
+                pending = _helper().submit(self._sun_map, r)
+            except RuntimeError:  # the helper was stopped meanwhile (the extension unregistering)
+                pass
         fz = self.model.kernel_product(matrix_from_6d(rotation_6d(r)), self._blocks)
-        sun = np.zeros((self.n * self.n, 3), np.float32) if pending is None else pending.result()
+        if pending is not None:
+            sun = pending.result()
+        else:
+            sun = self._sun_map(r) if len(self.sun_dirs) else np.zeros((self.n * self.n, 3), np.float32)
         return RotatedLight(self, fz, sun)
 
     def _sun_map(self, r: np.ndarray) -> np.ndarray:

@@ -142,22 +142,23 @@ def test_rotations_in_two_threads_at_once_give_what_one_at_a_time_gives():
 
 
 def test_the_sun_splat_thread_stops_and_a_later_rotation_starts_another():
-    import threading
-
     code = lightcode.LightCode(datasets._small_equirect("city"), 16)
     r = datasets.random_rotation(np.random.default_rng(13))
     first = code.rotated(r)
-
-    def helpers():
-        return [t for t in threading.enumerate() if t.name.startswith("nbf-sun") and t.is_alive()]
-
-    assert helpers()
+    threads = list(lightcode._helper()._threads)  # the objects: the extension's copy names its thread alike
+    assert threads and all(t.is_alive() for t in threads)
     lightcode.stop_helper()
-    assert not helpers()
+    assert not any(t.is_alive() for t in threads) and lightcode._helper.cache_info().currsize == 0
     lightcode.stop_helper()  # twice is harmless
     again = code.rotated(r)
     np.testing.assert_array_equal(again.sun, first.sun)
     np.testing.assert_array_equal(again.fz, first.fz)
+    # a rotation that meets a helper stopped under it (another thread unregistering) splats itself
+    stopped = lightcode._helper()
+    stopped.shutdown(wait=True)
+    late = code.rotated(r)
+    np.testing.assert_array_equal(late.sun, first.sun)
+    lightcode.stop_helper()
 
 
 def test_the_rotated_map_encoded_directly_is_what_r_is_measured_against():

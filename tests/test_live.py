@@ -144,12 +144,10 @@ def test_the_rotation_network_path_reshades_and_stays_near_the_exact_light(blend
     ext = conftest.extension_module()
     splat = ext.nbf_addon.lightcode._helper
     assert splat.cache_info().currsize == 1
-    thread_names = [t.name for t in splat()._threads]
+    threads = list(splat()._threads)  # the objects: a test module's own copy names its thread alike
+    assert threads and all(t.is_alive() for t in threads)
     ext.unregister()
-    assert splat.cache_info().currsize == 0
-    import threading
-
-    assert not [t for t in threading.enumerate() if t.name in thread_names and t.is_alive()]
+    assert splat.cache_info().currsize == 0 and not any(t.is_alive() for t in threads)
     ext.register()
 
 
