@@ -448,7 +448,8 @@ class LightCode:
         without decoding the sky (NEURAL's relight needs only that)."""
         r = sphere.nearest_rotation(rotation_matrix)
         # the sun's splat runs beside R's kernel product, which releases the GIL in its take and
-        # its products: on two cores the splat then costs the rotation almost nothing
+        # its products: on two cores most of the splat is hidden (0.3-0.5 ms of it on city's 20964
+        # sub-pixels at 32^2, against splatting after R)
         pending = None
         if len(self.sun_dirs):
             try:
