@@ -260,8 +260,9 @@ class RotationModel:
 
     def _buffers(self, size: int) -> tuple:
         """Two flat buffers (float32, int32) of at least `size` entries for kernel_product, kept a
-        thread (the live pass and the settled pass may rotate at once): fresh arrays of a few MB
-        cost their page faults at every rotation, about 0.4 ms."""
+        thread (the live pass and the settled pass may rotate at once) and reused by every batch of
+        every rotation, so none allocates (before the batches, fresh arrays of 2.7 MB cost their
+        page faults at every rotation, about 0.4 ms)."""
         held = getattr(self._local, "buffers", None)
         if held is None or len(held[0]) < size:
             held = self._local.buffers = (np.empty(size, np.float32), np.empty(size, np.int32))
@@ -306,9 +307,10 @@ class RotationModel:
         for a in range(0, len(grouped), step):
             b = min(len(grouped), a + step)
             shape = (b - a, grouped.shape[1], candidates.shape[2])
-            floats, ints = self._buffers(math.prod(shape))
-            pairs = np.matmul(grouped[a:b], candidates[a:b], out=floats[:math.prod(shape)].reshape(shape))
-            np.matmul(self._lookup(pairs, ints[:pairs.size].reshape(shape), out=pairs), blocks[a:b], out=out[a:b])
+            size = math.prod(shape)
+            floats, ints = self._buffers(size)
+            pairs = np.matmul(grouped[a:b], candidates[a:b], out=floats[:size].reshape(shape))
+            np.matmul(self._lookup(pairs, ints[:size].reshape(shape), out=pairs), blocks[a:b], out=out[a:b])
         fz = np.empty((len(x), blocks.shape[2]), np.float32)
         fz[order] = out[ordered, slot]
         return fz
