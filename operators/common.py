@@ -198,8 +198,12 @@ def write_result_image(obj, texture: np.ndarray, pack: bool = True):
         image = None
     if image is None:
         image = bpy.data.images.new(name, s, s, alpha=True, float_buffer=True)
-    image.colorspace_settings.name = 'Linear Rec.709' if 'Linear Rec.709' in _colorspaces() else image.colorspace_settings.name
-    image.alpha_mode = 'STRAIGHT'
+    # set only where they differ: assigning either, even its own value, frees the image's buffer,
+    # and the next foreach_set reloads it (2-6 ms a live step at 256^2, benchmarks/live_step.py)
+    if image.colorspace_settings.name != 'Linear Rec.709' and 'Linear Rec.709' in _colorspaces():
+        image.colorspace_settings.name = 'Linear Rec.709'
+    if image.alpha_mode != 'STRAIGHT':
+        image.alpha_mode = 'STRAIGHT'
     image.pixels.foreach_set(np.ascontiguousarray(texture, dtype=np.float32).ravel())
     image.update()
     if pack:

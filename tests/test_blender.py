@@ -77,6 +77,15 @@ def test_result_is_wired_into_the_material_and_albedo_survives_a_rebake(blender)
     assert nodes["Material Output"].is_active_output and not out.is_active_output
     assert bpy.ops.nbf.shade() == {'FINISHED'}
     assert out.is_active_output and not nodes["Material Output"].is_active_output
+    # the result is linear with straight alpha; settings changed by hand are put back at the next
+    # shade, which writes the same pixels either way
+    image = bpy.data.images["NBF_Plane"]
+    assert (image.colorspace_settings.name, image.alpha_mode) == ('Linear Rec.709', 'STRAIGHT')
+    before = np.array(image.pixels[:])
+    image.colorspace_settings.name, image.alpha_mode = 'sRGB', 'PREMUL'
+    assert bpy.ops.nbf.shade() == {'FINISHED'}
+    assert (image.colorspace_settings.name, image.alpha_mode) == ('Linear Rec.709', 'STRAIGHT')
+    np.testing.assert_array_equal(np.array(image.pixels[:]), before)
 
 
 def test_albedo_from_slots_and_image_texture(blender):
