@@ -5,6 +5,7 @@ by half between runs; see docs/benchmarks.md, *Run-to-run variation*).
     .venv/bin/python benchmarks/interleaved.py --old DIR rotation
     .venv/bin/python benchmarks/interleaved.py --old DIR rows [--scene default|sphere]
     .venv/bin/python benchmarks/interleaved.py --old DIR camera [--scene default|sphere]
+    .venv/bin/python benchmarks/interleaved.py --old DIR relight
 
 DIR is a checkout of the older commit (`git worktree add DIR COMMIT`); its nbf_addon/lightcode.py
 or nbf_addon/glossy.py is loaded beside this checkout's, and the rest of the package is this
@@ -15,7 +16,16 @@ alternates them (the order flipped every round) and prints medians in ms:
   flushes the caches as a rotation drag does; and the path, the rotation and that relight;
 - rows: the V rho cos rows and lobe cores toward a moved camera (`GlossyReferenceShader.rows`,
   256^2 glossy texels at roughness 0.4, 32^2 directions);
-- camera: NEURAL's whole re-shade after a camera move, as `bench.view_change_bench` times it.
+- camera: NEURAL's whole re-shade after a camera move, as `bench.view_change_bench` times it;
+- relight: the dense relights (`linalg.DenseRows`, the older checkout's nbf_addon/linalg.py beside
+  this one's) of NEURAL and PCA-192 at 256^2 texels and 32^2 directions under *city*: the product
+  alone, NEURAL's relight after the fast rotation, and the R path (R's rotation and the relight).
+  The two checkouts' textures are compared to within their own precisions (the relative RMS of
+  their difference is printed) instead of bit for bit. Each is run 10 times in a row before the
+  other's turn: after a relight through `tall_skinny`, OpenBLAS leaves a thread spinning for about
+  10 ms, which takes the core that DenseRows' helper thread would use, so alternating call by call
+  would time each DenseRows relight on one core. In the live pass nothing before a relight leaves
+  one spinning.
 """
 import argparse
 import importlib.util
@@ -128,16 +138,56 @@ def camera(old: str, scene: str) -> dict:
     return _alternate({k: (lambda m=m: reshade(m, next(cams))) for k, m in modules.items()}, 8)
 
 
+def relight(old: str) -> dict:
+    import copy
+
+    from nbf_addon import bases, bench, envmap, lightcode, neural, sphere
+
+    before = _old_module(old, "linalg")
+
+    class Before(before.DenseRows):
+        def project(self, basis_t, light):  # what the shaders did before DenseRows had one
+            return before.tall_skinny(basis_t, light)
+
+    equirect = envmap.sanitize(envmap.read_exr(envmap.bundled_hdri("city"))).radiance
+    rot = sphere.euler_xyz_matrix((0.4, -0.3, 1.2))
+    _, result = bench.bake_once(256, 32, threads=2)
+    nn = {"new": neural.NeuralShader(result, neural.fit(result, config=neural.FitConfig(epochs=1, max_rows=4096)))}
+    pca = {"new": bases.PCAShader(result, 192)}
+    for shaders in (nn, pca):
+        shaders["old"] = copy.copy(shaders["new"])
+        shaders["old"].dense = Before(shaders["new"].dense.full())  # the same terms in float32
+    fast = envmap.FastRotation(equirect, 32)
+    code = lightcode.LightCode(equirect, 32)
+    light, rotated = fast.light(rot), code.rotated(rot)
+    out, agree = {}, {}
+    for name, shaders in (("neural", nn), ("pca192", pca)):
+        a, b = (shaders[k].shade(light) for k in ("old", "new"))
+        agree[name] = float(np.sqrt(np.mean((a - b) ** 2) / np.mean(a ** 2)))
+        vector = np.random.default_rng(0).standard_normal((shaders["new"].dense.width, 3)).astype(np.float32)
+        out[f"{name}_product_ms"] = _alternate({k: (lambda s=s: s.dense.dot(vector)) for k, s in shaders.items()}, 8, 10)
+    out["neural_relight_ms"] = _alternate({k: (lambda s=s: s.shade(fast.light(rot))) for k, s in nn.items()}, 8, 10)
+    out["pca192_relight_ms"] = _alternate({k: (lambda s=s: s.shade(fast.light(rot))) for k, s in pca.items()}, 8, 10)
+    out["neural_r_path_ms"] = _alternate({k: (lambda s=s: s.shade(code.rotated(rot))) for k, s in nn.items()}, 8, 10)
+    a, b = (nn[k].shade(rotated) for k in ("old", "new"))
+    agree["neural_r"] = float(np.sqrt(np.mean((a - b) ** 2) / np.mean(a ** 2)))
+    out["relative_rms_difference"] = agree
+    return out
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--old", required=True, help="a checkout of the older commit")
-    ap.add_argument("what", choices=("rotation", "rows", "camera"))
+    ap.add_argument("what", choices=("rotation", "rows", "camera", "relight"))
     ap.add_argument("--scene", choices=("default", "sphere"), default="default")
     a = ap.parse_args()
     import torch
 
     torch.set_num_threads(os.cpu_count() or 1)
-    result = rotation(a.old) if a.what == "rotation" else (rows if a.what == "rows" else camera)(a.old, a.scene)
+    if a.what in ("rotation", "relight"):
+        result = (rotation if a.what == "rotation" else relight)(a.old)
+    else:
+        result = (rows if a.what == "rows" else camera)(a.old, a.scene)
     print(json.dumps({"what": a.what, "scene": a.scene, "old": a.old, "ms": result}))
     return 0
 

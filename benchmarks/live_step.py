@@ -1,11 +1,12 @@
 """One step of a rotation drag in a Blender session, everything included: the live pass's fast
 rotated light, the NEURAL relight, the texture and its copy into the Blender image.
 
-    .venv/bin/python benchmarks/live_step.py [--size 256] [--n 32] [--steps 30]
+    .venv/bin/python benchmarks/live_step.py [--size 256] [--n 32] [--steps 30] [--light-rotation NETWORK]
 
 The default scene's plane is baked and fitted (2 epochs: the relight's cost does not depend on
 the weights) with Bake Neural Basis, then `live.reshade` runs as the viewport's update callback
 does (interactive: the fast light), and once with the exact resample, as the settled pass does.
+`--light-rotation NETWORK` takes NEURAL's other light path, the light latent rotated by R.
 """
 import argparse
 import os
@@ -24,6 +25,7 @@ def main() -> int:
     ap.add_argument("--size", type=int, default=256)
     ap.add_argument("--n", type=int, default=32)
     ap.add_argument("--steps", type=int, default=30)
+    ap.add_argument("--light-rotation", choices=("RESAMPLE", "NETWORK"), default="RESAMPLE")
     args = ap.parse_args()
     import conftest  # registers the repository as the extension `nbf`, as the tests do
 
@@ -41,6 +43,7 @@ def main() -> int:
     scene.nbf.env_image = blender_scene.load_env("city")
     scene.nbf.texture_size, scene.nbf.direction_res, scene.nbf.train_epochs = args.size, args.n, 2
     scene.nbf.method = 'NEURAL'
+    scene.nbf.light_rotation = args.light_rotation
     assert bpy.ops.nbf.bake_neural_basis() == {'FINISHED'}
     live = ext.operators.live
 
@@ -55,7 +58,7 @@ def main() -> int:
 
     fast = timed(False, args.steps, 0.1)
     exact = timed(True, max(3, args.steps // 3), 0.2)
-    print(f"{args.size}^2 texels, {args.n}^2 directions, NEURAL: a live step (fast light, relight, texture, "
+    print(f"{args.size}^2 texels, {args.n}^2 directions, NEURAL ({args.light_rotation}): a live step (fast light, relight, texture, "
           f"image) {fast:.1f} ms median of {args.steps}; with the exact resample {exact:.0f} ms")
     return 0
 

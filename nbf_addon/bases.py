@@ -149,7 +149,7 @@ class SHShader(BasisShader):
 
     def shade(self, light):
         # both projections carry dOmega: Y is orthonormal over the sphere, not over texels
-        light_coeffs = linalg.tall_skinny(self.basis_t, self._check(light)) * np.float32(self.omega)  # (K, 3)
+        light_coeffs = self.dense.project(self.basis_t, self._check(light)) * np.float32(self.omega)  # (K, 3)
         return self.bake.albedo * self.dense.dot(light_coeffs)
 
 
@@ -199,7 +199,7 @@ class PCAShader(BasisShader):
         return (q @ u[:, ::-1])[:, :k]
 
     def shade(self, light):
-        return self.bake.albedo * self.dense.dot(linalg.tall_skinny(self.basis_t, self._check(light)))
+        return self.bake.albedo * self.dense.dot(self.dense.project(self.basis_t, self._check(light)))
 
 
 class HaarShader(BasisShader):

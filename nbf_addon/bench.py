@@ -315,7 +315,7 @@ def live_bench(size: int = 256, ns=(32, 64), env: str = "city") -> list[dict]:
             plain = copy.copy(nn)
             plain.sun_core = 0  # the network alone: what the sun core costs
             row["neural_no_sun_shade_ms"] = median_ms(lambda: plain.shade(light))
-            row["neural_cached_floats"] = int(nn.dense.values.shape[1])
+            row["neural_cached_floats"] = int(nn.dense.width)
         code = lightcode.LightCode(equirect, n)
         # as the live pass runs it: R's rotation, then NEURAL's relight projecting R's output
         # (RotatedLight.project) instead of a decoded map
@@ -454,7 +454,7 @@ def view_change_pieces(size: int = 256, n: int = 32, camera=(0.5, -6.0, 4.0)) ->
                ("mlp_ms", lambda: model.residual_features(held["z"])))}
     if model.core:  # the cores are the source's, already worked out
         shader = neural.NeuralShader(held["src"], model, held["z"])
-        omega, terms = np.float32(sphere.texel_solid_angle(n)), shader.coeffs
+        omega, terms = np.float32(sphere.texel_solid_angle(n)), shader.dense.take
         pieces["core_terms_ms"] = median_ms(lambda: shader._core_terms(held["src"], model.core, omega, terms),
                                             repeat=5, warmup=1)
     return pieces

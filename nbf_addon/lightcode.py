@@ -34,7 +34,6 @@ the sun's splat, which runs on a helper thread beside R's lookup.
 """
 from __future__ import annotations
 
-import concurrent.futures
 import functools
 import hashlib
 import json
@@ -370,21 +369,6 @@ class RotationModel:
 
 
 @functools.lru_cache(maxsize=1)
-def _helper() -> concurrent.futures.ThreadPoolExecutor:
-    """The one thread that splats the sun while R runs (`LightCode.rotated`), started at the first
-    rotation."""
-    return concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="nbf-sun")
-
-
-def stop_helper() -> None:
-    """Shut the sun-splat thread down, if it was started (the extension's unregister does); the
-    next rotation starts another."""
-    if _helper.cache_info().currsize:
-        _helper().shutdown(wait=True)
-        _helper.cache_clear()
-
-
-@functools.lru_cache(maxsize=1)
 def base_model() -> RotationModel:
     """The shipped, pretrained R (nbf_addon/data/rotation_base.safetensors)."""
     return RotationModel.load(BASE_PATH)
@@ -452,12 +436,7 @@ class LightCode:
         # the sun's splat runs beside R's kernel product, which releases the GIL in its take and
         # its products: on two cores most of the splat is hidden (0.3-0.5 ms of it on city's 20964
         # sub-pixels at 32^2, against splatting after R)
-        pending = None
-        if len(self.sun_dirs):
-            try:
-                pending = _helper().submit(self._sun_map, r)
-            except RuntimeError:  # the helper was stopped meanwhile (the extension unregistering)
-                pass
+        pending = linalg.beside(self._sun_map, r) if len(self.sun_dirs) else None
         fz = self.model.kernel_product(matrix_from_6d(rotation_6d(r)), self._blocks)
         if pending is not None:
             sun = pending.result()
@@ -523,4 +502,5 @@ class RotatedLight:
             hit = (model, basis_t, self.code.projected_mixing(basis_t))
             if cache is not None:
                 cache[id(model)] = hit
-        return hit[2] @ self.fz + linalg.tall_skinny(basis_t, self.sun)
+        # unthreaded: a BLAS thread left spinning would take the core of the relight's helper thread
+        return linalg.unthreaded(hit[2], self.fz) + linalg.unthreaded(basis_t, self.sun)

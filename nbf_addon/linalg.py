@@ -8,13 +8,54 @@ the matrix in blocks of about 1.5 MB, which stay in a core's L2 cache, and runs 
 products on each block, so the matrix is read from memory once. benchmarks/products.py times
 both forms: 65536 x 320 in 4.9 ms against 9.8 ms for `a @ b`, 65536 x 1024 in 18.8 ms against
 31.7 ms (2026-12-13).
+
+The per-texel terms of the cached relights (NEURAL's, PCA's, SH's) go through `DenseRows`, which
+keeps large ones in 16-bit fixed point and shares their product among the cores (below).
 """
 from __future__ import annotations
+
+import concurrent.futures
+import functools
+import os
 
 import numpy as np
 
 BLOCK_BYTES = 3 << 19  # 1.5 MiB of rows a block
 MAX_COLUMNS = 4  # beyond this a blocked sgemm does as well
+
+
+def cores() -> int:
+    """The cores this process may run on."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
+
+
+@functools.lru_cache(maxsize=1)
+def helper() -> concurrent.futures.ThreadPoolExecutor:
+    """The threads beside the caller's, one a core but the caller's, started as they are first
+    needed: the sun's splat runs on one while R rotates the light (lightcode.LightCode.rotated), and
+    a large DenseRows relight shares its rows among them. Nothing that runs on them waits for them,
+    so no task can wait on itself."""
+    return concurrent.futures.ThreadPoolExecutor(max(1, cores() - 1), thread_name_prefix="nbf-helper")
+
+
+def stop_helper() -> None:
+    """Shut the helper threads down, if any were started (the extension's unregister does); the
+    next use starts them again."""
+    if helper.cache_info().currsize:
+        helper().shutdown(wait=True)
+        helper.cache_clear()
+
+
+def beside(fn, *args):
+    """fn(*args) submitted to the helper threads: a future, or None where they were stopped
+    meanwhile (another thread unregistering the extension), and the caller runs fn itself."""
+    try:
+        return helper().submit(fn, *args)
+    except RuntimeError:
+        return None
 
 
 def tall_skinny(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -115,26 +156,142 @@ class SparseRows(_Rows):
         return self.scatter(gather_dot(self.values, self.index, table))
 
 
-class DenseRows(_Rows):
-    """A dense relight, out = coeffs @ b (`tall_skinny`), that skips the rows of coeffs that are all
-    0 (glossy texels seen from behind) as SparseRows does. `values` holds the other rows only."""
+# numpy's OpenBLAS runs a float32 product (m, k) @ (k, c) on its own threads above about 10^6
+# multiply-adds (983040 stayed on the calling thread, 1474560 did not), and every sgemv on them;
+# after such a product one of its threads spins for about 10 ms, holding the core that DenseRows'
+# helper thread would use. `unthreaded` cuts a product under this many multiply-adds a call.
+UNTHREADED_MACS = 3 << 18
 
-    def __init__(self, coeffs: np.ndarray):
-        self.n_rows = len(coeffs)
+
+def unthreaded(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a @ b for (m, k) and (k, c) float32, in row blocks that OpenBLAS runs on the calling thread
+    (UNTHREADED_MACS): a light's projection before a DenseRows relight leaves no BLAS thread
+    spinning."""
+    a, b = np.asarray(a, np.float32), np.asarray(b, np.float32)
+    rows = max(1, UNTHREADED_MACS // max(1, a.shape[1] * b.shape[1]))
+    if rows >= len(a):
+        return a @ b
+    out = np.empty((len(a), b.shape[1]), np.float32)
+    for start in range(0, len(a), rows):
+        np.matmul(a[start:start + rows], b, out=out[start:start + rows])
+    return out
+
+
+# Where its float32 terms would not fit in the L3 cache (32 MB on this project's 2-core machine),
+# DenseRows keeps them as 16-bit integers: each column divided by its largest magnitude, then each
+# row by its largest, and rounded to one of +-STEPS. An entry is then within half a step (plus
+# float32's rounding of the scaled value, 1/256 of a step at most), a step being 1/STEPS of its
+# row's largest after the column scaling: about 5e-6 of the relight's RMS on NEURAL's 320 cached
+# terms. A relight then reads half the bytes. Below the threshold float32 read from the cache is
+# as fast (benchmarks/interleaved.py relight; docs/benchmarks.md, *How the relights multiply*).
+STEPS = 32767
+QUANTISE_BYTES = 32 << 20
+BLOCK_ROWS = (64, 2048)  # the fewest and most int16 rows converted to float32 at a time
+
+
+class DenseRows(_Rows):
+    """A dense relight, out = coeffs @ b, that skips the rows of coeffs that are all 0 (glossy
+    texels seen from behind) as SparseRows does; `codes` holds the other rows only, in 16-bit fixed
+    point (above) where they are large, else as they are (float32).
+
+    A large relight is memory bound (NEURAL's 320 floats a texel at 256^2 texels are 84 MB in
+    float32), so it reads int16 codes and converts each block of rows to float32 in the L2 cache
+    before its product. The blocks are shared between the calling thread and the helper thread
+    (both convert and multiply outside the GIL), and each block's product stays under
+    UNTHREADED_MACS, so BLAS threads take no core from them."""
+
+    def __init__(self, coeffs: np.ndarray, chunk: int = 4096):
+        coeffs = np.asarray(coeffs, np.float32)
+        self.n_rows, self.width = coeffs.shape
         self.rows = _live_rows(coeffs)
-        self.values = coeffs if self.rows is None else np.ascontiguousarray(coeffs[self.rows])
+        live = coeffs if self.rows is None else coeffs[self.rows]
+        self._where = None
+        self.column = np.ones(self.width, np.float32)  # (k,): a column's scale
+        self.step = np.ones(len(live), np.float32)  # a row's value of one code step
+        if live.nbytes <= QUANTISE_BYTES:
+            self.codes = live
+            return
+        column = np.abs(live).max(axis=0, initial=0.0)
+        self.column = np.where(column > 0, column, 1.0).astype(np.float32)
+        self.codes = np.empty(live.shape, np.int16)
+        with np.errstate(invalid="ignore"):  # NaN terms give NaN steps, so their relights are NaN
+            for a in range(0, len(live), chunk):
+                y = live[a:a + chunk] / self.column
+                peak = np.abs(y).max(axis=1, initial=0.0)
+                y *= (STEPS / np.where(peak > 0, peak, 1.0))[:, None]
+                np.rint(y, out=y)
+                self.codes[a:a + chunk] = y
+                self.step[a:a + chunk] = peak / STEPS
+
+    @property
+    def quantised(self) -> bool:
+        return self.codes.dtype == np.int16
+
+    def _decode(self, codes: np.ndarray, step: np.ndarray) -> np.ndarray:
+        return codes * step[:, None] * self.column if self.quantised else codes
+
+    @property
+    def values(self) -> np.ndarray:
+        """The kept rows' coefficients as the relight sees them, (len(codes), k) float32."""
+        return self._decode(self.codes, self.step) if self.quantised else self.codes
+
+    def take(self, index: np.ndarray) -> np.ndarray:
+        """The coefficients of rows `index` (of all n_rows) as the relight sees them, (len(index), k)
+        float32; skipped rows 0."""
+        if self.rows is None:
+            return self._decode(self.codes[index], self.step[index])
+        if self._where is None:  # each row's place among the kept ones, the skipped at a zero row
+            where = np.full(self.n_rows, len(self.codes), np.intp)
+            where[self.rows] = np.arange(len(self.codes))
+            self._where = where
+        at = self._where[index]
+        kept = at < len(self.codes)
+        out = np.zeros((len(at), self.width), np.float32)
+        out[kept] = self._decode(self.codes[at[kept]], self.step[at[kept]])
+        return out
+
+    def full(self) -> np.ndarray:
+        """The coefficients of every row as the relight sees them, (n_rows, k); skipped rows 0."""
+        if self.rows is None:
+            return self.values
+        out = np.zeros((self.n_rows, self.width), np.float32)
+        out[self.rows] = self.values
+        return out
+
+    def _part(self, start: int, stop: int, b: np.ndarray, out: np.ndarray, step: int) -> None:
+        block = np.empty((min(step, stop - start), self.width), np.float32)
+        for a in range(start, stop, step):
+            z = min(stop, a + step)
+            rows = block[:z - a]
+            np.copyto(rows, self.codes[a:z], casting="unsafe")
+            np.matmul(rows, b, out=out[a:z])
+        out[start:stop] *= self.step[start:stop, None]
+
+    def project(self, basis_t: np.ndarray, light: np.ndarray) -> np.ndarray:
+        """basis_t @ light, the light's code for this relight: `unthreaded` before a quantised
+        relight, whose helpers a spinning BLAS thread would slow, else `tall_skinny` (its BLAS
+        threads are faster on a wide basis: SH-1024 at 64^2 directions, 0.6 ms against 1.0)."""
+        return (unthreaded if self.quantised else tall_skinny)(basis_t, light)
 
     def dot(self, b: np.ndarray) -> np.ndarray:
         """(n_rows, c) float32."""
-        return self.scatter(tall_skinny(self.values, b))
-
-    def full(self) -> np.ndarray:
-        """The coefficients of every row, (n_rows, k), the skipped ones 0."""
-        if self.rows is None:
-            return self.values
-        out = np.zeros((self.n_rows, self.values.shape[1]), self.values.dtype)
-        out[self.rows] = self.values
-        return out
+        if not self.quantised:
+            return self.scatter(tall_skinny(self.codes, b))
+        b = np.ascontiguousarray(self.column[:, None] * np.asarray(b, np.float32))  # (k, c)
+        step = int(np.clip(UNTHREADED_MACS // (self.width * b.shape[1]), *BLOCK_ROWS))
+        m = len(self.codes)
+        out = np.empty((m, b.shape[1]), np.float32)
+        # a part a core, each a whole number of blocks: the first here, the others on the helpers
+        parts = max(1, min(cores(), m // step))
+        bounds = [m * i // parts // step * step for i in range(parts)] + [m]
+        pending = [(a, z, beside(self._part, a, z, b, out, step)) for a, z in zip(bounds[1:-1], bounds[2:])]
+        self._part(bounds[0], bounds[1], b, out, step)
+        for a, z, done in pending:
+            if done is None:  # the helpers were stopped meanwhile
+                self._part(a, z, b, out, step)
+            else:
+                done.result()
+        return self.scatter(out)
 
 
 _BIT_REVERSED = np.array([int(f"{i:08b}"[::-1], 2) for i in range(256)], np.uint8)

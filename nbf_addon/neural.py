@@ -445,17 +445,19 @@ class NeuralShader:
             z = self.latents[seen]
             coeffs[seen] = np.concatenate([z, model.residual_features(z)], axis=1) * omega
         # [U, Phi] stored transposed, (192 + K, N^2): the light's projection on it is then a product
-        # of a contiguous matrix by three columns (linalg.tall_skinny), 2.5x faster at 64^2 directions
+        # of a contiguous matrix by three columns (linalg.DenseRows.project)
         self.basis_t = np.ascontiguousarray(np.concatenate([model.basis, model.phi], axis=1).T, np.float32)
         self.core = self.core_weights = None
         self._core_groups = None  # (sets, bounds, sorted weights, where each texel's sum lies)
         self._core_rows = None  # or the texels' weights a texel at a time (linalg.SparseRows)
-        if model.core:
-            self.core, self.core_weights = self._core_terms(source, model.core, omega, coeffs)
+        # the relight's dot products skip the texels whose terms are all 0 (seen from behind), and
+        # read them in 16-bit fixed point
+        self.dense = linalg.DenseRows(coeffs)
+        del coeffs
+        if model.core:  # exact against the terms as the relight reads them
+            self.core, self.core_weights = self._core_terms(source, model.core, omega, self.dense.take)
             if self._core_groups is None:
                 self._core_rows = linalg.SparseRows(self.core_weights, self.core)
-        # the relight's dot products skip the texels whose terms are all 0 (seen from behind)
-        self.dense = linalg.DenseRows(coeffs)
         self._half = None
         self._r_cache: dict = {}  # lightcode.RotatedLight.project's basis K P, per rotation model
 
@@ -484,11 +486,11 @@ class NeuralShader:
         """Every texel's cached terms [z, h(z)] times the texel solid angle, (n_texels, 192 + K)."""
         return self.dense.full()
 
-    def _core_terms(self, source, size: int, omega, coeffs, chunk: int = 512) -> tuple:
+    def _core_terms(self, source, size: int, omega, terms, chunk: int = 512) -> tuple:
         """Each texel's core directions and the weights that make its decoded function exact there:
         (T - D(z)) at the core, times the texel solid angle. D(z) is read at the core only: the
-        core's rows of [U, Phi] ((k, 192 + K) a texel) times the texel's terms (`coeffs`, every
-        texel's). Where texels share their core's directions (16 or more a set on average), one
+        core's rows of [U, Phi] ((k, 192 + K) a texel) times the texel's terms as the relight reads
+        them (`terms(texels)`, linalg.DenseRows.take), so the sum is exact there. Where texels share their core's directions (16 or more a set on average), one
         product a set; else the rows are gathered a texel at a time."""
         core, exact = source.core(0, source.n_texels, size)
         core = np.asarray(core, np.intp)  # take's own index type
@@ -501,14 +503,14 @@ class NeuralShader:
         if SHARED_SET_ROWS * len(sets) <= len(seen):
             ordered = _set_order(sets, which)
             for c, idx, _ in _set_members(sets, which, ordered):
-                weights[seen[idx]] -= coeffs[seen[idx]] @ basis[c].T
+                weights[seen[idx]] -= terms(seen[idx]) @ basis[c].T
             self._group_core(weights, seen, sets, ordered)
             return core, weights
         rows = np.empty((min(chunk, len(seen)), core.shape[1], basis.shape[1]), np.float32)  # reused
         for a in range(0, len(seen), chunk):
             at = seen[a:a + chunk]
             rows_b = np.take(basis, core[at], axis=0, out=rows[:len(at)], mode="clip")
-            weights[at] -= (rows_b @ coeffs[at, :, None])[:, :, 0]  # D(z) omega at the core
+            weights[at] -= (rows_b @ terms(at)[:, :, None])[:, :, 0]  # D(z) omega at the core
         return core, weights
 
     def _group_core(self, weights, seen, sets, ordered) -> None:
@@ -556,7 +558,7 @@ class NeuralShader:
             raise InputError(f"light map has shape {light.shape}, the bake needs ({self.n * self.n}, 3)")
         sun = self._sun_terms(light)
         if dtype == np.float32:
-            code = linalg.tall_skinny(self.basis_t, light) if project is None else project(self.basis_t, self._r_cache)
+            code = self.dense.project(self.basis_t, light) if project is None else project(self.basis_t, self._r_cache)
             if sun is not None:  # the network integrates the light less its sun core
                 code -= self.basis_t[:, sun[0]] @ sun[1]
             out = self.dense.dot(code)

@@ -355,7 +355,8 @@ def unregister_handlers():
         bpy.app.timers.unregister(settled)
     _PENDING.clear()
     _BUILDS.clear()  # a running build still fills the caches; no timer applies it
-    # R's sun-splat thread, if a rotation started it (the module is not imported otherwise)
-    lightcode = sys.modules.get(__package__.rpartition(".")[0] + ".nbf_addon.lightcode")
-    if lightcode is not None:
-        lightcode.stop_helper()
+    # the helper thread (R's sun splat, half of each dense relight), if anything started it (the
+    # module is not imported otherwise)
+    linalg = sys.modules.get(__package__.rpartition(".")[0] + ".nbf_addon.linalg")
+    if linalg is not None:
+        linalg.stop_helper()

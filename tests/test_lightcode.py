@@ -4,7 +4,7 @@ import os
 import numpy as np
 import pytest
 
-from nbf_addon import datasets, envmap, lightcode, sphere
+from nbf_addon import datasets, envmap, lightcode, linalg, sphere
 from nbf_addon.errors import InputError
 
 
@@ -141,24 +141,24 @@ def test_rotations_in_two_threads_at_once_give_what_one_at_a_time_gives():
                 np.testing.assert_array_equal(light.sun, sun)
 
 
-def test_the_sun_splat_thread_stops_and_a_later_rotation_starts_another():
+def test_the_helper_thread_stops_and_a_later_rotation_starts_another():
     code = lightcode.LightCode(datasets._small_equirect("city"), 16)
     r = datasets.random_rotation(np.random.default_rng(13))
     first = code.rotated(r)
-    threads = list(lightcode._helper()._threads)  # the objects: the extension's copy names its thread alike
+    threads = list(linalg.helper()._threads)  # the objects: the extension's copy names its thread alike
     assert threads and all(t.is_alive() for t in threads)
-    lightcode.stop_helper()
-    assert not any(t.is_alive() for t in threads) and lightcode._helper.cache_info().currsize == 0
-    lightcode.stop_helper()  # twice is harmless
+    linalg.stop_helper()
+    assert not any(t.is_alive() for t in threads) and linalg.helper.cache_info().currsize == 0
+    linalg.stop_helper()  # twice is harmless
     again = code.rotated(r)
     np.testing.assert_array_equal(again.sun, first.sun)
     np.testing.assert_array_equal(again.fz, first.fz)
     # a rotation that meets a helper stopped under it (another thread unregistering) splats itself
-    stopped = lightcode._helper()
+    stopped = linalg.helper()
     stopped.shutdown(wait=True)
     late = code.rotated(r)
     np.testing.assert_array_equal(late.sun, first.sun)
-    lightcode.stop_helper()
+    linalg.stop_helper()
 
 
 def test_the_rotated_map_encoded_directly_is_what_r_is_measured_against():

@@ -53,22 +53,85 @@ def test_sparse_rows_skip_rows_of_zeros_and_shade_them_zero():
     assert linalg.SparseRows(values[1:3], index[1:3]).rows is None  # no row of zeros: every row, not copied
 
 
-def test_dense_rows_skip_rows_of_zeros_and_give_the_full_product():
+def test_dense_rows_skip_rows_of_zeros_and_give_the_full_product(monkeypatch):
+    monkeypatch.setattr(linalg, "QUANTISE_BYTES", 0)  # 16-bit codes at any size
     rng = np.random.default_rng(4)
     coeffs = rng.standard_normal((3000, 64)).astype(np.float32)
+    coeffs[:, 5] *= 1e-3  # a small column keeps its own precision
+    coeffs[7] *= 1e-4  # and a dim row its own
     coeffs[1::2] = 0.0  # half the rows: texels seen from behind
     b = rng.standard_normal((64, 3)).astype(np.float32)
     dense = linalg.DenseRows(coeffs)
-    assert len(dense.values) == 1500 and np.array_equal(dense.full(), coeffs)
+    assert dense.codes.shape == (1500, 64) and dense.codes.dtype == np.int16
+    # within half a code step (and float32's rounding of the scaled value, 1/256 of a step at most):
+    # a step is 1/32767 of the row's largest, after each column is divided by its largest
+    column = np.abs(coeffs).max(axis=0)
+    step = np.abs(coeffs / column).max(axis=1, keepdims=True) * column / linalg.STEPS
+    err = np.abs(dense.full() - coeffs)
+    assert (err <= (0.5 + 1 / 256) * step).all() and (err > 0.4 * step).any()
+    assert not dense.full()[1::2].any()
+    picked = np.array([7, 8, 2999, 0, 7])
+    assert np.array_equal(dense.take(picked), dense.full()[picked])
     got = dense.dot(b)
     assert got.shape == (3000, 3) and not got[1::2].any()
-    np.testing.assert_allclose(got, coeffs @ b, rtol=1e-5, atol=1e-4)
-    every = linalg.DenseRows(coeffs[::2])  # no row of zeros: the array itself, the product as it is
-    assert every.rows is None and np.shares_memory(every.values, coeffs) and every.full() is every.values
+    np.testing.assert_allclose(got, dense.full() @ b, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(got[7], coeffs[7] @ b, rtol=1e-3)  # the dim row
+    every = linalg.DenseRows(coeffs[::2])  # no row of zeros: every row is kept
+    assert every.rows is None and np.array_equal(every.full(), dense.full()[::2])
+    assert np.array_equal(every.take(picked[:3] // 2), dense.full()[::2][picked[:3] // 2])
     few = coeffs[:8].copy()  # one row of zeros in eight: below SKIP_SHARE, every row is multiplied
     few[1::2] = 1.0
     few[3] = 0.0
     assert linalg.DenseRows(few).rows is None and not linalg.DenseRows(few).dot(b)[3].any()
+    # small terms stay float32, exactly
+    monkeypatch.setattr(linalg, "QUANTISE_BYTES", coeffs.nbytes)
+    small = linalg.DenseRows(coeffs)
+    assert not small.quantised and np.array_equal(small.full(), coeffs)
+    assert np.array_equal(small.take(picked), coeffs[picked])
+    np.testing.assert_allclose(small.dot(b), coeffs @ b, rtol=1e-5, atol=1e-4)
+    basis_t = rng.standard_normal((64, 500)).astype(np.float32)
+    light = rng.random((500, 3)).astype(np.float32)
+    for rows in (small, dense):  # tall_skinny, or unthreaded before a quantised relight
+        np.testing.assert_allclose(rows.project(basis_t, light), basis_t @ light, rtol=1e-4, atol=1e-3)
+
+
+def test_unthreaded_products_are_the_product():
+    rng = np.random.default_rng(6)
+    for m, k in ((5, 7), (320, 4096), (3000, 640)):
+        a = rng.standard_normal((m, k)).astype(np.float32)
+        b = rng.standard_normal((k, 3)).astype(np.float32)
+        np.testing.assert_allclose(linalg.unthreaded(a, b), a @ b, rtol=1e-4, atol=1e-3)
+
+
+def test_dense_rows_share_the_product_with_the_helper_and_work_without_it(monkeypatch):
+    """A product of many rows runs half on the helper thread: the same result alone, from two
+    threads at once, and where the helper was stopped under it (the extension unregistering)."""
+    import concurrent.futures
+
+    monkeypatch.setattr(linalg, "QUANTISE_BYTES", 0)
+    rng = np.random.default_rng(5)
+    coeffs = rng.standard_normal((4 * linalg.BLOCK_ROWS[1] + 37, 40)).astype(np.float32)
+    dense = linalg.DenseRows(coeffs)
+    assert dense.quantised
+    lights = [rng.standard_normal((40, 3)).astype(np.float32) for _ in range(6)]
+    linalg.stop_helper()
+    alone = []
+    for b in lights:
+        stopped = linalg.helper()
+        stopped.shutdown(wait=True)  # every block on the calling thread
+        alone.append(dense.dot(b))
+        linalg.stop_helper()
+        np.testing.assert_allclose(alone[-1], dense.full() @ b, rtol=1e-5, atol=1e-4)
+    threads = None
+    with concurrent.futures.ThreadPoolExecutor(2) as pool:
+        for _ in range(3):
+            for got, want in zip(pool.map(dense.dot, lights), alone):
+                np.testing.assert_array_equal(got, want)
+            threads = threads or list(linalg.helper()._threads)
+    assert threads and all(t.is_alive() for t in threads)
+    linalg.stop_helper()
+    assert not any(t.is_alive() for t in threads) and linalg.helper.cache_info().currsize == 0
+    linalg.stop_helper()  # twice is harmless
 
 
 @pytest.mark.parametrize("rows, count", [(1, 8), (37, 64), (1000, 1024), (4103, 4096)])

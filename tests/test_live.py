@@ -140,9 +140,9 @@ def test_the_rotation_network_path_reshades_and_stays_near_the_exact_light(blend
     live.forget(sc)
     assert bpy.ops.nbf.shade() == {'FINISHED'}
     assert np.allclose(pixels(bpy, "NBF_Plane"), reference, rtol=1e-6, atol=1e-7)
-    # R's rotations started the extension's sun-splat thread; unregistering stops it
+    # R's rotations and the relights started the extension's helper thread; unregistering stops it
     ext = conftest.extension_module()
-    splat = ext.nbf_addon.lightcode._helper
+    splat = ext.nbf_addon.linalg.helper
     assert splat.cache_info().currsize == 1
     threads = list(splat()._threads)  # the objects: a test module's own copy names its thread alike
     assert threads and all(t.is_alive() for t in threads)

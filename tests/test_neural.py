@@ -6,7 +6,7 @@ import pytest
 
 pytest.importorskip("torch")
 
-from nbf_addon import bases, datasets, envmap, neural, scenes, shade, sphere  # noqa: E402
+from nbf_addon import bases, datasets, envmap, linalg, neural, scenes, shade, sphere  # noqa: E402
 from nbf_addon.bake import BakeJob  # noqa: E402
 from nbf_addon.errors import Cancelled, InputError  # noqa: E402
 
@@ -414,6 +414,19 @@ def test_a_glossy_lobe_core_is_exact_on_its_directions(sharp_glossy, tmp_path, m
     sums = [sh.core_radiance(light) for sh in shaders]
     assert np.abs(sums[1]).max() > 0 and not sums[1][~facing].any()
     np.testing.assert_allclose(sums[0], sums[1], rtol=1e-4, atol=1e-5 * np.abs(sums[1]).max())
+    # with the cached terms in 16-bit fixed point (large scenes: linalg.QUANTISE_BYTES) the core
+    # weights are worked out against the terms as the relight reads them: still exact there, and
+    # the texture as the float32 terms shade it
+    monkeypatch.setattr(linalg, "QUANTISE_BYTES", 0)
+    fixed = neural.NeuralShader(GlossyTransport(exact, cache=False), loaded)
+    assert fixed.dense.quantised and not nn.dense.quantised
+    for x in np.nonzero(facing)[0][::7]:
+        light = np.zeros((256, 3), np.float32)
+        light[fixed.core[x, 0]] = 1.0
+        np.testing.assert_allclose(fixed.shade(light)[x], 0.9 * omega * values[x, 0], rtol=1e-4, atol=1e-7)
+    light = np.random.default_rng(4).random((256, 3)).astype(np.float32)
+    want = nn.shade(light)
+    assert np.sqrt(np.mean((fixed.shade(light) - want) ** 2) / np.mean(want ** 2)) < 1e-4
     # without the core the decoder alone is off there (the test can fail)
     off = neural.SceneModel(**{**loaded.__dict__, "core": 0})
     plain = neural.NeuralShader(GlossyTransport(exact, cache=False), off, neural.encode_source(GlossyTransport(exact), loaded))
