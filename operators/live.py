@@ -143,9 +143,15 @@ def reshade(scene, exact: bool, stale_glossy: bool = False) -> bool:
     if not objects or scene.nbf.env_image is None or last in ((key, exact), (key, True)):
         STATS["skipped"] += 1
         return False
+    lights = {}  # direction_res -> the interactive light: objects that share one rotate it once
     for obj in objects:
         shader = shade_op.shader_for(obj, scene.nbf.method, int(scene.nbf.budget), int(scene.nbf.sun_core))
-        light = shade_op.light_map(scene, shader.n)[0] if exact else _fast_light(scene, shader.n)
+        if exact:
+            light = shade_op.light_map(scene, shader.n)[0]
+        else:
+            light = lights.get(shader.n)
+            if light is None:
+                light = lights[shader.n] = _fast_light(scene, shader.n)
         radiance = shade_op.object_radiance(obj, scene, shader, light, stale_glossy=stale_glossy and not exact)
         common.write_result_image(obj, to_texture(shader.bake, radiance), pack=False)
     _LAST_KEY[scene.as_pointer()] = (key, exact)

@@ -170,6 +170,35 @@ def test_the_rotation_network_path_in_the_viewport_gives_what_shade_gives(blende
     assert np.allclose(pixels(bpy, "NBF_Plane"), settled, rtol=1e-6, atol=1e-7)
 
 
+@pytest.mark.parametrize("rotation", ["RESAMPLE", "NETWORK"])
+def test_objects_that_share_a_direction_res_rotate_the_light_once(blender, monkeypatch, rotation):
+    bpy = blender
+    import conftest
+
+    live = conftest.extension_module().operators.live
+    recv, _ = setup_scene(bpy, size=16, n=16)
+    second = recv[0].copy()
+    second.data = recv[0].data.copy()
+    second.location.x = 10.0
+    bpy.context.scene.collection.objects.link(second)
+    second.select_set(True)
+    sc = bpy.context.scene
+    sc.nbf.train_epochs = 2
+    assert bpy.ops.nbf.bake_neural_basis() == {'FINISHED'}
+    names = [o.name for o in live.shaded_objects(sc)]
+    assert len(names) == 2
+    sc.nbf.light_rotation = rotation
+    calls = []
+    real = live._fast_light
+    monkeypatch.setattr(live, "_fast_light", lambda scene, n: calls.append(n) or real(scene, n))
+    before = {n: pixels(bpy, f"NBF_{n}").copy() for n in names}
+    sc.nbf["rotation"] = (0.1, 0.0, 2.5)  # no update callback: the interactive pass alone
+    assert live.reshade(sc, exact=False)
+    assert calls == [16]  # one light for both objects
+    for n in names:  # and both shaded under it
+        assert not np.array_equal(pixels(bpy, f"NBF_{n}"), before[n])
+
+
 def test_handlers_are_registered_once_and_removed(live_scene):
     bpy, live = live_scene
     import conftest
