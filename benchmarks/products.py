@@ -1,8 +1,12 @@
 """The relight's products, the plain numpy forms against nbf_addon.linalg's (medians of 40).
 
-    .venv/bin/python benchmarks/products.py
+    .venv/bin/python benchmarks/products.py [--dense]
 
 - (texels x K) @ (K x 3), the linear methods' relight: `a @ b` against linalg.tall_skinny;
+- with --dense, only this: linalg.DenseRows' relight in 16-bit fixed point against float32
+  (tall_skinny), at sizes around its QUANTISE_BYTES threshold, run 10 times in a row each in turn
+  (after a float32 relight a BLAS thread spins for about 10 ms, which would slow the first fixed
+  point relight after it; see benchmarks/interleaved.py);
 - the sparse relights (Haar's kept coefficients, SG's lobes): an einsum over the gathered rows
   against linalg.gather_dot;
 - for scale, the float32 throughput of the plain product of a camera move's projection on U,
@@ -30,8 +34,33 @@ def median_ms(fn, repeat=40):
     return 1e3 * float(np.median(times))
 
 
+def dense(rng) -> None:
+    import statistics
+
+    for rows, k in ((16384, 320), (32768, 320), (49152, 320), (65536, 192), (65536, 320)):
+        a = rng.standard_normal((rows, k)).astype(np.float32)
+        b = rng.standard_normal((k, 3)).astype(np.float32)
+        shapes = {}
+        for name, limit in (("float32", 1 << 62), ("int16", 0)):
+            linalg.QUANTISE_BYTES = limit
+            shapes[name] = linalg.DenseRows(a)
+        times = {name: [] for name in shapes}
+        for i in range(16):
+            for name in (("float32", "int16") if i % 2 else ("int16", "float32")):
+                for _ in range(10):
+                    t = time.perf_counter()
+                    shapes[name].dot(b)
+                    times[name].append(time.perf_counter() - t)
+        f, q = (1e3 * statistics.median(times[name]) for name in ("float32", "int16"))
+        print(f"DenseRows ({rows} x {k}, {a.nbytes / 2**20:.0f} MB in float32) @ ({k} x 3): float32 {f:.2f} ms, "
+              f"int16 {q:.2f} ms")
+
+
 def main() -> int:
     rng = np.random.default_rng(0)
+    if "--dense" in sys.argv[1:]:
+        dense(rng)
+        return 0
     for rows, k in ((65536, 320), (65536, 1024), (4096, 320)):
         a = rng.standard_normal((rows, k)).astype(np.float32)
         b = rng.standard_normal((k, 3)).astype(np.float32)

@@ -177,13 +177,13 @@ def unthreaded(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return out
 
 
-# Where its float32 terms would not fit in the L3 cache (32 MB on this project's 2-core machine),
+# Where its float32 terms would not fit in the L3 cache (32 MB on the 2-core AMD EPYC it was measured on),
 # DenseRows keeps them as 16-bit integers: each column divided by its largest magnitude, then each
 # row by its largest, and rounded to one of +-STEPS. An entry is then within half a step (plus
 # float32's rounding of the scaled value, 1/256 of a step at most), a step being 1/STEPS of its
 # row's largest after the column scaling: about 5e-6 of the relight's RMS on NEURAL's 320 cached
 # terms. A relight then reads half the bytes. Below the threshold float32 read from the cache is
-# as fast (benchmarks/interleaved.py relight; docs/benchmarks.md, *How the relights multiply*).
+# as fast (benchmarks/products.py --dense; docs/benchmarks.md, *Live rotation*).
 STEPS = 32767
 QUANTISE_BYTES = 32 << 20
 BLOCK_ROWS = (64, 2048)  # the fewest and most int16 rows converted to float32 at a time
