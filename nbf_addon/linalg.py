@@ -177,13 +177,12 @@ def unthreaded(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return out
 
 
-# Where its float32 terms would not fit in the L3 cache (32 MB on the 2-core AMD EPYC it was measured on),
-# DenseRows keeps them as 16-bit integers: each column divided by its largest magnitude, then each
-# row by its largest, and rounded to one of +-STEPS. An entry is then within half a step (plus
-# float32's rounding of the scaled value, 1/256 of a step at most), a step being 1/STEPS of its
-# row's largest after the column scaling: about 5e-6 of the relight's RMS on NEURAL's 320 cached
-# terms. A relight then reads half the bytes. Below the threshold float32 read from the cache is
-# as fast (benchmarks/products.py --dense; docs/benchmarks.md, *Live rotation*).
+# Where its float32 terms would not fit in the L3 cache (32 MB on the 2-core AMD EPYC this was
+# measured on), DenseRows keeps them as 16-bit integers: each row divided by its largest magnitude
+# and rounded to one of +-STEPS. An entry is then within half a step (plus float32's rounding of
+# the scaled value, 1/256 of a step at most), a step being 1/STEPS of its row's largest. A relight
+# reads half the bytes; below the threshold float32 read from the cache is as fast
+# (benchmarks/products.py --dense; docs/benchmarks.md, *Live rotation*).
 STEPS = 32767
 QUANTISE_BYTES = 32 << 20
 BLOCK_ROWS = (64, 2048)  # the fewest and most int16 rows converted to float32 at a time
@@ -200,35 +199,35 @@ class DenseRows(_Rows):
     (both convert and multiply outside the GIL), and each block's product stays under
     UNTHREADED_MACS, so BLAS threads take no core from them."""
 
-    def __init__(self, coeffs: np.ndarray, chunk: int = 4096):
+    def __init__(self, coeffs: np.ndarray, chunk: int = 1024):
         coeffs = np.asarray(coeffs, np.float32)
         self.n_rows, self.width = coeffs.shape
         self.rows = _live_rows(coeffs)
         live = coeffs if self.rows is None else coeffs[self.rows]
         self._where = None
-        self.column = np.ones(self.width, np.float32)  # (k,): a column's scale
         self.step = np.ones(len(live), np.float32)  # a row's value of one code step
         if live.nbytes <= QUANTISE_BYTES:
             self.codes = live
             return
-        column = np.abs(live).max(axis=0, initial=0.0)
-        self.column = np.where(column > 0, column, 1.0).astype(np.float32)
+        # a camera move builds these again for its glossy texels: no temporary as large as the
+        # terms, and each chunk's passes in the L2 cache (about 30 ms more than float32 at 65536 x 320)
         self.codes = np.empty(live.shape, np.int16)
         with np.errstate(invalid="ignore"):  # NaN terms give NaN steps, so their relights are NaN
             for a in range(0, len(live), chunk):
-                y = live[a:a + chunk] / self.column
-                peak = np.abs(y).max(axis=1, initial=0.0)
-                y *= (STEPS / np.where(peak > 0, peak, 1.0))[:, None]
-                np.rint(y, out=y)
-                self.codes[a:a + chunk] = y
-                self.step[a:a + chunk] = peak / STEPS
+                b = min(len(live), a + chunk)
+                part = live[a:b]
+                peak = np.maximum(part.max(axis=1), -part.min(axis=1))
+                scaled = part * (STEPS / np.where(peak > 0, peak, 1.0))[:, None].astype(np.float32)
+                np.rint(scaled, out=scaled)
+                np.copyto(self.codes[a:b], scaled, casting="unsafe")
+                self.step[a:b] = peak / STEPS
 
     @property
     def quantised(self) -> bool:
         return self.codes.dtype == np.int16
 
     def _decode(self, codes: np.ndarray, step: np.ndarray) -> np.ndarray:
-        return codes * step[:, None] * self.column if self.quantised else codes
+        return codes * step[:, None] if self.quantised else codes
 
     @property
     def values(self) -> np.ndarray:
@@ -277,7 +276,7 @@ class DenseRows(_Rows):
         """(n_rows, c) float32."""
         if not self.quantised:
             return self.scatter(tall_skinny(self.codes, b))
-        b = np.ascontiguousarray(self.column[:, None] * np.asarray(b, np.float32))  # (k, c)
+        b = np.ascontiguousarray(b, np.float32)  # (k, c)
         step = int(np.clip(UNTHREADED_MACS // (self.width * b.shape[1]), *BLOCK_ROWS))
         m = len(self.codes)
         out = np.empty((m, b.shape[1]), np.float32)

@@ -57,16 +57,14 @@ def test_dense_rows_skip_rows_of_zeros_and_give_the_full_product(monkeypatch):
     monkeypatch.setattr(linalg, "QUANTISE_BYTES", 0)  # 16-bit codes at any size
     rng = np.random.default_rng(4)
     coeffs = rng.standard_normal((3000, 64)).astype(np.float32)
-    coeffs[:, 5] *= 1e-3  # a small column keeps its own precision
-    coeffs[7] *= 1e-4  # and a dim row its own
+    coeffs[7] *= 1e-4  # a dim row keeps its own precision
     coeffs[1::2] = 0.0  # half the rows: texels seen from behind
     b = rng.standard_normal((64, 3)).astype(np.float32)
     dense = linalg.DenseRows(coeffs)
     assert dense.codes.shape == (1500, 64) and dense.codes.dtype == np.int16
     # within half a code step (and float32's rounding of the scaled value, 1/256 of a step at most):
-    # a step is 1/32767 of the row's largest, after each column is divided by its largest
-    column = np.abs(coeffs).max(axis=0)
-    step = np.abs(coeffs / column).max(axis=1, keepdims=True) * column / linalg.STEPS
+    # a step is 1/32767 of the row's largest
+    step = np.abs(coeffs).max(axis=1, keepdims=True) / linalg.STEPS
     err = np.abs(dense.full() - coeffs)
     assert (err <= (0.5 + 1 / 256) * step).all() and (err > 0.4 * step).any()
     assert not dense.full()[1::2].any()
