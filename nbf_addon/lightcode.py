@@ -30,7 +30,7 @@ Inference is numpy (the UI process never imports torch): f is tabulated once, so
 a lookup of each centre's candidate neighbours (about 30% of the 1536^2 pairs, a third of them
 within the cutoff), the decode with P
 folded into the decoder (or, for NEURAL's relight, its projection: `RotatedLight.project`) and
-the sun's splat, which runs on a helper thread beside R's lookup.
+the sun's splat, which runs on a helper thread (linalg.helper) beside R's lookup.
 """
 from __future__ import annotations
 

@@ -269,7 +269,7 @@ class DenseRows(_Rows):
     def project(self, basis_t: np.ndarray, light: np.ndarray) -> np.ndarray:
         """basis_t @ light, the light's code for this relight: `unthreaded` before a quantised
         relight, whose helpers a spinning BLAS thread would slow, else `tall_skinny` (its BLAS
-        threads are faster on a wide basis: SH-1024 at 64^2 directions, 0.6 ms against 1.0)."""
+        threads are faster on a wide basis, such as SH's at 64^2 directions)."""
         return (unthreaded if self.quantised else tall_skinny)(basis_t, light)
 
     def dot(self, b: np.ndarray) -> np.ndarray:

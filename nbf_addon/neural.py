@@ -451,7 +451,7 @@ class NeuralShader:
         self._core_groups = None  # (sets, bounds, sorted weights, where each texel's sum lies)
         self._core_rows = None  # or the texels' weights a texel at a time (linalg.SparseRows)
         # the relight's dot products skip the texels whose terms are all 0 (seen from behind), and
-        # read them in 16-bit fixed point
+        # read large terms in 16-bit fixed point (linalg.DenseRows)
         self.dense = linalg.DenseRows(coeffs)
         del coeffs
         if model.core:  # exact against the terms as the relight reads them
@@ -483,15 +483,17 @@ class NeuralShader:
 
     @property
     def coeffs(self) -> np.ndarray:
-        """Every texel's cached terms [z, h(z)] times the texel solid angle, (n_texels, 192 + K)."""
+        """Every texel's cached terms [z, h(z)] times the texel solid angle, as the relight reads them
+        (16-bit codes decoded where they are large), (n_texels, 192 + K)."""
         return self.dense.full()
 
     def _core_terms(self, source, size: int, omega, terms, chunk: int = 512) -> tuple:
         """Each texel's core directions and the weights that make its decoded function exact there:
         (T - D(z)) at the core, times the texel solid angle. D(z) is read at the core only: the
         core's rows of [U, Phi] ((k, 192 + K) a texel) times the texel's terms as the relight reads
-        them (`terms(texels)`, linalg.DenseRows.take), so the sum is exact there. Where texels share their core's directions (16 or more a set on average), one
-        product a set; else the rows are gathered a texel at a time."""
+        them (`terms(texels)`, linalg.DenseRows.take), so the sum is exact there. Where texels
+        share their core's directions (16 or more a set on average), one product a set; else the
+        rows are gathered a texel at a time."""
         core, exact = source.core(0, source.n_texels, size)
         core = np.asarray(core, np.intp)  # take's own index type
         weights = exact * omega

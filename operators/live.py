@@ -361,8 +361,8 @@ def unregister_handlers():
         bpy.app.timers.unregister(settled)
     _PENDING.clear()
     _BUILDS.clear()  # a running build still fills the caches; no timer applies it
-    # the helper thread (R's sun splat, half of each dense relight), if anything started it (the
-    # module is not imported otherwise)
+    # the helper threads (R's sun splat, a share of each large dense relight), if anything started
+    # them (the module is not imported otherwise)
     linalg = sys.modules.get(__package__.rpartition(".")[0] + ".nbf_addon.linalg")
     if linalg is not None:
         linalg.stop_helper()
