@@ -17,6 +17,7 @@ from __future__ import annotations
 import concurrent.futures
 import functools
 import os
+import threading
 
 import numpy as np
 
@@ -32,13 +33,20 @@ def cores() -> int:
         return os.cpu_count() or 1
 
 
+_ON_HELPER = threading.local()
+
+
+def _mark_helper() -> None:
+    _ON_HELPER.yes = True
+
+
 @functools.lru_cache(maxsize=1)
 def helper() -> concurrent.futures.ThreadPoolExecutor:
     """The threads beside the caller's, one a core but the caller's, started as they are first
     needed: the sun's splat runs on one while R rotates the light (lightcode.LightCode.rotated), and
-    a large DenseRows relight shares its rows among them. Nothing that runs on them waits for them,
-    so no task can wait on itself."""
-    return concurrent.futures.ThreadPoolExecutor(max(1, cores() - 1), thread_name_prefix="nbf-helper")
+    a large DenseRows relight shares its rows among them."""
+    return concurrent.futures.ThreadPoolExecutor(max(1, cores() - 1), thread_name_prefix="nbf-helper",
+                                                 initializer=_mark_helper)
 
 
 def stop_helper() -> None:
@@ -50,8 +58,11 @@ def stop_helper() -> None:
 
 
 def beside(fn, *args):
-    """fn(*args) submitted to the helper threads: a future, or None where they were stopped
-    meanwhile (another thread unregistering the extension), and the caller runs fn itself."""
+    """fn(*args) submitted to the helper threads: a future, or None where the caller runs fn
+    itself: the helpers were stopped meanwhile (another thread unregistering the extension), or
+    the caller is a helper, which must not wait for a queue it may be the one to serve."""
+    if getattr(_ON_HELPER, "yes", False):
+        return None
     try:
         return helper().submit(fn, *args)
     except RuntimeError:

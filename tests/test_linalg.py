@@ -127,6 +127,10 @@ def test_dense_rows_share_the_product_with_the_helper_and_work_without_it(monkey
                 np.testing.assert_array_equal(got, want)
             threads = threads or list(linalg.helper()._threads)
     assert threads and all(t.is_alive() for t in threads)
+    # a relight on a helper thread runs all its blocks there instead of waiting for a queue it
+    # may be the one to serve (one helper on two cores: it would wait for itself)
+    on_helper = linalg.helper().submit(dense.dot, lights[0])
+    np.testing.assert_array_equal(on_helper.result(timeout=60), alone[0])
     linalg.stop_helper()
     assert not any(t.is_alive() for t in threads) and linalg.helper.cache_info().currsize == 0
     linalg.stop_helper()  # twice is harmless
