@@ -1,12 +1,14 @@
 """The relight's products, the plain numpy forms against nbf_addon.linalg's (medians of 40).
 
-    .venv/bin/python benchmarks/products.py [--dense]
+    .venv/bin/python benchmarks/products.py [--dense | --top]
 
 - (texels x K) @ (K x 3), the linear methods' relight: `a @ b` against linalg.tall_skinny;
 - with --dense, only this: linalg.DenseRows' relight in 16-bit fixed point against float32
   (tall_skinny), at sizes around its QUANTISE_BYTES threshold, run 10 times in a row each in turn
   (after a float32 relight a BLAS thread spins for about 10 ms, which would slow the first fixed
   point relight after it; see benchmarks/interleaved.py);
+- with --top, only this: the glossy lobe cores' selection, each texel's 32 largest of 256
+  candidates over 65536 texels, np.argpartition against glossy._largest (medians of 10);
 - the sparse relights (Haar's kept coefficients, SG's lobes): an einsum over the gathered rows
   against linalg.gather_dot;
 - for scale, the float32 throughput of the plain product of a camera move's projection on U,
@@ -56,10 +58,22 @@ def dense(rng) -> None:
               f"int16 {q:.2f} ms")
 
 
+def top(rng) -> None:
+    from nbf_addon import glossy
+
+    rho = rng.random((65536, 256)).astype(np.float32)
+    plain = median_ms(lambda: np.argpartition(-rho, 31, axis=1)[:, :32], repeat=10)
+    packed = median_ms(lambda: glossy._largest(rho, 32), repeat=10)
+    print(f"the 32 largest of 256 over 65536 rows: argpartition {plain:.0f} ms, glossy._largest {packed:.0f} ms")
+
+
 def main() -> int:
     rng = np.random.default_rng(0)
     if "--dense" in sys.argv[1:]:
         dense(rng)
+        return 0
+    if "--top" in sys.argv[1:]:
+        top(rng)
         return 0
     for rows, k in ((65536, 320), (65536, 1024), (4096, 320)):
         a = rng.standard_normal((rows, k)).astype(np.float32)

@@ -98,6 +98,26 @@ def _along_rows(a: np.ndarray, index: np.ndarray) -> np.ndarray:
     return a.reshape(-1).take(flat, mode="clip")
 
 
+def _largest(values: np.ndarray, size: int, chunk: int = 4096) -> np.ndarray:
+    """The columns of each row's `size` largest values, (m, size) intp in descending order of
+    value, ties to the lower column; `values` (m, c) float32 >= 0 (-0 counts as 0, NaN as the
+    largest). Each row's (value, column) pairs are packed into int64 keys, whose order is theirs,
+    and sorted with numpy's vectorised integer sort: over 65536 x 256 lobe candidates, 70 ms against
+    argpartition's 220 (benchmarks/products.py --top)."""
+    m, c = values.shape
+    shift = max(1, int(c - 1).bit_length())
+    column = np.arange(c, dtype=np.int64)
+    out = np.empty((m, size), np.intp)
+    for a in range(0, m, chunk):
+        keys = (values[a:a + chunk] + np.float32(0.0)).view(np.int32).astype(np.int64)  # -0 -> +0
+        np.subtract(np.int64(0x7FFFFFFF), keys, out=keys)  # the float bits of x >= 0 grow with x
+        np.left_shift(keys, shift, out=keys)
+        keys |= column
+        keys.sort(axis=1)
+        out[a:a + chunk] = keys[:, :size] & ((1 << shift) - 1)
+    return out
+
+
 def _unit64(v) -> np.ndarray:
     v = np.asarray(v, np.float64)  # a zero vector (a camera at the texel) stays zero: seen from behind
     return v / np.maximum(np.sqrt(np.einsum("mc,mc->m", v, v)), 1e-300)[:, None]
@@ -265,7 +285,7 @@ class GlossyReferenceShader:
     def _pick(self, at: np.ndarray, candidates: np.ndarray, rho: np.ndarray, size: int) -> tuple:
         """The `size` candidates of largest rho cos, ascending, and V rho cos there."""
         if size < candidates.shape[1]:
-            top = np.argpartition(-rho, size - 1, axis=1)[:, :size]
+            top = _largest(rho, size)
             core, values = _along_rows(candidates, top).astype(np.intp), _along_rows(rho, top)
         else:
             core, values = candidates.astype(np.intp), rho

@@ -148,6 +148,29 @@ def test_ggx_slice_equals_the_textbook_formula_to_float32_precision():
     assert np.all(at == 0)
 
 
+def test_the_largest_lobe_values_are_argpartitions_and_ties_go_to_the_nearer_candidate():
+    from nbf_addon import glossy
+
+    rng = np.random.default_rng(8)
+    rho = rng.random((5000, 256)).astype(np.float32)  # more rows than a chunk
+    rho[:, 200:] = 0.0
+    rho[3, :] = 0.0  # a texel at grazing light: every candidate ties
+    rho[4, 10:] = -0.0  # -0 is 0
+    rho[5] = 0.0
+    rho[5, [7, 9]] = [2.0, 1.0]
+    top = glossy._largest(rho, 32)
+    assert top.shape == (5000, 32) and top.dtype == np.intp
+    want = np.argpartition(-rho, 31, axis=1)[:, :32]
+    ok = np.ones(5000, bool)
+    ok[[3, 4, 5]] = False
+    assert np.array_equal(np.sort(top[ok], axis=1), np.sort(want[ok], axis=1))  # no ties: the same sets
+    values = np.take_along_axis(rho, top, axis=1)
+    assert (np.diff(values, axis=1) <= 0).all()  # descending
+    assert np.array_equal(top[3], np.arange(32))  # ties to the lower column
+    assert np.array_equal(np.sort(top[4]), np.arange(32))
+    assert list(top[5, :2]) == [7, 9] and np.array_equal(top[5, 2:], [c for c in range(34) if c not in (7, 9)][:30])
+
+
 @pytest.mark.parametrize("scene", ["default", "sphere"])
 def test_glossy_rows_over_the_live_directions_equal_ggx_everywhere(scene):
     """GlossyReferenceShader.rows evaluates GGX only above some texel's horizon in each chunk: the
