@@ -21,10 +21,11 @@ rotated map, resampled exactly and then encoded), and neural_encoded: the rotate
 directly into R's light latent (lightcode.encoded_rotated), so that neural_r - neural_encoded is
 what R itself adds and neural_encoded - neural what that latent cannot hold.
 
-On diffuse scenes, column neural is NEURAL with its default sun core (neural.SUN_CORE: the light's
-brightest directions integrated exactly from the visibility bits), neural_sun0 the network alone,
-and pca192_sun PCA with the same sun core, so that what the core does is seen apart from what the
-network does. --sun-cores adds a column neural_sun<k> for each k (chosen with --lights training):
+Column neural is NEURAL with its default sun core (neural.SUN_CORE: the light's brightest
+directions integrated exactly from the visibility bits; on glossy scenes with GGX evaluated there,
+glossy.SunLobes), neural_sun0 the network alone, and pca192_sun PCA with the same sun core, so that
+what the core does is seen apart from what the network does. --sun-cores adds a column
+neural_sun<k> for each k (chosen with --lights training):
 
     .venv/bin/python benchmarks/neural_eval.py --lights training --scenes default sphere --sun-cores 0 4 8 16 32 64 --out F.json
 
@@ -118,12 +119,11 @@ def main():
             fits[name] = {k: model.info.get(k) for k in ("base", "pca_relative_residual", "relative_residual")}
             print(json.dumps({"scene": name, "fit_s": round(fit_s, 1), **fits[name]}), flush=True)
         shader = None if model is None else neural.NeuralShader(source, model)
-        diffuse = "glossy" not in name
-        suns = {} if shader is None or not diffuse else {k: copy.copy(shader) for k in a.sun_cores}
+        suns = {} if shader is None else {k: copy.copy(shader) for k in a.sun_cores}
         for size, s in suns.items():
             s.sun_core = size
         pcas = {k: bases.PCAShader(source, k) for k in a.pca_ranks}
-        sun_core = neural.sun_core_for(source) if diffuse else None
+        sun_core = neural.sun_core_for(source)
         scatter = getattr(source, "scatter", lambda r: r)
         for env, k, light in lights:
             ref = exact.shade(light)
@@ -134,15 +134,15 @@ def main():
                     row["neural_r"] = relative_rmse(scatter(shader.shade(network_lights[(env, k)])), ref)
                     row["neural_encoded"] = relative_rmse(scatter(shader.shade(encoded_lights[(env, k)])), ref)
                 for size, s in suns.items():
-                    row[f"neural_sun{size}"] = relative_rmse(s.shade(light), ref)
+                    row[f"neural_sun{size}"] = relative_rmse(scatter(s.shade(light)), ref)
             for rank, pca in pcas.items():
                 row[f"pca{rank}"] = relative_rmse(scatter(pca.shade(light)), ref)
             if sun_core is not None and 192 in pcas:  # PCA-192 with NEURAL's default sun core
                 dirs, values = neural.brightest(light, neural.SUN_CORE)
                 rest = light.copy()
                 rest[dirs] -= values
-                row["pca192_sun"] = relative_rmse(pcas[192].shade(rest) + source.albedo * sun_core.radiance(dirs, values),
-                                                  ref)
+                row["pca192_sun"] = relative_rmse(
+                    scatter(pcas[192].shade(rest) + source.albedo * sun_core.radiance(dirs, values)), ref)
             rows.append(row)
             print(json.dumps(row), flush=True)
     summary = {"texture_size": a.texture_size, "direction_res": a.direction_res, "epochs": a.epochs,

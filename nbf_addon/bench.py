@@ -150,11 +150,12 @@ def _method_rows(scene: str, bake, exact, make, lights, budgets, keep_images: di
         t0 = time.perf_counter()
         shader = neural_make() if method == "NEURAL" else make(method, budget)
         shaders.append((method, budget, shader, time.perf_counter() - t0))
-        if method == "NEURAL" and getattr(shader, "_sun", None) is not None and shader.sun_core:
-            # the same model without its sun core: the network alone, at 192 floats
-            plain = copy.copy(shader)
+        inner = getattr(shader, "shader", shader)  # a glossy shader's, inside its _Full
+        if method == "NEURAL" and getattr(inner, "_sun", None) is not None and inner.sun_core:
+            # the same model without its sun core: the network alone, at 192 floats (193 glossy)
+            plain = copy.copy(inner)
             plain.sun_core = 0
-            shaders.append((method, budget, plain, shaders[-1][3]))
+            shaders.append((method, budget, plain if inner is shader else _Full(plain, shader.source), shaders[-1][3]))
     for method, budget, shader, precompute in shaders:
         ms = median_ms(lambda: shader.shade(lights[0][2]), repeat=10)
         for i, ((name, k, light), ref) in enumerate(zip(lights, refs)):
@@ -415,6 +416,11 @@ def view_change_bench(size: int = 256, n: int = 32, scene: str = "default", glos
     held = neural.NeuralShader(GlossyTransport(GlossyReferenceShader(bake, next(cams)), cache=False), model)
     out["NEURAL_relight_ms"] = median_ms(lambda: held.shade(light))
     out["NEURAL_core_ms"] = median_ms(lambda: held.core_radiance(light)) if held.core is not None else 0.0
+    sun = held._sun_terms(light)  # the sun core's GGX at the light's brightest directions
+    out["NEURAL_sun_ms"] = median_ms(lambda: held._sun.radiance(*sun)) if sun is not None else 0.0
+    plain = copy.copy(held)
+    plain.sun_core = 0
+    out["NEURAL_relight_no_sun_ms"] = median_ms(lambda: plain.shade(light))
     return out
 
 
@@ -555,7 +561,9 @@ def markdown(report: dict) -> str:
             lines.append(f"| {name} | {v[f'{name}_ms']:.0f} |")
         if "NEURAL_relight_ms" in v:
             lines += ["", f"A NEURAL relight of these glossy texels once the camera is still: "
-                          f"{v['NEURAL_relight_ms']:.1f} ms, of which the lobe cores {v['NEURAL_core_ms']:.1f} ms."]
+                          f"{v['NEURAL_relight_ms']:.1f} ms, of which the lobe cores {v['NEURAL_core_ms']:.1f} ms"
+                          + (f" and the sun core {v['NEURAL_sun_ms']:.1f} ms ({v['NEURAL_relight_no_sun_ms']:.1f} ms "
+                             "with Sun Core 0)." if "NEURAL_sun_ms" in v else ".")]
     if report.get("material_change"):
         m = report["material_change"]
         lines += ["", f"## Full re-shade after a material colour change ({m['texture_size']}² texels, "

@@ -59,35 +59,41 @@ def ggx_slice_cos(dirs, normals, views, roughness, horizon: bool = True, out=Non
     return (out, cos_i) if cosines else out
 
 
-def _ggx_cos(cos_i, cos_o, half, a2, out=None) -> np.ndarray:
+def _ggx_cos(cos_i, cos_o, half, a2, out=None, texels_along: int = 0) -> np.ndarray:
     """rho cos from n.w (m, D), n.wo (m,), 1 + w.wo (m, D) and alpha^2 (m,), all float32,
     elementwise and in place: `half` is overwritten, the result goes to `out` (or `half`). The
-    horizon and texels seen from behind are the caller's (ggx_slice_cos, the lobe cores)."""
+    horizon and texels seen from behind are the caller's (ggx_slice_cos, the lobe cores).
+    texels_along=1: the arrays are (D, m), a few directions over many texels (SunLobes), so that
+    numpy's inner loops run along the texels instead of a few directions."""
     f32 = np.float32
+    if texels_along:
+        cos_o, a2 = cos_o[None, :], a2[None, :]
+    else:
+        cos_o, a2 = cos_o[:, None], a2[:, None]
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         # (n.h)^2 clamped to 1 (rounding can push it past 1 when w and wo both graze), as
         # x = 2 (n.h)^2 = (n.w + n.wo)^2 / (1 + w.wo)
         np.maximum(half, f32(1e-30), out=half)  # w = -wo: 0 / tiny, the horizon test zeroes it
-        x = np.add(cos_i, cos_o[:, None])
+        x = np.add(cos_i, cos_o)
         np.multiply(x, x, out=x)
         np.divide(x, half, out=x)
         np.minimum(x, f32(2.0), out=x)
         # D's denominator squared, (1 + (n.h)^2 (alpha^2 - 1))^2
-        x *= ((a2 - f32(1.0)) * f32(0.5))[:, None]
+        x *= (a2 - f32(1.0)) * f32(0.5)
         x += f32(1.0)
         np.multiply(x, x, out=x)
         # G2's 1 + Lambda_i + Lambda_o, times 2, with 2 Lambda(c) + 1 = sqrt(1 - alpha^2 + alpha^2 / c^2)
         lam_o = np.sqrt(f32(1.0) + a2 * (f32(1.0) / np.maximum(cos_o, f32(1e-7)) ** 2 - f32(1.0)))
         lam = np.maximum(cos_i, f32(1e-7), out=half)  # the half vector's buffer, reused
         np.multiply(lam, lam, out=lam)
-        np.divide(a2[:, None], lam, out=lam)
-        lam += (f32(1.0) - a2)[:, None]
+        np.divide(a2, lam, out=lam)
+        lam += f32(1.0) - a2
         np.sqrt(lam, out=lam)
-        lam += lam_o[:, None]
+        lam += lam_o
         # rho cos = D G2 / (4 n.wo) = alpha^2 / (2 pi den^2 lam n.wo): rho's (n.w) cancels the cosine
         lam *= x
         scale = a2 / (f32(2.0 * np.pi) * np.maximum(cos_o, f32(1e-6)))
-        return np.divide(scale[:, None], lam, out=lam if out is None else out)
+        return np.divide(scale, lam, out=lam if out is None else out)
 
 
 def _along_rows(a: np.ndarray, index: np.ndarray) -> np.ndarray:
@@ -332,6 +338,98 @@ class GlossyReferenceShader:
             for a in range(0, len(self.active), step):
                 out[self.active[a:a + step]] = linalg.tall_skinny(self.rows(a, a + step), weighted)
         return out * self.tint
+
+
+# SunLobes.radiance's elementwise passes run over this many (direction, texel) entries at a time:
+# over 65536 texels x 16 directions on the plane, 5.3 ms on one core and 3.4 ms on two, against
+# 6.3 and 4.8 ms at a quarter of it (each array 1 MB, in the 2 MB L2)
+SUN_BLOCK = 1 << 18
+
+
+class SunLobes:
+    """A glossy shader's exact V rho cos at a light's brightest directions (its sun), for the
+    NEURAL relight's sun core (neural.SunCore is the diffuse one): GGX evaluated at shade time
+    from each texel's normal, view and roughness, as the rows evaluate it, times the bake's
+    visibility bits there. Only the bits are data (direction_res^2 / 32 floats a texel, as
+    REFERENCE stores). They are read a direction at a time from a transposed copy, which is kept
+    in the bake's `memo` for every camera (the active texels are its key): building it takes
+    about 45 ms at 256^2 texels and 32^2 directions, and 0.6 s at 64^2."""
+
+    def __init__(self, glossy: GlossyReferenceShader):
+        f32 = np.float32
+        bake = glossy.bake
+        self.n, self.m = glossy.n, len(glossy.active)
+        self._bake, self._active = bake, glossy.active
+        idx = glossy.active
+        # float32 normals and unit views as ggx_slice_cos forms them; (3, m), so that a product
+        # with a few directions runs along the texels
+        normals = np.asarray(bake.normal[idx], f32)
+        views64 = _unit64(glossy.views)
+        self.normals_t = np.ascontiguousarray(normals.T)
+        self.views64_t = np.ascontiguousarray(views64.T)
+        self.cos_o = np.einsum("mc,mc->m", normals, views64.astype(f32))
+        self.a2 = np.maximum(np.asarray(glossy.roughness[idx], f32), f32(1e-3)) ** 4
+        # texels seen from behind reflect nothing: their bits are cleared at each relight
+        self.facing_bits = np.packbits(glossy.facing)
+        self._dirs64 = glossy._dirs64
+
+    def _planes(self) -> np.ndarray:
+        """(N^2, ceil(m / 8)) uint8: direction d's visibility over the active texels, packed."""
+        import hashlib
+
+        key = ("sun_planes", hashlib.blake2b(np.ascontiguousarray(self._active).tobytes(), digest_size=16).digest())
+        memo = getattr(self._bake, "memo", None)
+        planes = None if memo is None else memo.get(key)
+        if planes is None:
+            planes = linalg.transpose_bits(self._bake.visibility_bits[self._active], self.n * self.n)
+            if memo is not None:
+                memo[key] = planes
+        return planes
+
+    def radiance(self, dirs: np.ndarray, values: np.ndarray, block: int | None = None) -> np.ndarray:
+        """(m, 3) sum_j V rho cos(w_j) L_j dOmega over the active texels, for directions `dirs`
+        (texel indices) and their light `values` (j, 3). The texels are taken `block` at a time
+        (a multiple of 8: whole bytes of the bits; by default SUN_BLOCK entries over the j
+        directions), so that each elementwise pass stays in the core's L2; a block with no facing
+        texel is skipped, and the blocks are shared among the cores (linalg.helper), as a large
+        DenseRows relight shares its rows."""
+        f32 = np.float32
+        out = np.zeros((3, self.m), f32)
+        if len(dirs) == 0:
+            return out.T
+        if block is None:
+            block = max(8, SUN_BLOCK // len(dirs) // 8 * 8)
+        weights_t = np.ascontiguousarray((np.asarray(values, f32) * f32(sphere.texel_solid_angle(self.n))).T)  # (3, j)
+        d64 = self._dirs64[dirs]
+        work = (weights_t, d64, np.ascontiguousarray(d64.astype(f32)),
+                self._planes()[dirs] & self.facing_bits)  # the bits: 0 below the horizon and seen from behind
+        blocks = -(-self.m // block)
+        parts = max(1, min(linalg.cores(), blocks))
+        bounds = [blocks * i // parts * block for i in range(parts)] + [self.m]
+        pending = [(a, z, linalg.beside(self._part, a, z, block, work, out)) for a, z in zip(bounds[1:-1], bounds[2:])]
+        self._part(bounds[0], bounds[1], block, work, out)
+        for a, z, done in pending:
+            if done is None:  # the helpers were stopped meanwhile, or this is one
+                self._part(a, z, block, work, out)
+            else:
+                done.result()
+        return out.T  # a transposed view, as neural._add_rows adds
+
+    def _part(self, start: int, stop: int, block: int, work: tuple, out: np.ndarray) -> None:
+        """radiance's texels start..stop, into out[:, start:stop]."""
+        f32 = np.float32
+        weights_t, d64, d32, bits = work
+        for a in range(start, stop, block):
+            b = min(stop, a + block)
+            byte = bits[:, a // 8:(b + 7) // 8]
+            if not byte.any():
+                continue
+            cos_i = d32 @ self.normals_t[:, a:b]  # (j, b - a)
+            # 1 + w.wo in float64, then float32, as ggx_slice_cos forms it
+            half = np.add(d64 @ self.views64_t[:, a:b], 1.0, out=np.empty(cos_i.shape, f32), casting="same_kind")
+            rho = _ggx_cos(cos_i, self.cos_o[a:b], half, self.a2[a:b], texels_along=1)
+            rho *= np.unpackbits(byte, axis=1, count=b - a)
+            np.matmul(weights_t, rho, out=out[:, a:b])
 
 
 class GlossyTransport:

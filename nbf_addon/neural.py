@@ -339,10 +339,11 @@ def _spd_solve(g: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 # ---------------------------------------------------------------- shading (numpy)
-# The diffuse relight's sun core: a light's SUN_CORE brightest directions are integrated exactly
-# from each texel's visibility bits and normal, and the network integrates the rest of the light
-# (docs/neural-status.md). Chosen on the training HDRIs: 16 took the default plane's worst
-# rotation from 4.11% to 0.54%. 0 turns it off.
+# The relight's sun core: a light's SUN_CORE brightest directions are integrated exactly from each
+# texel's visibility bits and normal (glossy texels: and GGX toward the camera, glossy.SunLobes),
+# and the network integrates the rest of the light (docs/neural-status.md). Chosen on the training
+# HDRIs: 16 took the default plane's worst rotation from 4.11% to 0.54%, and the glossy sphere's at
+# roughness 0.2 from 3.26% to 1.35% (0.4: 3.19% to 0.76%). 0 turns it off.
 SUN_CORE = 16
 
 
@@ -403,8 +404,14 @@ class SunCore:
 
 
 def sun_core_for(source):
-    """A diffuse source's SunCore (a bake, or its diffuse texels), or None: glossy rows depend on
-    the camera and roughness too, and their lobe core holds the sharp part."""
+    """A source's sun core: SunCore for a diffuse one (a bake, or its diffuse texels), and for
+    glossy texels (GlossyTransport) glossy.SunLobes, which evaluates GGX toward the camera at the
+    sun's directions; None for a source without visibility bits."""
+    glossy = getattr(source, "glossy", None)
+    if glossy is not None:
+        from .glossy import SunLobes
+
+        return SunLobes(glossy)
     if isinstance(source, DiffuseRows):
         return SunCore(source.bake.visibility_bits, source.bake.normal, source.direction_res, source.active)
     bits = getattr(source, "visibility_bits", None)
@@ -425,10 +432,10 @@ class NeuralShader:
         self.source = source
         self.model = model
         self.n = source.direction_res
-        # a diffuse relight integrates the light's `sun_core` brightest texels exactly (SunCore);
-        # the attribute may change between relights, the terms stay
+        # a relight integrates the light's `sun_core` brightest texels exactly (SunCore, or
+        # glossy.SunLobes for glossy texels); the attribute may change between relights, the terms stay
         self.sun_core = int(sun_core)
-        self._sun = sun_core_for(source) if model.kind == "diffuse" else None
+        self._sun = sun_core_for(source)
         if latents is None:
             latents = encode_source(source, model)
         if latents.shape != (source.n_texels, LATENT_SIZE):
@@ -565,7 +572,11 @@ class NeuralShader:
                 code -= self.basis_t[:, sun[0]] @ sun[1]
             out = self.dense.dot(code)
             if self.core is not None:  # the lobe cores, from the map (R's output decoded: one cached product)
-                _add_rows(out, self.core_radiance(light if project is None else np.asarray(light, np.float32)))
+                lit = light if project is None else np.asarray(light, np.float32)
+                if sun is not None:  # less the sun core's light, which the sun core integrates whole
+                    lit = np.array(lit, np.float32)
+                    lit[sun[0]] -= sun[1]
+                _add_rows(out, self.core_radiance(lit))
             if sun is not None:
                 _add_rows(out, self._sun.radiance(*sun))
             return self.source.albedo * out

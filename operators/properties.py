@@ -57,9 +57,10 @@ class NBF_SceneSettings(bpy.types.PropertyGroup):
                                          "(their visibility bits, 32 a float). Sharp highlights on curved surfaces "
                                          "need them; 0 keeps none, for a faster camera move and relight")
     sun_core: IntProperty(name="Sun Core", default=16, min=0, max=256, update=on_setting_change,
-                          description="NEURAL, diffuse texels: the environment's brightest directions (its sun) "
-                                      "integrated exactly from the baked visibility, for sharp sun shadows; the "
-                                      "network integrates the rest. 0 integrates everything through the network")
+                          description="NEURAL: the environment's brightest directions (its sun) integrated "
+                                      "exactly from the baked visibility, for sharp sun shadows and highlights; "
+                                      "the network integrates the rest. 0 integrates everything through the "
+                                      "network (faster)")
     cache_dir: StringProperty(name="Cache", subtype='DIR_PATH', default="//nbf_cache/", options=_RELATIVE,
                               description="Where bakes are stored; '//' is beside the .blend "
                                           "(a temporary folder while the file is unsaved)")

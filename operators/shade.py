@@ -215,7 +215,10 @@ def glossy_plan(obj, scene, bake):
             return exact
         if method == "NEURAL":
             source = GlossyTransport(exact, cache=False)  # read at most once, toward a moved camera
-            return _Scattered(terms(source), source)
+            shader = terms(source)
+            if shader._sun is not None:  # the sun core's transposed bits, here rather than at the relight
+                shader._sun._planes()
+            return _Scattered(shader, source)
         source = GlossyTransport(exact)
         return _Scattered(bases.make_shader(method, source, budget), source)
 
@@ -237,7 +240,12 @@ def object_radiance(obj, scene, shader, light, stale_glossy: bool = False) -> np
     bake = shader.bake
     out = shader.shade(light) if bake.has_diffuse else np.zeros((bake.n_texels, 3), np.float32)
     glossy = glossy_for(obj, scene, bake, stale_ok=stale_glossy)
-    return out if glossy is None else out + glossy.shade(light)
+    if glossy is None:
+        return out
+    terms = getattr(glossy, "shader", None)  # NEURAL's glossy terms: the Sun Core is a shade-time setting
+    if isinstance(terms, neural.NeuralShader):
+        terms.sun_core = int(scene.nbf.sun_core)
+    return out + glossy.shade(light)
 
 
 def light_map(scene, n: int) -> tuple[np.ndarray, list[str]]:

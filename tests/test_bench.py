@@ -21,12 +21,13 @@ def test_quick_core_benchmark_writes_report(tmp_path):
     keys = {"scene", "env", "method", "floats_per_texel", "relight_ms", "precompute_s", "rel_rmse", "dssim", "flip"}
     assert data["methods"] and all(keys <= set(r) for r in data["methods"])
     assert {r["method"] for r in data["methods"]} == {"REFERENCE", "SH", "HAAR", "PCA", "SG", "NEURAL"}
-    # the latent; glossy texels add their lobe core's 32 visibility bits; diffuse ones are measured
-    # with their sun core (every direction's visibility bit, REFERENCE's storage) and without it
+    # the latent; glossy texels add their lobe core's 32 visibility bits; both are measured with
+    # their sun core (every direction's visibility bit, REFERENCE's storage) and without it
     bits = {r["floats_per_texel"] for r in data["methods"] if r["method"] == "REFERENCE"}
     assert len(bits) == 1
+    bits = bits.pop()
     assert {(r["floats_per_texel"], "glossy" in r["scene"]) for r in data["methods"]
-            if r["method"] == "NEURAL"} == {(192, False), (192 + bits.pop(), False), (193, True)}
+            if r["method"] == "NEURAL"} == {(192, False), (192 + bits, False), (193, True), (193 + bits, True)}
     assert all("neural_shade_ms" in r and r["texture_ms"] > 0 for r in data["live"]) and "NEURAL total ms" in md
     assert {r["env"] for r in data["methods"]} == {"sunrise", "sunset", "night"}
     for name in ("pareto.png", "grid.png"):

@@ -350,6 +350,12 @@ def test_bake_neural_basis_glossy_trains_a_tpi_model_toward_the_camera(blender):
 
     neural_px, ref_px = shaded('NEURAL'), shaded('REFERENCE')
     assert not np.array_equal(neural_px, ref_px) and rel(neural_px, ref_px) < 0.05
+    # the Sun Core reaches the glossy texels too: with every direction in it, NEURAL is the exact
+    # TPI there and the exact DPI on the diffuse half, to float32 rounding (2.5e-7 measured; 4.4e-6
+    # with the glossy texels left at the default 16)
+    sc.nbf.sun_core = 256
+    assert rel(shaded('NEURAL'), ref_px) < 1e-6 < rel(neural_px, ref_px)
+    sc.nbf.sun_core = 16
     # moving the camera: NEURAL re-encodes the glossy rows toward the new view with the same model
     sc.camera.location = (1.0, -4.0, 3.5)
     bpy.context.view_layer.update()

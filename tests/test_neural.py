@@ -391,7 +391,8 @@ def test_a_glossy_lobe_core_is_exact_on_its_directions(sharp_glossy, tmp_path, m
     model.save(str(tmp_path / "g.safetensors"))
     loaded = neural.SceneModel.load(str(tmp_path / "g.safetensors"))
     assert loaded.core == 8 and loaded.hash == model.hash
-    nn = neural.NeuralShader(GlossyTransport(exact, cache=False), loaded)
+    # the lobe core alone: no sun core, which would integrate a light of one texel exactly by itself
+    nn = neural.NeuralShader(GlossyTransport(exact, cache=False), loaded, sun_core=0)
     assert nn.floats_used == 193  # the latent and 8 visibility bits
     omega = 4 * np.pi / 256
     for x in np.nonzero(facing)[0][::7]:
@@ -418,7 +419,7 @@ def test_a_glossy_lobe_core_is_exact_on_its_directions(sharp_glossy, tmp_path, m
     # weights are worked out against the terms as the relight reads them: still exact there, and
     # the texture as the float32 terms shade it
     monkeypatch.setattr(linalg, "QUANTISE_BYTES", 0)
-    fixed = neural.NeuralShader(GlossyTransport(exact, cache=False), loaded)
+    fixed = neural.NeuralShader(GlossyTransport(exact, cache=False), loaded, sun_core=0)
     assert fixed.dense.quantised and not nn.dense.quantised
     for x in np.nonzero(facing)[0][::7]:
         light = np.zeros((256, 3), np.float32)
@@ -429,8 +430,41 @@ def test_a_glossy_lobe_core_is_exact_on_its_directions(sharp_glossy, tmp_path, m
     assert np.sqrt(np.mean((fixed.shade(light) - want) ** 2) / np.mean(want ** 2)) < 1e-4
     # without the core the decoder alone is off there (the test can fail)
     off = neural.SceneModel(**{**loaded.__dict__, "core": 0})
-    plain = neural.NeuralShader(GlossyTransport(exact, cache=False), off, neural.encode_source(GlossyTransport(exact), loaded))
+    plain = neural.NeuralShader(GlossyTransport(exact, cache=False), off, neural.encode_source(GlossyTransport(exact), loaded),
+                                sun_core=0)
     x = np.nonzero(facing)[0][0]
     light = np.zeros((256, 3), np.float32)
     light[nn.core[x, 0]] = 1.0
     assert abs(plain.shade(light)[x, 0] - 0.9 * omega * values[x, 0]) > 1e-3 * 0.9 * omega * values[x, 0]
+
+
+def test_a_glossy_sun_core_integrates_its_directions_exactly(sharp_glossy):
+    from nbf_addon.glossy import GlossyReferenceShader, GlossyTransport, SunLobes
+
+    exact = sharp_glossy
+    n = exact.n
+    source = GlossyTransport(exact)
+    model = neural.fit(source, "glossy", neural.FitConfig(epochs=2, hidden=16, features=4, glossy_core=8))
+    light = _light("studio", n, 3)
+    ref = exact.shade(light)[exact.active]
+    plain = neural.NeuralShader(source, model, sun_core=0)
+    whole = neural.NeuralShader(source, model, sun_core=n * n)  # every direction: the exact TPI
+    # the lobe cores read the light less the sun core's, or every direction would count twice
+    np.testing.assert_allclose(whole.shade(light), ref, rtol=1e-4, atol=1e-5 * np.abs(ref).max())
+    assert shade.relative_rmse(plain.shade(light), ref) > 1e-3  # which the network alone is not
+    assert whole.floats_used == plain.floats_used + n * n // 32  # every direction's visibility bit
+    np.testing.assert_allclose(whole.shade(light, np.float16), ref, rtol=2e-3, atol=1e-4 * np.abs(ref).max())
+    assert not whole.shade(light)[~exact.facing].any()  # seen from behind: black
+    # a sharp sun low over the sphere: one direction of the core takes nearly all the error away
+    dirs = sphere.texel_directions(n)
+    sharp = np.full((n * n, 3), 0.05, np.float32)
+    sharp[int(np.argmax(dirs @ (np.array([0.2, -0.6, 0.5]) / np.linalg.norm([0.2, -0.6, 0.5]))))] = 3.5e4
+    ref = exact.shade(sharp)[exact.active]
+    errors = {k: shade.relative_rmse(neural.NeuralShader(source, model, sun_core=k).shade(sharp), ref) for k in (0, 1)}
+    assert errors[0] > 1e-3 and errors[1] < 0.01 * errors[0]  # 0.40% and 1.1e-7 measured
+    # the transposed bits are the bake's, kept for every camera of it; split over blocks and cores
+    # or not, the same radiance
+    other = SunLobes(GlossyReferenceShader(exact.bake, (3.0, 2.0, 5.0)))
+    assert other._planes() is whole._sun._planes()
+    sun = neural.brightest(light, 16)
+    np.testing.assert_allclose(whole._sun.radiance(*sun, block=8), whole._sun.radiance(*sun), rtol=1e-5, atol=1e-7)
