@@ -330,9 +330,12 @@ def live_bench(size: int = 256, ns=(32, 64), env: str = "city") -> list[dict]:
 
 
 def equal_error_bench(texture_size: int = 64, n: int = 64, rotations: int = 3, neural_epochs: int = 120,
-                      budgets=(16, 48, 96, 192, 256, 384, 512, 768, 1024, 1536)) -> list[dict]:
+                      budgets=(16, 48, 96, 192, 256, 384, 512, 768, 1024, 1536, 2048, 3072, 4096, 6144,
+                               8192)) -> list[dict]:
     """NEURAL against Haar at equal error: the smallest Haar budget whose mean error over the
-    evaluation HDRIs is at most NEURAL's, and the relight times of both (warm medians)."""
+    evaluation HDRIs is at most NEURAL's, and the relight times of both (warm medians). The
+    budgets run up to every coefficient of a 64^2 map (8192 floats, exact), so that Haar reaches
+    any error NEURAL has."""
     from . import bases, neural
     from .glossy import GlossyReferenceShader, GlossyTransport
 
