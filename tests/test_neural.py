@@ -250,16 +250,23 @@ def test_a_light_rotated_by_r_shades_as_its_map_and_each_shader_keeps_its_projec
     assert len(calls) == len(shaders)
 
 
-def test_the_sun_core_integrates_its_directions_exactly(bake, model):
-    n = bake.direction_res
-    light = _light("studio", n, 3)
-    ref = shade.ReferenceShader(bake).shade(light)
-    plain = neural.NeuralShader(bake, model, sun_core=0)
-    whole = neural.NeuralShader(bake, model, sun_core=n * n)  # every direction: the exact integral
+def _check_whole_sun_core(source, model, light, ref, n):
+    """A sun core of every direction gives the exact integral, in fp32 and fp16, where the network
+    alone does not; it costs every direction's visibility bit. Returns (plain, whole)."""
+    plain = neural.NeuralShader(source, model, sun_core=0)
+    whole = neural.NeuralShader(source, model, sun_core=n * n)  # every direction: the exact integral
     np.testing.assert_allclose(whole.shade(light), ref, rtol=1e-4, atol=1e-5 * np.abs(ref).max())
     assert shade.relative_rmse(plain.shade(light), ref) > 1e-3  # which the network alone is not
     assert whole.floats_used == plain.floats_used + n * n // 32  # every direction's visibility bit
     np.testing.assert_allclose(whole.shade(light, np.float16), ref, rtol=2e-3, atol=1e-4 * np.abs(ref).max())
+    return plain, whole
+
+
+def test_the_sun_core_integrates_its_directions_exactly(bake, model):
+    n = bake.direction_res
+    light = _light("studio", n, 3)
+    ref = shade.ReferenceShader(bake).shade(light)
+    plain, _ = _check_whole_sun_core(bake, model, light, ref, n)
     plain.sun_core = n * n  # a shade-time setting: the same terms
     np.testing.assert_allclose(plain.shade(light), ref, rtol=1e-4, atol=1e-5 * np.abs(ref).max())
 
@@ -447,13 +454,8 @@ def test_a_glossy_sun_core_integrates_its_directions_exactly(sharp_glossy):
     model = neural.fit(source, "glossy", neural.FitConfig(epochs=2, hidden=16, features=4, glossy_core=8))
     light = _light("studio", n, 3)
     ref = exact.shade(light)[exact.active]
-    plain = neural.NeuralShader(source, model, sun_core=0)
-    whole = neural.NeuralShader(source, model, sun_core=n * n)  # every direction: the exact TPI
-    # the lobe cores read the light less the sun core's, or every direction would count twice
-    np.testing.assert_allclose(whole.shade(light), ref, rtol=1e-4, atol=1e-5 * np.abs(ref).max())
-    assert shade.relative_rmse(plain.shade(light), ref) > 1e-3  # which the network alone is not
-    assert whole.floats_used == plain.floats_used + n * n // 32  # every direction's visibility bit
-    np.testing.assert_allclose(whole.shade(light, np.float16), ref, rtol=2e-3, atol=1e-4 * np.abs(ref).max())
+    # the exact TPI: the lobe cores read the light less the sun core's, or it would count twice
+    _, whole = _check_whole_sun_core(source, model, light, ref, n)
     assert not whole.shade(light)[~exact.facing].any()  # seen from behind: black
     # a sharp sun low over the sphere: one direction of the core takes nearly all the error away
     dirs = sphere.texel_directions(n)
