@@ -54,7 +54,9 @@ def ggx_slice_cos(dirs, normals, views, roughness, horizon: bool = True, out=Non
     half = np.add(views64 @ dirs64.T, 1.0, out=np.empty(cos_i.shape, f32), casting="same_kind")
     out = _ggx_cos(cos_i, cos_o, half, a2, out)
     if horizon:
-        np.copyto(out, f32(0.0), where=cos_i <= 0)  # below the horizon (also where w = -wo gave 0/0)
+        # below the horizon: a product with the mask, which is exact (every value is finite) and
+        # about 15 times faster than copyto's `where` over these masks
+        np.multiply(out, cos_i > 0, out=out)
     out[cos_o <= 0] = 0.0  # a texel seen from behind
     return (out, cos_i) if cosines else out
 
@@ -73,18 +75,21 @@ def _ggx_cos(cos_i, cos_o, half, a2, out=None, texels_along: int = 0) -> np.ndar
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         # (n.h)^2 clamped to 1 (rounding can push it past 1 when w and wo both graze), as
         # x = 2 (n.h)^2 = (n.w + n.wo)^2 / (1 + w.wo)
-        np.maximum(half, f32(1e-30), out=half)  # w = -wo: 0 / tiny, the horizon test zeroes it
+        # numpy 1.26 runs maximum and minimum against a scalar about 3 times slower than against
+        # an array, so the bounds are rows broadcast along the inner axis (the same values)
+        row = (1, half.shape[-1])
+        np.maximum(half, np.full(row, 1e-30, f32), out=half)  # w = -wo: 0 / tiny, the horizon test zeroes it
         x = np.add(cos_i, cos_o)
         np.multiply(x, x, out=x)
         np.divide(x, half, out=x)
-        np.minimum(x, f32(2.0), out=x)
+        np.minimum(x, np.full(row, 2.0, f32), out=x)
         # D's denominator squared, (1 + (n.h)^2 (alpha^2 - 1))^2
         x *= (a2 - f32(1.0)) * f32(0.5)
         x += f32(1.0)
         np.multiply(x, x, out=x)
         # G2's 1 + Lambda_i + Lambda_o, times 2, with 2 Lambda(c) + 1 = sqrt(1 - alpha^2 + alpha^2 / c^2)
         lam_o = np.sqrt(f32(1.0) + a2 * (f32(1.0) / np.maximum(cos_o, f32(1e-7)) ** 2 - f32(1.0)))
-        lam = np.maximum(cos_i, f32(1e-7), out=half)  # the half vector's buffer, reused
+        lam = np.maximum(cos_i, np.full(row, 1e-7, f32), out=half)  # the half vector's buffer, reused
         np.multiply(lam, lam, out=lam)
         np.divide(a2, lam, out=lam)
         lam += f32(1.0) - a2
@@ -320,7 +325,7 @@ class GlossyReferenceShader:
         half = (1.0 + (views64 @ dirs64.T).reshape(-1).take(flat, mode="clip")).astype(f32)
         a2 = np.maximum(np.asarray(self.roughness[idx], f32), f32(1e-3)) ** 4
         rho = _ggx_cos(cos_i, np.einsum("mc,mc->m", normals, views64.astype(f32)), half, a2)
-        rho[cos_i <= 0] = 0.0  # below the horizon
+        rho *= cos_i > 0  # below the horizon (every value is finite: the product is exact)
         return self._pick(at, candidates, rho, size)
 
     def shade(self, light: np.ndarray) -> np.ndarray:
