@@ -361,80 +361,95 @@ class SunLobes:
     about 45 ms at 256^2 texels and 32^2 directions, and 0.6 s at 64^2."""
 
     def __init__(self, glossy: GlossyReferenceShader):
+        import hashlib
+
         f32 = np.float32
         bake = glossy.bake
         self.n, self.m = glossy.n, len(glossy.active)
         self._bake, self._active = bake, glossy.active
-        idx = glossy.active
-        # float32 normals and unit views as ggx_slice_cos forms them; (3, m), so that a product
+        self._key = ("sun_planes", hashlib.blake2b(np.ascontiguousarray(glossy.active).tobytes(),
+                                                   digest_size=16).digest())
+        # only the texels facing the camera are evaluated (texels seen from behind reflect nothing:
+        # about half a closed object's); `seen` None when they all face it
+        self.seen = None if glossy.facing.all() else np.nonzero(glossy.facing)[0]
+        at = slice(None) if self.seen is None else self.seen
+        idx = glossy.active[at]
+        # float32 normals and unit views as ggx_slice_cos forms them; (3, k), so that a product
         # with a few directions runs along the texels
         normals = np.asarray(bake.normal[idx], f32)
-        views64 = _unit64(glossy.views)
+        views64 = _unit64(glossy.views[at])
         self.normals_t = np.ascontiguousarray(normals.T)
         self.views64_t = np.ascontiguousarray(views64.T)
         self.cos_o = np.einsum("mc,mc->m", normals, views64.astype(f32))
         self.a2 = np.maximum(np.asarray(glossy.roughness[idx], f32), f32(1e-3)) ** 4
-        # texels seen from behind reflect nothing: their bits are cleared at each relight
-        self.facing_bits = np.packbits(glossy.facing)
         self._dirs64 = glossy._dirs64
 
     def _planes(self) -> np.ndarray:
         """(N^2, ceil(m / 8)) uint8: direction d's visibility over the active texels, packed."""
-        import hashlib
-
-        key = ("sun_planes", hashlib.blake2b(np.ascontiguousarray(self._active).tobytes(), digest_size=16).digest())
         memo = getattr(self._bake, "memo", None)
-        planes = None if memo is None else memo.get(key)
+        planes = None if memo is None else memo.get(self._key)
         if planes is None:
             planes = linalg.transpose_bits(self._bake.visibility_bits[self._active], self.n * self.n)
             if memo is not None:
-                memo[key] = planes
+                memo[self._key] = planes
         return planes
 
     def radiance(self, dirs: np.ndarray, values: np.ndarray, block: int | None = None) -> np.ndarray:
         """(m, 3) sum_j V rho cos(w_j) L_j dOmega over the active texels, for directions `dirs`
-        (texel indices) and their light `values` (j, 3). The texels are taken `block` at a time
-        (a multiple of 8: whole bytes of the bits; by default SUN_BLOCK entries over the j
-        directions), so that each elementwise pass stays in the core's L2; a block with no facing
-        texel is skipped, and the blocks are shared among the cores (linalg.helper), as a large
+        (texel indices) and their light `values` (j, 3). The facing texels are taken `block` at a
+        time (a multiple of 8: whole bytes of the bits; by default SUN_BLOCK entries over the j
+        directions), so that each elementwise pass stays in the core's L2; a block whose bits are
+        all 0 is skipped, and the blocks are shared among the cores (linalg.helper), as a large
         DenseRows relight shares its rows."""
         f32 = np.float32
         out = np.zeros((3, self.m), f32)
-        if len(dirs) == 0:
+        k = len(self.cos_o)
+        if len(dirs) == 0 or k == 0:
             return out.T
         if block is None:
             block = max(8, SUN_BLOCK // len(dirs) // 8 * 8)
         weights_t = np.ascontiguousarray((np.asarray(values, f32) * f32(sphere.texel_solid_angle(self.n))).T)  # (3, j)
         d64 = self._dirs64[dirs]
-        work = (weights_t, d64, np.ascontiguousarray(d64.astype(f32)),
-                self._planes()[dirs] & self.facing_bits)  # the bits: 0 below the horizon and seen from behind
-        blocks = -(-self.m // block)
+        work = (weights_t, d64, np.ascontiguousarray(d64.astype(f32)), self._planes()[dirs])  # 0 below the horizon
+        res = out if self.seen is None else np.zeros((3, k), f32)  # the facing texels' sums
+        blocks = -(-k // block)
         parts = max(1, min(linalg.cores(), blocks))
-        bounds = [blocks * i // parts * block for i in range(parts)] + [self.m]
-        pending = [(a, z, linalg.beside(self._part, a, z, block, work, out)) for a, z in zip(bounds[1:-1], bounds[2:])]
-        self._part(bounds[0], bounds[1], block, work, out)
+        bounds = [blocks * i // parts * block for i in range(parts)] + [k]
+        pending = [(a, z, linalg.beside(self._part, a, z, block, work, res)) for a, z in zip(bounds[1:-1], bounds[2:])]
+        self._part(bounds[0], bounds[1], block, work, res)
         for a, z, done in pending:
             if done is None:  # the helpers were stopped meanwhile, or this is one
-                self._part(a, z, block, work, out)
+                self._part(a, z, block, work, res)
             else:
                 done.result()
+        if self.seen is not None:
+            out[:, self.seen] = res
         return out.T  # a transposed view, as neural._add_rows adds
 
-    def _part(self, start: int, stop: int, block: int, work: tuple, out: np.ndarray) -> None:
-        """radiance's texels start..stop, into out[:, start:stop]."""
+    def _part(self, start: int, stop: int, block: int, work: tuple, res: np.ndarray) -> None:
+        """radiance's facing texels start..stop, into res[:, start:stop]."""
         f32 = np.float32
         weights_t, d64, d32, bits = work
         for a in range(start, stop, block):
             b = min(stop, a + block)
-            byte = bits[:, a // 8:(b + 7) // 8]
-            if not byte.any():
-                continue
+            if self.seen is None:
+                byte = bits[:, a // 8:(b + 7) // 8]
+                if not byte.any():
+                    continue
+                v = np.unpackbits(byte, axis=1, count=b - a)
+            else:  # the bytes that hold these texels' bits, then their bits
+                at = self.seen[a:b]
+                lo = at[0] >> 3
+                byte = bits[:, lo:(at[-1] >> 3) + 1]
+                if not byte.any():
+                    continue
+                v = np.unpackbits(byte, axis=1).take(at - 8 * lo, axis=1)
             cos_i = d32 @ self.normals_t[:, a:b]  # (j, b - a)
             # 1 + w.wo in float64, then float32, as ggx_slice_cos forms it
             half = np.add(d64 @ self.views64_t[:, a:b], 1.0, out=np.empty(cos_i.shape, f32), casting="same_kind")
             rho = _ggx_cos(cos_i, self.cos_o[a:b], half, self.a2[a:b], texels_along=1)
-            rho *= np.unpackbits(byte, axis=1, count=b - a)
-            np.matmul(weights_t, rho, out=out[:, a:b])
+            rho *= v
+            np.matmul(weights_t, rho, out=res[:, a:b])
 
 
 class GlossyTransport:
