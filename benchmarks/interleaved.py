@@ -6,6 +6,7 @@ by half between runs; see docs/benchmarks.md, *Run-to-run variation*).
     .venv/bin/python benchmarks/interleaved.py --old DIR rows [--scene default|sphere]
     .venv/bin/python benchmarks/interleaved.py --old DIR camera [--scene default|sphere]
     .venv/bin/python benchmarks/interleaved.py --old DIR relight
+    .venv/bin/python benchmarks/interleaved.py --old DIR sun [--scene default|sphere]
 
 DIR is a checkout of the older commit (`git worktree add DIR COMMIT`); its nbf_addon/lightcode.py
 or nbf_addon/glossy.py is loaded beside this checkout's, and the rest of the package is this
@@ -17,6 +18,8 @@ alternates them (the order flipped every round) and prints medians in ms:
 - rows: the V rho cos rows and lobe cores toward a moved camera (`GlossyReferenceShader.rows`,
   256^2 glossy texels at roughness 0.4, 32^2 directions);
 - camera: NEURAL's whole re-shade after a camera move, as `bench.view_change_bench` times it;
+- sun: NEURAL's glossy sun core (`glossy.SunLobes.radiance`) at the 16 brightest directions of
+  *city*, over the 256^2 glossy texels of `rows`, toward the benchmark camera;
 - relight: the dense relights (`linalg.DenseRows`, the older checkout's nbf_addon/linalg.py beside
   this one's) of NEURAL and PCA-192 at 256^2 texels and 32^2 directions under *city*: the product
   alone, NEURAL's relight after the fast rotation, and the R path (R's rotation and the relight).
@@ -119,6 +122,18 @@ def rows(old: str, scene: str) -> dict:
                        for k, m in modules.items()}, 12)
 
 
+def sun(old: str, scene: str) -> dict:
+    from nbf_addon import bench, glossy, neural
+
+    modules = {"old": _old_module(old, "glossy"), "new": glossy}
+    bake = _glossy_bake(scene)
+    lit = neural.brightest(bench.evaluation_lights(32, 1)[0][2], neural.SUN_CORE)
+    lobes = {k: m.SunLobes(m.GlossyReferenceShader(bake, (0.5, -6.0, 4.0))) for k, m in modules.items()}
+    if not np.array_equal(lobes["old"].radiance(*lit), lobes["new"].radiance(*lit)):
+        raise SystemExit("the two checkouts give different sun cores")
+    return _alternate({k: (lambda s=s: s.radiance(*lit)) for k, s in lobes.items()}, 40)
+
+
 def camera(old: str, scene: str) -> dict:
     from nbf_addon import bench, glossy, neural
 
@@ -178,7 +193,7 @@ def relight(old: str) -> dict:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--old", required=True, help="a checkout of the older commit")
-    ap.add_argument("what", choices=("rotation", "rows", "camera", "relight"))
+    ap.add_argument("what", choices=("rotation", "rows", "camera", "relight", "sun"))
     ap.add_argument("--scene", choices=("default", "sphere"), default="default")
     a = ap.parse_args()
     import torch
@@ -187,7 +202,7 @@ def main() -> int:
     if a.what in ("rotation", "relight"):
         result = (rotation if a.what == "rotation" else relight)(a.old)
     else:
-        result = (rows if a.what == "rows" else camera)(a.old, a.scene)
+        result = {"rows": rows, "camera": camera, "sun": sun}[a.what](a.old, a.scene)
     print(json.dumps({"what": a.what, "scene": a.scene, "old": a.old, "ms": result}))
     return 0
 
