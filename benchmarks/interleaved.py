@@ -19,7 +19,8 @@ alternates them (the order flipped every round) and prints medians in ms:
   256^2 glossy texels at roughness 0.4, 32^2 directions);
 - camera: NEURAL's whole re-shade after a camera move, as `bench.view_change_bench` times it;
 - sun: NEURAL's glossy sun core (`glossy.SunLobes.radiance`) at the 16 brightest directions of
-  *city*, over the 256^2 glossy texels of `rows`, toward the benchmark camera;
+  the first evaluation light (*sunrise* at its first seeded rotation, 32^2 directions), over the
+  256^2 glossy texels of `rows`, toward the benchmark camera;
 - relight: the dense relights (`linalg.DenseRows`, the older checkout's nbf_addon/linalg.py beside
   this one's) of NEURAL and PCA-192 at 256^2 texels and 32^2 directions under *city*: the product
   alone, NEURAL's relight after the fast rotation, and the R path (R's rotation and the relight).

@@ -87,7 +87,7 @@ def main():
     ap.add_argument("--network-rotation", action="store_true",
                     help="also shade NEURAL with the light latent rotated by R (column neural_r)")
     ap.add_argument("--sun-cores", type=int, nargs="+", default=[0],
-                    help="diffuse scenes: also NEURAL with these sun cores (columns neural_sun<k>)")
+                    help="also NEURAL with these sun cores (columns neural_sun<k>)")
     ap.add_argument("--no-base", action="store_true",
                     help="do not try the shipped transport base: fit from PCA with Phi = 0 (FitConfig.base = False)")
     ap.add_argument("--out", default="out/bench/neural.json")

@@ -119,7 +119,8 @@ class BakeResult:
             self.glossy_tint = np.zeros((len(self.texel_index), 3), np.float32)
         if self.roughness is None:
             self.roughness = np.zeros(len(self.texel_index), np.float32)
-        self.memo = {}  # keys computed from this bake's arrays (neural.transport_key); never saved
+        self.memo = {}  # keys and arrays computed from this bake's traced arrays (neural.transport_key,
+        # the glossy sun core's transposed bits); never saved
 
     def freeze(self) -> None:
         """Make the traced arrays read-only, so what `memo` holds can never go stale."""

@@ -114,8 +114,8 @@ def _have_torch() -> bool:
 
 def _neural_maker(source, kind: str, epochs: int):
     """NEURAL at its fixed 192-float latent (glossy: and its lobe core's 32 visibility bits, one
-    float; diffuse: and its sun core's visibility bits, direction_res^2 / 32 floats): fit the scene
-    model (the per-scene fine-tune), then encode."""
+    float) and its sun core's visibility bits (direction_res^2 / 32 floats): fit the scene model
+    (the per-scene fine-tune), then encode. `_method_rows` also lists it without the sun core."""
     if not _have_torch():
         return None
     from . import neural

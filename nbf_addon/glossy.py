@@ -390,7 +390,10 @@ class SunLobes:
         planes = None if memo is None else memo.get(self._key)
         if planes is None:
             planes = linalg.transpose_bits(self._bake.visibility_bits[self._active], self.n * self.n)
-            if memo is not None:
+            if memo is not None:  # one copy a bake: those of other glossy texel sets go
+                for key in [k for k in list(memo) if isinstance(k, tuple) and k[:1] == ("sun_planes",)]:
+                    memo.pop(key, None)
+                self._bake.freeze()  # the bits read-only, so the copy cannot go stale
                 memo[self._key] = planes
         return planes
 
@@ -408,6 +411,8 @@ class SunLobes:
             return out.T
         if block is None:
             block = max(8, SUN_BLOCK // len(dirs) // 8 * 8)
+        if block <= 0 or block % 8:
+            raise ValueError(f"block {block}: a positive multiple of 8 (whole bytes of the bits)")
         weights_t = np.ascontiguousarray((np.asarray(values, f32) * f32(sphere.texel_solid_angle(self.n))).T)  # (3, j)
         d64 = self._dirs64[dirs]
         work = (weights_t, d64, np.ascontiguousarray(d64.astype(f32)), self._planes()[dirs])  # 0 below the horizon

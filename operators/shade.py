@@ -201,6 +201,7 @@ def glossy_plan(obj, scene, bake):
         raise InputError(f"'{obj.name}' has glossy materials: add a scene camera, the highlights are shaded "
                          "toward it")
     method, budget = scene.nbf.method, int(scene.nbf.budget)
+    sun_core = int(scene.nbf.sun_core)
     key = (id(bake), cam, method, budget if method not in ("REFERENCE", "NEURAL") else 0)
     terms = None
     if method == "NEURAL":
@@ -216,7 +217,7 @@ def glossy_plan(obj, scene, bake):
         if method == "NEURAL":
             source = GlossyTransport(exact, cache=False)  # read at most once, toward a moved camera
             shader = terms(source)
-            if shader._sun is not None:  # the sun core's transposed bits, here rather than at the relight
+            if shader._sun is not None and sun_core:  # the sun core's transposed bits, here rather than at the relight
                 shader._sun._planes()
             return _Scattered(shader, source)
         source = GlossyTransport(exact)

@@ -470,3 +470,40 @@ def test_a_glossy_sun_core_integrates_its_directions_exactly(sharp_glossy):
     assert other._planes() is whole._sun._planes()
     sun = neural.brightest(light, 16)
     np.testing.assert_allclose(whole._sun.radiance(*sun, block=8), whole._sun.radiance(*sun), rtol=1e-5, atol=1e-7)
+
+
+def test_the_glossy_sun_core_over_blocks_and_through_r(bake, sharp_glossy):
+    import dataclasses
+
+    from nbf_addon import lightcode
+    from nbf_addon.glossy import GlossyReferenceShader, GlossyTransport, SunLobes
+
+    # the plane, every texel facing the camera: its bits read a block's bytes directly
+    m = bake.n_texels
+    shiny = dataclasses.replace(bake, albedo=np.zeros((m, 3), np.float32), glossy_tint=np.full((m, 3), 0.9, np.float32),
+                                roughness=np.full(m, 0.3, np.float32))
+    exact = GlossyReferenceShader(shiny, (0.5, -6.0, 4.0))
+    assert exact.facing.all()
+    lobes = SunLobes(exact)
+    n = shiny.direction_res
+    dirs, values = neural.brightest(_light("studio", n, 4), 16)
+    want = exact.rows()[:, dirs] @ (values * np.float32(sphere.texel_solid_angle(n)))
+    for block in (8, 64, None):  # many blocks (and parts) or one
+        np.testing.assert_allclose(lobes.radiance(dirs, values, block=block), want, rtol=1e-5, atol=1e-6 * np.abs(want).max())
+    with pytest.raises(ValueError, match="multiple of 8"):
+        lobes.radiance(dirs, values, block=12)
+    # a light rotated by R: the sun core integrates R's exact sun splat, the network and the lobe
+    # cores the rest of the decoded map, which then holds each direction once
+    glossy = sharp_glossy
+    source = GlossyTransport(glossy)
+    model = neural.fit(source, "glossy", neural.FitConfig(epochs=2, hidden=16, features=4, glossy_core=8))
+    code = lightcode.LightCode(datasets._small_equirect("studio"), glossy.n)
+    errors = {}
+    for seed in (1, 2, 3):
+        light = code.rotated(datasets.random_rotation(np.random.default_rng(seed)))
+        ref = glossy.shade(np.asarray(light))[glossy.active]
+        for k in (0, 16):
+            errors.setdefault(k, []).append(shade.relative_rmse(neural.NeuralShader(source, model, sun_core=k).shade(light), ref))
+    # measured 0.14-0.40% without the core and 0.002-0.02% with it; counting the sun twice (in the
+    # lobe cores too) gives 64-73%
+    assert all(with_sun < 0.25 * without for with_sun, without in zip(errors[16], errors[0]))
