@@ -85,3 +85,48 @@ def test_a_sun_and_a_sky_up_to_twelve_decades_apart(sun, sky, up, precision):
     half = shader.shade(mixed, np.float16 if precision == "float16" else "bfloat16")
     assert np.all(np.isfinite(half))
     assert shade.relative_rmse(half, exact) < (0.01 if precision == "float16" else 0.03)
+
+
+def _glossy():
+    """The default plane as a GGX Glossy BSDF (roughness 0.3) toward the benchmark camera: its
+    exact TPI and NEURAL with the default sun core."""
+    if "glossy" not in _CACHE:
+        from nbf_addon.glossy import GlossyReferenceShader, GlossyTransport
+
+        rec, occ = scenes.default_scene()
+        s = rec[0].rasterize(24)
+        m = len(s.texel_index)
+        bake = BakeJob(s, scenes.all_triangles(rec + occ), np.zeros((m, 3), np.float32), 32,
+                       glossy_tint=np.full((m, 3), 0.9, np.float32), roughness=np.full(m, 0.3, np.float32)).run()
+        exact = GlossyReferenceShader(bake, (0.5, -6.0, 4.0))
+        source = GlossyTransport(exact)
+        model = neural.fit(source, "glossy", neural.FitConfig(epochs=3, hidden=32, features=16, glossy_core=8))
+        _CACHE["glossy"] = exact, neural.NeuralShader(source, model)
+    return _CACHE["glossy"]
+
+
+@pytest.mark.parametrize("precision", [np.float32, np.float16, "bfloat16"])
+@pytest.mark.parametrize("place", ["below the horizon", "the lowest above it", "high"])
+def test_a_glossy_sun_at_full_strength_from_below_to_above_the_horizon(precision, place):
+    """A 3.5e4 sun in one map texel over a dim sky, on the side the camera's reflection points to
+    (+y): the highest texel below the plane's horizon, the lowest above it (7 degrees up at 32^2),
+    or high. GGX at grazing angles, the sun core and half precision stay finite and follow the
+    exact TPI. Relative RMSE measured: 1.9e-4 with the sun below the horizon (the sky through the
+    network; 5.8e-4 in bf16), 1e-7 to 4e-7 with it above (the sun core's)."""
+    from nbf_addon import sphere
+
+    exact, shader = _glossy()
+    n = exact.n
+    dirs = sphere.texel_directions(n)
+    side = np.nonzero(dirs[:, 1] > np.abs(dirs[:, 0]))[0]  # toward +y
+    z = dirs[side, 2]
+    texel = {"below the horizon": side[np.argmax(np.where(z <= 0, z, -2.0))],
+             "the lowest above it": side[np.argmin(np.where(z > 0, z - 1e-3 * dirs[side, 1], 2.0))],
+             "high": side[np.argmin(np.abs(z - 0.5))]}[place]
+    light = np.full((n * n, 3), 0.02, np.float32)
+    light[texel] = 3.5e4
+    ref = exact.shade(light)[exact.active]
+    out = shader.shade(light, precision)
+    assert np.all(np.isfinite(out)) and out.min() > -1e-3 * np.abs(ref).max()
+    bound = 6e-3 if precision == "bfloat16" else 2e-3  # about 10x the measured
+    assert shade.relative_rmse(out, ref) < (bound if dirs[texel, 2] <= 0 else 5e-6)
