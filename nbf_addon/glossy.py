@@ -355,7 +355,8 @@ class SunLobes:
     """A glossy shader's exact V rho cos at a light's brightest directions (its sun), for the
     NEURAL relight's sun core (neural.SunCore is the diffuse one): GGX evaluated at shade time
     from each texel's normal, view and roughness, as the rows evaluate it, times the bake's
-    visibility bits there. Only the bits are data (direction_res^2 / 32 floats a texel, as
+    visibility bits there (the rows also test n.w > 0 themselves, where this relies on V being 0
+    below the horizon: the same to rounding at grazing angles). Only the bits are data (direction_res^2 / 32 floats a texel, as
     REFERENCE stores). They are read a direction at a time from a transposed copy, which is kept
     in the bake's `memo` for every camera (the active texels are its key): building it takes
     about 45 ms at 256^2 texels and 32^2 directions, and 0.6 s at 64^2."""
