@@ -420,14 +420,7 @@ class SunLobes:
         res = out if self.seen is None else np.zeros((3, k), f32)  # the facing texels' sums
         blocks = -(-k // block)
         parts = max(1, min(linalg.cores(), blocks))
-        bounds = [blocks * i // parts * block for i in range(parts)] + [k]
-        pending = [(a, z, linalg.beside(self._part, a, z, block, work, res)) for a, z in zip(bounds[1:-1], bounds[2:])]
-        self._part(bounds[0], bounds[1], block, work, res)
-        for a, z, done in pending:
-            if done is None:  # the helpers were stopped meanwhile, or this is one
-                self._part(a, z, block, work, res)
-            else:
-                done.result()
+        linalg.shared(self._part, [blocks * i // parts * block for i in range(parts)] + [k], block, work, res)
         if self.seen is not None:
             out[:, self.seen] = res
         return out.T  # a transposed view, as neural._add_rows adds

@@ -69,6 +69,19 @@ def beside(fn, *args):
         return None
 
 
+def shared(part, bounds: list, *args) -> None:
+    """part(start, stop, *args) for each consecutive pair of `bounds`: the first range on the
+    calling thread, the others on the helper threads (`beside`; on the caller where it declines),
+    returning once all are done."""
+    pending = [(a, z, beside(part, a, z, *args)) for a, z in zip(bounds[1:-1], bounds[2:])]
+    part(bounds[0], bounds[1], *args)
+    for a, z, done in pending:
+        if done is None:  # the helpers were stopped meanwhile, or the caller is one
+            part(a, z, *args)
+        else:
+            done.result()
+
+
 def tall_skinny(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """a @ b for a (m, k) float32 matrix and b (k, c) with c <= MAX_COLUMNS; (m, c) float32.
 
@@ -293,14 +306,7 @@ class DenseRows(_Rows):
         out = np.empty((m, b.shape[1]), np.float32)
         # a part a core, each a whole number of blocks: the first here, the others on the helpers
         parts = max(1, min(cores(), m // step))
-        bounds = [m * i // parts // step * step for i in range(parts)] + [m]
-        pending = [(a, z, beside(self._part, a, z, b, out, step)) for a, z in zip(bounds[1:-1], bounds[2:])]
-        self._part(bounds[0], bounds[1], b, out, step)
-        for a, z, done in pending:
-            if done is None:  # the helpers were stopped meanwhile
-                self._part(a, z, b, out, step)
-            else:
-                done.result()
+        shared(self._part, [m * i // parts // step * step for i in range(parts)] + [m], b, out, step)
         return self.scatter(out)
 
 
