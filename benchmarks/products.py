@@ -1,6 +1,6 @@
 """The relight's products, the plain numpy forms against nbf_addon.linalg's (medians of 40).
 
-    .venv/bin/python benchmarks/products.py [--dense | --top]
+    .venv/bin/python benchmarks/products.py [--dense | --top | --gather]
 
 - (texels x K) @ (K x 3), the linear methods' relight: `a @ b` against linalg.tall_skinny;
 - with --dense, only this: linalg.DenseRows' relight in 16-bit fixed point against float32
@@ -9,6 +9,11 @@
   point relight after it; see benchmarks/interleaved.py);
 - with --top, only this: the glossy lobe cores' selection, each texel's 32 largest of 256
   candidates over 65536 texels, np.argpartition against glossy._largest (medians of 10);
+- with --gather, only this: linalg.gather_dot as it was before its blocks were sized to the
+  terms and shared among the cores (blocks of 1024 texels on the calling thread) against now, at
+  the shapes of NEURAL's lobe cores (32 terms) and of Haar as a triple product on the glossy
+  sphere (640 terms), at 64^2 and 256^2 texels (1747 and 28000 facing), random indices into a
+  64^2-direction light; the two alternate, 3 rounds of medians of 20;
 - the sparse relights (Haar's kept coefficients, SG's lobes): an einsum over the gathered rows
   against linalg.gather_dot;
 - for scale, the float32 throughput of the plain product of a camera move's projection on U,
@@ -67,8 +72,28 @@ def top(rng) -> None:
     print(f"the 32 largest of 256 over 65536 rows: argpartition {plain:.0f} ms, glossy._largest {packed:.0f} ms")
 
 
+def gather(rng) -> None:
+    table = rng.random((4096, 3)).astype(np.float32)
+    shared = linalg.GATHER_SHARED
+    for texels, kept in ((1747, 32), (28000, 32), (1747, 640), (28000, 640)):
+        values = rng.random((texels, kept)).astype(np.float32)
+        index = rng.integers(0, 4096, (texels, kept)).astype(np.int32)
+        times = {"before": [], "now": []}
+        for i in range(3):
+            for name in (("before", "now") if i % 2 == 0 else ("now", "before")):
+                linalg.GATHER_SHARED = (1 << 62) if name == "before" else shared
+                step = 1024 if name == "before" else None
+                times[name].append(median_ms(lambda: linalg.gather_dot(values, index, table, step=step), repeat=20))
+        linalg.GATHER_SHARED = shared
+        before, now = (float(np.median(times[k])) for k in ("before", "now"))
+        print(f"gather_dot ({texels} texels x {kept}): before {before:.2f} ms, now {now:.2f} ms ({before / now:.1f}x)")
+
+
 def main() -> int:
     rng = np.random.default_rng(0)
+    if "--gather" in sys.argv[1:]:
+        gather(rng)
+        return 0
     if "--dense" in sys.argv[1:]:
         dense(rng)
         return 0

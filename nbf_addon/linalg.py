@@ -103,7 +103,7 @@ def tall_skinny(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return out.T
 
 
-def gather_dot(values: np.ndarray, index: np.ndarray, table: np.ndarray, step: int = 1024) -> np.ndarray:
+def gather_dot(values: np.ndarray, index: np.ndarray, table: np.ndarray, step: int | None = None) -> np.ndarray:
     """out[t] = sum_k values[t, k] * table[index[t, k]], the relight of the sparse bases (Haar's kept
     coefficients, SG's lobes, NEURAL's lobe cores): (t, k), (t, k) ints, valid indices of table
     (a table of up to 4 columns does not check them), (D, c) -> (t, c) float32.
@@ -112,7 +112,11 @@ def gather_dot(values: np.ndarray, index: np.ndarray, table: np.ndarray, step: i
     6.7x faster than an einsum over the gathered rows at 4096 texels x 96 coefficients
     (benchmarks/products.py, before the packing below). A table of up to 4 columns is padded to 4
     floats a row and gathered as one 16-byte element (complex128), (step, k, 4) a block, several
-    times faster than gathering rows of 3 floats."""
+    times faster than gathering rows of 3 floats. A block holds about BLOCK_BYTES of gathered rows
+    (`step` texels: 1024 for NEURAL's 32-direction cores, about 150 for Haar's 640 terms), so it
+    stays in a core's L2 cache. From GATHER_SHARED entries on, the blocks are
+    shared among the cores (`shared`: numpy's take and matmul run outside the GIL), as a DenseRows
+    relight shares its rows."""
     values = np.asarray(values, np.float32)
     table = np.asarray(table, np.float32)
     c = table.shape[1]
@@ -121,15 +125,31 @@ def gather_dot(values: np.ndarray, index: np.ndarray, table: np.ndarray, step: i
         padded = np.zeros((len(table), 4), np.float32)
         padded[:, :c] = table
         packed = padded.view(np.complex128)[:, 0]
-    out = np.empty((values.shape[0], 1, 4 if packed is not None else c), np.float32)
-    for start in range(0, values.shape[0], step):
-        stop = min(values.shape[0], start + step)
-        if packed is None:
-            rows = np.take(table, index[start:stop], axis=0)
-        else:  # "clip": the indices are valid, and take skips its bounds check
-            rows = packed.take(index[start:stop], mode="clip").view(np.float32).reshape(stop - start, -1, 4)
-        np.matmul(values[start:stop, None, :], rows, out=out[start:stop])
+    m = values.shape[0]
+    out = np.empty((m, 1, 4 if packed is not None else c), np.float32)
+    if step is None:
+        step = int(np.clip(BLOCK_BYTES // (out.shape[2] * 4 * max(1, values.shape[1])), 64, 1024))
+    blocks = -(-m // step)
+    parts = max(1, min(cores(), blocks, values.size // GATHER_SHARED))
+    shared(_gather_part, [blocks * i // parts * step for i in range(parts)] + [m], values, index,
+           table, packed, out, step)
     return out[:, 0, :c]
+
+
+# the entries from which gather_dot shares its blocks among the cores: below it a helper's start
+# and wait cost more than they save
+GATHER_SHARED = 1 << 15
+
+
+def _gather_part(start: int, stop: int, values, index, table, packed, out, step: int) -> None:
+    """gather_dot's rows start..stop, into out[start:stop]."""
+    for a in range(start, stop, step):
+        b = min(stop, a + step)
+        if packed is None:
+            rows = np.take(table, index[a:b], axis=0)
+        else:  # "clip": the indices are valid, and take skips its bounds check
+            rows = packed.take(index[a:b], mode="clip").view(np.float32).reshape(b - a, -1, 4)
+        np.matmul(values[a:b, None, :], rows, out=out[a:b])
 
 
 # the row-skipping relights skip rows of zeros only where they are at least this share of the rows:

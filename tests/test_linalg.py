@@ -39,6 +39,24 @@ def test_gather_dot_matches_einsum():
                                rtol=0, atol=1e-4 * np.sqrt(96))
 
 
+def test_gather_dot_shared_among_cores_gives_the_same_sums(monkeypatch):
+    rng = np.random.default_rng(12)
+    table = rng.standard_normal((1024, 3)).astype(np.float32)
+    index = rng.integers(0, 1024, (700, 40))
+    values = rng.standard_normal((700, 40)).astype(np.float32)
+    monkeypatch.setattr(linalg, "GATHER_SHARED", 1 << 40)  # one part, on the caller
+    alone = linalg.gather_dot(values, index, table, step=64)
+    monkeypatch.setattr(linalg, "GATHER_SHARED", 1)
+    monkeypatch.setattr(linalg, "cores", lambda: 3)  # three parts of whole blocks, two on helpers
+    calls = []
+    real = linalg.beside
+    monkeypatch.setattr(linalg, "beside", lambda fn, *args: calls.append(args[:2]) or real(fn, *args))
+    shared = linalg.gather_dot(values, index, table, step=64)
+    assert calls == [(192, 448), (448, 700)]  # 11 blocks of 64 rows: 3, 4 and 4 of them
+    np.testing.assert_array_equal(shared, alone)
+    assert linalg.gather_dot(values[:0], index[:0], table).shape == (0, 3)
+
+
 def test_sparse_rows_skip_rows_of_zeros_and_shade_them_zero():
     rng = np.random.default_rng(3)
     table = rng.standard_normal((512, 3)).astype(np.float32)
