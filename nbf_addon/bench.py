@@ -156,13 +156,17 @@ def _method_rows(scene: str, bake, exact, make, lights, budgets, keep_images: di
         if method == "NEURAL" and shader.variant == "sun core":
             # the same model with its sun core read off the latent (no bits: 192 floats, 193 glossy),
             # and without a sun core (the network alone, as many floats)
+            fitted = shaders[-1][3]  # the fit and the terms, which the variants share
             for variant, setting in (("sun core decoded", {"sun_visibility": "DECODED"}), ("no sun core", {"sun_core": 0})):
                 other = copy.copy(inner)
                 for attr, value in setting.items():
                     setattr(other, attr, value)
+                start = time.perf_counter()
+                if variant == "sun core decoded":  # its visibility planes, worked out once a shader
+                    other.decoded_planes()
                 wrapped = other if inner is shader else _Full(other, shader.source)
                 wrapped.variant = variant
-                shaders.append((method, budget, wrapped, shaders[-1][3]))
+                shaders.append((method, budget, wrapped, fitted + time.perf_counter() - start))
     for method, budget, shader, precompute in shaders:
         ms = median_ms(lambda: shader.shade(lights[0][2]), repeat=10)
         for i, ((name, k, light), ref) in enumerate(zip(lights, refs)):
@@ -330,6 +334,9 @@ def live_bench(size: int = 256, ns=(32, 64), env: str = "city") -> list[dict]:
             row["neural_no_sun_shade_ms"] = median_ms(lambda: plain.shade(light))
             decoded = copy.copy(nn)
             decoded.sun_visibility = "DECODED"  # the sun core's visibility off the latent: no bits read
+            start = time.perf_counter()
+            decoded.decoded_planes()  # worked out once a shader (a full decode), then read as the bits are
+            row["neural_decoded_planes_s"] = time.perf_counter() - start
             row["neural_decoded_sun_shade_ms"] = median_ms(lambda: decoded.shade(light))
             row["neural_cached_floats"] = int(nn.dense.width)
         code = lightcode.LightCode(equirect, n)
@@ -568,8 +575,9 @@ def markdown(report: dict) -> str:
     if report.get("live"):
         lines += ["", "## Live rotation (fast rotated light + relight, warm, median of 15)", "",
                   "| texels | directions | rotate ms | PCA-192 shade ms | PCA total ms | NEURAL shade ms (Sun Core 0; "
-                  "sun core decoded) | NEURAL total ms | R rotate ms | NEURAL total with R ms | texture ms |",
-                  "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+                  "sun core decoded) | NEURAL total ms | R rotate ms | NEURAL total with R ms | texture ms | "
+                  "decoded sun planes, once, s |",
+                  "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
         for r in report["live"]:
             nn = (f"{r['neural_shade_ms']:.1f} ({r.get('neural_no_sun_shade_ms', float('nan')):.1f}; "
                   f"{r.get('neural_decoded_sun_shade_ms', float('nan')):.1f}) | "
@@ -579,7 +587,7 @@ def markdown(report: dict) -> str:
                       if "r_rotate_ms" in r else "— | —")
             lines.append(f"| {texels} | {r['direction_res']}² | {r['rotate_ms']:.1f} | "
                          f"{r['pca192_shade_ms']:.1f} | {r['total_ms']:.1f} | {nn} | {with_r} | "
-                         f"{r.get('texture_ms', float('nan')):.1f} |")
+                         f"{r.get('texture_ms', float('nan')):.1f} | {r.get('neural_decoded_planes_s', float('nan')):.2f} |")
     if report.get("view_change"):
         v = report["view_change"]
         lines += ["", f"## Full re-shade after a camera move ({v['texture_size']}² glossy texels, {v['direction_res']}² "

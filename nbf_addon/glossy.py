@@ -400,11 +400,13 @@ class SunLobes:
         return planes
 
     def radiance(self, dirs: np.ndarray, values: np.ndarray, block: int | None = None,
-                 decoded: np.ndarray | None = None) -> np.ndarray:
+                 decoded: np.ndarray | None = None, planes: np.ndarray | None = None) -> np.ndarray:
         """(m, 3) sum_j V rho cos(w_j) L_j dOmega over the active texels, for directions `dirs`
         (texel indices) and their light `values` (j, 3). decoded: (j, m) the texels' decoded
         V rho cos there, whose visibility is then the snapped one (neural.snapped: neural's
-        SUN_VISIBILITY "DECODED") and the bits are never read. The facing texels are taken `block` at a
+        SUN_VISIBILITY "DECODED") and the bits are never read. planes: visibility planes read in
+        place of the bake's (`snapped_planes`: that snapped visibility at every direction, worked
+        out once). The facing texels are taken `block` at a
         time (a multiple of 8: whole bytes of the bits; by default SUN_BLOCK entries over the j
         directions), so that each elementwise pass stays in the core's L2; a block whose bits are
         all 0 is skipped, and the blocks are shared among the cores (linalg.helper), as a large
@@ -421,7 +423,7 @@ class SunLobes:
         weights_t = np.ascontiguousarray((np.asarray(values, f32) * f32(sphere.texel_solid_angle(self.n))).T)  # (3, j)
         d64 = self._dirs64[dirs]
         if decoded is None:  # the bits at those directions, 0 below the horizon
-            visibility = self._planes()[dirs]
+            visibility = (self._planes() if planes is None else planes)[dirs]
         else:  # or the facing texels' decoded values there
             visibility = np.ascontiguousarray(decoded if self.seen is None else decoded[:, self.seen], f32)
         work = (weights_t, d64, np.ascontiguousarray(d64.astype(f32)), visibility, decoded is not None)
@@ -432,6 +434,45 @@ class SunLobes:
         if self.seen is not None:
             out[:, self.seen] = res
         return out.T  # a transposed view, as neural._add_rows adds
+
+    def snapped_planes(self, decoded_at, group: int = 64) -> np.ndarray:
+        """The snapped visibility (`radiance`'s with decoded values) at every direction, packed
+        over the active texels as `_planes` packs the bits (0 for the texels seen from behind):
+        decoded_at(dirs) gives the texels' decoded V rho cos there, (j, m), a group of directions
+        at a time, and GGX is evaluated there as a relight evaluates it."""
+        f32 = np.float32
+        planes = np.zeros((self.n * self.n, -(-self.m // 8)), np.uint8)
+        k = len(self.cos_o)
+        if k == 0:
+            return planes
+        block = max(8, SUN_BLOCK // group // 8 * 8)
+        for g in range(0, self.n * self.n, group):
+            dirs = np.arange(g, min(self.n * self.n, g + group))
+            decoded = decoded_at(dirs)
+            d64 = self._dirs64[dirs]
+            d32 = np.ascontiguousarray(d64.astype(f32))
+            if self.seen is not None:
+                decoded = decoded[:, self.seen]
+            v = np.zeros((len(dirs), k), bool)
+            for a in range(0, k, block):
+                b = min(k, a + block)
+                cos_i, rho = self._rho(a, b, d64, d32)
+                v[:, a:b] = snapped(decoded[:, a:b], np.where(cos_i > 0, rho, f32(0)))
+            if self.seen is None:
+                planes[dirs] = np.packbits(v, axis=1)
+            else:
+                full = np.zeros((len(dirs), self.m), bool)
+                full[:, self.seen] = v
+                planes[dirs] = np.packbits(full, axis=1)
+        return planes
+
+    def _rho(self, a: int, b: int, d64: np.ndarray, d32: np.ndarray) -> tuple:
+        """(cos_i, rho cos) of facing texels a..b at directions d (float64 and float32 copies)."""
+        f32 = np.float32
+        cos_i = d32 @ self.normals_t[:, a:b]  # (j, b - a)
+        # 1 + w.wo in float64, then float32, as ggx_slice_cos forms it
+        half = np.add(d64 @ self.views64_t[:, a:b], 1.0, out=np.empty(cos_i.shape, f32), casting="same_kind")
+        return cos_i, _ggx_cos(cos_i, self.cos_o[a:b], half, self.a2[a:b], texels_along=1)
 
     def _part(self, start: int, stop: int, block: int, work: tuple, res: np.ndarray) -> None:
         """radiance's facing texels start..stop, into res[:, start:stop]."""
@@ -453,10 +494,7 @@ class SunLobes:
                 if not byte.any():
                     continue
                 v = np.unpackbits(byte, axis=1).take(at - 8 * lo, axis=1)
-            cos_i = d32 @ self.normals_t[:, a:b]  # (j, b - a)
-            # 1 + w.wo in float64, then float32, as ggx_slice_cos forms it
-            half = np.add(d64 @ self.views64_t[:, a:b], 1.0, out=np.empty(cos_i.shape, f32), casting="same_kind")
-            rho = _ggx_cos(cos_i, self.cos_o[a:b], half, self.a2[a:b], texels_along=1)
+            cos_i, rho = self._rho(a, b, d64, d32)
             if v is None:  # the bits' 0 below the horizon is cos_i's sign here
                 v = snapped(bits[:, a:b], np.where(cos_i > 0, rho, f32(0)))
             rho *= v

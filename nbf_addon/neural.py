@@ -394,10 +394,12 @@ class SunCore:
         return self.planes
 
     def radiance(self, dirs: np.ndarray, values: np.ndarray, block: int = 4096,
-                 decoded: np.ndarray | None = None) -> np.ndarray:
+                 decoded: np.ndarray | None = None, planes: np.ndarray | None = None) -> np.ndarray:
         """(m, 3) sum_j T(w_j) L_j dOmega for directions `dirs` (texel indices) and their light.
         decoded: (j, m) the texels' decoded T at those directions, whose visibility is then the
-        snapped one (SUN_VISIBILITY "DECODED") and the bits are never read.
+        snapped one (SUN_VISIBILITY "DECODED") and the bits are never read. planes: visibility
+        planes to read in place of the bake's (`snapped_planes`: the snapped visibility at every
+        direction, worked out once).
 
         V is 0 below a texel's horizon (the bake traces only above it), so n.w needs no clamp. The
         texels are taken `block` at a time, so that each block's products stay in cache."""
@@ -406,7 +408,7 @@ class SunCore:
             return out.T
         weights = np.ascontiguousarray(values.T * np.float32(sphere.texel_solid_angle(self.n) / np.pi))  # (3, j)
         at = self.dirs[dirs]
-        rows = self._planes()[dirs] if decoded is None else None
+        rows = (self._planes() if planes is None else planes)[dirs] if decoded is None else None
         for a in range(0, self.m, block):  # block is a multiple of 8: whole bytes of the planes
             b = min(self.m, a + block)
             t = at @ self.normal_t[:, a:b]  # (j, b - a)
@@ -416,6 +418,17 @@ class SunCore:
                 t *= np.unpackbits(rows[:, a // 8:(b + 7) // 8], axis=1, count=b - a)
             np.matmul(weights, t, out=out[:, a:b])
         return out.T  # a transposed view, as _add_rows adds
+
+    def snapped_planes(self, decoded_at, group: int = 64) -> np.ndarray:
+        """The snapped visibility (`radiance`'s with decoded values) at every direction, packed as
+        `_planes` packs the bits: decoded_at(dirs) gives the texels' decoded T there, (j, m), a
+        group of directions at a time."""
+        planes = np.empty((self.n * self.n, -(-self.m // 8)), np.uint8)
+        for g in range(0, self.n * self.n, group):
+            dirs = np.arange(g, min(self.n * self.n, g + group))
+            t = self.dirs[dirs] @ self.normal_t
+            planes[dirs] = np.packbits(snapped(decoded_at(dirs) * np.float32(np.pi), t), axis=1)
+        return planes
 
 
 def snapped(decoded: np.ndarray, exact: np.ndarray) -> np.ndarray:
@@ -462,6 +475,9 @@ class NeuralShader:
         self.sun_visibility = sun_visibility
         self._sun_bits()  # a setting it does not know is refused here, and again at a relight
         self._sun = sun_core_for(source)
+        # decoded_planes(), at the first relight that needs them; a dict, so that the copies a
+        # shade makes of these terms (operators/shade.py: each with its own source) share them
+        self._derived: dict = {}
         if latents is None:
             latents = encode_source(source, model)
         if latents.shape != (source.n_texels, LATENT_SIZE):
@@ -517,10 +533,24 @@ class NeuralShader:
         return (dirs, values) if len(dirs) else None
 
     def sun_radiance(self, dirs: np.ndarray, values: np.ndarray) -> np.ndarray:
-        """(n_texels, 3): the sun core's exact part, with the visibility from the bits or decoded."""
+        """(n_texels, 3): the sun core's exact part, with the visibility from the bits or decoded
+        (read off `decoded_planes`, as the bits are read)."""
         if self._sun_bits():
             return self._sun.radiance(dirs, values)
-        return self._sun.radiance(dirs, values, decoded=self.decoded_at(dirs))
+        return self._sun.radiance(dirs, values, planes=self.decoded_planes())
+
+    def decoded_planes(self) -> np.ndarray:
+        """The sun core's visibility off the decoded latent (SUN_VISIBILITY "DECODED") at every
+        direction, packed a direction at a time as the bake's transposed bits are, so that a
+        relight reads its sun's rows of it as it reads the bits, at the same cost. Worked out at
+        the first use and kept: `decoded_at` over every direction, a full decode of every texel
+        (about 0.4 s at 256^2 texels and 32^2 directions, four times that at 64^2, and glossy
+        texels' GGX at every direction as much again). They are the shader's own, derived from the
+        latent: no storage."""
+        planes = self._derived.get("decoded_planes")
+        if planes is None:  # a second thread racing this one only builds the same array again
+            planes = self._derived["decoded_planes"] = self._sun.snapped_planes(self.decoded_at)
+        return planes
 
     def decoded_at(self, dirs: np.ndarray) -> np.ndarray:
         """(j, n_texels) float32: every texel's function at directions `dirs` (sorted texel indices)

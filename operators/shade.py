@@ -204,7 +204,8 @@ def glossy_plan(obj, scene, bake):
         raise InputError(f"'{obj.name}' has glossy materials: add a scene camera, the highlights are shaded "
                          "toward it")
     method, budget = scene.nbf.method, int(scene.nbf.budget)
-    sun_bits = bool(int(scene.nbf.sun_core)) and scene.nbf.sun_visibility == 'BITS'  # whether relights read the bits
+    # which visibility planes relights read: the bits' or those decoded off the latent
+    sun_planes = scene.nbf.sun_visibility if int(scene.nbf.sun_core) else None
     key = (id(bake), cam, method, budget if method not in ("REFERENCE", "NEURAL") else 0)
     terms = None
     if method == "NEURAL":
@@ -220,8 +221,12 @@ def glossy_plan(obj, scene, bake):
         if method == "NEURAL":
             source = GlossyTransport(exact, cache=False)  # read at most once, toward a moved camera
             shader = terms(source)
-            if shader._sun is not None and sun_bits:  # the sun core's transposed bits, here rather than at the relight
+            # the planes of the sun core's visibility, here rather than at the relight: the bake's
+            # transposed bits, or the visibility decoded off the latent (a full decode)
+            if shader._sun is not None and sun_planes == 'BITS':
                 shader._sun._planes()
+            elif shader._sun is not None and sun_planes == 'DECODED':
+                shader.decoded_planes()
             return _Scattered(shader, source)
         source = GlossyTransport(exact)
         return _Scattered(bases.make_shader(method, source, budget), source)

@@ -340,6 +340,50 @@ def test_a_decoded_sun_core_shades_a_sharp_sun_without_the_bits(bake, model, mon
     assert shade.relative_rmse(half, ref) < 2 * errors["DECODED"] + 1e-3
 
 
+def _snapped_at_the_sun(nn, light):
+    """The shader's sun core with its visibility snapped off decoded values at the sun's directions
+    alone (SunCore / SunLobes.radiance with `decoded`), and through its decoded_planes."""
+    dirs, values = nn._sun_terms(light)
+    return nn._sun.radiance(dirs, values, decoded=nn.decoded_at(dirs)), nn.sun_radiance(dirs, values)
+
+
+def test_decoded_planes_hold_the_snap_at_every_direction_and_are_shared_by_copies(bake, model, monkeypatch):
+    import copy
+
+    monkeypatch.setattr(neural.SunCore, "_planes", _no_bits)
+    nn = neural.NeuralShader(bake, model, sun_visibility="DECODED")
+    n = bake.direction_res
+    assert "decoded_planes" not in nn._derived  # built at the first relight that needs them
+    for k, light in enumerate((_light("studio", n, 3), _light("forest", n, 5))):
+        direct, planes = _snapped_at_the_sun(nn, light)
+        assert np.abs(direct).max() > 0
+        np.testing.assert_array_equal(planes, direct)
+    # every direction's bits: the snap of the decoded value against T's cosine term
+    want = neural.snapped(nn.decoded_at(np.arange(n * n)) * np.float32(np.pi),
+                          sphere.texel_directions(n) @ bake.normal.T.astype(np.float32))
+    got = np.unpackbits(nn.decoded_planes(), axis=1, count=bake.n_texels).astype(bool)
+    assert np.array_equal(got, want) and 0 < got.mean() < 1
+    other = copy.copy(nn)  # as a shade copies the cached terms: the planes are not built again
+    monkeypatch.setattr(nn._sun, "snapped_planes", _no_bits)
+    assert other.decoded_planes() is nn.decoded_planes()
+
+
+def test_glossy_decoded_planes_give_the_direct_snap(sharp_glossy, monkeypatch):
+    from nbf_addon.glossy import GlossyTransport, SunLobes
+
+    source = GlossyTransport(sharp_glossy)
+    model = neural.fit(source, "glossy", neural.FitConfig(epochs=2, hidden=16, features=4, glossy_core=8))
+    nn = neural.NeuralShader(source, model, sun_visibility="DECODED")
+    assert nn._sun.seen is not None  # texels seen from behind: the facing ones' bits at their places
+    monkeypatch.setattr(SunLobes, "_planes", _no_bits)
+    for light in (_light("studio", sharp_glossy.n, 4), _light("city", sharp_glossy.n, 2)):
+        direct, planes = _snapped_at_the_sun(nn, light)
+        assert np.abs(direct).max() > 0
+        np.testing.assert_allclose(planes, direct, rtol=1e-6, atol=1e-7 * np.abs(direct).max())
+    bits = np.unpackbits(nn.decoded_planes(), axis=1, count=source.n_texels).astype(bool)
+    assert bits.any() and not bits[:, ~sharp_glossy.facing].any()
+
+
 def test_brightest_takes_the_lit_texels_and_r_lights_their_splat():
     from nbf_addon import lightcode
 
