@@ -122,6 +122,10 @@ def _neural_maker(source, kind: str, epochs: int):
 
     def make():
         shader = neural.NeuralShader(source, neural.fit(source, kind, neural.FitConfig(epochs=epochs)))
+        # the sun core's transposed bits belong to the precompute, as the decoded variant's planes
+        # belong to that one's
+        if shader._sun is not None:
+            shader._sun._planes()
         return _Full(shader, source) if kind == "glossy" else shader
 
     return make

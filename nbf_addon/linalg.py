@@ -112,11 +112,11 @@ def gather_dot(values: np.ndarray, index: np.ndarray, table: np.ndarray, step: i
     6.7x faster than an einsum over the gathered rows at 4096 texels x 96 coefficients
     (benchmarks/products.py, before the packing below). A table of up to 4 columns is padded to 4
     floats a row and gathered as one 16-byte element (complex128), (step, k, 4) a block, several
-    times faster than gathering rows of 3 floats. A block holds about BLOCK_BYTES of gathered rows
-    (`step` texels: 1024 for NEURAL's 32-direction cores, about 150 for Haar's 640 terms), so it
-    stays in a core's L2 cache. From GATHER_SHARED entries on, the blocks are
-    shared among the cores (`shared`: numpy's take and matmul run outside the GIL), as a DenseRows
-    relight shares its rows."""
+    times faster than gathering rows of 3 floats. A block holds at most about BLOCK_BYTES of
+    gathered rows (`step` texels, 64 to 1024: 1024 for NEURAL's 32-direction cores, 512 KB; about
+    150 for Haar's 640 terms), so it stays in a core's L2 cache. The blocks are shared among the
+    cores (`shared`: numpy's take and matmul run outside the GIL), as a DenseRows relight shares
+    its rows, in parts of at least GATHER_SHARED entries."""
     values = np.asarray(values, np.float32)
     table = np.asarray(table, np.float32)
     c = table.shape[1]
@@ -136,8 +136,8 @@ def gather_dot(values: np.ndarray, index: np.ndarray, table: np.ndarray, step: i
     return out[:, 0, :c]
 
 
-# the entries from which gather_dot shares its blocks among the cores: below it a helper's start
-# and wait cost more than they save
+# the fewest entries (texels x terms) in each of gather_dot's parts when it shares its blocks among
+# the cores: below it a helper's start and wait cost more than they save
 GATHER_SHARED = 1 << 15
 
 

@@ -475,9 +475,11 @@ class NeuralShader:
         self.sun_visibility = sun_visibility
         self._sun_bits()  # a setting it does not know is refused here, and again at a relight
         self._sun = sun_core_for(source)
-        # decoded_planes(), at the first relight that needs them; a dict, so that the copies a
-        # shade makes of these terms (operators/shade.py: each with its own source) share them
+        # decoded_planes(), at the first relight that needs them (lazy_planes; else where the
+        # caller builds them: Blender's viewport, in a worker); a dict, so that the copies a shade
+        # makes of these terms (operators/shade.py: each with its own source) share them
         self._derived: dict = {}
+        self.lazy_planes = True
         if latents is None:
             latents = encode_source(source, model)
         if latents.shape != (source.n_texels, LATENT_SIZE):
@@ -533,32 +535,56 @@ class NeuralShader:
         return (dirs, values) if len(dirs) else None
 
     def sun_radiance(self, dirs: np.ndarray, values: np.ndarray) -> np.ndarray:
-        """(n_texels, 3): the sun core's exact part, with the visibility from the bits or decoded
-        (read off `decoded_planes`, as the bits are read)."""
+        """(n_texels, 3): the sun core's exact part, with the visibility from the bits or decoded:
+        read off `decoded_planes`, as the bits are read, or where those are not worked out and
+        `lazy_planes` is False, off the texels' decoded values at the sun's directions alone (the
+        same visibility, about 8 ms more a 256^2 relight)."""
         if self._sun_bits():
             return self._sun.radiance(dirs, values)
-        return self._sun.radiance(dirs, values, planes=self.decoded_planes())
+        planes = self.decoded_planes(build=self.lazy_planes)
+        if planes is None:
+            return self._sun.radiance(dirs, values, decoded=self.decoded_at(dirs))
+        return self._sun.radiance(dirs, values, planes=planes)
 
-    def decoded_planes(self) -> np.ndarray:
+    def decoded_planes(self, build: bool = True) -> np.ndarray | None:
         """The sun core's visibility off the decoded latent (SUN_VISIBILITY "DECODED") at every
         direction, packed a direction at a time as the bake's transposed bits are, so that a
-        relight reads its sun's rows of it as it reads the bits, at the same cost. Worked out at
-        the first use and kept: `decoded_at` over every direction, a full decode of every texel
-        (about 0.4 s at 256^2 texels and 32^2 directions, four times that at 64^2, and glossy
-        texels' GGX at every direction as much again). They are the shader's own, derived from the
-        latent: no storage."""
-        planes = self._derived.get("decoded_planes")
-        if planes is None:  # a second thread racing this one only builds the same array again
-            planes = self._derived["decoded_planes"] = self._sun.snapped_planes(self.decoded_at)
+        relight reads its sun's rows as it reads the bits, at the same cost. Worked out once
+        (build=False: None until then) and kept: `decoded_at` over every direction, a full decode
+        of every texel (about 1 s at 256^2 texels and 32^2 directions, about 4 s at 64^2; glossy
+        texels also evaluate GGX at every direction). Nothing is stored: they follow from the latent,
+        and take as much memory as the bits' transposed copy (N^2 m / 8 bytes). None without a
+        sun core. Copies of these terms share them (`_derived`), as long as they hold the same
+        terms, lobe core and sun core."""
+        if self._sun is None:
+            return None
+        # keyed by what they are made of, which is kept with them, so no other object takes its id
+        made_of = (self._sun, self.dense, self.core_weights)
+        key = ("decoded_planes",) + tuple(map(id, made_of))
+        held = self._derived.get(key)
+        if held is not None:
+            return held[-1]
+        if not build:
+            return None
+        # a second thread racing this one only builds the same array again
+        planes = self._sun.snapped_planes(self.decoded_at)
+        self._derived[key] = made_of + (planes,)
         return planes
+
+    def planes_wanted(self) -> bool:
+        """Whether a relight would read decoded_planes that are not worked out yet (the live pass
+        builds them off the UI thread)."""
+        return bool(self.sun_core) and self._sun is not None and not self._sun_bits() \
+            and self.decoded_planes(build=False) is None
 
     def decoded_at(self, dirs: np.ndarray) -> np.ndarray:
         """(j, n_texels) float32: every texel's function at directions `dirs` (sorted texel indices)
         as this shader decodes it: D(z) from the cached terms (in float32, or their 16-bit codes
         where the fp32 relight reads those; a half-precision relight too), and exact at the
-        texel's lobe core directions. One (192 + K) x j product a texel. (Folding these columns
-        into the relight's own product, so the terms are read once, measured no faster at 256^2
-        texels: this product is compute bound.)"""
+        texel's lobe core directions. One (192 + K) x j product a texel: a relight reads
+        `decoded_planes` instead, which hold these values' snap at every direction. (Folding
+        these columns into the relight's own product, so the terms are read once, measured no
+        faster at 256^2 texels, before the planes: this product is compute bound.)"""
         omega = np.float32(sphere.texel_solid_angle(self.n))
         products = self.dense.dot(self.basis_t[:, dirs])  # (m, j): D(z) omega
         dec = np.array(products.T, np.float32, order="C")  # (j, m), a copy the core's weights add to

@@ -247,12 +247,20 @@ def _build_in_background(scene) -> bool:
                 builds.append(functools.partial(_store, shade_op._LIGHTS, n, seen, _GENERATION[0], make))
         for obj in objects:
             bake = shade_op.bake_of(obj)[1]
+            rebuilt = False
             if bake.has_glossy:
                 key, build = shade_op.glossy_plan(obj, scene, bake)
                 seen = shade_op._GLOSSY.get(obj.name)
-                if seen is None or seen[0] != key:
+                if seen is None or seen[0] != key:  # a new glossy shader, with its sun planes
+                    rebuilt = True
                     make = functools.partial(_keyed, key, build)
                     builds.append(functools.partial(_store, shade_op._GLOSSY, obj.name, seen, _GENERATION[0], make))
+            # NEURAL's decoded sun planes, which relights on the UI thread do without until then
+            # (a glossy shader built anew builds its own)
+            diffuse, glossy = shade_op.cached_neural_terms(obj) if scene.nbf.method == "NEURAL" else (None, None)
+            for terms in (diffuse, None if rebuilt else glossy):
+                if terms is not None and terms.planes_wanted():
+                    builds.append(terms.decoded_planes)
     except Exception:  # noqa: BLE001 - the re-shade will meet it again and say why
         return False
     if not builds:

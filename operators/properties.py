@@ -69,7 +69,9 @@ class NBF_SceneSettings(bpy.types.PropertyGroup):
                                       "direction resolution squared / 32 floats a texel more than the latent)"),
                ("DECODED", "From the Latent", "The Sun Core reads the visibility at the sun off each texel's "
                                               "decoded latent, snapped to lit or shadowed: nothing stored "
-                                              "beyond the latent, a little less exact and slower")],
+                                              "beyond the latent, a little less exact; its first shade "
+                                              "decodes every direction once (about a second at 256² "
+                                              "texels)")],
         description="NEURAL: where the Sun Core's visibility comes from")
     cache_dir: StringProperty(name="Cache", subtype='DIR_PATH', default="//nbf_cache/", options=_RELATIVE,
                               description="Where bakes are stored; '//' is beside the .blend "

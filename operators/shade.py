@@ -153,7 +153,27 @@ def shader_for(obj, method: str = "REFERENCE", budget: int = 192, sun_core: int 
     if method == "NEURAL" and hasattr(shader[1], "sun_core"):
         shader[1].sun_core = neural.SUN_CORE if sun_core is None else int(sun_core)
         shader[1].sun_visibility = sun_visibility
+        shader[1].lazy_planes = not _viewport()
     return shader[1]
+
+
+def _viewport() -> bool:
+    """A UI session, where NEURAL's decoded sun planes are built by the live pass's worker
+    (live._build_in_background) rather than by the relight that first needs them on the UI
+    thread; until then its relights read the decoded values at the sun alone."""
+    from . import live
+
+    return live.interactive()
+
+
+def cached_neural_terms(obj) -> tuple:
+    """(diffuse, glossy): NEURAL's cached terms of obj (NeuralShader) that relights use now, each
+    None where none is built."""
+    diffuse = _SHADERS.get((common.resolve(obj.nbf.bake_file), "NEURAL"))
+    diffuse = diffuse[1] if diffuse is not None and isinstance(diffuse[1], neural.NeuralShader) else None
+    glossy = _GLOSSY.get(obj.name)
+    glossy = getattr(glossy[1], "shader", None) if glossy is not None else None
+    return diffuse, glossy if isinstance(glossy, neural.NeuralShader) else None
 
 
 ORTHO_DISTANCE = 1e6  # an orthographic camera's glossy view point, this far back along its axis
@@ -254,6 +274,7 @@ def object_radiance(obj, scene, shader, light, stale_glossy: bool = False) -> np
     terms = getattr(glossy, "shader", None)  # NEURAL's glossy terms: the Sun Core is a shade-time setting
     if isinstance(terms, neural.NeuralShader):
         terms.sun_core, terms.sun_visibility = int(scene.nbf.sun_core), scene.nbf.sun_visibility
+        terms.lazy_planes = not _viewport()
     return out + glossy.shade(light)
 
 

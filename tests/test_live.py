@@ -340,6 +340,27 @@ def test_an_interactive_rotation_is_replaced_by_the_exact_shade_once_it_settles(
     assert np.allclose(pixels(bpy, "NBF_Plane"), settled, rtol=1e-6, atol=1e-7)  # what Shade gives
 
 
+def test_decoded_sun_planes_are_built_by_the_worker_not_the_ui_thread(blender, viewport):
+    import conftest
+
+    bpy, live = blender, viewport
+    shade_op = conftest.extension_module().operators.shade
+    recv, _ = setup_scene(bpy, size=16, n=16, rotation=(0.3, -0.2, 1.1))
+    scene = bpy.context.scene
+    scene.nbf.train_epochs = 3
+    assert bpy.ops.nbf.bake_neural_basis() == {'FINISHED'} and scene.nbf.method == 'NEURAL'
+    count = live.STATS["reshades"]
+    scene.nbf.sun_visibility = 'DECODED'  # shaded at once, on the UI thread, without the planes
+    assert live.STATS["reshades"] == count + 1
+    terms, _ = shade_op.cached_neural_terms(recv[0])
+    assert terms is not None and terms.sun_visibility == 'DECODED' and terms.planes_wanted()
+    assert _settle(live, scene) is None  # the worker builds them; the exact shade then reads them
+    assert not terms.planes_wanted() and live.STATS["reshades"] == count + 2
+    settled = pixels(bpy, "NBF_Plane").copy()
+    bpy.ops.nbf.shade()
+    assert np.allclose(pixels(bpy, "NBF_Plane"), settled, rtol=1e-6, atol=1e-7)  # what Shade gives
+
+
 def test_glossy_highlights_follow_a_camera_once_it_stops(blender, viewport):
     bpy = blender
     live = viewport

@@ -353,7 +353,7 @@ def test_decoded_planes_hold_the_snap_at_every_direction_and_are_shared_by_copie
     monkeypatch.setattr(neural.SunCore, "_planes", _no_bits)
     nn = neural.NeuralShader(bake, model, sun_visibility="DECODED")
     n = bake.direction_res
-    assert "decoded_planes" not in nn._derived  # built at the first relight that needs them
+    assert not nn._derived  # built at the first relight that needs them
     for k, light in enumerate((_light("studio", n, 3), _light("forest", n, 5))):
         direct, planes = _snapped_at_the_sun(nn, light)
         assert np.abs(direct).max() > 0
@@ -363,9 +363,27 @@ def test_decoded_planes_hold_the_snap_at_every_direction_and_are_shared_by_copie
                           sphere.texel_directions(n) @ bake.normal.T.astype(np.float32))
     got = np.unpackbits(nn.decoded_planes(), axis=1, count=bake.n_texels).astype(bool)
     assert np.array_equal(got, want) and 0 < got.mean() < 1
+    # a copy with other terms works its own out
+    replaced = copy.copy(nn)
+    replaced.dense = copy.copy(nn.dense)
+    assert replaced.decoded_planes() is not nn.decoded_planes()
     other = copy.copy(nn)  # as a shade copies the cached terms: the planes are not built again
     monkeypatch.setattr(nn._sun, "snapped_planes", _no_bits)
     assert other.decoded_planes() is nn.decoded_planes()
+    monkeypatch.setattr(other, "decoded_at", _no_bits)  # once built, a relight reads them alone
+    other.shade(_light("city", n, 1))
+    monkeypatch.undo()
+    # lazy_planes False (a viewport's UI thread): until someone builds them, the decoded values
+    # at the sun alone, the same radiance
+    fresh = neural.NeuralShader(bake, model, sun_visibility="DECODED")
+    fresh.lazy_planes = False
+    light = _light("studio", n, 3)
+    assert fresh.planes_wanted() and not neural.NeuralShader(bake, model).planes_wanted()
+    np.testing.assert_array_equal(fresh.shade(light), nn.shade(light))
+    assert fresh.planes_wanted()  # still not built
+    fresh.decoded_planes()
+    assert not fresh.planes_wanted()
+    np.testing.assert_array_equal(fresh.shade(light), nn.shade(light))
 
 
 def test_glossy_decoded_planes_give_the_direct_snap(sharp_glossy, monkeypatch):
@@ -382,6 +400,12 @@ def test_glossy_decoded_planes_give_the_direct_snap(sharp_glossy, monkeypatch):
         np.testing.assert_allclose(planes, direct, rtol=1e-6, atol=1e-7 * np.abs(direct).max())
     bits = np.unpackbits(nn.decoded_planes(), axis=1, count=source.n_texels).astype(bool)
     assert bits.any() and not bits[:, ~sharp_glossy.facing].any()
+    # at every direction: the snap of the decoded value against GGX's rho cos there, 0 below the horizon
+    lobes, every = nn._sun, np.arange(sharp_glossy.n ** 2)
+    d64 = lobes._dirs64[every]
+    cos_i, rho = lobes._rho(0, len(lobes.seen), d64, d64.astype(np.float32))
+    want = neural.snapped(nn.decoded_at(every)[:, lobes.seen], np.where(cos_i > 0, rho, np.float32(0)))
+    assert np.array_equal(bits[:, lobes.seen], want) and 0 < want.mean() < 1
 
 
 def test_brightest_takes_the_lit_texels_and_r_lights_their_splat():
