@@ -538,7 +538,7 @@ class NeuralShader:
         """(n_texels, 3): the sun core's exact part, with the visibility from the bits or decoded:
         read off `decoded_planes`, as the bits are read, or where those are not worked out and
         `lazy_planes` is False, off the texels' decoded values at the sun's directions alone (the
-        same visibility, about 8 ms more a 256^2 relight)."""
+        same visibility, about 10 ms more a 256^2 relight)."""
         if self._sun_bits():
             return self._sun.radiance(dirs, values)
         planes = self.decoded_planes(build=self.lazy_planes)
