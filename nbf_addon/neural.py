@@ -552,10 +552,10 @@ class NeuralShader:
         relight reads its sun's rows as it reads the bits, at the same cost. Worked out once
         (build=False: None until then) and kept: `decoded_at` over every direction, a full decode
         of every texel (about 1 s at 256^2 texels and 32^2 directions, about 4 s at 64^2; glossy
-        texels also evaluate GGX at every direction). Nothing is stored: they follow from the latent,
-        and take as much memory as the bits' transposed copy (N^2 m / 8 bytes). None without a
-        sun core. Copies of these terms share them (`_derived`), as long as they hold the same
-        terms, lobe core and sun core."""
+        texels also evaluate GGX at every direction). Nothing is stored: they follow from the
+        latent, and take as much memory as the bits' transposed copy (N^2 m / 8 bytes). None
+        without a sun core. Copies of these terms share them (`_derived`), as long as they hold
+        the same terms, lobe core and sun core."""
         if self._sun is None:
             return None
         # keyed by what they are made of, which is kept with them, so no other object takes its id
