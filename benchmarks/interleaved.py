@@ -7,9 +7,10 @@ by half between runs; see docs/benchmarks.md, *Run-to-run variation*).
     .venv/bin/python benchmarks/interleaved.py --old DIR camera [--scene default|sphere]
     .venv/bin/python benchmarks/interleaved.py --old DIR relight
     .venv/bin/python benchmarks/interleaved.py --old DIR sun [--scene default|sphere]
+    .venv/bin/python benchmarks/interleaved.py --old DIR cores
 
-DIR is a checkout of the older commit (`git worktree add DIR COMMIT`); its nbf_addon/lightcode.py
-or nbf_addon/glossy.py is loaded beside this checkout's, and the rest of the package is this
+DIR is a checkout of the older commit (`git worktree add DIR COMMIT`); its nbf_addon/lightcode.py,
+nbf_addon/glossy.py or nbf_addon/neural.py is loaded beside this checkout's, and the rest of the package is this
 checkout's. Each comparison first checks that both give the same result, bit for bit, then
 alternates them (the order flipped every round) and prints medians in ms:
 - rotation: NEURAL's "rotate the encoded map" light (`LightCode.rotated`) under *city* at 32^2 and
@@ -21,6 +22,10 @@ alternates them (the order flipped every round) and prints medians in ms:
 - sun: NEURAL's glossy sun core (`glossy.SunLobes.radiance`) at the 16 brightest directions of
   the first evaluation light (*sunrise* at its first seeded rotation, 32^2 directions), over the
   256^2 glossy texels of `rows`, toward the benchmark camera;
+- cores: NEURAL's lobe cores on the plane's 256^2 glossy texels (32^2 directions, one epoch's
+  model), where texels share their cores' directions: the older checkout's
+  NeuralShader._group_core and core_radiance (nbf_addon/neural.py) on this checkout's terms and
+  core weights, against this checkout's; the lobe cores alone and the whole relight, medians of 40;
 - relight: the dense relights (`linalg.DenseRows`, the older checkout's nbf_addon/linalg.py beside
   this one's) of NEURAL and PCA-192 at 256^2 texels and 32^2 directions under *city*: the product
   alone, NEURAL's relight after the fast rotation, and the R path (R's rotation and the relight).
@@ -50,6 +55,7 @@ def _old_module(old: str, name: str):
     path = os.path.join(old, "nbf_addon", f"{name}.py")
     spec = importlib.util.spec_from_file_location(f"nbf_addon._old_{name}", path)
     module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # a dataclass looks its module up there
     spec.loader.exec_module(module)
     return module
 
@@ -154,6 +160,36 @@ def camera(old: str, scene: str) -> dict:
     return _alternate({k: (lambda m=m: reshade(m, next(cams))) for k, m in modules.items()}, 8)
 
 
+def cores(old: str) -> dict:
+    import copy
+    import types
+
+    from nbf_addon import bench, glossy, neural
+
+    old_neural = _old_module(old, "neural")
+    bake = _glossy_bake("default")
+    light = bench.evaluation_lights(32, 1)[0][2]
+    model = neural.fit(glossy.GlossyTransport(glossy.GlossyReferenceShader(bake, (0.5, -6.0, 4.0))), "glossy",
+                       neural.FitConfig(epochs=1, max_rows=4096))
+    new = neural.NeuralShader(glossy.GlossyTransport(glossy.GlossyReferenceShader(bake, (0.51, -6.0, 4.0)),
+                                                     cache=False), model)
+    if new._core_groups is None:
+        raise SystemExit("the plane's texels do not share their cores' directions here")
+    # the same terms and core weights, grouped and summed as the older checkout does it
+    before = copy.copy(new)
+    seen = np.nonzero(new.source.facing)[0]
+    sets, which = neural._distinct_rows(new.core[seen])
+    old_neural.NeuralShader._group_core(before, new.core_weights, seen, sets, neural._set_order(sets, which))
+    before.core_radiance = types.MethodType(old_neural.NeuralShader.core_radiance, before)
+    if not np.array_equal(before.core_radiance(light), new.core_radiance(light)):
+        raise SystemExit("the two checkouts sum the lobe cores differently")
+    out = {f"cores {k}": v for k, v in _alternate({"old": lambda: before.core_radiance(light),
+                                                    "new": lambda: new.core_radiance(light)}, 40).items()}
+    out.update({f"relight {k}": v for k, v in _alternate({"old": lambda: before.shade(light),
+                                                           "new": lambda: new.shade(light)}, 40).items()})
+    return out
+
+
 def relight(old: str) -> dict:
     import copy
 
@@ -194,14 +230,14 @@ def relight(old: str) -> dict:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--old", required=True, help="a checkout of the older commit")
-    ap.add_argument("what", choices=("rotation", "rows", "camera", "relight", "sun"))
+    ap.add_argument("what", choices=("rotation", "rows", "camera", "relight", "sun", "cores"))
     ap.add_argument("--scene", choices=("default", "sphere"), default="default")
     a = ap.parse_args()
     import torch
 
     torch.set_num_threads(os.cpu_count() or 1)
-    if a.what in ("rotation", "relight"):
-        result = (rotation if a.what == "rotation" else relight)(a.old)
+    if a.what in ("rotation", "relight", "cores"):
+        result = {"rotation": rotation, "relight": relight, "cores": cores}[a.what](a.old)
     else:
         result = {"rows": rows, "camera": camera, "sun": sun}[a.what](a.old, a.scene)
     print(json.dumps({"what": a.what, "scene": a.scene, "old": a.old, "ms": result}))

@@ -637,32 +637,50 @@ class NeuralShader:
         return core, weights
 
     def _group_core(self, weights, seen, sets, ordered) -> None:
-        """Keep the weights of texels that share a core's directions together, a set after another
-        (`ordered`: `_set_order`'s), so that a relight sums a set's texels in one product with the
-        light at its k directions (`core_radiance`)."""
+        """Keep the weights of texels that share a core's directions together, so that a relight
+        sums a set's texels in one product with the light at its k directions (`core_radiance`).
+        The sets (`ordered`: `_set_order`'s) are batched by size: each set's rows padded with
+        zeros to the next power of two, and every set of one padded size stacked into one
+        (sets, size, k) array, so that a relight runs one batched product a size (a dozen on a
+        plane at 256^2 texels) rather than one a set (657 there), for 1.4 times the rows."""
         order, bounds = ordered
-        where = np.full(len(weights), len(seen), np.intp)  # texels seen from behind: the zero row at the end
-        where[seen[order]] = np.arange(len(seen))
-        self._core_groups = (np.asarray(sets, np.intp), bounds, np.ascontiguousarray(weights[seen[order]]), where)
+        sizes = np.diff(bounds)
+        padded_size = 1 << np.ceil(np.log2(np.maximum(sizes, 1))).astype(np.int64)
+        sorted_weights = weights[seen[order]]  # a set after another
+        position = np.empty(len(seen), np.intp)  # each sorted row's place in the batched layout
+        batches, offset = [], 0
+        for size in np.unique(padded_size):
+            members = np.nonzero(padded_size == size)[0]
+            w = np.zeros((len(members), size, weights.shape[1]), np.float32)
+            for i, s in enumerate(members):
+                a, b = bounds[s], bounds[s + 1]
+                w[i, :b - a] = sorted_weights[a:b]
+                position[a:b] = offset + i * size + np.arange(b - a)
+            batches.append((np.asarray(sets, np.intp)[members], w, offset))
+            offset += w.shape[0] * w.shape[1]
+        where = np.full(len(weights), offset, np.intp)  # texels seen from behind: the zero row at the end
+        where[seen[order]] = position
+        self._core_groups = (batches, offset, where)
 
     def core_radiance(self, light: np.ndarray) -> np.ndarray:
         """(n_texels, 3): the lobe cores' exact part of the integral, sum_j w_j L(core_j).
 
         Where texels share their core's directions (`_group_core`), each set's texels are summed in
-        one product with the light at the set's directions: a Python step a set, and at 256^2
-        texels on a plane (657 sets) 2.1 ms against 5.7 ms a texel at a time. Otherwise a sparse
-        relight a texel at a time (`linalg.SparseRows`: texels seen from behind skipped, each
-        light texel gathered as one 16-byte element)."""
+        one product with the light at the set's directions, the sets of one padded size in one
+        batched product: at 256^2 texels on a plane (657 sets, 12 sizes) 1.2-1.3 ms, against
+        1.9-2.0 ms a set at a time (benchmarks/interleaved.py cores) and 5.7 ms a texel at a
+        time. Otherwise a sparse relight a texel at a time
+        (`linalg.SparseRows`: texels seen from behind skipped, each light texel gathered as one
+        16-byte element)."""
         if self._core_groups is None:
             return self._core_rows.dot(light)
         padded = np.zeros((len(light), 4), np.float32)
         padded[:, :3] = light
-        sets, bounds, weights, where = self._core_groups
-        at_sets = padded[sets]  # (sets, k, 4): the light at each set's directions
-        sums = np.empty((len(weights) + 1, 4), np.float32)
+        batches, rows, where = self._core_groups
+        sums = np.empty((rows + 1, 4), np.float32)
         sums[-1] = 0.0
-        for s, (a, b) in enumerate(zip(bounds[:-1], bounds[1:])):
-            np.matmul(weights[a:b], at_sets[s], out=sums[a:b])
+        for sets, w, offset in batches:  # (sets, size, k) @ (sets, k, 4): the light at each set's directions
+            np.matmul(w, padded[sets], out=sums[offset:offset + w.shape[0] * w.shape[1]].reshape(w.shape[0], -1, 4))
         # back to texel order, a texel's 4 floats gathered as one element
         return sums.view(np.complex128)[:, 0].take(where, mode="clip").view(np.float32).reshape(-1, 4)[:, :3]
 

@@ -632,6 +632,28 @@ def test_a_glossy_decoded_sun_core_snaps_to_the_bits_and_is_exact_on_the_lobe_co
         assert shade.relative_rmse(nn.shade(light, precision), ref) < 0.05
 
 
+def test_lobe_core_sets_batched_by_size_give_each_texels_own_sum():
+    rng = np.random.default_rng(5)
+    k, n_dirs, sizes = 4, 64, [1, 3, 5, 2, 8, 3, 1]
+    sets = np.stack([rng.choice(n_dirs, k, replace=False) for _ in sizes])
+    which = rng.permutation(np.repeat(np.arange(len(sizes)), sizes))  # each seen texel's set
+    m = len(which) + 3
+    seen = np.sort(rng.permutation(m)[:len(which)])  # three texels seen from behind
+    weights = np.zeros((m, k), np.float32)
+    weights[seen] = rng.standard_normal((len(which), k))
+    shader = object.__new__(neural.NeuralShader)
+    shader._group_core(weights, seen, sets, neural._set_order(sets, which))
+    batches = shader._core_groups[0]
+    assert sorted(w.shape[1] for _, w, _ in batches) == [1, 2, 4, 8]  # padded to powers of two
+    light = rng.random((n_dirs, 3)).astype(np.float32)
+    core = np.zeros((m, k), np.intp)
+    core[seen] = sets[which]
+    want = np.einsum("tk,tkc->tc", weights.astype(np.float64), light[core])
+    got = shader.core_radiance(light)
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)
+    assert not got[np.setdiff1d(np.arange(m), seen)].any()
+
+
 def test_the_glossy_sun_core_over_blocks_and_through_r(bake, sharp_glossy):
     import dataclasses
 
