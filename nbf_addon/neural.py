@@ -669,9 +669,8 @@ class NeuralShader:
         one product with the light at the set's directions, the sets of one padded size in one
         batched product: at 256^2 texels on a plane (657 sets, 12 sizes) 1.2-1.3 ms, against
         1.9-2.0 ms a set at a time (benchmarks/interleaved.py cores) and 5.7 ms a texel at a
-        time. Otherwise a sparse relight a texel at a time
-        (`linalg.SparseRows`: texels seen from behind skipped, each light texel gathered as one
-        16-byte element)."""
+        time. Otherwise a sparse relight a texel at a time (`linalg.SparseRows`: texels seen from
+        behind skipped, each light texel gathered as one 16-byte element)."""
         if self._core_groups is None:
             return self._core_rows.dot(light)
         padded = np.zeros((len(light), 4), np.float32)
