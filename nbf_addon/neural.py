@@ -551,7 +551,7 @@ class NeuralShader:
         direction, packed a direction at a time as the bake's transposed bits are, so that a
         relight reads its sun's rows as it reads the bits, at the same cost. Worked out once
         (build=False: None until then) and kept: `decoded_at` over every direction, a full decode
-        of every texel (about 1 s at 256^2 texels and 32^2 directions, about 4 s at 64^2; glossy
+        of every texel (about 1 s at 256^2 texels and 32^2 directions, 4-4.5 s at 64^2; glossy
         texels also evaluate GGX at every direction). Nothing is stored: they follow from the
         latent, and take as much memory as the bits' transposed copy (N^2 m / 8 bytes). None
         without a sun core. Copies of these terms share them (`_derived`), as long as they hold
