@@ -153,7 +153,7 @@ class SHShader(BasisShader):
     def shade(self, light):
         # both projections carry dOmega: Y is orthonormal over the sphere, not over texels
         light_coeffs = self.dense.project(self.basis_t, self._check(light)) * np.float32(self.omega)  # (K, 3)
-        return self.bake.albedo * self.dense.dot(light_coeffs)
+        return linalg.tinted(self.bake.albedo, self.dense.dot(light_coeffs))
 
 
 class PCAShader(BasisShader):
@@ -202,7 +202,7 @@ class PCAShader(BasisShader):
         return (q @ u[:, ::-1])[:, :k]
 
     def shade(self, light):
-        return self.bake.albedo * self.dense.dot(self.dense.project(self.basis_t, self._check(light)))
+        return linalg.tinted(self.bake.albedo, self.dense.dot(self.dense.project(self.basis_t, self._check(light))))
 
 
 class HaarShader(BasisShader):
@@ -230,7 +230,7 @@ class HaarShader(BasisShader):
     def shade(self, light):
         light = self._check(light)
         lc = haar2d(light.T.reshape(3, self.n, self.n)).reshape(3, -1).T.astype(np.float32)  # (N^2, 3)
-        return self.bake.albedo * self.sparse.dot(lc)
+        return linalg.tinted(self.bake.albedo, self.sparse.dot(lc))
 
 
 class SGShader(BasisShader):
@@ -295,7 +295,7 @@ class SGShader(BasisShader):
 
     def shade(self, light):
         projected = linalg.tall_skinny(self.atoms, self._check(light))  # (A, 3): each lobe against the light
-        return self.bake.albedo * self.sparse.dot(projected)
+        return linalg.tinted(self.bake.albedo, self.sparse.dot(projected))
 
 
 class HaarTPIShader(BasisShader):
@@ -357,7 +357,7 @@ class HaarTPIShader(BasisShader):
     def shade(self, light):
         light = self._check(light)
         lc = haar2d(light.T.reshape(3, self.n, self.n)).reshape(3, -1).T.astype(np.float32)  # (N^2, 3)
-        return self.bake.albedo * self.sparse.dot(lc)
+        return linalg.tinted(self.bake.albedo, self.sparse.dot(lc))
 
 
 def _largest(h: np.ndarray, k: int) -> np.ndarray:

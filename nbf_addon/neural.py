@@ -710,7 +710,7 @@ class NeuralShader:
                 _add_rows(out, self.core_radiance(lit))
             if sun is not None:
                 _add_rows(out, self.sun_radiance(*sun))
-            return self.source.albedo * out
+            return linalg.tinted(self.source.albedo, out)
         if sun is not None:
             light = np.array(light, np.float32)
             light[sun[0]] -= sun[1]
@@ -739,7 +739,7 @@ class NeuralShader:
             _add_rows(out, self.core_radiance(light))
         if sun is not None:  # so does the sun core
             _add_rows(out, self.sun_radiance(*sun))
-        return self.source.albedo * out
+        return linalg.tinted(self.source.albedo, out)
 
 
 def _add_rows(out: np.ndarray, add: np.ndarray) -> None:

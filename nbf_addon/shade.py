@@ -40,7 +40,7 @@ class ReferenceShader:
             for a in range(0, self.bake.n_texels, self.chunk):
                 b = min(self.bake.n_texels, a + self.chunk)
                 irradiance[a:b] = linalg.tall_skinny(self.bake.transport(a, b), weighted)
-        return self.bake.albedo * irradiance
+        return linalg.tinted(self.bake.albedo, irradiance)
 
 
 def to_texture(bake: BakeResult, radiance: np.ndarray, margin: int = 2) -> np.ndarray:

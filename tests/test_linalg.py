@@ -25,6 +25,17 @@ def test_tall_skinny_takes_views_and_other_dtypes():
     np.testing.assert_allclose(linalg.tall_skinny(a[:, :1000].copy(), b), a[:, :1000] @ b, rtol=1e-4, atol=1e-3)
 
 
+def test_tinted_is_the_product_in_either_layout():
+    rng = np.random.default_rng(3)
+    albedo = rng.random((500, 3)).astype(np.float32)
+    for radiance in (rng.random((500, 3)).astype(np.float32), np.ascontiguousarray(rng.random((3, 500)), np.float32).T):
+        got = linalg.tinted(albedo, radiance)
+        assert got.shape == (500, 3) and got.dtype == np.float32
+        np.testing.assert_array_equal(got, albedo * radiance)
+    one = np.float32(0.5)  # a scalar albedo too
+    np.testing.assert_array_equal(linalg.tinted(one, radiance), one * radiance)
+
+
 def test_gather_dot_matches_einsum():
     rng = np.random.default_rng(2)
     table = rng.standard_normal((4096, 3)).astype(np.float32)
