@@ -21,7 +21,8 @@ alternates them (the order flipped every round) and prints medians in ms:
 - camera: NEURAL's whole re-shade after a camera move, as `bench.view_change_bench` times it;
 - sun: NEURAL's glossy sun core (`glossy.SunLobes.radiance`) at the 16 brightest directions of
   the first evaluation light (*sunrise* at its first seeded rotation, 32^2 directions), over the
-  256^2 glossy texels of `rows`, toward the benchmark camera;
+  256^2 glossy texels of `rows`, toward the benchmark camera; then NEURAL's whole relight of those
+  texels under that light (one epoch's model), with each checkout's SunLobes, medians of 40;
 - cores: NEURAL's lobe cores on the plane's 256^2 glossy texels (32^2 directions, one epoch's
   model), where texels share their cores' directions: the older checkout's
   NeuralShader._group_core and core_radiance (nbf_addon/neural.py) on this checkout's terms and
@@ -138,7 +139,23 @@ def sun(old: str, scene: str) -> dict:
     lobes = {k: m.SunLobes(m.GlossyReferenceShader(bake, (0.5, -6.0, 4.0))) for k, m in modules.items()}
     if not np.array_equal(lobes["old"].radiance(*lit), lobes["new"].radiance(*lit)):
         raise SystemExit("the two checkouts give different sun cores")
-    return _alternate({k: (lambda s=s: s.radiance(*lit)) for k, s in lobes.items()}, 40)
+    out = {f"sun {k}": v for k, v in _alternate({k: (lambda s=s: s.radiance(*lit)) for k, s in lobes.items()}, 40).items()}
+    # and NEURAL's whole relight of those texels (one epoch's model), with each checkout's sun core
+    import copy
+
+    light = bench.evaluation_lights(32, 1)[0][2]
+    model = neural.fit(glossy.GlossyTransport(glossy.GlossyReferenceShader(bake, (0.5, -6.0, 4.0))), "glossy",
+                       neural.FitConfig(epochs=1, max_rows=4096))
+    shaders = {"new": neural.NeuralShader(glossy.GlossyTransport(glossy.GlossyReferenceShader(bake, (0.5, -6.0, 4.0)),
+                                                                 cache=False), model)}
+    shaders["old"] = copy.copy(shaders["new"])
+    shaders["old"]._sun = lobes["old"]
+    shaders["new"]._sun = lobes["new"]
+    if not np.array_equal(shaders["old"].shade(light), shaders["new"].shade(light)):
+        raise SystemExit("the two checkouts shade differently")
+    out.update({f"relight {k}": v for k, v in _alternate({k: (lambda s=s: s.shade(light))
+                                                           for k, s in shaders.items()}, 40).items()})
+    return out
 
 
 def camera(old: str, scene: str) -> dict:

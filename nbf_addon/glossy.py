@@ -67,8 +67,11 @@ def _ggx_cos(cos_i, cos_o, half, a2, out=None, texels_along: int = 0) -> np.ndar
     elementwise and in place: `half` is overwritten, the result goes to `out` (or `half`). The
     horizon and texels seen from behind are the caller's (ggx_slice_cos, the lobe cores).
     texels_along=1: the arrays are (D, m), a few directions over many texels (SunLobes), so that
-    numpy's inner loops run along the texels instead of a few directions."""
+    numpy's inner loops run along the texels instead of a few directions. There n.w may be
+    (D, 1), for texels that share one normal and one roughness (SunLobes on a flat face): their
+    Lambda(n.w) is then worked out once a direction instead of once an entry."""
     f32 = np.float32
+    shared = texels_along and cos_i.shape[-1] == 1 and half.shape[-1] > 1
     if texels_along:
         cos_o, a2 = cos_o[None, :], a2[None, :]
     else:
@@ -90,12 +93,21 @@ def _ggx_cos(cos_i, cos_o, half, a2, out=None, texels_along: int = 0) -> np.ndar
         np.multiply(x, x, out=x)
         # G2's 1 + Lambda_i + Lambda_o, times 2, with 2 Lambda(c) + 1 = sqrt(1 - alpha^2 + alpha^2 / c^2)
         lam_o = np.sqrt(f32(1.0) + a2 * (f32(1.0) / np.maximum(cos_o, f32(1e-7)) ** 2 - f32(1.0)))
-        lam = np.maximum(cos_i, np.full(row, 1e-7, f32), out=half)  # the half vector's buffer, reused
-        np.multiply(lam, lam, out=lam)
-        np.divide(a2, lam, out=lam)
-        lam += f32(1.0) - a2
-        np.sqrt(lam, out=lam)
-        lam += lam_o
+        if shared:  # one normal and one alpha^2 (the caller's guarantee): Lambda_i a direction
+            a2i = a2[:, :1]
+            lam_i = np.maximum(cos_i, f32(1e-7))
+            np.multiply(lam_i, lam_i, out=lam_i)
+            np.divide(a2i, lam_i, out=lam_i)
+            lam_i += f32(1.0) - a2i
+            np.sqrt(lam_i, out=lam_i)
+            lam = np.add(lam_i, lam_o, out=half)  # the half vector's buffer, reused
+        else:
+            lam = np.maximum(cos_i, np.full(row, 1e-7, f32), out=half)  # the half vector's buffer, reused
+            np.multiply(lam, lam, out=lam)
+            np.divide(a2, lam, out=lam)
+            lam += f32(1.0) - a2
+            np.sqrt(lam, out=lam)
+            lam += lam_o
         # rho cos = D G2 / (4 n.wo) = alpha^2 / (2 pi den^2 lam n.wo): rho's (n.w) cancels the cosine
         lam *= x
         scale = a2 / (f32(2.0 * np.pi) * np.maximum(cos_o, f32(1e-6)))
@@ -384,6 +396,10 @@ class SunLobes:
         self.views64_t = np.ascontiguousarray(views64.T)
         self.cos_o = np.einsum("mc,mc->m", normals, views64.astype(f32))
         self.a2 = np.maximum(np.asarray(glossy.roughness[idx], f32), f32(1e-3)) ** 4
+        # runs of facing texels with one normal and one roughness, numbered: a block within one
+        # run (a flat face's) works its n.w and Lambda(n.w) out once a direction (_rho)
+        same = (normals[1:] == normals[:-1]).all(axis=1) & (self.a2[1:] == self.a2[:-1])
+        self._flat = np.concatenate([[0], np.cumsum(~same)])
         self._dirs64 = glossy._dirs64
 
     def _planes(self) -> np.ndarray:
@@ -469,9 +485,10 @@ class SunLobes:
     def _rho(self, a: int, b: int, d64: np.ndarray, d32: np.ndarray) -> tuple:
         """(cos_i, rho cos) of facing texels a..b at directions d (float64 and float32 copies)."""
         f32 = np.float32
-        cos_i = d32 @ self.normals_t[:, a:b]  # (j, b - a)
+        # (j, b - a), or (j, 1) where these texels share one normal and one roughness (a flat face)
+        cos_i = d32 @ self.normals_t[:, a:a + 1 if self._flat[a] == self._flat[b - 1] else b]
         # 1 + w.wo in float64, then float32, as ggx_slice_cos forms it
-        half = np.add(d64 @ self.views64_t[:, a:b], 1.0, out=np.empty(cos_i.shape, f32), casting="same_kind")
+        half = np.add(d64 @ self.views64_t[:, a:b], 1.0, out=np.empty((len(d32), b - a), f32), casting="same_kind")
         return cos_i, _ggx_cos(cos_i, self.cos_o[a:b], half, self.a2[a:b], texels_along=1)
 
     def _part(self, start: int, stop: int, block: int, work: tuple, res: np.ndarray) -> None:

@@ -667,10 +667,19 @@ def test_the_glossy_sun_core_over_blocks_and_through_r(bake, sharp_glossy):
     exact = GlossyReferenceShader(shiny, (0.5, -6.0, 4.0))
     assert exact.facing.all()
     lobes = SunLobes(exact)
+    assert not lobes._flat.any()  # one normal and one roughness: n.w and Lambda(n.w) a direction
     n = shiny.direction_res
     dirs, values = neural.brightest(_light("studio", n, 4), 16)
     want = exact.rows()[:, dirs] @ (values * np.float32(sphere.texel_solid_angle(n)))
     for block in (8, 64, None):  # many blocks (and parts) or one
+        np.testing.assert_allclose(lobes.radiance(dirs, values, block=block), want, rtol=1e-5, atol=1e-6 * np.abs(want).max())
+    # two roughnesses, each on a run of texels: blocks within a run, and blocks across both
+    rough = np.where(np.arange(m) < m // 3, np.float32(0.3), np.float32(0.6))
+    two = GlossyReferenceShader(dataclasses.replace(shiny, roughness=rough), (0.5, -6.0, 4.0))
+    lobes = SunLobes(two)
+    assert lobes._flat.max() == 1
+    want = two.rows()[:, dirs] @ (values * np.float32(sphere.texel_solid_angle(n)))
+    for block in (8, 64, None):
         np.testing.assert_allclose(lobes.radiance(dirs, values, block=block), want, rtol=1e-5, atol=1e-6 * np.abs(want).max())
     with pytest.raises(ValueError, match="multiple of 8"):
         lobes.radiance(dirs, values, block=12)
