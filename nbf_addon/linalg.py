@@ -106,7 +106,8 @@ def tall_skinny(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 def tinted(albedo: np.ndarray, radiance: np.ndarray) -> np.ndarray:
     """albedo * radiance for (m, 3) arrays, iterated in the layout of `radiance`: a product's
     transposed view (tall_skinny) is multiplied as the (3, m) array it views, and the result is
-    such a view too. At 256^2 texels 0.09 ms, against 0.40 ms for numpy's mixed-layout product."""
+    such a view too: numpy multiplies arrays of mixed layouts a row of 3 at a time, several times
+    slower."""
     if radiance.ndim == 2 and not radiance.flags.c_contiguous and radiance.T.flags.c_contiguous:
         return np.multiply(radiance.T, np.asarray(albedo).T).T
     return albedo * radiance
