@@ -104,12 +104,15 @@ def tall_skinny(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def tinted(albedo: np.ndarray, radiance: np.ndarray) -> np.ndarray:
-    """albedo * radiance for (m, 3) arrays, iterated in the layout of `radiance`: a product's
-    transposed view (tall_skinny) is multiplied as the (3, m) array it views, and the result is
-    such a view too: numpy multiplies arrays of mixed layouts a row of 3 at a time, several times
-    slower."""
-    if radiance.ndim == 2 and not radiance.flags.c_contiguous and radiance.T.flags.c_contiguous:
-        return np.multiply(radiance.T, np.asarray(albedo).T).T
+    """albedo * radiance for (m, 3) arrays, as a C-ordered array. Where `radiance` is a product's
+    transposed view (tall_skinny, DenseRows.scatter), the product runs along the (3, m) array it
+    views and is written through the result's transpose: numpy multiplies arrays of mixed layouts
+    a row of 3 at a time, several times slower."""
+    albedo = np.asarray(albedo)
+    if albedo.ndim == 2 and radiance.ndim == 2 and not radiance.flags.c_contiguous and radiance.T.flags.c_contiguous:
+        out = np.empty(np.broadcast_shapes(albedo.shape, radiance.shape), np.result_type(albedo, radiance))
+        np.multiply(radiance.T, albedo.T, out=out.T)
+        return out
     return albedo * radiance
 
 

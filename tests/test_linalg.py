@@ -30,10 +30,10 @@ def test_tinted_is_the_product_in_either_layout():
     albedo = rng.random((500, 3)).astype(np.float32)
     for radiance in (rng.random((500, 3)).astype(np.float32), np.ascontiguousarray(rng.random((3, 500)), np.float32).T):
         got = linalg.tinted(albedo, radiance)
-        assert got.shape == (500, 3) and got.dtype == np.float32
+        assert got.shape == (500, 3) and got.dtype == np.float32 and got.flags.c_contiguous
         np.testing.assert_array_equal(got, albedo * radiance)
-    one = np.float32(0.5)  # a scalar albedo too
-    np.testing.assert_array_equal(linalg.tinted(one, radiance), one * radiance)
+    for other in (np.float32(0.5), np.array([0.2, 0.5, 0.9], np.float32)):  # one albedo for every texel
+        np.testing.assert_array_equal(linalg.tinted(other, radiance), other * radiance)
 
 
 def test_gather_dot_matches_einsum():

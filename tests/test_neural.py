@@ -674,10 +674,11 @@ def test_the_glossy_sun_core_over_blocks_and_through_r(bake, sharp_glossy):
     for block in (8, 64, None):  # many blocks (and parts) or one
         np.testing.assert_allclose(lobes.radiance(dirs, values, block=block), want, rtol=1e-5, atol=1e-6 * np.abs(want).max())
     # two roughnesses, each on a run of texels: blocks within a run, and blocks across both
-    rough = np.where(np.arange(m) < m // 3, np.float32(0.3), np.float32(0.6))
+    cut = m // 3 // 8 * 8  # on a block edge at block=8: the blocks beside it lie in one run each
+    rough = np.where(np.arange(m) < cut, np.float32(0.3), np.float32(0.6))
     two = GlossyReferenceShader(dataclasses.replace(shiny, roughness=rough), (0.5, -6.0, 4.0))
     lobes = SunLobes(two)
-    assert lobes._flat.max() == 1
+    assert np.array_equal(lobes._flat, np.arange(m) >= cut)
     want = two.rows()[:, dirs] @ (values * np.float32(sphere.texel_solid_angle(n)))
     for block in (8, 64, None):
         np.testing.assert_allclose(lobes.radiance(dirs, values, block=block), want, rtol=1e-5, atol=1e-6 * np.abs(want).max())
