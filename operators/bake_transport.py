@@ -201,6 +201,7 @@ class NBF_OT_bake_transport(common.ModalStart, bpy.types.Operator):
         self._timer = wm.event_timer_add(0.01, window=context.window)
         wm.modal_handler_add(self)
         wm.progress_begin(0, 1)
+        self._hold_scene(context)
         context.scene.nbf.busy = "Baking transport (Esc to cancel)"
         return {'RUNNING_MODAL'}
 
@@ -221,10 +222,11 @@ class NBF_OT_bake_transport(common.ModalStart, bpy.types.Operator):
 
     def cancel(self, context):
         """Blender drops the modal (a file load, quit): stop the threads, remove the timer, clear Busy."""
-        self._stop(context)
+        self._stop(self._release_context(context))
 
     def modal(self, context, event):
         try:
+            context = self._job_context(context)  # the scene it started in, whatever the window shows
             return self._modal(context, event)
         except Exception as e:  # noqa: BLE001 - e.g. the object was deleted mid-bake
             self._stop(context)

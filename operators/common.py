@@ -56,12 +56,49 @@ def _keep_notes(context, notes):
 
 class ModalStart(Reported):
     """Reported, and invoke(): execute() where no window can run a modal operator (background
-    mode, where timers never fire), else _begin(), which starts the modal run."""
+    mode, where timers never fire), else _begin(), which starts the modal run.
+
+    A modal run works for the scene it started in (`_hold_scene`, `_job_context`): a scene switch
+    in the top bar passes through a running job, and the window's scene is then another one."""
+
+    _scene_pointer = None
 
     def invoke(self, context, event):
         if bpy.app.background or context.window is None:
             return self.execute(context)
         return self.guarded(self._begin, context)
+
+    def _hold_scene(self, context):
+        self._scene_pointer = context.scene.as_pointer()
+
+    def _job_context(self, context):
+        """`context`, with the scene the run started in as its scene; InputError if that scene
+        was deleted meanwhile."""
+        pointer = self._scene_pointer
+        if pointer is None or (context.scene is not None and context.scene.as_pointer() == pointer):
+            return context
+        scene = next((s for s in bpy.data.scenes if s.as_pointer() == pointer), None)
+        if scene is None:
+            raise InputError("the scene this job started in was deleted")
+        return _SceneContext(context, scene)
+
+    def _release_context(self, context):
+        """The context a stopping run releases its scene in: its own, or the window's where that
+        was deleted."""
+        try:
+            return self._job_context(context)
+        except InputError:
+            return context
+
+
+class _SceneContext:
+    """A context whose scene is a given one, everything else the context's own."""
+
+    def __init__(self, context, scene):
+        self._context, self.scene = context, scene
+
+    def __getattr__(self, name):
+        return getattr(self._context, name)
 
 
 def selected_meshes(context) -> list:

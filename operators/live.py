@@ -348,6 +348,12 @@ def on_load(*_args):
     for cache in (_LAST_KEY, _FAST, _CODES, _CAMERA_SEEN, _PENDING, _BUILDS, shade._BAKES, shade._SHADERS, shade._GLOSSY,
                   shade._LIGHTS):
         cache.clear()
+    # no job outlives a load (Blender cancels modal operators first), but a file saved while one
+    # ran keeps its Busy text and progress, which would refuse every NBF job in the loaded file
+    for scene in bpy.data.scenes:
+        if scene.nbf.busy or scene.nbf.progress:
+            scene.nbf.busy = ""
+            scene.nbf.progress = 0.0
 
 
 HANDLERS = ((bpy.app.handlers.frame_change_post, on_frame_change), (bpy.app.handlers.save_pre, on_save),

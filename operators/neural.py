@@ -323,6 +323,7 @@ class _Modal(common.ModalStart):
         self._timer = wm.event_timer_add(0.1, window=context.window)
         wm.modal_handler_add(self)
         wm.progress_begin(0, 1)
+        self._hold_scene(context)
         context.scene.nbf.busy = f"{label} (Esc to cancel)"
         return {'RUNNING_MODAL'}
 
@@ -345,12 +346,13 @@ class _Modal(common.ModalStart):
 
     def cancel(self, context):
         """Blender drops the modal (a file load, quit): stop the worker, remove the timer."""
-        self._stop(context)
+        self._stop(self._release_context(context))
 
     def modal(self, context, event):
         if event.type == 'Z' and (event.ctrl or event.oskey):
             return {'RUNNING_MODAL'}  # no undo under a running job: its objects must stay
         try:
+            context = self._job_context(context)  # the scene it started in, whatever the window shows
             return self._modal(context, event)
         except InputError as e:
             self._stop(context)

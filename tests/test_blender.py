@@ -552,6 +552,22 @@ def test_modal_train_runs_to_the_end_with_progress(blender):
     _assert_released(bpy, ctx)
 
 
+def test_a_modal_train_finishes_in_its_own_scene_after_a_scene_switch(blender):
+    bpy = blender
+    recv, _ = _neural_setup(bpy)
+    assert bpy.ops.nbf.bake_transport() == {'FINISHED'}
+    first = bpy.context.scene
+    ctx = _UIContext(bpy)
+    op = _modal_instance(bpy.types.NBF_OT_train)
+    assert op._begin(ctx) == {'RUNNING_MODAL'}
+    ctx.scene = bpy.data.scenes.new("Other")  # no objects, other settings
+    ctx.scene.nbf.train_epochs = 1
+    assert _tick(op, ctx, lambda r: r != {'RUNNING_MODAL'}) == {'FINISHED'}, op.reports
+    assert first.nbf.busy == "" and ctx.scene.nbf.busy == "" and op.reports[-1][1].startswith("Trained 1")
+    assert os.path.isfile(bpy.path.abspath(recv[0].nbf.model_file))
+    assert "Trained 1" in first.nbf.last_report and not ctx.scene.nbf.last_report
+
+
 def test_modal_train_esc_stops_the_worker_keeps_a_checkpoint_and_train_resumes(blender):
     bpy = blender
     recv, _ = _neural_setup(bpy)
@@ -1355,6 +1371,47 @@ def test_modal_bake_transport_dropped_by_blender_releases_everything(blender):
     _assert_released(bpy, ctx)
     assert all(j._pool is None for _, j in op._jobs)
     assert bpy.ops.nbf.bake_transport() == {'FINISHED'}  # not left busy
+
+
+def test_a_modal_bake_finishes_in_its_own_scene_after_a_scene_switch(blender):
+    bpy = blender
+    op, ctx = _two_object_transport_bake(bpy)
+    first = bpy.context.scene
+    _tick(op, ctx, lambda r: op._index == 1)
+    other = bpy.data.scenes.new("Other")
+    other.nbf.cache_dir = first.nbf.cache_dir + "other" + os.sep
+    ctx.scene = other  # the top bar's scene switch passes through a running job
+    assert _tick(op, ctx, lambda r: r != {'RUNNING_MODAL'}) == {'FINISHED'}, op.reports
+    assert first.nbf.busy == "" and other.nbf.busy == "" and first.nbf.progress == 0.0
+    assert "Baked 2 object" in first.nbf.last_report and not other.nbf.last_report
+    for obj, _ in op._jobs:  # written to the first scene's cache, not the other's
+        path = bpy.path.abspath(bpy.data.objects[obj.name].nbf.bake_file)
+        assert os.path.isfile(path) and "other" not in os.path.relpath(path, bpy.path.abspath(first.nbf.cache_dir))
+    assert bpy.types.NBF_OT_bake_transport.poll(bpy.context)
+
+
+def test_a_modal_job_whose_scene_was_deleted_stops_and_releases_the_window(blender):
+    bpy = blender
+    op, ctx = _two_object_transport_bake(bpy)
+    doomed = bpy.context.scene
+    other = bpy.data.scenes.new("Other")
+    ctx.scene = other
+    bpy.data.scenes.remove(doomed)
+    assert op.modal(ctx, _event('TIMER')) == {'CANCELLED'}
+    assert "the scene this job started in was deleted" in op.reports[-1][1]
+    assert ctx.window_manager.timers == [] and other.nbf.busy == ""
+
+
+def test_a_file_saved_during_a_job_opens_idle(blender, tmp_path):
+    bpy = blender
+    setup_scene(bpy)
+    bpy.context.scene.nbf.busy = "Training (Esc to cancel)"  # Ctrl+S under a modal Train
+    bpy.context.scene.nbf.progress = 0.4
+    path = str(tmp_path / "saved.blend")
+    bpy.ops.wm.save_as_mainfile(filepath=path)
+    bpy.ops.wm.open_mainfile(filepath=path)
+    assert bpy.context.scene.nbf.busy == "" and bpy.context.scene.nbf.progress == 0.0
+    assert bpy.ops.nbf.bake_transport.poll()
 
 
 def test_a_colour_turning_texels_black_retrains_the_diffuse_model(blender):
