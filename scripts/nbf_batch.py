@@ -68,12 +68,16 @@ def run(argv) -> int:
               or not bpy.data.objects[n].visible_get(view_layer=bpy.context.view_layer)]
     if hidden:
         return fail(f"hidden or disabled for rendering: {', '.join(hidden)}: show them and enable them for rendering")
-    if a.texture_size is not None and a.texture_size < 8:
-        return fail(f"--texture-size {a.texture_size}: use 8 or more")
-    if a.direction_res is not None and (a.direction_res < 8 or a.direction_res % 4):
-        return fail(f"--direction-res {a.direction_res}: use a multiple of 4, 8 or more")
-    if a.epochs is not None and a.epochs < 1:
-        return fail(f"--epochs {a.epochs}: use 1 or more")
+    # the settings' own bounds: Blender would clamp a value past them without a word
+    bounds = {name: (scene.nbf.bl_rna.properties[name].hard_min, scene.nbf.bl_rna.properties[name].hard_max)
+              for name in ("texture_size", "direction_res", "train_epochs")}
+    if a.texture_size is not None and not bounds["texture_size"][0] <= a.texture_size <= bounds["texture_size"][1]:
+        return fail(f"--texture-size {a.texture_size}: use %d to %d" % bounds["texture_size"])
+    if a.direction_res is not None and (not bounds["direction_res"][0] <= a.direction_res <= bounds["direction_res"][1]
+                                        or a.direction_res % 4):
+        return fail(f"--direction-res {a.direction_res}: use a multiple of 4 from %d to %d" % bounds["direction_res"])
+    if a.epochs is not None and not bounds["train_epochs"][0] <= a.epochs <= bounds["train_epochs"][1]:
+        return fail(f"--epochs {a.epochs}: use %d to %d" % bounds["train_epochs"])
     if a.glossy_core is not None and not 0 <= a.glossy_core <= 256:
         return fail(f"--glossy-core {a.glossy_core}: use 0 to 256")
     if a.sun_core is not None and not 0 <= a.sun_core <= 256:

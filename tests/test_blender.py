@@ -872,10 +872,16 @@ def test_batch_script_bakes_shades_and_reports_bad_input(blender, tmp_path, caps
     assert batch.run(["--objects", "Plane", "--env", env, "--out", str(blocker / "sub")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert err[0] == "nbf: hidden or disabled for rendering: Plane: show them and enable them for rendering"
-    assert err[1] == "nbf: --direction-res 10: use a multiple of 4, 8 or more"
-    assert err[2] == "nbf: --epochs 0: use 1 or more"
+    assert err[1] == "nbf: --direction-res 10: use a multiple of 4 from 8 to 256"
+    assert err[2] == "nbf: --epochs 0: use 1 to 10000"
     assert err[3] == "nbf: --glossy-core -1: use 0 to 256"
     assert err[4].startswith(f"nbf: cannot write to {blocker / 'sub'}")
+    # past the settings' upper bounds too, which Blender would clamp without a word
+    for flag, value, message in (("--texture-size", "8192", "use 8 to 4096"),
+                                 ("--direction-res", "512", "use a multiple of 4 from 8 to 256"),
+                                 ("--epochs", "20000", "use 1 to 10000")):
+        assert batch.run(["--objects", "Plane", "--env", env, "--out", str(blocker / "sub"), flag, value]) == 2
+        assert capsys.readouterr().err.strip().splitlines()[-1] == f"nbf: {flag} {value}: {message}"
 
 
 def test_bvhtree_fallback_bakes_the_same_visibility(blender):
