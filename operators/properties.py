@@ -57,7 +57,8 @@ class NBF_SceneSettings(bpy.types.PropertyGroup):
     glossy_core: IntProperty(name="Lobe Core", default=32, min=0, max=256,
                              description="NEURAL: directions of each glossy texel's reflection lobe kept exactly "
                                          "(their visibility bits, 32 a float). Sharp highlights on curved surfaces "
-                                         "need them; 0 keeps none, for a faster camera move and relight")
+                                         "need them; 0 keeps none, for a faster camera move and relight. "
+                                         "Applies at the next Train or Bake Neural Basis")
     sun_core: IntProperty(name="Sun Core", default=16, min=0, max=256, update=on_setting_change,
                           description="NEURAL: the environment's brightest directions (its sun) integrated "
                                       "exactly from the baked visibility, for sharp sun shadows and highlights; "

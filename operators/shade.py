@@ -334,6 +334,23 @@ def stale_notes(context, objects) -> list[str]:
             "the shading is stale, bake again" for obj, _, key in states if obj.nbf.content_hash != key]
 
 
+def lobe_core_notes(scene, objects) -> list[str]:
+    """Objects whose glossy model keeps another Lobe Core than the panel's: the setting applies
+    when the model is trained (Train, Bake Neural Basis), and Shade uses the model as it is."""
+    if scene.nbf.method != "NEURAL":
+        return []
+    notes = []
+    for obj in objects:
+        path = common.resolve(obj.nbf.glossy_model_file)
+        if not path or not os.path.isfile(path):
+            continue
+        kept = neural.stored_info(path).get("config", {}).get("glossy_core")
+        if kept is not None and int(kept) != int(scene.nbf.glossy_core):
+            notes.append(f"'{obj.name}': its glossy model keeps a Lobe Core of {kept}, the panel says "
+                         f"{scene.nbf.glossy_core}: run Bake Neural Basis (or Train) to apply it")
+    return notes
+
+
 def shade_objects(context, objects) -> tuple[str, list[str]]:
     scene = context.scene
     method = scene.nbf.method
@@ -343,7 +360,7 @@ def shade_objects(context, objects) -> tuple[str, list[str]]:
                for obj in objects]
     notes = []
     results = []
-    notes += stale_notes(context, objects)
+    notes += stale_notes(context, objects) + lobe_core_notes(scene, objects)
     for obj, shader in shaders:
         if shader.bake.content_hash and obj.nbf.content_hash and shader.bake.content_hash != obj.nbf.content_hash:
             notes.append(f"'{obj.name}': its bake file belongs to another bake; bake again")

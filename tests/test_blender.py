@@ -1420,6 +1420,20 @@ def test_a_file_saved_during_a_job_opens_idle(blender, tmp_path):
     assert bpy.ops.nbf.bake_transport.poll()
 
 
+def test_shade_says_when_the_glossy_model_keeps_another_lobe_core(blender):
+    bpy = blender
+    recv, _ = _neural_setup(bpy, glossy=True)
+    sc = bpy.context.scene
+    sc.nbf.glossy_core = 8
+    assert bpy.ops.nbf.bake_neural_basis() == {'FINISHED'}
+    assert bpy.ops.nbf.shade() == {'FINISHED'} and "Lobe Core" not in sc.nbf.last_notes
+    sc.nbf.glossy_core = 0  # read at the next training, not by Shade
+    assert bpy.ops.nbf.shade() == {'FINISHED'}
+    assert "keeps a Lobe Core of 8, the panel says 0: run Bake Neural Basis" in sc.nbf.last_notes
+    assert bpy.ops.nbf.bake_neural_basis() == {'FINISHED'}  # retrains with it
+    assert bpy.ops.nbf.shade() == {'FINISHED'} and "Lobe Core" not in sc.nbf.last_notes
+
+
 def test_a_colour_turning_texels_black_retrains_the_diffuse_model(blender):
     bpy = blender
     recv, _ = _neural_setup(bpy)
