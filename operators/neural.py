@@ -505,6 +505,15 @@ class NBF_OT_bake_neural_basis(_Modal, bpy.types.Operator):
         objects, hidden = common.split_hidden(context, common.selected_meshes(context))
         self._names, self._hidden = [o.name for o in objects], [o.name for o in hidden]
         self._jobs, self._notes, self._bake_skipped, self._rematerialed = prepare_jobs(context)
+        if context.scene.camera is None:  # glossy texels are trained toward it: say so before the bake
+            pending = {o.name for o, _ in self._jobs}
+            glossy = [o.name for o, job in self._jobs if job.glossy_tint is not None and np.any(job.glossy_tint > 0)]
+            glossy += [o.name for o in objects if o.name not in pending and o.nbf.bake_file and load_bake(o)[1].has_glossy]
+            if glossy:
+                for _, job in self._jobs:
+                    job.close()
+                raise InputError(f"'{glossy[0]}' has glossy materials: add a scene camera, the highlights are "
+                                 "shaded toward it")
         self._bake_index = 0
         self._baked, self._todo, self._trained = [], [], []
 

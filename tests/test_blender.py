@@ -1434,6 +1434,18 @@ def test_shade_says_when_the_glossy_model_keeps_another_lobe_core(blender):
     assert bpy.ops.nbf.shade() == {'FINISHED'} and "Lobe Core" not in sc.nbf.last_notes
 
 
+def test_bake_neural_basis_asks_for_a_camera_before_it_bakes_glossy_objects(blender):
+    bpy = blender
+    recv, _ = _neural_setup(bpy, glossy=True)
+    bpy.context.scene.camera = None
+    with pytest.raises(RuntimeError, match="'Plane' has glossy materials: add a scene camera"):
+        bpy.ops.nbf.bake_neural_basis()
+    assert recv[0].nbf.bake_file == ""  # nothing was traced first
+    assert bpy.ops.nbf.bake_transport() == {'FINISHED'}  # a bake needs no camera; its glossy texels do
+    with pytest.raises(RuntimeError, match="add a scene camera"):
+        bpy.ops.nbf.bake_neural_basis()
+
+
 def test_a_colour_turning_texels_black_retrains_the_diffuse_model(blender):
     bpy = blender
     recv, _ = _neural_setup(bpy)
