@@ -154,10 +154,7 @@ def cmd_shade(a) -> int:
     if model is not None and model.kind != "diffuse":
         raise InputError(f"{os.path.basename(a.model)} is a {model.kind} model: shade takes a diffuse one")
     if model is not None:
-        cfg = dict(model.info.get("config", {}))
-        cfg["betas"] = tuple(cfg.get("betas", (0.5, 0.999)))
-        if model.source_hash != neural.source_key(bake, "diffuse", None, neural.FitConfig(**cfg)):
-            raise InputError(f"{os.path.basename(a.model)} was trained on another bake: train it again on this one")
+        _check_trained_on(bake, model, a.model)
     latents = neural.read_latents(a.latents, bake, model) if a.latents and model is not None else None
     t0 = time.perf_counter()
     if not 0 <= a.sun_core <= 256:
@@ -280,6 +277,16 @@ def cmd_train(a) -> int:
     return 0
 
 
+def _check_trained_on(bake, model, path: str) -> None:
+    """InputError unless the diffuse `model` was fitted to this bake (its transport and settings)."""
+    from . import neural
+
+    cfg = dict(model.info.get("config", {}))
+    cfg["betas"] = tuple(cfg.get("betas", (0.5, 0.999)))
+    if model.source_hash != neural.source_key(bake, "diffuse", None, neural.FitConfig(**cfg)):
+        raise InputError(f"{os.path.basename(path)} was trained on another bake: train it again on this one")
+
+
 def cmd_encode(a) -> int:
     """Write the latent texture of a bake under a scene model."""
     from . import neural
@@ -289,6 +296,7 @@ def cmd_encode(a) -> int:
     if model.kind != "diffuse":
         raise InputError(f"{os.path.basename(a.model)} is a {model.kind} model: the command line encodes diffuse "
                          "models; glossy latents are written by nbf.encode in Blender")
+    _check_trained_on(bake, model, a.model)
     t0 = time.perf_counter()
     latents = neural.encode_source(bake, model)
     neural.write_latents(a.out, bake, latents, model)

@@ -156,6 +156,14 @@ def test_neural_files_that_do_not_belong_are_refused_by_the_command_line(tmp_pat
     r = run("bake", "--texture-size", "24", "--direction-res", "16", "--out", str(other))
     r = run("shade", str(other / "Plane.nbfbake.npz"), "--method", "NEURAL", "--model", m1, "--out", str(tmp_path))
     assert r.returncode == 2 and "trained on another bake" in r.stderr, r.stderr
+    # nor does encode write latents of a bake the model was not fitted to (another texture size,
+    # another direction resolution)
+    assert run("bake", "--texture-size", "16", "--direction-res", "8", "--out", str(tmp_path / "n8")).returncode == 0
+    for other_bake in (str(other / "Plane.nbfbake.npz"), str(tmp_path / "n8" / "Plane.nbfbake.npz")):
+        r = run("encode", other_bake, "--model", m1, "--out", str(tmp_path / "other.exr"))
+        lines = r.stderr.strip().splitlines()
+        assert r.returncode == 2 and len(lines) == 1 and "trained on another bake" in lines[0], r.stderr
+        assert not os.path.exists(tmp_path / "other.exr")
     for args, message in cases:
         r = run("shade", bake, "--method", "NEURAL", *args, "--out", str(tmp_path))
         lines = r.stderr.strip().splitlines()
