@@ -231,8 +231,13 @@ def write_result_image(obj, texture: np.ndarray, pack: bool = True):
     name = result_image_name(obj)
     image = bpy.data.images.get(name)
     if image is not None and (tuple(image.size) != (s, s) or not image.is_float):
+        # a new image in its place for every user (the material's NBF Texture node among them):
+        # the live pass writes images without wiring materials again
+        new = bpy.data.images.new(name + ".nbf-resized", s, s, alpha=True, float_buffer=True)
+        image.user_remap(new)
         bpy.data.images.remove(image)
-        image = None
+        new.name = name
+        image = new
     if image is None:
         image = bpy.data.images.new(name, s, s, alpha=True, float_buffer=True)
     # set only where they differ: assigning either, even its own value, frees the image's buffer,

@@ -34,6 +34,18 @@ def test_a_rotation_change_reshades_and_the_same_value_does_not(live_scene):
     assert np.array_equal(pixels(bpy, "NBF_Plane"), after)
 
 
+def test_a_live_reshade_at_a_new_texture_size_keeps_the_material_wired(live_scene):
+    bpy, live = live_scene
+    sc = bpy.context.scene
+    sc.nbf.texture_size = 32
+    assert bpy.ops.nbf.bake_transport() == {'FINISHED'}  # re-baked, not shaded
+    sc.nbf.rotation = (0.0, 0.0, 1.5)  # the live pass writes the 32^2 result
+    image = bpy.data.images["NBF_Plane"]
+    assert tuple(image.size) == (32, 32) and "NBF_Plane.nbf-resized" not in bpy.data.images
+    nodes = bpy.data.objects["Plane"].active_material.node_tree.nodes
+    assert nodes["NBF Texture"].image == image
+
+
 def test_live_result_equals_an_explicit_shade_in_background(live_scene):
     bpy, live = live_scene
     bpy.context.scene.nbf.rotation = (0.7, -0.2, 1.3)
