@@ -300,6 +300,19 @@ def on_setting_change(self, context):
 
 
 @persistent
+def on_undo(*_args):
+    """Undo and redo restore the settings without their update callbacks, and not the NBF images'
+    pixels (image buffers are not in the undo steps): re-shade every scene whose light key moved
+    (the others cost one key)."""
+    for scene in bpy.data.scenes:
+        if getattr(scene, "nbf", None) is None:
+            continue
+        _safe_reshade(scene, exact=not interactive(), stale_glossy=True)
+        if interactive():
+            _settle_later(scene)
+
+
+@persistent
 def on_frame_change(scene, depsgraph=None):
     rendering = bool(bpy.app.is_job_running("RENDER"))
     _safe_reshade(scene, exact=not interactive() or rendering)
@@ -358,7 +371,8 @@ def on_load(*_args):
 
 HANDLERS = ((bpy.app.handlers.frame_change_post, on_frame_change), (bpy.app.handlers.save_pre, on_save),
             (bpy.app.handlers.load_post, on_load), (bpy.app.handlers.depsgraph_update_post, on_depsgraph_update),
-            (bpy.app.handlers.save_post, on_save_post))
+            (bpy.app.handlers.save_post, on_save_post), (bpy.app.handlers.undo_post, on_undo),
+            (bpy.app.handlers.redo_post, on_undo))
 
 
 def register_handlers():

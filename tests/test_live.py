@@ -46,6 +46,24 @@ def test_a_live_reshade_at_a_new_texture_size_keeps_the_material_wired(live_scen
     assert nodes["NBF Texture"].image == image
 
 
+def test_undo_and_redo_of_a_rotation_reshade(live_scene):
+    bpy, live = live_scene
+    sc = bpy.context.scene
+    before = pixels(bpy, "NBF_Plane").copy()
+    bpy.ops.ed.undo_push(message="shaded")
+    sc.nbf.rotation = (0.0, 0.0, 2.0)
+    bpy.ops.ed.undo_push(message="rotated")
+    turned = pixels(bpy, "NBF_Plane").copy()
+    assert not np.allclose(turned, before)
+    bpy.ops.ed.undo()
+    sc = bpy.context.scene
+    assert tuple(sc.nbf.rotation) == (0.0, 0.0, 0.0)
+    np.testing.assert_allclose(pixels(bpy, "NBF_Plane"), before, rtol=1e-6, atol=1e-7)
+    bpy.ops.ed.redo()
+    assert tuple(bpy.context.scene.nbf.rotation) == (0.0, 0.0, 2.0)
+    np.testing.assert_allclose(pixels(bpy, "NBF_Plane"), turned, rtol=1e-6, atol=1e-7)
+
+
 def test_live_result_equals_an_explicit_shade_in_background(live_scene):
     bpy, live = live_scene
     bpy.context.scene.nbf.rotation = (0.7, -0.2, 1.3)
@@ -227,16 +245,16 @@ def test_handlers_are_registered_once_and_removed(live_scene):
     def ours():
         return [h for hs in (bpy.app.handlers.frame_change_post, bpy.app.handlers.save_pre,
                              bpy.app.handlers.load_post, bpy.app.handlers.depsgraph_update_post,
-                             bpy.app.handlers.save_post)
+                             bpy.app.handlers.save_post, bpy.app.handlers.undo_post, bpy.app.handlers.redo_post)
                 for h in hs if h.__module__.endswith("operators.live")]
 
     for _ in range(3):
         ext.register()
-    assert len(ours()) == 5
+    assert len(ours()) == 7
     ext.unregister()
     assert ours() == []
     ext.register()
-    assert len(ours()) == 5
+    assert len(ours()) == 7
 
 
 def test_unshaded_objects_are_left_alone(blender):
