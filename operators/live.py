@@ -62,7 +62,13 @@ def has_glossy(scene) -> bool:
     """Whether a shaded object has glossy texels (the camera decides their highlights)."""
     from .shade import bake_of
 
-    return any(bake_of(obj)[1].has_glossy for obj in shaded_objects(scene))
+    for obj in shaded_objects(scene):
+        try:
+            if bake_of(obj)[1].has_glossy:
+                return True
+        except InputError:  # its bake is gone: reshade says so, and shades the others
+            continue
+    return False
 
 
 def light_key(scene):
@@ -145,20 +151,39 @@ def reshade(scene, exact: bool, stale_glossy: bool = False) -> bool:
         STATS["skipped"] += 1
         return False
     lights = {}  # direction_res -> the interactive light: objects that share one rotate it once
+    skipped = []  # an object this method cannot shade (no model, a lost bake) keeps its texture
     for obj in objects:
-        shader = shade_op.shader_for(obj, scene.nbf.method, int(scene.nbf.budget), int(scene.nbf.sun_core),
-                                     scene.nbf.sun_visibility)
-        if exact:
-            light = shade_op.light_map(scene, shader.n)[0]
-        else:
-            light = lights.get(shader.n)
-            if light is None:
-                light = lights[shader.n] = _fast_light(scene, shader.n)
-        radiance = shade_op.object_radiance(obj, scene, shader, light, stale_glossy=stale_glossy and not exact)
+        try:
+            shader = shade_op.shader_for(obj, scene.nbf.method, int(scene.nbf.budget), int(scene.nbf.sun_core),
+                                         scene.nbf.sun_visibility)
+            if exact:
+                light = shade_op.light_map(scene, shader.n)[0]
+            else:
+                light = lights.get(shader.n)
+                if light is None:
+                    light = lights[shader.n] = _fast_light(scene, shader.n)
+            radiance = shade_op.object_radiance(obj, scene, shader, light, stale_glossy=stale_glossy and not exact)
+        except InputError as e:
+            skipped.append(str(e))
+            continue
         common.write_result_image(obj, to_texture(shader.bake, radiance), pack=False)
     _LAST_KEY[scene.as_pointer()] = (key, exact)
     STATS["reshades"] += 1
+    if skipped:
+        _say_skipped(scene, "Live update skipped: " + "; ".join(skipped))
     return True
+
+
+_SAID: dict = {}  # scene pointer -> the last skip message printed in background mode
+
+
+def _say_skipped(scene, message: str) -> None:
+    """Into the panel; in background mode (a render from the command line) also on stderr, once
+    for as long as it stays the same, not once a frame."""
+    scene.nbf.last_report = message
+    if bpy.app.background and _SAID.get(scene.as_pointer()) != message:
+        _SAID[scene.as_pointer()] = message
+        print(f"NBF: {message}", file=sys.stderr)
 
 
 def forget(scene) -> None:

@@ -236,6 +236,35 @@ def test_objects_that_share_a_direction_res_rotate_the_light_once(blender, monke
         assert not np.array_equal(pixels(bpy, f"NBF_{n}"), before[n])
 
 
+def test_an_object_the_live_pass_cannot_shade_does_not_stop_the_others(blender, capsys):
+    bpy = blender
+    import conftest
+
+    ext = conftest.extension_module()
+    live, shade = ext.operators.live, ext.operators.shade
+    recv, _ = setup_scene(bpy, size=16, n=16, rotation=(0.0, 0.0, 0.0))
+    second = recv[0].copy()
+    second.data = recv[0].data.copy()
+    second.location.x = 10.0
+    bpy.context.scene.collection.objects.link(second)
+    second.select_set(True)
+    sc = bpy.context.scene
+    assert bpy.ops.nbf.bake_transport() == {'FINISHED'} and bpy.ops.nbf.shade() == {'FINISHED'}
+    objs = live.shaded_objects(sc)
+    assert len(objs) == 2
+    lost, kept = objs
+    os.remove(bpy.path.abspath(lost.nbf.bake_file))  # whichever comes first loses its bake
+    shade._BAKES.clear()
+    before = {o.name: pixels(bpy, f"NBF_{o.name}").copy() for o in objs}
+    capsys.readouterr()
+    sc.nbf.rotation = (0.0, 0.0, 2.0)
+    assert not np.allclose(pixels(bpy, f"NBF_{kept.name}"), before[kept.name])  # relit
+    assert np.array_equal(pixels(bpy, f"NBF_{lost.name}"), before[lost.name])  # kept as it was
+    assert sc.nbf.last_report == f"Live update skipped: '{lost.name}' has no bake: run Bake Transport (nbf.bake_transport) first"
+    sc.nbf.rotation = (0.0, 0.0, 2.5)  # said once on stderr in background mode, not every step
+    assert capsys.readouterr().err.count(f"'{lost.name}' has no bake") == 1
+
+
 def test_handlers_are_registered_once_and_removed(live_scene):
     bpy, live = live_scene
     import conftest
