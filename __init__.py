@@ -27,8 +27,9 @@ def register():
 
 
 def unregister():
-    from .operators import live, neural, properties
+    from .operators import common, live, neural, properties
 
+    common.stop_running_jobs()  # Blender drops a running modal job of an unregistered class without cancel()
     neural.stop_workers()  # a training worker never outlives the extension
     live.unregister_handlers()
     properties.unregister_properties()

@@ -211,6 +211,7 @@ class NBF_OT_bake_transport(common.ModalStart, bpy.types.Operator):
             wm.event_timer_remove(self._timer)
             self._timer = None
         wm.progress_end()
+        self._release()
         context.scene.nbf.busy = ""
         context.scene.nbf.progress = 0.0
         common.redraw(context)

@@ -69,7 +69,14 @@ class ModalStart(Reported):
         return self.guarded(self._begin, context)
 
     def _hold_scene(self, context):
+        """At the start of a modal run: its scene, and its window manager for `stop_running_jobs`."""
         self._scene_pointer = context.scene.as_pointer()
+        self._wm = context.window_manager
+        RUNNING.add(self)
+
+    def _release(self):
+        """At the end of a modal run."""
+        RUNNING.discard(self)
 
     def _job_context(self, context):
         """`context`, with the scene the run started in as its scene; InputError if that scene
@@ -89,6 +96,32 @@ class ModalStart(Reported):
             return self._job_context(context)
         except InputError:
             return context
+
+
+# the modal NBF jobs running now. Blender frees a modal operator whose class is unregistered
+# without calling its cancel() (an extension disabled, scripts reloaded), so unregister() stops
+# them here: their timers, progress bars, workers and Busy text must not stay behind
+RUNNING: set = set()
+
+
+def stop_running_jobs() -> None:
+    import types
+
+    for op in list(RUNNING):
+        scene = next((s for s in bpy.data.scenes if s.as_pointer() == op._scene_pointer), None)
+        context = types.SimpleNamespace(window_manager=op._wm, screen=None, window=None,
+                                        scene=scene if scene is not None else
+                                        types.SimpleNamespace(nbf=types.SimpleNamespace()))
+        try:
+            op._stop(context)
+        except Exception as e:  # noqa: BLE001 - an unregister must finish; the rest still goes
+            print(f"NBF: could not stop a running job: {type(e).__name__}: {e}")
+    RUNNING.clear()
+    for scene in getattr(bpy.data, "scenes", ()):  # no scene left busy by a job that is gone
+        settings = getattr(scene, "nbf", None)
+        if settings is not None and (settings.busy or settings.progress):
+            settings.busy = ""
+            settings.progress = 0.0
 
 
 class _SceneContext:

@@ -336,6 +336,7 @@ class _Modal(common.ModalStart):
             self._worker.cancel(timeout=5.0)
         self._worker = None
         wm.progress_end()
+        self._release()
         context.scene.nbf.busy = ""
         context.scene.nbf.progress = 0.0
         common.redraw(context)

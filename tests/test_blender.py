@@ -568,6 +568,29 @@ def test_a_modal_train_finishes_in_its_own_scene_after_a_scene_switch(blender):
     assert "Trained 1" in first.nbf.last_report and not ctx.scene.nbf.last_report
 
 
+@pytest.mark.parametrize("job", ["train", "bake_transport"])
+def test_disabling_the_extension_under_a_running_job_releases_it(blender, job):
+    import conftest
+
+    bpy = blender
+    ext = conftest.extension_module()
+    if job == "train":
+        _neural_setup(bpy)
+        assert bpy.ops.nbf.bake_transport() == {'FINISHED'}
+        ctx = _UIContext(bpy)
+        op = _modal_instance(bpy.types.NBF_OT_train)
+        assert op._begin(ctx) == {'RUNNING_MODAL'}
+        op.modal(ctx, _event('TIMER'))  # its worker started
+    else:
+        op, ctx = _two_object_transport_bake(bpy)
+    assert bpy.context.scene.nbf.busy
+    ext.unregister()  # Blender frees the modal operator without calling its cancel()
+    ext.register()
+    assert bpy.context.scene.nbf.busy == "" and bpy.context.scene.nbf.progress == 0.0
+    assert ctx.window_manager.timers == [] and ctx.window_manager.open_bars == 0
+    assert getattr(op, "_worker", None) is None and bpy.types.NBF_OT_train.poll(bpy.context)
+
+
 def test_modal_train_esc_stops_the_worker_keeps_a_checkpoint_and_train_resumes(blender):
     bpy = blender
     recv, _ = _neural_setup(bpy)
