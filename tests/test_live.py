@@ -207,18 +207,23 @@ def test_the_rotation_network_path_in_the_viewport_gives_what_shade_gives(blende
     assert np.allclose(pixels(bpy, "NBF_Plane"), settled, rtol=1e-6, atol=1e-7)
 
 
+def _two_planes(bpy, **settings):
+    """The default scene at 16^2 texels and directions with a second plane beside the first, both selected."""
+    recv, _ = setup_scene(bpy, size=16, n=16, **settings)
+    second = recv[0].copy()
+    second.data = recv[0].data.copy()
+    second.location.x = 10.0
+    bpy.context.scene.collection.objects.link(second)
+    second.select_set(True)
+
+
 @pytest.mark.parametrize("rotation", ["RESAMPLE", "NETWORK"])
 def test_objects_that_share_a_direction_res_rotate_the_light_once(blender, monkeypatch, rotation):
     bpy = blender
     import conftest
 
     live = conftest.extension_module().operators.live
-    recv, _ = setup_scene(bpy, size=16, n=16)
-    second = recv[0].copy()
-    second.data = recv[0].data.copy()
-    second.location.x = 10.0
-    bpy.context.scene.collection.objects.link(second)
-    second.select_set(True)
+    _two_planes(bpy)
     sc = bpy.context.scene
     sc.nbf.train_epochs = 2
     assert bpy.ops.nbf.bake_neural_basis() == {'FINISHED'}
@@ -242,12 +247,7 @@ def test_an_object_the_live_pass_cannot_shade_does_not_stop_the_others(blender, 
 
     ext = conftest.extension_module()
     live, shade = ext.operators.live, ext.operators.shade
-    recv, _ = setup_scene(bpy, size=16, n=16, rotation=(0.0, 0.0, 0.0))
-    second = recv[0].copy()
-    second.data = recv[0].data.copy()
-    second.location.x = 10.0
-    bpy.context.scene.collection.objects.link(second)
-    second.select_set(True)
+    _two_planes(bpy, rotation=(0.0, 0.0, 0.0))
     sc = bpy.context.scene
     assert bpy.ops.nbf.bake_transport() == {'FINISHED'} and bpy.ops.nbf.shade() == {'FINISHED'}
     objs = live.shaded_objects(sc)
