@@ -206,14 +206,15 @@ class NBF_OT_bake_transport(common.ModalStart, bpy.types.Operator):
         return {'RUNNING_MODAL'}
 
     def _end(self, context):
+        self._release()  # first: whatever below raises, the run is no longer counted as running
         wm = context.window_manager
         if self._timer is not None:
             wm.event_timer_remove(self._timer)
             self._timer = None
         wm.progress_end()
-        self._release()
-        context.scene.nbf.busy = ""
-        context.scene.nbf.progress = 0.0
+        if context.scene is not None:  # None: the job's scene was deleted
+            context.scene.nbf.busy = ""
+            context.scene.nbf.progress = 0.0
         common.redraw(context)
 
     def _stop(self, context):
@@ -230,7 +231,7 @@ class NBF_OT_bake_transport(common.ModalStart, bpy.types.Operator):
             context = self._job_context(context)  # the scene it started in, whatever the window shows
             return self._modal(context, event)
         except Exception as e:  # noqa: BLE001 - e.g. the object was deleted mid-bake
-            self._stop(context)
+            self._stop(self._release_context(context))  # the window's context where the job's scene is gone
             message = str(e) if isinstance(e, InputError) else f"{type(e).__name__}: {e}"
             return self.failed(context, f"Bake stopped ({message}); earlier bakes are intact")
 

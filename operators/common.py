@@ -69,8 +69,11 @@ class ModalStart(Reported):
         return self.guarded(self._begin, context)
 
     def _hold_scene(self, context):
-        """At the start of a modal run: its scene, and its window manager for `stop_running_jobs`."""
+        """At the start of a modal run: its scene and view layer, and its window manager for
+        `stop_running_jobs`."""
         self._scene_pointer = context.scene.as_pointer()
+        layer = getattr(context, "view_layer", None)
+        self._view_layer_name = None if layer is None else layer.name
         self._wm = context.window_manager
         RUNNING.add(self)
 
@@ -82,20 +85,24 @@ class ModalStart(Reported):
         """`context`, with the scene the run started in as its scene; InputError if that scene
         was deleted meanwhile."""
         pointer = self._scene_pointer
-        if pointer is None or (context.scene is not None and context.scene.as_pointer() == pointer):
+        if pointer is None:
+            return context
+        layer = getattr(context, "view_layer", None)
+        if (context.scene is not None and context.scene.as_pointer() == pointer
+                and (layer is None or layer.name == self._view_layer_name)):
             return context
         scene = next((s for s in bpy.data.scenes if s.as_pointer() == pointer), None)
         if scene is None:
             raise InputError("the scene this job started in was deleted")
-        return _SceneContext(context, scene)
+        return _SceneContext(context, scene, self._view_layer_name)
 
     def _release_context(self, context):
-        """The context a stopping run releases its scene in: its own, or the window's where that
-        was deleted."""
+        """The context a stopping run releases its scene in: its own, or where that was deleted,
+        one without a scene (the window's scene is not the job's to release)."""
         try:
             return self._job_context(context)
         except InputError:
-            return context
+            return _SceneContext(context, None)
 
 
 # the modal NBF jobs running now. Blender frees a modal operator whose class is unregistered
@@ -107,16 +114,15 @@ RUNNING: set = set()
 def stop_running_jobs() -> None:
     import types
 
-    for op in list(RUNNING):
-        scene = next((s for s in bpy.data.scenes if s.as_pointer() == op._scene_pointer), None)
-        context = types.SimpleNamespace(window_manager=op._wm, screen=None, window=None,
-                                        scene=scene if scene is not None else
-                                        types.SimpleNamespace(nbf=types.SimpleNamespace()))
-        try:
-            op._stop(context)
-        except Exception as e:  # noqa: BLE001 - an unregister must finish; the rest still goes
-            print(f"NBF: could not stop a running job: {type(e).__name__}: {e}")
-    RUNNING.clear()
+    try:
+        for op in list(RUNNING):
+            try:  # an operator Blender already freed raises ReferenceError here
+                scene = next((s for s in bpy.data.scenes if s.as_pointer() == op._scene_pointer), None)
+                op._stop(types.SimpleNamespace(window_manager=op._wm, screen=None, window=None, scene=scene))
+            except Exception as e:  # noqa: BLE001 - an unregister must finish; the rest still goes
+                print(f"NBF: could not stop a running job: {type(e).__name__}: {e}")
+    finally:
+        RUNNING.clear()
     for scene in getattr(bpy.data, "scenes", ()):  # no scene left busy by a job that is gone
         settings = getattr(scene, "nbf", None)
         if settings is not None and (settings.busy or settings.progress):
@@ -125,10 +131,18 @@ def stop_running_jobs() -> None:
 
 
 class _SceneContext:
-    """A context whose scene is a given one, everything else the context's own."""
+    """A context whose scene (None: deleted) and view layer are a job's own, everything else the
+    context's: the objects' visibility and evaluated meshes are read in the job's view layer."""
 
-    def __init__(self, context, scene):
+    def __init__(self, context, scene, view_layer_name=None):
         self._context, self.scene = context, scene
+        self.view_layer = None
+        if scene is not None:
+            self.view_layer = scene.view_layers.get(view_layer_name or "") or scene.view_layers[0]
+
+    def evaluated_depsgraph_get(self):
+        self.view_layer.update()
+        return self.view_layer.depsgraph
 
     def __getattr__(self, name):
         return getattr(self._context, name)

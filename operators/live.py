@@ -144,10 +144,12 @@ def reshade(scene, exact: bool, stale_glossy: bool = False) -> bool:
     from . import shade as shade_op
 
     objects = shaded_objects(scene)
+    if not objects or scene.nbf.env_image is None:
+        STATS["skipped"] += 1
+        return False
     key = light_key(scene)
     last = _LAST_KEY.get(scene.as_pointer())
-    # an exact result also satisfies an interactive request for the same light
-    if not objects or scene.nbf.env_image is None or last in ((key, exact), (key, True)):
+    if last in ((key, exact), (key, True)):  # an exact result also satisfies an interactive request
         STATS["skipped"] += 1
         return False
     lights = {}  # direction_res -> the interactive light: objects that share one rotate it once
@@ -156,12 +158,17 @@ def reshade(scene, exact: bool, stale_glossy: bool = False) -> bool:
         try:
             shader = shade_op.shader_for(obj, scene.nbf.method, int(scene.nbf.budget), int(scene.nbf.sun_core),
                                          scene.nbf.sun_visibility)
-            if exact:
-                light = shade_op.light_map(scene, shader.n)[0]
-            else:
-                light = lights.get(shader.n)
-                if light is None:
-                    light = lights[shader.n] = _fast_light(scene, shader.n)
+        except InputError as e:
+            skipped.append(str(e))
+            continue
+        # the light is the scene's: an error there (an unreadable environment) stops the pass
+        if exact:
+            light = shade_op.light_map(scene, shader.n)[0]
+        else:
+            light = lights.get(shader.n)
+            if light is None:
+                light = lights[shader.n] = _fast_light(scene, shader.n)
+        try:
             radiance = shade_op.object_radiance(obj, scene, shader, light, stale_glossy=stale_glossy and not exact)
         except InputError as e:
             skipped.append(str(e))
@@ -171,6 +178,10 @@ def reshade(scene, exact: bool, stale_glossy: bool = False) -> bool:
     STATS["reshades"] += 1
     if skipped:
         _say_skipped(scene, "Live update skipped: " + "; ".join(skipped))
+    else:  # a skip said before is over
+        _SAID.pop(scene.as_pointer(), None)
+        if scene.nbf.last_report.startswith("Live update skipped"):
+            scene.nbf.last_report = ""
     return True
 
 
@@ -264,14 +275,18 @@ def _build_in_background(scene) -> bool:
     try:
         if scene.nbf.env_image is None or _LAST_KEY.get(scene.as_pointer()) == (light_key(scene), True):
             return False  # the exact shade of this light is shown already
-        objects = shaded_objects(scene)
-        for n in sorted({shade_op.bake_of(obj)[1].direction_res for obj in objects}):
+        bakes = []  # (object, bake): one whose bake is gone is left to the re-shade, which names it
+        for obj in shaded_objects(scene):
+            try:
+                bakes.append((obj, shade_op.bake_of(obj)[1]))
+            except InputError:
+                continue
+        for n in sorted({bake.direction_res for _, bake in bakes}):
             key, make = shade_op.light_plan(scene, n)
             seen = shade_op._LIGHTS.get(n)
             if seen is None or seen[0] != key:
                 builds.append(functools.partial(_store, shade_op._LIGHTS, n, seen, _GENERATION[0], make))
-        for obj in objects:
-            bake = shade_op.bake_of(obj)[1]
+        for obj, bake in bakes:
             rebuilt = False
             if bake.has_glossy:
                 key, build = shade_op.glossy_plan(obj, scene, bake)
@@ -330,8 +345,8 @@ def on_undo(*_args):
     pixels (image buffers are not in the undo steps): re-shade every scene whose light key moved
     (the others cost one key)."""
     for scene in bpy.data.scenes:
-        if getattr(scene, "nbf", None) is None:
-            continue
+        if getattr(scene, "nbf", None) is None or scene.nbf.env_image is None or not shaded_objects(scene):
+            continue  # nothing of NBF's to re-shade: an undo in any file passes through here
         _safe_reshade(scene, exact=not interactive(), stale_glossy=True)
         if interactive():
             _settle_later(scene)
@@ -383,8 +398,8 @@ def on_load(*_args):
     from . import shade
 
     _GENERATION[0] += 1
-    for cache in (_LAST_KEY, _FAST, _CODES, _CAMERA_SEEN, _PENDING, _BUILDS, shade._BAKES, shade._SHADERS, shade._GLOSSY,
-                  shade._LIGHTS):
+    for cache in (_LAST_KEY, _FAST, _CODES, _CAMERA_SEEN, _PENDING, _BUILDS, _SAID, shade._BAKES, shade._SHADERS,
+                  shade._GLOSSY, shade._LIGHTS):
         cache.clear()
     # no job outlives a load (Blender cancels modal operators first), but a file saved while one
     # ran keeps its Busy text and progress, which would refuse every NBF job in the loaded file

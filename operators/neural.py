@@ -309,6 +309,11 @@ def idle(cls, context) -> bool:
     if context.scene.nbf.busy:
         cls.poll_message_set(f"NBF is busy: {context.scene.nbf.busy}")
         return False
+    for job in list(common.RUNNING):  # a job of another scene: the two would share cache files
+        scene = next((s for s in bpy.data.scenes if s.as_pointer() == job._scene_pointer), None)
+        where = f" in scene '{scene.name}'" if scene is not None else ""
+        cls.poll_message_set(f"NBF is busy{where}: {scene.nbf.busy if scene is not None else 'a job runs'}")
+        return False
     return True
 
 
@@ -328,6 +333,7 @@ class _Modal(common.ModalStart):
         return {'RUNNING_MODAL'}
 
     def _end(self, context):
+        self._release()  # first: whatever below raises, the run is no longer counted as running
         wm = context.window_manager
         if self._timer is not None:
             wm.event_timer_remove(self._timer)
@@ -336,9 +342,9 @@ class _Modal(common.ModalStart):
             self._worker.cancel(timeout=5.0)
         self._worker = None
         wm.progress_end()
-        self._release()
-        context.scene.nbf.busy = ""
-        context.scene.nbf.progress = 0.0
+        if context.scene is not None:  # None: the job's scene was deleted
+            context.scene.nbf.busy = ""
+            context.scene.nbf.progress = 0.0
         common.redraw(context)
 
     def _stop(self, context):
@@ -356,7 +362,7 @@ class _Modal(common.ModalStart):
             context = self._job_context(context)  # the scene it started in, whatever the window shows
             return self._modal(context, event)
         except InputError as e:
-            self._stop(context)
+            self._stop(self._release_context(context))  # the window's context where the job's scene is gone
             return self.failed(context, str(e))
         except Cancelled as e:
             self._stop(context)

@@ -37,5 +37,6 @@ def blender(tmp_path):
     bpy.ops.wm.read_factory_settings(use_empty=True)
     if not hasattr(bpy.types.Scene, "nbf"):
         ext.register()
+    ext.operators.common.RUNNING.clear()  # a test's driven modal job left unfinished runs no more
     bpy.context.scene.nbf.cache_dir = str(tmp_path / "cache") + os.sep
     yield bpy

@@ -651,6 +651,25 @@ def test_modal_bake_neural_basis_runs_every_stage(blender):
     _assert_released(bpy, ctx)
 
 
+def test_modal_bake_neural_basis_finishes_in_its_own_scene_and_view_layer(blender):
+    bpy = blender
+    recv, _ = _neural_setup(bpy)
+    first = bpy.context.scene
+    ctx = _UIContext(bpy)
+    op = _modal_instance(bpy.types.NBF_OT_bake_neural_basis)
+    assert op._begin(ctx) == {'RUNNING_MODAL'}
+    other = bpy.data.scenes.new("Other")  # shown in the window from here on: its view layer and depsgraph
+    ctx.scene, ctx.view_layer = other, other.view_layers[0]
+    ctx.evaluated_depsgraph_get = lambda: other.view_layers[0].depsgraph
+    assert not bpy.types.NBF_OT_train.poll(ctx)  # no second job, in the other scene either
+    assert _tick(op, ctx, lambda r: r != {'RUNNING_MODAL'}) == {'FINISHED'}, op.reports
+    assert first.nbf.busy == "" and other.nbf.busy == "" and not other.nbf.last_report
+    # the objects' state read in their own view layer: nothing reads as changed since its bake
+    assert "changed since it was baked" not in first.nbf.last_notes, first.nbf.last_notes
+    assert os.path.isfile(bpy.path.abspath(recv[0].nbf.latent_file))
+    assert bpy.types.NBF_OT_train.poll(ctx)
+
+
 def test_blocking_bake_neural_basis_progress_runs_once_over_all_objects(blender):
     bpy = blender
     import blender_scene
