@@ -370,6 +370,13 @@ def shade_objects(context, objects) -> tuple[str, list[str]]:
     for obj, shader, radiance in results:
         image = common.write_result_image(obj, to_texture(shader.bake, radiance))
         common.wire_material(obj, image, obj.nbf.uv_map or obj.data.uv_layers.active.name)
+    if results and not scene.render.use_lock_interface:
+        # the live pass re-shades each frame of an animation render from its frame-change handler,
+        # which runs on the render thread; Blender's handler documentation asks for a locked
+        # interface then, or the viewport may read the images while they are written
+        scene.render.use_lock_interface = True
+        notes.append("Render > Lock Interface turned on: NBF re-shades each frame of an animation render, "
+                     "which is safe only with the interface locked")
     from . import live
 
     if set(live.shaded_objects(scene)) <= set(objects):

@@ -220,6 +220,17 @@ def test_shading_before_baking(blender):
     assert "NBF_Plane" not in bpy.data.images
 
 
+def test_shade_locks_the_interface_for_animation_renders_once(blender):
+    bpy = blender
+    setup_scene(bpy)
+    sc = bpy.context.scene
+    sc.render.use_lock_interface = False
+    assert bpy.ops.nbf.bake_transport() == {'FINISHED'} and bpy.ops.nbf.shade() == {'FINISHED'}
+    # the frame-change re-shade of an animation render runs on the render thread
+    assert sc.render.use_lock_interface and "Lock Interface turned on" in sc.nbf.last_notes
+    assert bpy.ops.nbf.shade() == {'FINISHED'} and "Lock Interface" not in sc.nbf.last_notes  # said once
+
+
 def test_no_environment_keeps_earlier_results(blender):
     bpy = blender
     recv, _ = setup_scene(bpy)
@@ -768,6 +779,7 @@ def test_panel_and_preferences_draw(blender):
 def test_warnings_and_errors_stay_in_the_panel(blender):
     bpy = blender
     recv, _ = setup_scene(bpy)
+    bpy.context.scene.render.use_lock_interface = True  # else the first Shade notes turning it on
     glossy_half(bpy, recv[0], roughness=0.0)  # below the direction maps' reach: a warning
     assert bpy.ops.nbf.bake_transport() == {'FINISHED'}
     assert "shaded as" in bpy.context.scene.nbf.last_notes
