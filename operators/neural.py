@@ -312,7 +312,8 @@ def idle(cls, context) -> bool:
     for job in list(common.RUNNING):  # a job of another scene: the two would share cache files
         scene = next((s for s in bpy.data.scenes if s.as_pointer() == job._scene_pointer), None)
         where = f" in scene '{scene.name}'" if scene is not None else ""
-        cls.poll_message_set(f"NBF is busy{where}: {scene.nbf.busy if scene is not None else 'a job runs'}")
+        what = scene.nbf.busy if scene is not None else getattr(job, "busy_note", "a job runs")
+        cls.poll_message_set(f"NBF is busy{where}: {what}")
         return False
     return True
 

@@ -7,6 +7,8 @@ import threading
 
 import bpy
 
+from ..operators import common
+
 # module name -> pip requirement, pinned as requirements.txt pins them (a test keeps them equal)
 DEPENDENCIES = {
     "embreex": "embreex==4.4.0.post1",
@@ -61,11 +63,17 @@ class NBF_OT_install_dependencies(bpy.types.Operator):
     bl_idname = "nbf.install_dependencies"
     bl_label = "Install Missing Modules"
     bl_options = {'REGISTER', 'INTERNAL'}
+    # while it runs it is one of common.RUNNING's jobs, of no scene: NBF's jobs wait for it (a
+    # training worker would import a half-written torch), and unregister() stops it
+    busy_note = "installing Python modules (Preferences)"
 
     @classmethod
     def poll(cls, context):
         if not bpy.app.online_access:
             cls.poll_message_set("Online access is disabled: enable it in Preferences > System > Network")
+            return False
+        if common.RUNNING:  # pip would rewrite modules that a running job's worker imports
+            cls.poll_message_set("An NBF job is running: wait for it, or cancel it (Esc)")
             return False
         return any(not available(m) for m in DEPENDENCIES)
 
@@ -110,9 +118,11 @@ class NBF_OT_install_dependencies(bpy.types.Operator):
         self._reader = threading.Thread(target=self._read, daemon=True)
         self._reader.start()
         STATUS["line"] = "Starting pip (Esc cancels)"
-        wm = context.window_manager
+        wm = self._wm = context.window_manager
+        self._scene_pointer = None  # as common.RUNNING's jobs keep theirs: this one has no scene
         self._timer = wm.event_timer_add(0.25, window=context.window)
         wm.modal_handler_add(self)
+        common.RUNNING.add(self)
         return {'RUNNING_MODAL'}
 
     def _read(self):
@@ -121,6 +131,7 @@ class NBF_OT_install_dependencies(bpy.types.Operator):
             STATUS["line"] = line.strip()[:120]
 
     def _end(self, context):
+        common.RUNNING.discard(self)
         if self._timer is not None:
             context.window_manager.event_timer_remove(self._timer)
             self._timer = None

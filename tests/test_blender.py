@@ -848,6 +848,29 @@ def test_modal_module_install_reports_a_pip_failure_and_esc_stops_pip(blender, m
     assert op.reports[-1][0] == {'WARNING'} and "Install cancelled" in op.reports[-1][1]
 
 
+def test_a_module_install_holds_nbf_jobs_and_disabling_the_extension_stops_it(blender, monkeypatch):
+    import conftest
+
+    bpy = blender
+    ext = conftest.extension_module()
+    prefs = ext.panels.preferences
+    _neural_setup(bpy)
+    _fake_pip(monkeypatch, prefs, "import time; print('Downloading', flush=True); time.sleep(60)")
+    ctx = _UIContext(bpy)
+    op = _modal_instance(bpy.types.NBF_OT_install_dependencies, base=object)
+    assert bpy.types.NBF_OT_train.poll(bpy.context)
+    assert op._begin(ctx) == {'RUNNING_MODAL'}
+    # a training worker must not import the modules pip is writing, nor a second pip start
+    assert not bpy.types.NBF_OT_train.poll(bpy.context)
+    assert not bpy.types.NBF_OT_bake_neural_basis.poll(bpy.context)
+    assert not bpy.types.NBF_OT_install_dependencies.poll(bpy.context)
+    ext.unregister()  # Blender frees the modal operator without calling its cancel()
+    ext.register()
+    assert op._proc.poll() is not None, "pip outlived the extension"
+    assert ctx.window_manager.timers == [] and prefs.STATUS["line"] == ""
+    assert not ext.operators.common.RUNNING and bpy.types.NBF_OT_train.poll(bpy.context)
+
+
 def test_register_unregister_ten_times(blender):
     import conftest
 
