@@ -30,6 +30,8 @@ def atomic_path(path: str):
         raise InputError(f"cannot write to {folder}: {e.strerror or e}") from e
     try:
         yield tmp
+        # again: a writer that replaces the file (safetensors' save_file) leaves it 0600
+        os.chmod(tmp, 0o666 & ~_umask())
         with open(tmp, "rb+") as f:  # on disk before it takes the old file's place
             os.fsync(f.fileno())
         os.replace(tmp, path)

@@ -154,8 +154,16 @@ def test_atomic_writes_get_ordinary_file_permissions(tmp_path):
 
     from nbf_addon import io
 
+    from safetensors.numpy import save_file
+
     path = str(tmp_path / "x.json")
     io.atomic_write_json(path, {"a": 1})
     mask = os.umask(0)
     os.umask(mask)
     assert stat.S_IMODE(os.stat(path).st_mode) == 0o666 & ~mask
+    # a writer that replaces the temporary file (safetensors makes its files 0600) too: the models
+    # in a shared cache read like any other file
+    model = str(tmp_path / "m.safetensors")
+    with io.atomic_path(model) as tmp:
+        save_file({"w": np.zeros(3, np.float32)}, tmp)
+    assert stat.S_IMODE(os.stat(model).st_mode) == 0o666 & ~mask
