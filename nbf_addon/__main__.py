@@ -12,7 +12,7 @@ import time
 
 import numpy as np
 
-from . import envmap, io, scenes, sphere
+from . import envmap, io, limits, scenes, sphere
 from .bake import BakeJob, BakeResult, content_hash
 from .errors import Cancelled, InputError
 from .shade import ReferenceShader, relative_rmse, to_texture
@@ -60,6 +60,9 @@ def _load_env(spec: str) -> np.ndarray:
     if ext and ext != ".exr":
         raise InputError(f"{spec}: only OpenEXR environments (.exr) are read here; convert it, or name a bundled "
                          f"HDRI ({', '.join(envmap.TRAINING_HDRIS + envmap.EVALUATION_HDRIS)})")
+    if not ext and (os.sep in spec or (os.altsep or os.sep) in spec or os.path.exists(spec)):
+        raise InputError(f"{spec}: not an OpenEXR file (.exr); name an .exr file or a bundled HDRI "
+                         f"({', '.join(envmap.TRAINING_HDRIS + envmap.EVALUATION_HDRIS)})")
     path = spec if ext == ".exr" else envmap.bundled_hdri(spec)
     clean = envmap.sanitize(envmap.read_exr(path))
     if clean.nonfinite:
@@ -98,10 +101,30 @@ def _output_folder(path: str) -> str:
     return path
 
 
+def _output_file(path: str, ext: str | None = None) -> str:
+    """Check a file output before any work: its folder writable (`_output_folder`), not a folder
+    itself, and with extension `ext` where one is given."""
+    if path.endswith(("/", os.sep)) or os.path.isdir(path):
+        raise InputError(f"{path} is a folder: give a file name ({ext or 'e.g. model.safetensors'})")
+    if ext is not None and os.path.splitext(path)[1].lower() != ext:
+        raise InputError(f"{path}: this writes {ext} files; name it ....{ext.lstrip('.')}")
+    _output_folder(os.path.dirname(os.path.abspath(path)))
+    return path
+
+
+def _check_sizes(a) -> None:
+    """The bake settings' bounds (limits: those of the scene settings)."""
+    limits.check("--texture-size", a.texture_size, limits.TEXTURE_SIZE)
+    limits.check("--direction-res", a.direction_res, limits.DIRECTION_RES, multiple=4)
+    if a.threads is not None and a.threads < 1:
+        raise InputError(f"--threads {a.threads}: use 1 or more (leave it out for every core)")
+
+
 def cmd_bake(a) -> int:
     if a.scene != "default":
         raise InputError(f"unknown scene {a.scene!r}: the command line bakes the embedded 'default' scene; "
                          "bake your own scenes in Blender (nbf.bake_transport)")
+    _check_sizes(a)
     _output_folder(a.out)
     for result in bake_default_scene(a.texture_size, a.direction_res, a.threads):
         path = os.path.join(a.out, f"{result.object_name}.nbfbake.npz")
@@ -142,9 +165,30 @@ def write_outputs(folder: str, stem: str, bake: BakeResult, radiance: np.ndarray
     io.write_png(os.path.join(folder, f"{stem}.png"), io.tonemap_srgb8(tex[..., :3]))
 
 
+def _check_shade_options(a) -> None:
+    """Refuse the options `a.method` would ignore, and values out of range: before any work."""
+    a.rotation = limits.finite3("--rotation", a.rotation)
+    if a.method != "NEURAL":
+        given = [flag for flag, value in (("--model", a.model), ("--latents", a.latents), ("--sun-core", a.sun_core),
+                                          ("--sun-visibility", a.sun_visibility)) if value is not None]
+        if given:
+            raise InputError(f"{', '.join(given)} set{'s' if len(given) == 1 else ''} NEURAL's shading: "
+                             f"use {'it' if len(given) == 1 else 'them'} with --method NEURAL, or leave "
+                             f"{'it' if len(given) == 1 else 'them'} out")
+    if a.budget is not None:
+        limits.check("--budget", a.budget, limits.BUDGET)
+        if a.method in ("NEURAL", "REFERENCE"):  # a warning: a loop over the methods passes one budget to all
+            print(f"warning: --budget sets the compressed baselines' floats a texel; {a.method} has none and "
+                  "ignores it", file=sys.stderr)
+    if a.sun_core is not None:
+        limits.check("--sun-core", a.sun_core, limits.CORE)
+
+
 def cmd_shade(a) -> int:
     from . import neural
 
+    _check_shade_options(a)
+    _output_folder(a.out)
     bake = BakeResult.load(a.bake)
     equirect = _load_env(a.env)
     if bake.has_glossy:
@@ -157,10 +201,8 @@ def cmd_shade(a) -> int:
         _check_trained_on(bake, model, a.model)
     latents = neural.read_latents(a.latents, bake, model) if a.latents and model is not None else None
     t0 = time.perf_counter()
-    if not 0 <= a.sun_core <= 256:
-        raise InputError(f"--sun-core {a.sun_core}: use 0 to 256")
-    radiance = shade_bake(bake, equirect, a.rotation, a.method, a.budget, model, latents, a.light_rotation.upper(),
-                          a.sun_core, a.sun_visibility.upper())
+    radiance = shade_bake(bake, equirect, a.rotation, a.method, 192 if a.budget is None else a.budget, model,
+                          latents, a.light_rotation.upper(), a.sun_core, (a.sun_visibility or "bits").upper())
     ms = (time.perf_counter() - t0) * 1e3
     stem = f"{bake.object_name}_shaded"
     write_outputs(a.out, stem, bake, radiance)
@@ -173,6 +215,9 @@ def cmd_demo(a) -> int:
     """bake -> train -> encode -> shade (NEURAL) on the embedded scene, the one-click path."""
     from . import neural
 
+    _check_sizes(a)
+    limits.check("--epochs", a.epochs, limits.EPOCHS)
+    a.rotation = limits.finite3("--rotation", a.rotation)
     equirect = _load_env(a.env)  # bad input fails before any work
     _output_folder(a.out)
     t0 = time.perf_counter()
@@ -220,6 +265,7 @@ def cmd_demo(a) -> int:
 def cmd_bench(a) -> int:
     from . import bench
 
+    _output_folder(a.out)  # before the minutes of benchmarks, not after
     return bench.main(quick=a.quick, out=a.out)
 
 
@@ -259,17 +305,21 @@ def cmd_train(a) -> int:
     """Fit the scene model to a bake (the per-scene fine-tune); the training worker of nbf.train."""
     from . import neural
 
-    if not 0 <= a.glossy_core <= 256:
-        raise InputError(f"--glossy-core {a.glossy_core}: use 0 to 256")
+    limits.check("--glossy-core", a.glossy_core, limits.CORE)
+    limits.check("--epochs", a.epochs, limits.EPOCHS)
+    if a.camera is not None and a.kind != "glossy":
+        raise InputError("--camera sets the view of glossy texels: use it with --kind glossy")
+    if a.camera is not None:
+        a.camera = limits.finite3("--camera", a.camera, "coordinates")
+    _output_file(a.out, ".safetensors")
     bake = BakeResult.load(a.bake)
     config = neural.FitConfig(epochs=a.epochs, seed=a.seed, glossy_core=a.glossy_core, base=not a.no_base)
     if a.config:  # the whole fit configuration, as nbf.train passes it
         try:
             fields = json.loads(a.config)
-            fields["betas"] = tuple(fields.get("betas", config.betas))
-            config = neural.FitConfig(**fields)
-        except (ValueError, TypeError) as e:
-            raise InputError(f"--config is not a fit configuration: {e}") from e
+        except ValueError as e:
+            raise InputError(f"--config is not JSON: {e}") from e
+        config = neural.FitConfig.from_fields(fields)
     t0 = time.perf_counter()
     model = _fit(bake, a.kind, a.camera, config, a.out, a.checkpoint, a.json, a.cancel_file, quiet=False)
     print(json.dumps({"done": True, "out": a.out, "model_hash": model.hash, "seconds": round(time.perf_counter() - t0, 2),
@@ -291,6 +341,7 @@ def cmd_encode(a) -> int:
     """Write the latent texture of a bake under a scene model."""
     from . import neural
 
+    _output_file(a.out, ".exr")
     bake = BakeResult.load(a.bake)
     model = neural.SceneModel.load(a.model)
     if model.kind != "diffuse":
@@ -315,6 +366,10 @@ def cmd_pretrain(a) -> int:
         raise _torch_missing(e) from e
     if a.n not in (16, 32, 64, 128):
         raise InputError(f"--n {a.n}: maps must be 16, 32, 64 or 128 texels a side")
+    small = [f"--{name} {getattr(a, name)}" for name in ("steps", "batch", "lights", "maps") if getattr(a, name) < 1]
+    if small:
+        raise InputError(f"{', '.join(small)}: use 1 or more")
+    _output_file(a.out, ".safetensors")
     rng = np.random.default_rng(a.seed)
     vis = datasets.random_visibility(a.n, a.maps, rng)
     pools = train.Pools(light=datasets.random_lights(a.n, a.lights, rng), visibility=vis,
@@ -343,6 +398,7 @@ def cmd_pretrain_rotation(a) -> int:
     if a.steps < 1 or a.skies_per_rotation < 1:
         raise InputError(f"--steps {a.steps}, --skies-per-rotation {a.skies_per_rotation}: train at least one "
                          "step on at least one sky")
+    _output_file(a.out, ".safetensors")
     report, close = _reporter(a.json, "pretrain rotation")
     try:
         names = [x for x in envmap.TRAINING_HDRIS if x != a.validate_on]
@@ -438,23 +494,24 @@ def parser() -> argparse.ArgumentParser:
     s.add_argument("--rotation", type=float, nargs=3, default=(0.0, 0.0, 0.0), metavar=("X", "Y", "Z"),
                    help="Euler XYZ in radians")
     s.add_argument("--method", choices=("REFERENCE", "NEURAL", "PCA", "SH", "HAAR", "HAAR_TPI", "SG"), default="REFERENCE")
-    s.add_argument("--budget", type=int, default=192, help="floats per texel for PCA, SH, HAAR, HAAR_TPI and SG")
+    s.add_argument("--budget", type=int, default=None,
+                   help="floats per texel for PCA, SH, HAAR, HAAR_TPI and SG (default 192)")
     s.add_argument("--model", help="NEURAL: the scene model (from train)")
     s.add_argument("--latents", help="NEURAL: the latent texture (from encode); encoded on the fly when omitted")
     s.add_argument("--light-rotation", choices=("resample", "network"), default="resample",
                    help="NEURAL: encode the rotated environment (resample, exact) or rotate its latent with "
                         "the rotation network R (network)")
-    s.add_argument("--sun-core", type=int, default=neural_sun_core(),
+    s.add_argument("--sun-core", type=int, default=None,
                    help="NEURAL: the environment's brightest directions integrated exactly from the visibility "
-                        "(default %(default)s; 0: none)")
-    s.add_argument("--sun-visibility", choices=("bits", "decoded"), default="bits",
+                        f"(default {neural_sun_core()}; 0: none)")
+    s.add_argument("--sun-visibility", choices=("bits", "decoded"), default=None,
                    help="NEURAL: the sun core's visibility from the bake's bits (bits, exact) or read off the "
                         "decoded latent (decoded: nothing stored beyond the latent)")
     s.add_argument("--out", default="out/shade", help="output folder")
     s.set_defaults(run=cmd_shade)
 
     d = sub.add_parser("demo", help="bake, train, encode and shade (NEURAL) the embedded scene into out/demo")
-    d.add_argument("--env", default="courtyard", help="an .exr file or a training HDRI name (default courtyard)")
+    d.add_argument("--env", default="courtyard", help="an .exr file or a bundled HDRI name (default courtyard)")
     d.add_argument("--epochs", type=int, default=neural_epochs(), help="training epochs")
     d.add_argument("--rotation", type=float, nargs=3, default=(0.4, -0.3, 1.2), metavar=("X", "Y", "Z"))
     common(d, "out/demo")

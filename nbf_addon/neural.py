@@ -30,6 +30,7 @@ training worker. Models are safetensors (numpy), never pickle.
 """
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import math
@@ -39,7 +40,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from . import envmap, io, linalg, sphere
+from . import envmap, io, limits, linalg, sphere
 from .errors import Cancelled, InputError
 
 FORMAT = "nbf-scene-model-1"
@@ -84,6 +85,48 @@ class FitConfig:
     seed: int = 0
     checkpoint_every: int = 10
     explode_factor: float = 1e4
+
+    @classmethod
+    def from_fields(cls, fields) -> "FitConfig":
+        """A configuration from a JSON object's fields (`python -m nbf_addon train --config`, which
+        nbf.train passes), each checked against its field's type and range: InputError in one line
+        for an unknown field, a value of another type, or a size or rate out of range."""
+        if not isinstance(fields, dict):
+            raise InputError(f"--config is not a fit configuration: a JSON object of FitConfig fields, not "
+                             f"{type(fields).__name__}")
+        defaults = cls()
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(fields) - known)
+        if unknown:
+            raise InputError(f"--config: no fit setting named {', '.join(unknown)}")
+        values = {}
+        for name, value in fields.items():
+            default = getattr(defaults, name)
+            if isinstance(default, bool):
+                ok = isinstance(value, bool)
+            elif isinstance(default, int):
+                ok = isinstance(value, int) and not isinstance(value, bool)
+            elif isinstance(default, float):
+                ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+            else:  # betas: two numbers in [0, 1)
+                ok = (isinstance(value, (list, tuple)) and len(value) == 2
+                      and all(isinstance(b, (int, float)) and not isinstance(b, bool) and 0 <= b < 1 for b in value))
+                value = tuple(value) if ok else value
+            if not ok:
+                kind = ("true or false" if isinstance(default, bool) else "a whole number" if isinstance(default, int)
+                        else "a finite number" if isinstance(default, float) else "two numbers from 0 to below 1")
+                raise InputError(f"--config: {name} {json.dumps(value)} should be {kind}, like {json.dumps(default)}")
+            values[name] = value
+        config = cls(**values)
+        limits.check("--config epochs", config.epochs, limits.EPOCHS)
+        limits.check("--config glossy_core", config.glossy_core, limits.CORE)
+        for name in ("features", "hidden", "glossy_hidden", "layers", "batch", "decay_epochs", "max_rows",
+                     "checkpoint_every"):
+            if getattr(config, name) < 1:
+                raise InputError(f"--config: {name} {getattr(config, name)}: use 1 or more")
+        if not (config.lr > 0 and config.decay > 0 and config.w0 > 0 and config.explode_factor > 1):
+            raise InputError("--config: lr, decay and w0 must be above 0, explode_factor above 1")
+        return config
 
 
 @dataclass

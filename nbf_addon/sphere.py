@@ -128,6 +128,10 @@ def texel_solid_angle(n: int) -> float:
 def euler_xyz_matrix(rotation) -> np.ndarray:
     """3x3 matrix of mathutils.Euler(rotation, 'XYZ').to_matrix(): rotate about X, then Y, then Z."""
     x, y, z = (float(a) for a in rotation)
+    if not all(np.isfinite((x, y, z))):  # before cos and sin, which would warn and give NaN
+        from .errors import InputError
+
+        raise InputError(f"the rotation must be three finite angles, got {x} {y} {z}")
     cx, sx, cy, sy, cz, sz = np.cos(x), np.sin(x), np.cos(y), np.sin(y), np.cos(z), np.sin(z)
     rx = np.array([[1, 0, 0], [0, cx, -sx], [0, sx, cx]])
     ry = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
@@ -144,7 +148,8 @@ def nearest_rotation(matrix) -> np.ndarray:
 
     m = np.asarray(matrix, dtype=np.float64)
     if m.shape != (3, 3) or not np.all(np.isfinite(m)):
-        raise InputError(f"the rotation must be a finite 3x3 matrix, got {np.array2string(m, precision=3)}")
+        what = f"shape {m.shape}" if m.shape != (3, 3) else "NaN or infinite entries"
+        raise InputError(f"the rotation must be a finite 3x3 matrix, got one with {what}")
     u, sv, vt = np.linalg.svd(m)
     if sv[-1] <= 1e-9 * max(sv[0], 1e-300) or np.linalg.det(u @ vt) < 0:
         raise InputError("the rotation matrix is singular or a reflection: give a rotation (Euler angles)")

@@ -1,6 +1,7 @@
 """Scene.nbf and Object.nbf settings (CONTRACT.md: Blender API)."""
 import bpy
 
+from ..nbf_addon import limits
 from .live import on_setting_change
 from bpy.props import (BoolProperty, EnumProperty, FloatProperty, FloatVectorProperty, IntProperty, PointerProperty,
                        StringProperty)
@@ -34,9 +35,10 @@ class NBF_SceneSettings(bpy.types.PropertyGroup):
     follow_camera: BoolProperty(name="Follow Camera", default=True,
                                 description="Re-shade glossy highlights toward the scene camera once it stops "
                                             "moving in the viewport (renders always use the frame's camera)")
-    texture_size: IntProperty(name="Texture Size", default=128, min=8, max=4096,
+    texture_size: IntProperty(name="Texture Size", default=128, min=limits.TEXTURE_SIZE[0], max=limits.TEXTURE_SIZE[1],
                               description="Texels per side of the baked textures")
-    direction_res: IntProperty(name="Direction Resolution", default=32, min=8, max=256, step=4,
+    direction_res: IntProperty(name="Direction Resolution", default=32, min=limits.DIRECTION_RES[0],
+                               max=limits.DIRECTION_RES[1], step=4,
                                description="Side of the octahedral map of each spherical function "
                                            "(a multiple of 4)")
     method: EnumProperty(name="Method", items=METHODS, default="REFERENCE",
@@ -48,18 +50,18 @@ class NBF_SceneSettings(bpy.types.PropertyGroup):
                ("NETWORK", "Rotate Latent (R)", "Encode the environment once and rotate its latent with the rotation "
                                                 "network R; its sun turns exactly (NEURAL only)")],
         description="How NEURAL's light follows the rotation")
-    budget: IntProperty(name="Budget", default=192, min=1, max=4096,
+    budget: IntProperty(name="Budget", default=192, min=limits.BUDGET[0], max=limits.BUDGET[1],
                         description="Floats per texel for the compressed methods (the paper's budget is 192)",
                         update=on_setting_change)
-    train_epochs: IntProperty(name="Training Epochs", default=120, min=1, max=10000,
+    train_epochs: IntProperty(name="Training Epochs", default=120, min=limits.EPOCHS[0], max=limits.EPOCHS[1],
                               description="Epochs of the per-scene fit (Train); more is slower and a little more "
                                           "accurate")
-    glossy_core: IntProperty(name="Lobe Core", default=32, min=0, max=256,
+    glossy_core: IntProperty(name="Lobe Core", default=32, min=limits.CORE[0], max=limits.CORE[1],
                              description="NEURAL: directions of each glossy texel's reflection lobe kept exactly "
                                          "(their visibility bits, 32 a float). Sharp highlights on curved surfaces "
                                          "need them; 0 keeps none, for a faster camera move and relight. "
                                          "Applies at the next Train or Bake Neural Basis")
-    sun_core: IntProperty(name="Sun Core", default=16, min=0, max=256, update=on_setting_change,
+    sun_core: IntProperty(name="Sun Core", default=16, min=limits.CORE[0], max=limits.CORE[1], update=on_setting_change,
                           description="NEURAL: the environment's brightest directions (its sun) integrated "
                                       "exactly from the baked visibility, for sharp sun shadows and highlights; "
                                       "the network integrates the rest. 0 integrates everything through the "

@@ -39,6 +39,8 @@ def test_bake_then_shade(tmp_path):
                 "--method", method, "--budget", "16", "--out", str(tmp_path))
         assert r.returncode == 0, r.stderr
         assert (tmp_path / "Plane_shaded.exr").exists() and method in r.stdout
+        # a budget passed to every method in a loop: REFERENCE has none, and says it ignores it
+        assert ("ignores it" in r.stderr) == (method == "REFERENCE"), r.stderr
 
 
 @pytest.mark.parametrize("args, message", [
@@ -56,6 +58,25 @@ def test_bake_then_shade(tmp_path):
     (["pretrain-rotation", "--steps", "0"], "at least one step"),
     (["shade", "BAKE", "--light-rotation", "network"], "use it with --method NEURAL"),
     (["shade", "BAKE", "--env", "sky.hdr"], "only OpenEXR environments"),
+    (["shade", "BAKE", "--env", "/etc/hostname"], "not an OpenEXR file (.exr)"),
+    (["bake", "--texture-size", "0"], "--texture-size 0: use 8 to 4096"),
+    (["bake", "--texture-size", "8", "--direction-res", "4"], "--direction-res 4: use a multiple of 4 from 8 to 256"),
+    (["bake", "--threads", "0"], "--threads 0: use 1 or more"),
+    (["demo", "--epochs", "0"], "--epochs 0: use 1 to 10000"),
+    (["demo", "--rotation", "nan", "0", "0"], "--rotation nan 0.0 0.0: give three finite angles"),
+    (["train", "BAKE", "--epochs", "-3"], "--epochs -3: use 1 to 10000"),
+    (["train", "BAKE", "--config", "[1]"], "a JSON object of FitConfig fields, not list"),
+    (["train", "BAKE", "--config", '{"epochs": "x"}'], '--config: epochs "x" should be a whole number, like 120'),
+    (["train", "BAKE", "--config", '{"epoch": 3}'], "--config: no fit setting named epoch"),
+    (["train", "BAKE", "--config", '{"batch": 0}'], "--config: batch 0: use 1 or more"),
+    (["train", "BAKE", "--camera", "0", "-5", "3"], "--camera sets the view of glossy texels"),
+    (["pretrain", "--maps", "0"], "--maps 0: use 1 or more"),
+    (["pretrain", "--steps", "0", "--batch", "0"], "--steps 0, --batch 0: use 1 or more"),
+    (["shade", "BAKE", "--method", "PCA", "--sun-core", "3"], "--sun-core sets NEURAL's shading"),
+    (["shade", "BAKE", "--method", "SG", "--model", "m.safetensors", "--latents", "z.exr"],
+     "--model, --latents set NEURAL's shading"),
+    (["shade", "BAKE", "--method", "PCA", "--budget", "5000"], "--budget 5000: use 1 to 4096"),
+    (["shade", "BAKE", "--rotation", "inf", "0", "0"], "--rotation inf 0.0 0.0: give three finite angles"),
 ])
 def test_bad_input_exits_2_with_one_line(tmp_path, args, message):
     if "BAKE" in args:
@@ -176,6 +197,37 @@ def test_an_unwritable_output_folder_is_a_one_line_error(tmp_path):
     r = run("bake", "--texture-size", "8", "--direction-res", "8", "--out", str(blocker / "sub"))
     lines = r.stderr.strip().splitlines()
     assert r.returncode == 2 and len(lines) == 1 and "cannot write" in lines[0], r.stderr
+
+
+@pytest.mark.parametrize("args", [
+    ["train", "BAKE", "--epochs", "1", "--out", "BLOCKED/m.safetensors"],
+    ["pretrain", "--steps", "1", "--out", "BLOCKED/m.safetensors"],
+    ["pretrain-rotation", "--steps", "1", "--out", "BLOCKED/r.safetensors"],
+    ["shade", "BAKE", "--out", "BLOCKED"],
+    ["encode", "BAKE", "--model", "missing.safetensors", "--out", "BLOCKED/z.exr"],
+    ["bench", "--quick", "--out", "BLOCKED"],
+])
+def test_every_command_checks_its_output_before_any_work(tmp_path, args):
+    """A folder that cannot be made fails at once, with nothing trained, baked or benchmarked."""
+    blocker = tmp_path / "a-file"
+    blocker.write_text("")
+    if "BAKE" in args:
+        assert run("bake", "--texture-size", "8", "--direction-res", "8", "--out", str(tmp_path)).returncode == 0
+    args = [str(tmp_path / "Plane.nbfbake.npz") if a == "BAKE" else a.replace("BLOCKED", str(blocker / "sub"))
+            for a in args]
+    r = run(*args)
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 2 and len(lines) == 1 and f"cannot write to {blocker / 'sub'}" in lines[0], r.stderr
+    assert not any(p.suffix in (".safetensors", ".exr", ".json") for p in tmp_path.rglob("*")), list(tmp_path.rglob("*"))
+
+
+@pytest.mark.parametrize("out, message", [("z.png", "this writes .exr files"), ("DIR/", "is a folder")])
+def test_encode_refuses_an_output_that_is_not_an_exr_file(tmp_path, out, message):
+    assert run("bake", "--texture-size", "8", "--direction-res", "8", "--out", str(tmp_path)).returncode == 0
+    r = run("encode", str(tmp_path / "Plane.nbfbake.npz"), "--model", "missing.safetensors",
+            "--out", out.replace("DIR", str(tmp_path)) if "DIR" in out else str(tmp_path / out))
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 2 and len(lines) == 1 and message in lines[0], r.stderr
 
 
 def test_a_truncated_environment_exr_is_a_one_line_error(tmp_path):
