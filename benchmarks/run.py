@@ -210,20 +210,24 @@ def main():
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--out", default="out/bench")
     a = ap.parse_args()
+    os.makedirs(a.out, exist_ok=True)  # a bad folder fails now, not after the run
     report = bench.run_core(a.quick)
+    stage = bench.stage
     # BVHTree: one Python call per ray, so a small bake
-    other, _ = bench.bake_once(32, 16, threads=1, backend="bvhtree")
+    other, _ = stage("BVHTree bake", bench.bake_once, 32, 16, threads=1, backend="bvhtree")
     report["bake_other"] = [other]
     size, n = (64, 32) if a.quick else (256, 32)
     samples = 64 if a.quick else 512
     nbf_row = next(r for r in report["bake"] if r["threads"] == 2 and r["scene"] == "default")
-    report["cycles_ao"] = {"texture_size": size, "samples": samples, "seconds": cycles_ao_seconds(size, samples),
+    report["cycles_ao"] = {"texture_size": size, "samples": samples,
+                           "seconds": stage("Cycles AO bake", cycles_ao_seconds, size, samples),
                            "nbf_seconds": nbf_row["seconds"], "nbf_rays_per_texel": nbf_row["rays"] / size ** 2}
-    report["unchanged_rebake"] = unchanged_rebake_seconds(64 if a.quick else 256)
+    report["unchanged_rebake"] = stage("one click, then unchanged", unchanged_rebake_seconds, 64 if a.quick else 256)
     if bench._have_torch():
-        report["material_change"] = material_change_seconds(64 if a.quick else 256)
-    report["cycles_rebake"] = cycles_rebake(64 if a.quick else 128, (16, 64) if a.quick else (16, 64, 256, 1024, 4096),
-                                            neural_epochs=5 if a.quick else 120)
+        report["material_change"] = stage("colour change", material_change_seconds, 64 if a.quick else 256)
+    report["cycles_rebake"] = stage("Cycles rebakes", cycles_rebake, 64 if a.quick else 128,
+                                    (16, 64) if a.quick else (16, 64, 256, 1024, 4096),
+                                    neural_epochs=5 if a.quick else 120)
     bench.write(report, a.out)
     print(bench.markdown(report))
 

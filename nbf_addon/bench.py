@@ -9,6 +9,7 @@ import copy
 import os
 import platform
 import statistics
+import sys
 import time
 
 import numpy as np
@@ -510,28 +511,43 @@ def run_core(quick: bool = False) -> dict:
     return report
 
 
+def stage(name: str, fn, *args, **kwargs):
+    """fn(*args, **kwargs), with a line on stderr before and after it: a full run takes many
+    minutes, and shows where it is."""
+    print(f"bench: {name} ...", file=sys.stderr, flush=True)
+    t0 = time.perf_counter()
+    result = fn(*args, **kwargs)
+    print(f"bench: {name}: {time.perf_counter() - t0:.1f} s", file=sys.stderr, flush=True)
+    return result
+
+
 def _run_core(quick: bool, images: dict) -> dict:
+    torch = _have_torch()
     if quick:
         return {"machine": machine(), "quick": True,
-                "bake": bake_bench(64, 32, repeat=1), "relight": relight_bench([64, 128], 32),
-                "methods": methods_bench(32, 32, budgets=(16, 192), rotations=1, keep_images=images, neural_epochs=5)
-                + glossy_methods_bench(32, 32, budgets=(16, 192), rotations=1, receiver="sphere",
-                                       keep_images=images, neural_epochs=5),
-                "live": live_bench(64, ns=(32,)),
-                "equal_error": equal_error_bench(32, 32, rotations=1, neural_epochs=5, budgets=(96, 192, 384),
-                                                 tpi_budgets=(192, 768))
-                if _have_torch() else [],
-                "view_change": view_change_bench(64, 32) if _have_torch() else {}}
+                "bake": stage("bake", bake_bench, 64, 32, repeat=1),
+                "relight": stage("relight", relight_bench, [64, 128], 32),
+                "methods": stage("methods", lambda: methods_bench(32, 32, budgets=(16, 192), rotations=1,
+                                                                  keep_images=images, neural_epochs=5)
+                                 + glossy_methods_bench(32, 32, budgets=(16, 192), rotations=1, receiver="sphere",
+                                                        keep_images=images, neural_epochs=5)),
+                "live": stage("live rotation", live_bench, 64, ns=(32,)),
+                "equal_error": stage("equal error", equal_error_bench, 32, 32, rotations=1, neural_epochs=5,
+                                     budgets=(96, 192, 384), tpi_budgets=(192, 768)) if torch else [],
+                "view_change": stage("camera move", view_change_bench, 64, 32) if torch else {}}
     return {"machine": machine(), "quick": False,
-            "bake": bake_bench(256, 32, repeat=3),
-            "bake_large": bake_once(512, 64, threads=2)[0],
-            "relight": relight_bench([128, 256], 32),
-            "methods": methods_bench(keep_images=images) + methods_bench(receiver="sphere", keep_images=images)
-            + glossy_methods_bench(keep_images=images) + glossy_methods_bench(receiver="sphere", keep_images=images)
-            + glossy_methods_bench(receiver="sphere", roughness=0.2, keep_images=images),
-            "live": live_bench() + live_bench(418, ns=(32,)),  # 418^2: the paper's 174k texels
-            "equal_error": equal_error_bench() if _have_torch() else [],
-            "view_change": view_change_bench() if _have_torch() else {}}
+            "bake": stage("bake", bake_bench, 256, 32, repeat=3),
+            "bake_large": stage("bake 512^2", bake_once, 512, 64, threads=2)[0],
+            "relight": stage("relight", relight_bench, [128, 256], 32),
+            "methods": stage("methods", lambda: methods_bench(keep_images=images)
+                             + methods_bench(receiver="sphere", keep_images=images)
+                             + glossy_methods_bench(keep_images=images)
+                             + glossy_methods_bench(receiver="sphere", keep_images=images)
+                             + glossy_methods_bench(receiver="sphere", roughness=0.2, keep_images=images)),
+            # 418^2: the paper's 174k texels
+            "live": stage("live rotation", lambda: live_bench() + live_bench(418, ns=(32,))),
+            "equal_error": stage("equal error", equal_error_bench) if torch else [],
+            "view_change": stage("camera move", view_change_bench) if torch else {}}
 
 
 def markdown(report: dict) -> str:

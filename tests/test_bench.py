@@ -6,8 +6,12 @@ import pytest
 from nbf_addon import bench
 
 
-def test_quick_core_benchmark_writes_report(tmp_path):
+def test_quick_core_benchmark_writes_report(tmp_path, capsys):
     report = bench.run_core(quick=True)
+    # each stage says where the run is, on stderr, as it goes
+    err = capsys.readouterr().err.splitlines()
+    for name in ("bake", "relight", "methods", "live rotation", "equal error", "camera move"):
+        assert f"bench: {name} ..." in err and any(e.startswith(f"bench: {name}: ") and e.endswith(" s") for e in err)
     bench.write(report, str(tmp_path))
     data = json.loads((tmp_path / "report.json").read_text())
     assert {r["scene"] for r in data["bake"]} == {"default", "cluttered"}
