@@ -176,18 +176,13 @@ class NBF_OT_bake_transport(common.ModalStart, bpy.types.Operator):
         return idle(cls, context)
 
     def _execute(self, context):
-        wm = context.window_manager
         jobs, notes, skipped, rematerialed = prepare_jobs(context, self.force)
         total = sum(j.n_texels for _, j in jobs)
         done = 0
-        wm.progress_begin(0, 1)
-        try:
+        with common.Progress(context, "Bake Transport") as progress:
             for _, job in jobs:
-                job.run(progress=lambda f, job=job, base=done: wm.progress_update(
-                    (base + f * job.n_texels) / max(1, total)))
+                job.run(progress=lambda f, job=job, base=done: progress((base + f * job.n_texels) / max(1, total)))
                 done += job.n_texels
-        finally:
-            wm.progress_end()
         return self.done(context, finish_jobs(context, jobs, skipped, rematerialed), notes)
 
     # ---- modal: one chunk per timer tick, Esc cancels

@@ -105,6 +105,31 @@ class ModalStart(Reported):
             return _SceneContext(context, None)
 
 
+class Progress:
+    """The window manager's progress bar, for an operator's execute(); in background mode (`blender
+    -b`, the bpy module), where Blender shows no bar, also a line on stdout at each tenth of the
+    work, so that a batch bake shows where it is."""
+
+    def __init__(self, context, label: str):
+        self._wm, self._label, self._tenth = context.window_manager, label, 0
+        self._text = bool(bpy.app.background)
+
+    def __enter__(self):
+        self._wm.progress_begin(0, 1)
+        return self
+
+    def __exit__(self, *exc):
+        self._wm.progress_end()
+        return False
+
+    def __call__(self, fraction: float) -> None:
+        self._wm.progress_update(fraction)
+        tenth = int(min(max(fraction, 0.0), 1.0) * 10)
+        if self._text and tenth > self._tenth:
+            self._tenth = tenth
+            print(f"NBF: {self._label}: {10 * tenth}%", flush=True)
+
+
 # the modal NBF jobs running now. Blender frees a modal operator whose class is unregistered
 # without calling its cancel() (an extension disabled, scripts reloaded), so unregister() stops
 # them here: their timers, progress bars, workers and Busy text must not stay behind

@@ -417,15 +417,11 @@ class NBF_OT_train(_Modal, bpy.types.Operator):
         return idle(cls, context)
 
     def _execute(self, context):
-        wm = context.window_manager
         todo, skipped = train_plan(context, common.selected_meshes(context))
         t0 = time.perf_counter()
         notes = []
-        wm.progress_begin(0, 1)
-        try:
-            done = _run_training(context, todo, progress=wm.progress_update, notes=notes)
-        finally:
-            wm.progress_end()
+        with common.Progress(context, "Train") as progress:
+            done = _run_training(context, todo, progress=progress, notes=notes)
         return self.done(context, _message("Trained", done, skipped, time.perf_counter() - t0), notes)
 
     def _begin(self, context):
@@ -592,21 +588,16 @@ class NBF_OT_bake_neural_basis(_Modal, bpy.types.Operator):
         return f"{head}; {shade_message}; {self._timings['total']:.1f} s in all; summary: {path}"
 
     def _execute(self, context):
-        wm = context.window_manager
         self._setup(context)
-        wm.progress_begin(0, 1)
-        try:
+        with common.Progress(context, "Bake Neural Basis") as progress:
             total, done = sum(j.n_texels for _, j in self._jobs) or 1, 0
             for _, job in self._jobs:  # the bar runs over all objects' texels, not again for each
-                job.run(progress=lambda f, base=done, job=job: wm.progress_update(
-                    0.2 * (base + f * job.n_texels) / total))
+                job.run(progress=lambda f, base=done, job=job: progress(0.2 * (base + f * job.n_texels) / total))
                 done += job.n_texels
             self._after_bake(context)
-            self._trained = _run_training(context, self._todo, progress=lambda f: wm.progress_update(0.2 + 0.7 * f),
+            self._trained = _run_training(context, self._todo, progress=lambda f: progress(0.2 + 0.7 * f),
                                           notes=self._notes)
             message = self._finish(context)
-        finally:
-            wm.progress_end()
         return self.done(context, message, self._notes)
 
     def _begin(self, context):

@@ -7,13 +7,16 @@ and shade with NEURAL under the environment and rotation, skipping what did not 
 --method REFERENCE/PCA/SH/HAAR/HAAR_TPI/SG, bakes and shades with that method. Writes DIR/NBF_<object>.exr
 and DIR/summary.json (with the one-click summary: what ran, what was skipped, timings).
 --light-rotation network lights NEURAL through the rotation network R (lightcode).
-Exit code 0 on success, 2 on bad input with a one-line message. Needs the NBF extension enabled.
+Exit code 0 on success, 2 on bad input with a one-line message, 1 on an internal error (with its
+traceback). Progress shows as "NBF: <step>: 40%" lines. Needs the NBF extension enabled.
 """
 import argparse
 import json
+import math
 import os
 import sys
 import time
+import traceback
 
 import bpy
 
@@ -22,13 +25,16 @@ def parse(argv):
     ap = argparse.ArgumentParser(prog="blender -b scene.blend --python nbf_batch.py --",
                                  description="NBF headless bake and shade")
     ap.add_argument("--objects", nargs="+", required=True, help="names of the mesh objects to bake")
-    ap.add_argument("--env", required=True, help="equirectangular .exr environment")
+    ap.add_argument("--env", required=True,
+                    help="equirectangular .exr environment, or the name of an HDRI Blender ships (e.g. forest)")
     ap.add_argument("--out", required=True, help="output folder")
     ap.add_argument("--rotation", type=float, nargs=3, default=None, metavar=("X", "Y", "Z"),
                     help="Euler XYZ radians (default: the scene's scene.nbf.rotation)")
     ap.add_argument("--texture-size", type=int, default=None)
     ap.add_argument("--direction-res", type=int, default=None)
     ap.add_argument("--method", default="NEURAL", choices=("NEURAL", "REFERENCE", "PCA", "SH", "HAAR", "HAAR_TPI", "SG"))
+    ap.add_argument("--budget", type=int, default=None,
+                    help="PCA, SH, HAAR, HAAR_TPI, SG: floats per texel (default: the scene's Budget)")
     ap.add_argument("--epochs", type=int, default=None, help="NEURAL: training epochs (default: the scene's)")
     ap.add_argument("--glossy-core", type=int, default=None,
                     help="NEURAL: directions of each glossy texel's lobe kept exactly, 0 for none "
@@ -70,7 +76,19 @@ def run(argv) -> int:
         return fail(f"hidden or disabled for rendering: {', '.join(hidden)}: show them and enable them for rendering")
     # the settings' own bounds: Blender would clamp a value past them without a word
     bounds = {name: (scene.nbf.bl_rna.properties[name].hard_min, scene.nbf.bl_rna.properties[name].hard_max)
-              for name in ("texture_size", "direction_res", "train_epochs")}
+              for name in ("texture_size", "direction_res", "train_epochs", "budget")}
+    neural_only = [flag for flag, value in (("--epochs", a.epochs), ("--glossy-core", a.glossy_core),
+                                            ("--sun-core", a.sun_core), ("--sun-visibility", a.sun_visibility),
+                                            ("--light-rotation", a.light_rotation)) if value is not None]
+    if neural_only and a.method != "NEURAL":
+        return fail(f"{', '.join(neural_only)}: NEURAL's settings; use them with --method NEURAL, or leave them out")
+    if a.budget is not None and not bounds["budget"][0] <= a.budget <= bounds["budget"][1]:
+        return fail(f"--budget {a.budget}: use %d to %d" % bounds["budget"])
+    if a.budget is not None and a.method in ("NEURAL", "REFERENCE"):  # a loop over the methods passes one to all
+        print(f"warning: --budget sets the compressed baselines' floats a texel; {a.method} has none and ignores it",
+              file=sys.stderr)
+    if a.rotation is not None and not all(math.isfinite(x) for x in a.rotation):
+        return fail(f"--rotation {' '.join(map(str, a.rotation))}: give three finite angles in radians")
     if a.texture_size is not None and not bounds["texture_size"][0] <= a.texture_size <= bounds["texture_size"][1]:
         return fail(f"--texture-size {a.texture_size}: use %d to %d" % bounds["texture_size"])
     if a.direction_res is not None and (not bounds["direction_res"][0] <= a.direction_res <= bounds["direction_res"][1]
@@ -90,10 +108,15 @@ def run(argv) -> int:
         os.remove(probe)
     except OSError as e:
         return fail(f"cannot write to {a.out}: {e.strerror or e}")
-    if not os.path.isfile(a.env):
+    env = a.env
+    if not os.path.splitext(env)[1] and os.sep not in env and not os.path.exists(env):  # a bundled HDRI's name
+        env = os.path.join(bpy.utils.system_resource('DATAFILES'), "studiolights", "world", f"{a.env}.exr")
+        if not os.path.isfile(env):
+            return fail(f"no HDRI named {a.env!r} ships with Blender, and no file {a.env}: give an .exr file")
+    if not os.path.isfile(env):
         return fail(f"environment file not found: {a.env}")
     try:
-        scene.nbf.env_image = bpy.data.images.load(os.path.abspath(a.env), check_existing=True)
+        scene.nbf.env_image = bpy.data.images.load(os.path.abspath(env), check_existing=True)
     except RuntimeError as e:
         return fail(f"cannot load {a.env}: {e}")
     if a.rotation is not None:
@@ -109,13 +132,11 @@ def run(argv) -> int:
     if a.sun_core is not None:
         scene.nbf.sun_core = a.sun_core
     if a.sun_visibility is not None:
-        if a.method != "NEURAL":
-            return fail("--sun-visibility sets NEURAL's sun core: use it with --method NEURAL")
         scene.nbf.sun_visibility = a.sun_visibility.upper()
     if a.light_rotation is not None:
-        if a.method != "NEURAL":
-            return fail("--light-rotation rotates NEURAL's light latent: use it with --method NEURAL")
         scene.nbf.light_rotation = a.light_rotation.upper()
+    if a.budget is not None:
+        scene.nbf.budget = a.budget
     for o in scene.objects:
         o.select_set(o.name in a.objects)
     bpy.context.view_layer.objects.active = bpy.data.objects[a.objects[0]]
@@ -140,11 +161,15 @@ def run(argv) -> int:
             if image is None:
                 return fail(f"'{name}' was not shaded: {scene.nbf.last_report or 'see the warnings above'}")
             copy = image.copy()
-            copy.filepath_raw = tmp
-            copy.file_format = 'OPEN_EXR'
-            copy.save()
-            bpy.data.images.remove(copy)
-            os.replace(tmp, final)
+            try:
+                copy.filepath_raw = tmp
+                copy.file_format = 'OPEN_EXR'
+                copy.save()
+                os.replace(tmp, final)
+            finally:  # a failed save leaves no temporary file behind, nor the copy
+                bpy.data.images.remove(copy)
+                if os.path.exists(tmp):
+                    os.remove(tmp)
         summary = os.path.join(a.out, "summary.json")
         record = {"objects": a.objects, "env": a.env, "rotation": list(scene.nbf.rotation),
                   "method": scene.nbf.method, "light_rotation": scene.nbf.light_rotation,
@@ -166,6 +191,11 @@ def run(argv) -> int:
 
 if __name__ == "__main__":
     argv = sys.argv[sys.argv.index("--") + 1:] if "--" in sys.argv else []
-    code = run(argv)
+    try:
+        code = run(argv)
+    except Exception as e:  # noqa: BLE001 - not bad input: a defect; its traceback, and exit 1, not Blender's 0
+        traceback.print_exc()
+        print(f"nbf: internal error: {type(e).__name__}: {e}", file=sys.stderr)
+        code = 1
     if bpy.app.background:
         sys.exit(code)

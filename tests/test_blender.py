@@ -959,6 +959,22 @@ def test_batch_script_bakes_shades_and_reports_bad_input(blender, tmp_path, caps
                                  ("--epochs", "20000", "use 1 to 10000")):
         assert batch.run(["--objects", "Plane", "--env", env, "--out", str(blocker / "sub"), flag, value]) == 2
         assert capsys.readouterr().err.strip().splitlines()[-1] == f"nbf: {flag} {value}: {message}"
+    # NEURAL's settings with another method, a budget without one, a rotation that is not finite:
+    # refused before any work, each in one line
+    for args, message in ((["--method", "REFERENCE", "--sun-core", "4", "--epochs", "7"],
+                           "--epochs, --sun-core: NEURAL's settings; use them with --method NEURAL"),
+                          (["--method", "PCA", "--budget", "5000"], "--budget 5000: use 1 to 4096"),
+                          (["--rotation", "nan", "0", "0"], "--rotation nan 0.0 0.0: give three finite angles"),
+                          (["--env", "nosuchsky"], "no HDRI named 'nosuchsky' ships with Blender")):
+        where = str(out if "nosuchsky" in args else blocker / "sub")  # the folder is checked before the environment
+        assert batch.run(["--objects", "Plane", "--env", env, "--out", where, *args]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith(f"nbf: {message}"), err
+    # a bundled HDRI by name, a baseline's budget, and progress lines where Blender shows no bar
+    assert batch.run(["--objects", "Plane", "--env", "studio", "--out", str(out), "--method", "PCA",
+                      "--budget", "24", "--texture-size", "12"]) == 0
+    assert bpy.context.scene.nbf.budget == 24 and "24 floats a texel" in bpy.context.scene.nbf.last_report
+    assert "NBF: Bake Transport: 100%" in capsys.readouterr().out.splitlines()
 
 
 def test_bvhtree_fallback_bakes_the_same_visibility(blender):
