@@ -144,7 +144,11 @@ class SHShader(BasisShader):
 
     def __init__(self, bake, floats):
         super().__init__(bake, floats)
-        self.order = sh_order_for(floats)
+        # no higher than the directions resolve: an order past direction_res - 2 fits the texels'
+        # quadrature, not the sphere (on the training HDRIs the error grows from there: 3.7% at
+        # order 6 against 3.8% at 7 at 8^2 directions, 1.3% at 14 against 1.6% at 15 at 16^2; the
+        # default budget's order 12 at 8^2 directions gave 87%)
+        self.order = min(sh_order_for(floats), max(0, self.n - 2))
         self.floats_used = (self.order + 1) ** 2
         self.basis = real_sh(self.order, sphere.texel_directions(self.n)).astype(np.float32)  # (N^2, K)
         self.basis_t = np.ascontiguousarray(self.basis.T)

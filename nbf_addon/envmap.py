@@ -79,9 +79,14 @@ def default_supersample(height: int, n: int) -> int:
 
     Each sub-pixel lands whole in one texel, so a texel's area is quantised by the sub-pixel
     grid: aim for 16 sub-pixels across a texel (about 1-2% per-texel error on smooth maps, none
-    on the integral), at 2x2 to 4x4 per pixel to bound the cost."""
-    texel_angle = np.sqrt(sphere.texel_solid_angle(n))
-    return int(np.clip(np.ceil(16.0 * (np.pi / height) / texel_angle), 2, 4))
+    on the integral), at 2x2 to 4x4 per pixel to bound the cost. Where that leaves fewer than 8
+    sub-pixels across a texel (a map whose pixels are more than half a texel across: a small map,
+    a fine octahedral map), it takes 8: with 4x4 a pixel, an 8 x 16 map at 32^2 directions left 96
+    of 1024 texels black, and a uniform 128 x 256 map came out between 0.66 and 1.37 at 128^2
+    (0.88 to 1.11 with 8 across). That costs about 100 n^2 sub-pixels at most, whatever the map's
+    size; the bundled maps (512 rows) keep 2x2 to 4x4 up to 256^2."""
+    pixels_a_texel = (np.pi / height) / np.sqrt(sphere.texel_solid_angle(n))
+    return int(np.clip(np.ceil(16.0 * pixels_a_texel), 2, max(4, np.ceil(8.0 * pixels_a_texel))))
 
 
 def jittered_subpixels(height: int, width: int, s: int):

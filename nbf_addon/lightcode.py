@@ -53,6 +53,12 @@ KERNEL_WIDTH = 0.8  # Gaussian sigma in centre spacings (chosen on the training 
 CUTOFF = 7.0  # F_ij is zero beyond this many spacings (R's initial kernel there is below 1e-8)
 SUN_FACTOR = 4.0  # a pixel brighter than this many times the mean luminance gives its excess to the sun
 SUN_MAX_FRACTION = 0.01
+# where the sky so split would hold less than this share of the map's light (a point light on a
+# dark sky), the threshold is taken again from the sky's own pixels: the mean it is a multiple of
+# was the sun's, and each sun pixel would leave the sky a spike its fit rings around (negative
+# radiance, shadows 100x too bright). The bundled maps' skies hold 8.7% (studio) to 93%, so their
+# split is as it was.
+SKY_MIN_SHARE = 0.01
 LUMINANCE = envmap.LUMINANCE
 BASE_PATH = os.path.join(os.path.dirname(os.path.abspath(__file__)), "data", "rotation_base.safetensors")
 
@@ -382,11 +388,21 @@ def split(equirect) -> tuple[np.ndarray, np.ndarray]:
     h, w = a.shape[:2]
     lum = a @ LUMINANCE
     omega = envmap.row_solid_angles(h, w)
-    mean = float((lum * omega[:, None]).sum() / (omega.sum() * w))
-    tau = SUN_FACTOR * mean
+    weight = np.broadcast_to(omega[:, None], lum.shape)
+    tau = SUN_FACTOR * float((lum * weight).sum() / weight.sum())
     count = int(SUN_MAX_FRACTION * h * w)
-    if count and (lum > tau).sum() > count:
-        tau = float(np.partition(lum.ravel(), h * w - count)[h * w - count])
+
+    def capped(tau):  # no more than `count` pixels above the threshold
+        if count and (lum > tau).sum() > count:
+            return float(np.partition(lum.ravel(), h * w - count)[h * w - count])
+        return tau
+
+    tau = capped(tau)
+    total = float((lum * weight).sum())
+    if tau > 0 and float((np.minimum(lum, tau) * weight).sum()) < SKY_MIN_SHARE * total:
+        rest = lum <= tau
+        if rest.any():
+            tau = capped(SUN_FACTOR * float((lum * weight)[rest].sum() / weight[rest].sum()))
     if not tau > 0:
         return a.copy(), np.zeros_like(a)
     scale = np.minimum(1.0, tau / np.maximum(lum, np.float32(1e-30)))[..., None].astype(np.float32)

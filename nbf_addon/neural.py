@@ -767,17 +767,25 @@ class NeuralShader:
         # the light in two parts, each with its own scale: the bright texels (a sun) and the rest.
         # One scale for both would push a dim sky under half precision's smallest values whenever
         # a sun 1e4 brighter shares the map (and a sun below the horizon leaves only the sky).
+        # Their codes stay apart too, each stored in half under its own scale: summed into one code,
+        # a sun's share (large even where it is below the horizon and cancels in the texels' sums)
+        # would push the sky's under half precision's smallest values, and a texel would keep only
+        # the sun's cancelling terms.
         peak = float(np.max(np.abs(light))) or 1.0
         bright = np.where(np.abs(light) > peak * 2.0 ** -8, light, np.float32(0))
-        proj = np.zeros((basis.shape[1], 3), np.float32)
+        codes, scales = [], []
         for part in (bright, light - bright):
             scale = float(np.max(np.abs(part)))
             if scale > 0:  # products in fp32 (the accumulator), inputs in half
-                proj += (basis.T @ _quantise(part / np.float32(scale), key)) * np.float32(scale)
-        ps = float(np.max(np.abs(proj))) or 1.0
-        # the layer's output, stored in half
-        out = self.dense.scatter(linalg.tall_skinny(coeffs, _quantise(proj / np.float32(ps), key)))
-        out *= np.float32(ps * cb)
+                proj = (basis.T @ _quantise(part / np.float32(scale), key)) * np.float32(scale)
+                ps = float(np.max(np.abs(proj))) or 1.0
+                codes.append(_quantise(proj / np.float32(ps), key))
+                scales.append(ps)
+        out = np.zeros((self.dense.n_rows, 3), np.float32)
+        if codes:  # the layer's outputs, one a part (3 columns each), then in fp32 with their scales
+            parts = self.dense.scatter(linalg.tall_skinny(coeffs, np.concatenate(codes, axis=1)))
+            for i, ps in enumerate(scales):
+                out += parts[:, 3 * i:3 * i + 3] * np.float32(ps * cb)
         if self.core is not None:  # the lobe cores' k-term sums stay in fp32
             _add_rows(out, self.core_radiance(light))
         if sun is not None:  # so does the sun core
@@ -915,6 +923,8 @@ def fit(source, kind: str = "diffuse", config: FitConfig | None = None, checkpoi
     from . import bases
 
     config = config or FitConfig()
+    if source.n_texels == 0:
+        raise InputError(f"no {kind} texels to train on")
     torch.set_num_threads(max(1, os.cpu_count() or 1))
     torch.manual_seed(config.seed)
     t0 = time.perf_counter()
@@ -977,10 +987,10 @@ def fit(source, kind: str = "diffuse", config: FitConfig | None = None, checkpoi
 
     boundary = snapshot()
     rows_n = len(zt)
-    norm = max(float(np.linalg.norm(rows)), 1e-30)
+    norm = float(np.linalg.norm(rows))
 
-    def left(mse):  # the residual's norm left after the fit, relative to the functions' norm
-        return math.sqrt(mse * resid.size) * rscale / norm
+    def left(mse):  # the residual's norm left after the fit, relative to the functions' norm (0 of none)
+        return math.sqrt(mse * resid.size) * rscale / norm if norm > 0 else 0.0
     while epoch < config.epochs:
         for g in opt.param_groups:
             g["lr"] = config.lr * config.decay ** (epoch // config.decay_epochs)

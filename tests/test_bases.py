@@ -47,6 +47,22 @@ def test_sh_reproduces_band_limited_light_exactly(scene_bake, order):
     assert relative_rmse(sh.shade(light), ref) < 0.05
 
 
+def test_sh_stops_at_the_order_its_directions_resolve():
+    """At 8^2 directions a budget of 192 (order 12) would fit the texels, not the sphere (87% error
+    before the cap); capped at order direction_res - 2 it is no worse than the order below."""
+    receivers, occluders = scenes.default_scene()
+    s = receivers[0].rasterize(8)
+    bake = BakeJob(s, scenes.all_triangles(receivers + occluders), np.full((len(s.texel_index), 3), 0.8, np.float32),
+                   8).run()
+    img = envmap.sanitize(envmap.read_exr(envmap.bundled_hdri("forest"))).radiance
+    light = envmap.equirect_to_octahedral(img, 8, sphere.euler_xyz_matrix((0.3, 1.0, -0.4)))
+    ref = ReferenceShader(bake).shade(light)
+    capped = bases.SHShader(bake, 192)
+    assert capped.order == 6 and capped.floats_used == 49
+    below = relative_rmse(bases.SHShader(bake, 36).shade(light), ref)
+    assert relative_rmse(capped.shade(light), ref) < min(0.1, 1.1 * below)
+
+
 def test_haar_is_orthonormal_and_inverts():
     m = np.random.default_rng(0).normal(size=(3, 16, 16))
     c = bases.haar2d(m)

@@ -31,6 +31,15 @@ def test_a_small_bright_sun_keeps_its_integral(n, rotation):
     assert near_energy == pytest.approx(sun_energy, rel=0.1)
 
 
+@pytest.mark.parametrize("height, n", [(8, 32), (32, 64), (128, 128)])
+def test_a_uniform_map_smaller_than_the_octahedral_map_resamples_to_no_holes(height, n):
+    """Pixels larger than a texel: every texel still catches sub-pixels, within 15% of uniform
+    (before, an 8 x 16 map left a tenth of a 32^2 map black)."""
+    out = envmap.equirect_to_octahedral(np.ones((height, 2 * height, 3), np.float32), n)
+    assert 0.85 < out.min() and out.max() < 1.15
+    assert abs(out.mean() - 1.0) < 1e-3  # the integral is kept, as before
+
+
 def test_sanitize_zeroes_and_counts_nan_inf_and_negative():
     img = np.ones((8, 16, 3), np.float32)
     img[0, 0, 0] = np.nan

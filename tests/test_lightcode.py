@@ -27,6 +27,20 @@ def test_split_keeps_the_map_and_bounds_the_sky():
     assert not lightcode.split(np.zeros((8, 16, 3), np.float32))[1].any()  # a black map is all sky, and finite
 
 
+def test_a_point_light_on_a_dark_sky_leaves_the_sky_smooth():
+    """One 1e6 pixel over a 1e-3 sky: the pixel's whole excess over the sky goes to the sun, so the
+    sky's fit has no spike to ring around (before, the light went negative by up to 11 and
+    shadowed texels were lit 100x too bright)."""
+    eq = np.full((32, 64, 3), 1e-3, np.float32)
+    eq[6, 20] = 1e6
+    sky, sun = lightcode.split(eq)
+    assert np.array_equal(sky + sun, eq) and sky.max() < 1e-2
+    rotation = sphere.euler_xyz_matrix((0.3, 0.2, 1.0))
+    light = lightcode.LightCode(eq, 16).light(rotation)
+    exact = envmap.equirect_to_octahedral(eq, 16, rotation)
+    assert light.min() > 0.5e-3 and np.abs(light - exact).sum() < 1e-4 * np.abs(exact).sum()
+
+
 def test_encoder_recovers_a_latent_its_decoder_made():
     z = np.random.default_rng(1).normal(size=(lightcode.CENTRES, 3))
     np.testing.assert_allclose(lightcode.encode(_sky_from_latent(z, 64), 64), z, atol=1e-6 * np.abs(z).max())

@@ -213,6 +213,24 @@ def _glossy_sphere_bake(roughness: float):
                    glossy_tint=np.full((m, 3), 0.9, np.float32), roughness=np.full(m, roughness, np.float32)).run()
 
 
+def test_a_fit_with_no_texels_is_refused_and_one_of_dark_texels_reports_no_residual():
+    """Every texel fully occluded: the functions are 0, and so is what is left of them (a relative
+    residual of 0, not 1e32 from dividing by a floor). No texels at all: one line, no traceback."""
+    rec, occ = scenes.default_scene()
+    s = rec[0].rasterize(8)
+    m = len(s.texel_index)
+    shut = BakeJob(s, scenes.all_triangles(rec + occ), np.full((m, 3), 0.8, np.float32), 8).run()
+    shut.visibility_bits[:] = 0
+    model = neural.fit(shut, config=neural.FitConfig(epochs=1, hidden=16, features=4, base=False))
+    assert model.info["pca_relative_residual"] == 0.0 and model.info["relative_residual"] == 0.0
+
+    class Empty:
+        n_texels, direction_res = 0, 8
+
+    with pytest.raises(InputError, match="no diffuse texels to train on"):
+        neural.fit(Empty())
+
+
 def test_glossy_texels_seen_from_behind_are_skipped_and_shade_black():
     from nbf_addon.glossy import GlossyReferenceShader, GlossyTransport, ggx_slice_cos
 

@@ -39,6 +39,31 @@ def test_half_precision_inference_is_finite_and_bounded_from_1e_minus6_to_1e6(ex
     assert shade.relative_rmse(half, exact) < (0.005 if precision == "float16" else 0.03)
 
 
+@pytest.mark.parametrize("sun_core", [0, neural.SUN_CORE])
+def test_a_sun_below_the_horizon_leaves_the_sky_to_half_precision(sun_core):
+    """A 3.5e4 sun below the plane's horizon over a sky whose peak is 1e-3 (7.5 decades): it lights
+    nothing, yet its share of the light's code is large. Kept apart from the sky's code in half
+    precision, the sky's survives (summed into one code, fp16 shaded every texel black)."""
+    from nbf_addon import sphere
+
+    if "small" not in _CACHE:
+        rec, occ = scenes.default_scene()
+        s = rec[0].rasterize(16)
+        bake = BakeJob(s, scenes.all_triangles(rec + occ), np.full((len(s.texel_index), 3), 0.8, np.float32), 16).run()
+        _CACHE["small"] = bake, neural.fit(bake, config=neural.FitConfig(epochs=3, hidden=32, features=8, base=False))
+    bake, model = _CACHE["small"]
+    shader = neural.NeuralShader(bake, model, sun_core=sun_core)
+    sky = envmap.equirect_to_octahedral(datasets._small_equirect("city"), 16,
+                                        datasets.random_rotation(np.random.default_rng(1)))
+    dim = sky / np.float32(sky.max()) * np.float32(1e-3)
+    dim[sphere.direction_to_texel(np.array([[0.31, 0.21, -0.93]]), 16)[0]] = np.float32(3.5e4)
+    exact = shader.shade(dim)
+    assert shade.relative_rmse(exact, shade.ReferenceShader(bake).shade(dim)) < 0.1
+    for precision, bound in ((np.float16, 0.01), ("bfloat16", 0.03)):
+        half = shader.shade(dim, precision)
+        assert np.all(np.isfinite(half)) and shade.relative_rmse(half, exact) < bound
+
+
 def test_the_bundled_sun_at_full_strength_in_every_precision():
     shader, light = _shader()
     assert light.max() > 3e4  # sunrise's sun at full strength
