@@ -166,7 +166,9 @@ class NBF_OT_bake_transport(common.ModalStart, bpy.types.Operator):
     bl_options = {'REGISTER', 'UNDO'}
     intact = "earlier bakes are intact"
 
-    force: bpy.props.BoolProperty(name="Force", default=False,
+    # SKIP_SAVE: a button fills the properties it does not set from the last run, so without it one
+    # Force Re-bake would make every later plain Bake Transport click re-trace every ray
+    force: bpy.props.BoolProperty(name="Force", default=False, options={'SKIP_SAVE'},
                                   description="Bake again even when nothing changed since the last bake")
 
     @classmethod

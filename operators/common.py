@@ -182,6 +182,17 @@ def selected_meshes(context) -> list:
             kinds = ", ".join(f"'{o.name}' ({o.type.lower()})" for o in selected[:3])
             raise InputError(f"no mesh selected ({kinds}): select the mesh objects to bake")
         raise InputError("nothing selected: select the mesh objects to bake")
+    for o in meshes:
+        # a linked object's settings and material are the library's: nothing here would be saved
+        if o.library is not None or o.override_library is not None:
+            what = "linked from a library" if o.library is not None else "a library override"
+            raise InputError(f"'{o.name}' is {what}: its bake, material and settings would not be saved here; "
+                             "make it local (Object > Relations > Make Local), or bake it in its own file")
+        # in Edit Mode the evaluated mesh leaves out the modifiers hidden there: not what renders
+        hidden = [m.name for m in o.modifiers if m.show_viewport and not m.show_in_editmode]
+        if o.mode == 'EDIT' and hidden:
+            raise InputError(f"'{o.name}' is in Edit Mode, where its modifiers {', '.join(hidden[:3])} are off: "
+                             "Tab back to Object Mode to bake what renders")
     return meshes
 
 
@@ -267,9 +278,13 @@ def object_stem(obj) -> str:
     name = obj.name
     safe = re.sub(r"[^A-Za-z0-9._-]+", "_", name).strip(".") or "object"
     twins = [o for o in bpy.data.objects if o.name != name and o.name.lower() == name.lower()]
-    if safe == name and not twins:
+    if safe == name and not twins and len(name) <= STEM_MAX:
         return name
-    return f"{safe}-{hashlib.sha1(name.encode('utf-8')).hexdigest()[:8]}"
+    # a long name is cut (a file name holds 255 bytes, and the stem gets suffixes), its hash kept
+    return f"{safe[:STEM_MAX]}-{hashlib.sha1(name.encode('utf-8')).hexdigest()[:8]}"
+
+
+STEM_MAX = 100  # characters of a name kept in a cache file's name
 
 
 def bake_path(scene, obj) -> str:

@@ -46,7 +46,23 @@ STATS = {"reshades": 0, "skipped": 0}
 
 def shaded_objects(scene) -> list:
     return [o for o in scene.objects if o.type == 'MESH' and getattr(o, "nbf", None) is not None
-            and o.nbf.bake_file and common.result_image_name(o) in bpy.data.images]
+            and o.nbf.bake_file and (common.result_image_name(o) in bpy.data.images or _follow_rename(o))]
+
+
+def _follow_rename(obj) -> bool:
+    """An object renamed since it was shaded: its material still shows NBF_<old name>, and no object
+    has that name now. The image takes the new name, so the live pass keeps shading it (a copy of
+    a shaded object, whose original still has the name, is not one: it has a bake of its own to
+    make). True when renamed."""
+    for slot in obj.material_slots:
+        tree = slot.material.node_tree if slot.material is not None else None
+        node = tree.nodes.get("NBF Texture") if tree is not None else None
+        image = getattr(node, "image", None)
+        if image is not None and image.name.startswith("NBF_") and image.name[4:] not in bpy.data.objects \
+                and common.result_image_name(obj) not in bpy.data.images:
+            image.name = common.result_image_name(obj)
+            return image.name == common.result_image_name(obj)
+    return False
 
 
 def image_state(image) -> tuple:
@@ -160,6 +176,10 @@ def reshade(scene, exact: bool, stale_glossy: bool = False) -> bool:
                                          scene.nbf.sun_visibility)
         except InputError as e:
             skipped.append(str(e))
+            continue
+        if shader.bake.content_hash and obj.nbf.content_hash and shader.bake.content_hash != obj.nbf.content_hash:
+            # the file was baked again after this link was made (an undone re-bake keeps the new file)
+            skipped.append(f"'{obj.name}': its bake file belongs to another bake: Bake Transport again")
             continue
         # the light is the scene's: an error there (an unreadable environment) stops the pass
         if exact:
@@ -360,6 +380,15 @@ def on_frame_change(scene, depsgraph=None):
         _settle_later(scene)
 
 
+def on_follow_camera(settings, _context) -> None:
+    """Follow Camera turned on: a camera that moved while it was off is followed now (the settled
+    pass re-shades where the camera differs from the one the glossy shade was made toward)."""
+    scene = settings.id_data
+    if settings.follow_camera and isinstance(scene, bpy.types.Scene) and interactive():
+        _CAMERA_SEEN.pop(scene.name, None)
+        _settle_later(scene)
+
+
 @persistent
 def on_depsgraph_update(scene, depsgraph=None):
     """A camera move (the object, a parent, a constraint, lock-camera-to-view navigation) waits for
@@ -393,14 +422,21 @@ def on_save_post(filepath="", *_args):
     common.adoption_done(filepath if isinstance(filepath, str) else "")
 
 
-@persistent
-def on_load(*_args):
+def clear_caches(models: bool = False) -> None:
+    """Forget every bake, shader, light and key the live pass and Shade hold (and with `models`,
+    the neural models too): at a file load, and when the extension is disabled, so that its
+    arrays do not stay in memory in a module Blender keeps imported."""
     from . import shade
 
-    _GENERATION[0] += 1
     for cache in (_LAST_KEY, _FAST, _CODES, _CAMERA_SEEN, _PENDING, _BUILDS, _SAID, shade._BAKES, shade._SHADERS,
-                  shade._GLOSSY, shade._LIGHTS):
+                  shade._GLOSSY, shade._LIGHTS) + ((shade._NEURAL,) if models else ()):
         cache.clear()
+
+
+@persistent
+def on_load(*_args):
+    _GENERATION[0] += 1
+    clear_caches()
     # no job outlives a load (Blender cancels modal operators first), but a file saved while one
     # ran keeps its Busy text and progress, which would refuse every NBF job in the loaded file
     for scene in bpy.data.scenes:
@@ -429,8 +465,8 @@ def unregister_handlers():
             handlers.remove(h)
     if bpy.app.timers.is_registered(settled):
         bpy.app.timers.unregister(settled)
-    _PENDING.clear()
-    _BUILDS.clear()  # a running build still fills the caches; no timer applies it
+    _GENERATION[0] += 1  # a running build's results are dropped, as after a load
+    clear_caches(models=True)
     # the helper threads (R's sun splat, a share of each large dense relight), if anything started
     # them (the module is not imported otherwise)
     linalg = sys.modules.get(__package__.rpartition(".")[0] + ".nbf_addon.linalg")

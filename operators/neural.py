@@ -551,8 +551,18 @@ class NBF_OT_bake_neural_basis(_Modal, bpy.types.Operator):
         self._timings["encode"] = round(time.perf_counter() - t2, 3)
         t3 = time.perf_counter()
         scene = context.scene
-        if scene.nbf.method != 'NEURAL':
+        if scene.nbf.method != 'NEURAL':  # the scene's setting: said, with the objects it leaves behind
+            from .live import shaded_objects
+
+            was = scene.nbf.bl_rna.properties["method"].enum_items[scene.nbf.method].name
+            others = [o.name for o in shaded_objects(scene)
+                      if o not in objects and not (o.nbf.model_file or o.nbf.glossy_model_file)]
             scene.nbf.method = 'NEURAL'
+            note = f"the scene's Method is now Neural (was {was})"
+            if others:
+                note += (f", and {', '.join(repr(n) for n in others[:3])}{' and more' if len(others) > 3 else ''}, "
+                         "shaded before, keep their textures until Bake Neural Basis runs on them")
+            self._notes.append(note)
         shade_message, notes = shade_objects(context, objects)
         self._notes += notes
         self._timings["shade"] = round(time.perf_counter() - t3, 3)

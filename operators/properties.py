@@ -2,7 +2,7 @@
 import bpy
 
 from ..nbf_addon import limits
-from .live import on_setting_change
+from .live import on_follow_camera, on_setting_change
 from bpy.props import (BoolProperty, EnumProperty, FloatProperty, FloatVectorProperty, IntProperty, PointerProperty,
                        StringProperty)
 
@@ -32,7 +32,7 @@ class NBF_SceneSettings(bpy.types.PropertyGroup):
                                   description="Environment rotation, Euler XYZ: light from world direction d "
                                               "is the map's value at R d",
                                   update=on_setting_change)
-    follow_camera: BoolProperty(name="Follow Camera", default=True,
+    follow_camera: BoolProperty(name="Follow Camera", default=True, update=on_follow_camera,
                                 description="Re-shade glossy highlights toward the scene camera once it stops "
                                             "moving in the viewport (renders always use the frame's camera)")
     texture_size: IntProperty(name="Texture Size", default=128, min=limits.TEXTURE_SIZE[0], max=limits.TEXTURE_SIZE[1],

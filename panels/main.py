@@ -1,4 +1,6 @@
 """The N-panel: 3D View > Sidebar > NBF."""
+import os
+
 import bpy
 
 
@@ -56,11 +58,31 @@ class NBF_PT_main(bpy.types.Panel):
         obj = context.active_object
         if obj is not None and obj.type == 'MESH' and hasattr(obj, "nbf"):
             col.separator()
+            problem = bake_problem(obj)
+            if problem:
+                col.label(text=f"{obj.name}: {problem}", icon='ERROR')
+                return
             steps = [name for name, done in (("baked", obj.nbf.bake_file), ("trained", obj.nbf.model_file
                                                                                or obj.nbf.glossy_model_file),
                                              ("encoded", obj.nbf.latent_file or obj.nbf.glossy_latent_file)) if done]
             col.label(text=f"{obj.name}: " + (", ".join(steps) if steps else "not baked"),
                       icon='CHECKMARK' if steps else 'INFO')
+
+
+def bake_problem(obj) -> str:
+    """Why the object's bake link does not hold, cheaply enough for a panel draw ("" when it
+    does): its file is gone, or it is another object's (a duplicate copies its settings)."""
+    from ..operators import common
+
+    if not obj.nbf.bake_file:
+        return ""
+    path = common.resolve(obj.nbf.bake_file)
+    if not os.path.isfile(path):
+        return "its bake file is missing: Bake Transport"
+    owner = bpy.data.objects.get(os.path.basename(path).removesuffix(".nbfbake.npz"))
+    if owner is not None and owner != obj and owner.nbf.bake_file == obj.nbf.bake_file:
+        return f"shares '{owner.name}''s bake (a copy): Bake Transport bakes its own"
+    return ""
 
 
 CLASSES = (NBF_PT_main,)

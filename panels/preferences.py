@@ -73,7 +73,9 @@ class NBF_OT_install_dependencies(bpy.types.Operator):
             cls.poll_message_set("Online access is disabled: enable it in Preferences > System > Network")
             return False
         if common.RUNNING:  # pip would rewrite modules that a running job's worker imports
-            cls.poll_message_set("An NBF job is running: wait for it, or cancel it (Esc)")
+            installing = all(isinstance(job, NBF_OT_install_dependencies) for job in list(common.RUNNING))
+            cls.poll_message_set("Already installing (Esc cancels)" if installing
+                                 else "An NBF job is running: wait for it, or cancel it (Esc)")
             return False
         return any(not available(m) for m in DEPENDENCIES)
 

@@ -1151,6 +1151,97 @@ def test_object_names_that_sanitise_alike_get_their_own_cache_files(blender):
     assert all(os.path.basename(p).isascii() for p in paths)
 
 
+def _panel_object_line(bpy) -> tuple:
+    fake = type("P", (), {"layout": RecordingLayout()})()
+    bpy.types.NBF_PT_main.draw(fake, bpy.context)
+    name = bpy.context.active_object.name
+    return next((k.get("text"), k.get("icon")) for n, a, k in fake.layout.calls
+                if n == "label" and str(k.get("text", "")).startswith(f"{name}: "))
+
+
+def test_the_panel_says_when_a_bake_link_does_not_hold(blender):
+    import os
+
+    bpy = blender
+    recv, _ = setup_scene(bpy)
+    assert bpy.ops.nbf.bake_transport() == {'FINISHED'}
+    plane = recv[0]
+    assert _panel_object_line(bpy) == ("Plane: baked", 'CHECKMARK')
+    copy = plane.copy()  # a duplicate copies the settings, its bake link too
+    bpy.context.scene.collection.objects.link(copy)
+    bpy.context.view_layer.objects.active = copy
+    assert _panel_object_line(bpy) == (f"{copy.name}: shares 'Plane''s bake (a copy): Bake Transport bakes its own",
+                                       'ERROR')
+    bpy.context.view_layer.objects.active = plane
+    os.remove(bpy.path.abspath(plane.nbf.bake_file))
+    assert _panel_object_line(bpy) == ("Plane: its bake file is missing: Bake Transport", 'ERROR')
+
+
+def test_force_re_bake_is_not_remembered_for_the_next_click(blender):
+    """A button fills the properties it does not set from the last run (not bpy.ops calls): Force
+    must not carry over from Force Re-bake to a plain Bake Transport click."""
+    assert blender.ops.nbf.bake_transport.get_rna_type().properties["force"].is_skip_save
+
+
+def test_a_linked_object_is_refused_before_any_work(blender, tmp_path):
+    bpy = blender
+    setup_scene(bpy)
+    library = str(tmp_path / "library.blend")
+    bpy.data.libraries.write(library, {bpy.data.objects["Plane"]})
+    with bpy.data.libraries.load(library, link=True) as (src, dst):
+        dst.objects = ["Plane"]
+    linked = dst.objects[0]
+    bpy.context.scene.collection.objects.link(linked)
+    for o in bpy.context.scene.objects:
+        o.select_set(o == linked)
+    for op in (bpy.ops.nbf.bake_transport, bpy.ops.nbf.shade, bpy.ops.nbf.bake_neural_basis):
+        with pytest.raises(RuntimeError, match="is linked from a library: its bake, material and settings would not"):
+            op()
+
+
+def test_edit_mode_with_a_modifier_it_hides_is_refused(blender):
+    bpy = blender
+    recv, _ = setup_scene(bpy)
+    plane = recv[0]
+    mod = plane.modifiers.new("Sub", 'SUBSURF')
+    mod.show_in_editmode = False
+    bpy.context.view_layer.objects.active = plane
+    bpy.ops.object.mode_set(mode='EDIT')
+    try:
+        with pytest.raises(RuntimeError, match="is in Edit Mode, where its modifiers Sub are off"):
+            bpy.ops.nbf.bake_transport()
+    finally:
+        bpy.ops.object.mode_set(mode='OBJECT')
+    assert bpy.ops.nbf.bake_transport() == {'FINISHED'}
+
+
+def test_a_very_long_object_name_bakes(blender):
+    bpy = blender
+    recv, _ = setup_scene(bpy)
+    recv[0].name = "L" * 200
+    assert bpy.ops.nbf.bake_transport() == {'FINISHED'}
+    assert len(os.path.basename(bpy.path.abspath(recv[0].nbf.bake_file))) < 130
+
+
+def test_bake_neural_basis_says_it_sets_the_scene_method(blender):
+    bpy = blender
+    recv, occ = _neural_setup(bpy)
+    sc = bpy.context.scene
+    cube = recv[0].copy()  # another receiver, beside the plane, shaded with REFERENCE first
+    cube.data = recv[0].data.copy()
+    cube.location.x += 6.0
+    sc.collection.objects.link(cube)
+    for o in sc.objects:
+        o.select_set(o == cube)
+    assert bpy.ops.nbf.bake_transport() == {'FINISHED'} and bpy.ops.nbf.shade() == {'FINISHED'}  # REFERENCE
+    for o in sc.objects:
+        o.select_set(o == recv[0])
+    assert bpy.ops.nbf.bake_neural_basis() == {'FINISHED'}
+    assert sc.nbf.method == 'NEURAL'
+    assert f"the scene's Method is now Neural (was Reference), and '{cube.name}', shaded before, keep their " \
+           "textures until Bake Neural Basis runs on them" in sc.nbf.last_notes
+
+
 def test_a_renamed_object_keeps_its_bake(blender):
     bpy = blender
     recv, _ = setup_scene(bpy)

@@ -286,6 +286,66 @@ def test_handlers_are_registered_once_and_removed(live_scene):
     assert len(ours()) == 7
 
 
+def test_a_renamed_object_keeps_being_shaded_live_and_its_texture_follows_the_name(live_scene):
+    bpy, live = live_scene
+    plane = bpy.data.objects["Plane"]
+    plane.name = "Floor"
+    before = pixels(bpy, "NBF_Plane").copy()
+    bpy.context.scene.nbf.rotation = (0.0, 0.0, 2.0)
+    assert "NBF_Floor" in bpy.data.images and "NBF_Plane" not in bpy.data.images
+    assert plane.active_material.node_tree.nodes["NBF Texture"].image.name == "NBF_Floor"
+    assert not np.allclose(pixels(bpy, "NBF_Floor"), before)
+
+
+def test_a_copy_of_a_shaded_object_does_not_take_its_texture(live_scene):
+    bpy, live = live_scene
+    plane = bpy.data.objects["Plane"]
+    copy = plane.copy()  # shares the material and the settings, the bake link too
+    bpy.context.scene.collection.objects.link(copy)
+    assert live.shaded_objects(bpy.context.scene) == [plane]
+    assert "NBF_Plane" in bpy.data.images
+
+
+def test_a_bake_file_baked_again_behind_the_link_is_skipped_and_said(live_scene):
+    """An undone re-bake restores the object's link and hash, not the file the re-bake wrote."""
+    bpy, live = live_scene
+    plane = bpy.data.objects["Plane"]
+    before = pixels(bpy, "NBF_Plane").copy()
+    plane.nbf.content_hash = "an earlier bake"
+    bpy.context.scene.nbf.rotation = (0.0, 0.0, 2.0)
+    assert np.array_equal(pixels(bpy, "NBF_Plane"), before)
+    assert "'Plane': its bake file belongs to another bake" in bpy.context.scene.nbf.last_report
+
+
+def test_follow_camera_turned_on_follows_a_camera_moved_while_it_was_off(blender, viewport):
+    bpy = blender
+    live = viewport
+    recv, scene = _glossy_shaded(bpy)
+    _settle(live, scene)  # what the set-up left to settle
+    scene.nbf.follow_camera = False
+    scene.camera.location = (2.0, -3.0, 2.0)
+    bpy.context.view_layer.update()
+    live.on_depsgraph_update(scene)
+    assert scene.name not in live._PENDING  # the move is not followed
+    before = pixels(bpy, "NBF_Plane").copy()
+    scene.nbf.follow_camera = True
+    assert scene.name in live._PENDING
+    _settle(live, scene)
+    assert not np.allclose(pixels(bpy, "NBF_Plane"), before)
+
+
+def test_disabling_the_extension_lets_go_of_its_caches(live_scene):
+    bpy, live = live_scene
+    import conftest
+
+    ext = conftest.extension_module()
+    shade = ext.operators.shade
+    assert shade._BAKES and live._LAST_KEY
+    ext.unregister()
+    ext.register()
+    assert not shade._BAKES and not shade._SHADERS and not shade._LIGHTS and not live._LAST_KEY
+
+
 def test_unshaded_objects_are_left_alone(blender):
     bpy = blender
     import conftest
