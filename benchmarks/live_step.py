@@ -7,6 +7,8 @@ The default scene's plane is baked and fitted (2 epochs: the relight's cost does
 the weights) with Bake Neural Basis, then `live.reshade` runs as the viewport's update callback
 does (interactive: the fast light), and once with the exact resample, as the settled pass does.
 `--light-rotation NETWORK` takes NEURAL's other light path, the light latent rotated by R.
+Last, a newly picked environment's first change: its fast light built on the calling thread (as
+in background mode) against a viewport session's UI thread, where a worker thread builds it.
 """
 import argparse
 import os
@@ -60,7 +62,36 @@ def main() -> int:
     exact = timed(True, max(3, args.steps // 3), 0.2)
     print(f"{args.size}^2 texels, {args.n}^2 directions, NEURAL ({args.light_rotation}): a live step (fast light, relight, texture, "
           f"image) {fast:.1f} ms median of {args.steps}; with the exact resample {exact:.0f} ms")
+    first = first_change(live, scene)
+    print("the first change under a newly picked environment: "
+          f"{first['sync_ms']:.0f} ms building its fast light on the calling thread (background mode); in a viewport "
+          f"session {first['ui_ms']:.0f} ms on the UI thread, the worker building it in {first['worker_ms']:.0f} ms")
     return 0
+
+
+def first_change(live, scene, runs: int = 3) -> dict:
+    """A newly picked environment's first change: the live step with its fast light (or R's light
+    latent) built on the calling thread, as background mode does, against a viewport session's,
+    where the UI thread reads the pixels and a worker builds it (medians of `runs`)."""
+    sync, ui, worker = [], [], []
+    real = live.interactive
+    try:
+        for i in range(runs):
+            for mode, times in ((False, sync), (True, ui)):
+                live._FAST.clear(), live._CODES.clear()
+                live.interactive = lambda mode=mode: mode
+                scene.nbf["rotation"] = (0.3, 0.1 * i, 1.0 + 0.1 * (i + mode))
+                t = time.perf_counter()
+                live.reshade(scene, exact=False)
+                times.append(time.perf_counter() - t)
+                if mode:
+                    for thread in list(live._FAST_BUILDS.values()):
+                        thread.join()
+                    worker.append(time.perf_counter() - t)
+    finally:
+        live.interactive = real
+        live._PENDING.clear()
+    return {k: 1e3 * float(np.median(v)) for k, v in (("sync_ms", sync), ("ui_ms", ui), ("worker_ms", worker))}
 
 
 if __name__ == "__main__":

@@ -18,6 +18,8 @@
 Interactive updates use envmap.FastRotation (a few ms a rotation, shading within a few percent of the
 exact resample); background runs and renders use the exact resample. With NEURAL and Light Rotation
 'Rotate Latent (R)' both use the light latent rotated by the rotation network (lightcode.LightCode).
+A new environment's fast light (or light latent) is built by a worker thread, not in the update
+that picked it (seconds for a large map); the settled pass shades exactly meanwhile.
 Only objects shaded before (their NBF_<object> image exists) are re-shaded.
 """
 from __future__ import annotations
@@ -41,7 +43,7 @@ from . import common, extract
 BUDGET_METHODS = ("PCA", "SH", "HAAR", "HAAR_TPI", "SG")  # the methods whose storage scene.nbf.budget sets
 _LAST_KEY: dict = {}  # scene pointer -> light key of the last re-shade
 _FAST: dict = {}  # (image key, n) -> FastRotation
-STATS = {"reshades": 0, "skipped": 0}
+STATS = {"reshades": 0, "skipped": 0, "deferred": 0}
 
 
 def shaded_objects(scene) -> list:
@@ -128,28 +130,72 @@ def light_code(image_key, n: int, equirect, content, generation=None):
     return code
 
 
+_FAST_BUILDS: dict = {}  # (kind, image key, n) -> the worker thread building that interactive light
+
+
 def _fast_light(scene, n: int):
     """The interactive light: an (n^2, 3) map from the fast rotation, or with R a
-    lightcode.RotatedLight, which NEURAL projects without decoding (np.asarray decodes it)."""
+    lightcode.RotatedLight, which NEURAL projects without decoding (np.asarray decodes it).
+
+    None in a viewport session when this environment's fast light is not built yet: building it
+    takes seconds for a large map (1.4 s for a bundled 1024 x 512 HDRI, about 4 s at 4K), so a
+    worker thread builds it while the UI stays responsive; the settled pass shades exactly
+    meanwhile, and the drags after it rotate the built light. In background mode it is built here."""
+    image = scene.nbf.env_image
+    image_key = image_state(image)
+    rotation = sphere.euler_xyz_matrix(scene.nbf.rotation)
     if uses_network_rotation(scene):  # a few ms more than the fast rotation, and the same light Shade gives
-        image = scene.nbf.env_image
-        image_key = image_state(image)
         code = _CODES.get((image_key, n))  # cached: a drag reads no pixels (the settled pass checks them)
         if code is None:
             from .shade import image_content_key
 
             pixels = extract.environment_equirect(image)
-            code = light_code(image_key, n, pixels, image_content_key(image.name, image.filepath_raw, pixels))
-        return code.rotated(sphere.euler_xyz_matrix(scene.nbf.rotation))  # NEURAL projects it undecoded
-    image = scene.nbf.env_image
-    image_key = image_state(image)
-    if any(k[0] != image_key for k in _FAST):
-        _FAST.clear()  # one environment at a time (one fine map per direction_res): they are large
+            content = image_content_key(image.name, image.filepath_raw, pixels)
+            if interactive():
+                _build_fast("code", image_key, n, functools.partial(
+                    light_code, image_key, n, pixels, content, _GENERATION[0]))
+                return None
+            code = light_code(image_key, n, pixels, content)
+        return code.rotated(rotation)  # NEURAL projects it undecoded
     fast = _FAST.get((image_key, n))
     if fast is None:
-        fast = _FAST[(image_key, n)] = envmap.FastRotation(
-            envmap.sanitize(extract.environment_equirect(image)).radiance, n)
-    return fast.light(sphere.euler_xyz_matrix(scene.nbf.rotation))
+        pixels = extract.environment_equirect(image)
+        if interactive():
+            _build_fast("fast", image_key, n, functools.partial(_store_fast, image_key, n, pixels, _GENERATION[0]))
+            return None
+        fast = _store_fast(image_key, n, pixels)
+    return fast.light(rotation)
+
+
+def _store_fast(image_key, n: int, pixels, generation=None):
+    """Build the FastRotation of these pixels and keep it (unless a file was loaded meanwhile:
+    `generation` is the caller's _GENERATION). A worker thread may call this."""
+    fast = envmap.FastRotation(envmap.sanitize(pixels).radiance, n)
+    if generation is None or generation == _GENERATION[0]:
+        for k in [k for k in list(_FAST) if k[0] != image_key]:
+            _FAST.pop(k, None)  # one environment at a time (one fine map per direction_res): they are large
+        _FAST[(image_key, n)] = fast
+    return fast
+
+
+def wait_fast_build(kind: str, image_key, n: int) -> None:
+    """Wait for the worker building this interactive light, if one is (its result is then cached)."""
+    thread = _FAST_BUILDS.get((kind, image_key, n))
+    if thread is not None and thread is not threading.current_thread():
+        thread.join()
+
+
+def _build_fast(kind: str, image_key, n: int, build) -> None:
+    """Start a worker thread on an interactive light, unless one is building it already."""
+    key = (kind, image_key, n)
+    thread = _FAST_BUILDS.get(key)
+    if thread is not None and thread.is_alive():
+        return
+    for k in [k for k, t in list(_FAST_BUILDS.items()) if not t.is_alive()]:
+        _FAST_BUILDS.pop(k, None)
+    thread = threading.Thread(target=_run_builds, args=([build],), name="NBF fast light", daemon=True)
+    _FAST_BUILDS[key] = thread
+    thread.start()
 
 
 def reshade(scene, exact: bool, stale_glossy: bool = False) -> bool:
@@ -170,6 +216,8 @@ def reshade(scene, exact: bool, stale_glossy: bool = False) -> bool:
         return False
     lights = {}  # direction_res -> the interactive light: objects that share one rotate it once
     skipped = []  # an object this method cannot shade (no model, a lost bake) keeps its texture
+    shaded = 0
+    deferred = False  # an object whose interactive light a worker is building: the settle shades it
     for obj in objects:
         try:
             shader = shade_op.shader_for(obj, scene.nbf.method, int(scene.nbf.budget), int(scene.nbf.sun_core),
@@ -185,16 +233,25 @@ def reshade(scene, exact: bool, stale_glossy: bool = False) -> bool:
         if exact:
             light = shade_op.light_map(scene, shader.n)[0]
         else:
-            light = lights.get(shader.n)
+            if shader.n not in lights:
+                lights[shader.n] = _fast_light(scene, shader.n)
+            light = lights[shader.n]
             if light is None:
-                light = lights[shader.n] = _fast_light(scene, shader.n)
+                deferred = True
+                continue
         try:
             radiance = shade_op.object_radiance(obj, scene, shader, light, stale_glossy=stale_glossy and not exact)
         except InputError as e:
             skipped.append(str(e))
             continue
         common.write_result_image(obj, to_texture(shader.bake, radiance), pack=False)
-    _LAST_KEY[scene.as_pointer()] = (key, exact)
+        shaded += 1
+    if deferred:  # not all of it is this key's light yet: the settled pass shades it exactly
+        STATS["deferred"] += 1
+        if not shaded and not skipped:
+            return False
+    else:
+        _LAST_KEY[scene.as_pointer()] = (key, exact)
     STATS["reshades"] += 1
     if skipped:
         _say_skipped(scene, "Live update skipped: " + "; ".join(skipped))
@@ -428,7 +485,7 @@ def clear_caches(models: bool = False) -> None:
     arrays do not stay in memory in a module Blender keeps imported."""
     from . import shade
 
-    for cache in (_LAST_KEY, _FAST, _CODES, _CAMERA_SEEN, _PENDING, _BUILDS, _SAID, shade._BAKES, shade._SHADERS,
+    for cache in (_LAST_KEY, _FAST, _FAST_BUILDS, _CODES, _CAMERA_SEEN, _PENDING, _BUILDS, _SAID, shade._BAKES, shade._SHADERS,
                   shade._GLOSSY, shade._LIGHTS) + ((shade._NEURAL,) if models else ()):
         cache.clear()
 

@@ -316,6 +316,7 @@ def light_plan(scene, n: int):
         if clean.nonfinite:
             notes.append(f"environment '{name}': {clean.nonfinite} NaN/Inf texels treated as black")
         if network:
+            live.wait_fast_build("code", image_key, n)  # a drag's worker building this code: not twice
             code = live.light_code(image_key, n, equirect, content, generation)
             light = code.light(sphere.euler_xyz_matrix(rotation))
         else:

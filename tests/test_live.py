@@ -1,4 +1,5 @@
 """The driver pass: re-shade on rotation, keyframe and environment changes, and only then."""
+import functools
 import os
 import sys
 import time
@@ -196,6 +197,7 @@ def test_the_rotation_network_path_in_the_viewport_gives_what_shade_gives(blende
     sc.nbf.train_epochs = 3
     assert bpy.ops.nbf.bake_neural_basis() == {'FINISHED'}
     sc.nbf.light_rotation = 'NETWORK'
+    _fast_light_built(live, sc)
     sc.nbf.rotation = (0.1, 0.4, -2.0)  # a drag: the interactive light is R's too
     dragged = pixels(bpy, "NBF_Plane").copy()
     assert _settle(live, sc) is None  # the settled pass builds R's light in the worker, from the same code
@@ -443,9 +445,58 @@ def _move_camera(bpy, live, scene, location):
     live.on_depsgraph_update(scene)
 
 
+def _fast_light_built(live, scene, n=16):
+    """What a viewport session has once the worker built the environment's interactive light (the
+    first change after an environment is picked starts it): the drags after it shade at once."""
+    live._fast_light(scene, n)
+    for thread in list(live._FAST_BUILDS.values()):
+        thread.join(timeout=60)
+    assert live._fast_light(scene, n) is not None
+
+
+@pytest.mark.parametrize("rotation", ["RESAMPLE", "NETWORK"])
+def test_a_new_environment_s_interactive_light_is_built_by_a_worker_not_the_ui_thread(blender, viewport,
+                                                                                     monkeypatch, rotation):
+    import threading
+
+    import conftest
+
+    bpy, live = blender, viewport
+    lightcode = conftest.extension_module().nbf_addon.lightcode
+    setup_scene(bpy, size=16, n=16, rotation=(0.0, 0.0, 0.0))
+    scene = bpy.context.scene
+    scene.nbf.train_epochs = 2
+    assert bpy.ops.nbf.bake_neural_basis() == {'FINISHED'}
+    scene.nbf["light_rotation"] = rotation  # no update callback: nothing built yet
+    live.clear_caches()
+    builders = []
+    for module, name in ((live.envmap, "FastRotation"), (lightcode, "LightCode")):
+        real = getattr(module, name)
+        monkeypatch.setattr(module, name, functools.partial(
+            lambda real, *a, **k: builders.append(threading.current_thread()) or real(*a, **k), real))
+    before = pixels(bpy, "NBF_Plane").copy()
+    count, deferred = live.STATS["reshades"], live.STATS["deferred"]
+    scene.nbf.rotation = (0.4, 0.1, 2.5)  # the first drag under this environment
+    assert live.STATS["reshades"] == count and live.STATS["deferred"] == deferred + 1
+    assert np.array_equal(pixels(bpy, "NBF_Plane"), before) and live._FAST_BUILDS
+    assert _settle(live, scene) is None  # meanwhile the exact shade, built off the UI thread too
+    for thread in list(live._FAST_BUILDS.values()):
+        thread.join(timeout=60)
+    assert builders and threading.main_thread() not in builders
+    settled = pixels(bpy, "NBF_Plane").copy()
+    assert not np.array_equal(settled, before) and live.STATS["reshades"] == count + 1
+    bpy.ops.nbf.shade()
+    assert np.allclose(pixels(bpy, "NBF_Plane"), settled, rtol=1e-6, atol=1e-7)  # what Shade gives
+    built = len(builders)
+    scene.nbf.rotation = (0.6, 0.1, 2.0)  # the next drag rotates the built light, at once
+    assert live.STATS["reshades"] == count + 2 and len(builders) == built
+    assert not np.array_equal(pixels(bpy, "NBF_Plane"), settled)
+
+
 def test_an_interactive_rotation_is_replaced_by_the_exact_shade_once_it_settles(live_scene, viewport):
     bpy, live = live_scene
     scene = bpy.context.scene
+    _fast_light_built(live, scene)
     count = live.STATS["reshades"]
     scene.nbf.rotation = (0.4, 0.1, 2.5)  # a drag: the fast rotation of the light, at once
     assert live.STATS["reshades"] == count + 1 and bpy.app.timers.is_registered(live.settled)
@@ -468,6 +519,7 @@ def test_decoded_sun_planes_are_built_by_the_worker_not_the_ui_thread(blender, v
     scene = bpy.context.scene
     scene.nbf.train_epochs = 3
     assert bpy.ops.nbf.bake_neural_basis() == {'FINISHED'} and scene.nbf.method == 'NEURAL'
+    _fast_light_built(live, scene)
     count = live.STATS["reshades"]
     scene.nbf.sun_visibility = 'DECODED'  # shaded at once, on the UI thread, without the planes
     assert live.STATS["reshades"] == count + 1
@@ -514,6 +566,7 @@ def test_the_settled_pass_builds_off_the_ui_thread_and_shades_at_the_next_tick(b
     old_camera = shade._GLOSSY["Plane"][0][1]
     # a rotation dragged after a camera move: the glossy shader of the old camera stands in
     _move_camera(bpy, live, scene, (2.0, -3.0, 2.0))
+    _fast_light_built(live, scene)
     scene.nbf.rotation = (0.3, 0.0, 1.0)
     assert shade._GLOSSY["Plane"][0][1] == old_camera
     dragged = pixels(bpy, "NBF_Plane").copy()
@@ -560,6 +613,7 @@ def test_playback_follows_an_animated_camera_and_a_lost_bake_is_reported(blender
     live = viewport
     shade = sys.modules[live.__name__.rsplit(".", 1)[0] + ".shade"]
     recv, scene = _glossy_shaded(bpy)
+    _fast_light_built(live, scene)
     # a frame of viewport playback with the camera moved: its highlights follow at once
     scene.camera.location = (2.0, -3.0, 2.0)
     bpy.context.view_layer.update()
