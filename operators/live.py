@@ -211,7 +211,9 @@ def reshade(scene, exact: bool, stale_glossy: bool = False) -> bool:
         return False
     key = light_key(scene)
     last = _LAST_KEY.get(scene.as_pointer())
-    if last in ((key, exact), (key, True)):  # an exact result also satisfies an interactive request
+    # an exact result also satisfies an interactive request; an object in two scenes has one NBF
+    # image, which holds the light of the scene that wrote it last
+    if last in ((key, exact), (key, True)) and not _written_by_another(scene, objects):
         STATS["skipped"] += 1
         return False
     lights = {}  # direction_res -> the interactive light: objects that share one rotate it once
@@ -245,6 +247,7 @@ def reshade(scene, exact: bool, stale_glossy: bool = False) -> bool:
             skipped.append(str(e))
             continue
         common.write_result_image(obj, to_texture(shader.bake, radiance), pack=False)
+        _WRITER[common.result_image_name(obj)] = scene.as_pointer()
         shaded += 1
     if deferred:  # not all of it is this key's light yet: the settled pass shades it exactly
         STATS["deferred"] += 1
@@ -274,6 +277,15 @@ def _say_skipped(scene, message: str) -> None:
         print(f"NBF: {message}", file=sys.stderr)
 
 
+_WRITER: dict = {}  # NBF image name -> pointer of the scene whose light it holds
+
+
+def _written_by_another(scene, objects) -> bool:
+    """Whether an object's NBF image holds another scene's light (the object is in both)."""
+    me = scene.as_pointer()
+    return any(_WRITER.get(common.result_image_name(o), me) != me for o in objects)
+
+
 def forget(scene) -> None:
     _LAST_KEY.pop(scene.as_pointer(), None)
 
@@ -281,6 +293,12 @@ def forget(scene) -> None:
 def remember(scene) -> None:
     """An explicit, exact shade happened: the live pass has nothing to redo for this light."""
     _LAST_KEY[scene.as_pointer()] = (light_key(scene), True)
+
+
+def wrote(scene, objects) -> None:
+    """Shade wrote these objects' NBF images under this scene's light."""
+    for obj in objects:
+        _WRITER[common.result_image_name(obj)] = scene.as_pointer()
 
 
 def _safe_reshade(scene, exact, stale_glossy=False):
@@ -485,7 +503,7 @@ def clear_caches(models: bool = False) -> None:
     arrays do not stay in memory in a module Blender keeps imported."""
     from . import shade
 
-    for cache in (_LAST_KEY, _FAST, _FAST_BUILDS, _CODES, _CAMERA_SEEN, _PENDING, _BUILDS, _SAID, shade._BAKES, shade._SHADERS,
+    for cache in (_LAST_KEY, _WRITER, _FAST, _FAST_BUILDS, _CODES, _CAMERA_SEEN, _PENDING, _BUILDS, _SAID, shade._BAKES, shade._SHADERS,
                   shade._GLOSSY, shade._LIGHTS) + ((shade._NEURAL,) if models else ()):
         cache.clear()
 

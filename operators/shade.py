@@ -380,6 +380,7 @@ def shade_objects(context, objects) -> tuple[str, list[str]]:
                      "which is safe only with the interface locked")
     from . import live
 
+    live.wrote(scene, objects)
     if set(live.shaded_objects(scene)) <= set(objects):
         live.remember(scene)  # every shaded object now has the exact light
     else:

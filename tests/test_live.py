@@ -35,6 +35,34 @@ def test_a_rotation_change_reshades_and_the_same_value_does_not(live_scene):
     assert np.array_equal(pixels(bpy, "NBF_Plane"), after)
 
 
+def test_an_object_in_two_scenes_is_shaded_under_the_light_of_the_scene_that_asks(live_scene):
+    bpy, live = live_scene
+    first = bpy.context.scene
+    under_first = pixels(bpy, "NBF_Plane").copy()
+    other = bpy.data.scenes.new("Other")
+    other.collection.objects.link(bpy.data.objects["Plane"])  # one object, one NBF image, two lights
+    other.nbf.env_image, other.nbf.method = first.nbf.env_image, first.nbf.method
+    other.nbf.rotation = (0.0, 0.0, 2.0)  # the other scene's light goes into the shared image
+    under_other = pixels(bpy, "NBF_Plane").copy()
+    assert not np.allclose(under_other, under_first)
+    count = live.STATS["reshades"]
+    live.on_frame_change(first)  # a frame (a render) of the first scene: its light again
+    assert live.STATS["reshades"] == count + 1
+    assert np.allclose(pixels(bpy, "NBF_Plane"), under_first, rtol=1e-6, atol=1e-7)
+    live.on_frame_change(first)  # nothing changed since
+    assert live.STATS["reshades"] == count + 1
+    live.on_frame_change(other)
+    assert np.allclose(pixels(bpy, "NBF_Plane"), under_other, rtol=1e-6, atol=1e-7)
+    live.on_frame_change(first)
+    bpy.context.window.scene = other
+    assert bpy.ops.nbf.shade() == {'FINISHED'}  # Shade in the other scene writes its light
+    assert np.allclose(pixels(bpy, "NBF_Plane"), under_other, rtol=1e-6, atol=1e-7)
+    live.on_frame_change(first)
+    assert np.allclose(pixels(bpy, "NBF_Plane"), under_first, rtol=1e-6, atol=1e-7)
+    bpy.context.window.scene = first
+    bpy.data.scenes.remove(other)
+
+
 def test_a_live_reshade_at_a_new_texture_size_keeps_the_material_wired(live_scene):
     bpy, live = live_scene
     sc = bpy.context.scene
