@@ -199,7 +199,7 @@ class NBF_OT_bake_transport(common.ModalStart, bpy.types.Operator):
         wm.modal_handler_add(self)
         wm.progress_begin(0, 1)
         self._hold_scene(context)
-        context.scene.nbf.busy = "Baking transport (Esc to cancel)"
+        self._busy(context.scene, "Baking transport (Esc to cancel)")
         return {'RUNNING_MODAL'}
 
     def _end(self, context):

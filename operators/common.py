@@ -81,6 +81,11 @@ class ModalStart(Reported):
         """At the end of a modal run."""
         RUNNING.discard(self)
 
+    def _busy(self, scene, text: str) -> None:
+        """The panel's Busy line for this run; kept, so that an undo under it can put it back."""
+        self.busy_note = text
+        scene.nbf.busy = text
+
     def _job_context(self, context):
         """`context`, with the scene the run started in as its scene; InputError if that scene
         was deleted meanwhile."""
@@ -153,6 +158,20 @@ def stop_running_jobs() -> None:
         if settings is not None and (settings.busy or settings.progress):
             settings.busy = ""
             settings.progress = 0.0
+
+
+def restore_running_busy() -> None:
+    """After an undo or redo (Edit > Undo from the menu passes through a running job; its Ctrl+Z
+    does not): the restored settings hold the Busy line of before the run, or none. Each running
+    job's scene shows its own again, so that the panel says a job runs and refuses another."""
+    for op in list(RUNNING):
+        try:
+            scene = next((s for s in bpy.data.scenes if s.as_pointer() == op._scene_pointer), None)
+            note = getattr(op, "busy_note", "")
+            if scene is not None and note and scene.nbf.busy != note:
+                scene.nbf.busy = note
+        except ReferenceError:  # an operator Blender already freed
+            continue
 
 
 class _SceneContext:

@@ -438,7 +438,8 @@ def on_setting_change(self, context):
 def on_undo(*_args):
     """Undo and redo restore the settings without their update callbacks, and not the NBF images'
     pixels (image buffers are not in the undo steps): re-shade every scene whose light key moved
-    (the others cost one key)."""
+    (the others cost one key). A running job's Busy line, which the undo took back, returns."""
+    common.restore_running_busy()
     for scene in bpy.data.scenes:
         if getattr(scene, "nbf", None) is None or scene.nbf.env_image is None or not shaded_objects(scene):
             continue  # nothing of NBF's to re-shade: an undo in any file passes through here

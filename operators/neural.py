@@ -330,7 +330,7 @@ class _Modal(common.ModalStart):
         wm.modal_handler_add(self)
         wm.progress_begin(0, 1)
         self._hold_scene(context)
-        context.scene.nbf.busy = f"{label} (Esc to cancel)"
+        self._busy(context.scene, f"{label} (Esc to cancel)")
         return {'RUNNING_MODAL'}
 
     def _end(self, context):
@@ -378,7 +378,7 @@ class _Modal(common.ModalStart):
         """Esc was pressed: True while the worker is still stopping (the UI stays responsive)."""
         self._worker.kill_if_overdue()
         if self._worker.running:
-            context.scene.nbf.busy = "Cancelling: the worker saves a checkpoint"
+            self._busy(context.scene, "Cancelling: the worker saves a checkpoint")
             common.redraw(context)
             return True
         return False

@@ -563,6 +563,29 @@ def test_modal_train_runs_to_the_end_with_progress(blender):
     _assert_released(bpy, ctx)
 
 
+def test_an_undo_from_the_menu_under_a_running_job_keeps_its_busy_line(blender):
+    bpy = blender
+    _neural_setup(bpy)
+    assert bpy.ops.nbf.bake_transport() == {'FINISHED'}
+    bpy.ops.ed.undo_push(message="baked")
+    bpy.context.scene.nbf.train_epochs = 4
+    bpy.ops.ed.undo_push(message="epochs")
+    ctx = _UIContext(bpy)
+    op = _modal_instance(bpy.types.NBF_OT_train)
+    assert op._begin(ctx) == {'RUNNING_MODAL'}
+    busy = bpy.context.scene.nbf.busy
+    assert busy.startswith("Training")
+    # Edit > Undo: a menu click passes through the modal (only its Ctrl+Z is swallowed). The undo
+    # restores the settings of before the run, its Busy line among them (none)
+    bpy.ops.ed.undo()
+    scene = bpy.context.scene
+    assert scene.nbf.train_epochs == 3  # the settings are the undo's
+    assert scene.nbf.busy == busy and bpy.types.NBF_OT_train.poll(bpy.context) is False  # the job's line
+    assert _tick(op, ctx, lambda r: r != {'RUNNING_MODAL'}) == {'FINISHED'}, op.reports
+    assert os.path.isfile(bpy.path.abspath(bpy.data.objects["Plane"].nbf.model_file))
+    _assert_released(bpy, ctx)
+
+
 def test_a_modal_train_finishes_in_its_own_scene_after_a_scene_switch(blender):
     bpy = blender
     recv, _ = _neural_setup(bpy)
