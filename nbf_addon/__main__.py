@@ -168,6 +168,8 @@ def write_outputs(folder: str, stem: str, bake: BakeResult, radiance: np.ndarray
 def _check_shade_options(a) -> None:
     """Refuse the options `a.method` would ignore, and values out of range: before any work."""
     a.rotation = limits.finite3("--rotation", a.rotation)
+    if (a.light_rotation or "").upper() == "NETWORK" and a.method != "NEURAL":
+        raise InputError("--light-rotation network rotates NEURAL's light latent: use it with --method NEURAL")
     if a.method != "NEURAL":
         given = [flag for flag, value in (("--model", a.model), ("--latents", a.latents), ("--sun-core", a.sun_core),
                                           ("--sun-visibility", a.sun_visibility)) if value is not None]
@@ -424,11 +426,12 @@ def cmd_pretrain_transport(a) -> int:
         import torch  # noqa: F401
     except ImportError as e:
         raise _torch_missing(e) from e
-    if a.rows < 256 or a.epochs < 1:
-        raise InputError(f"--rows {a.rows}, --epochs {a.epochs}: train at least one epoch on at least 256 rows")
+    if a.rows < 256:
+        raise InputError(f"--rows {a.rows}: train on at least 256 rows")
+    limits.check("--epochs", a.epochs, limits.EPOCHS)
     config = neural.FitConfig(epochs=a.epochs, max_rows=a.rows, seed=a.seed, base=False)
-    a.out = a.out or os.path.join("out", "train", f"transport_base_{a.kind}.safetensors")
-    _output_folder(os.path.dirname(a.out) or ".")
+    a.out = _output_file(a.out or os.path.join("out", "train", f"transport_base_{a.kind}.safetensors"),
+                         ".safetensors")
     report, close = _reporter(a.json, f"pretrain transport ({a.kind})")
     checkpoint = a.out + ".checkpoint"
     t0 = time.perf_counter()
@@ -474,7 +477,7 @@ def neural_sun_core() -> int:
 
 
 def parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m nbf_addon", description=__doc__.splitlines()[0])
+    p = OneLineParser(prog="python -m nbf_addon", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="command", required=True)
 
     def common(sp, out):
@@ -585,6 +588,15 @@ def parser() -> argparse.ArgumentParser:
     u.add_argument("--out", default="out/encode/latents.exr", help="the latent texture (.exr)")
     u.set_defaults(run=cmd_encode)
     return p
+
+
+class OneLineParser(argparse.ArgumentParser):
+    """Usage mistakes (an unknown option or choice, a missing argument) as one line `nbf: ...` and
+    exit 2, as every other bad input is; --help still prints the usage."""
+
+    def error(self, message):
+        command = self.prog.removeprefix("python -m nbf_addon").strip()
+        self.exit(2, f"nbf: {command + ': ' if command else ''}{message} (--help lists the options)\n")
 
 
 def main(argv=None) -> int:

@@ -97,6 +97,8 @@ def prepare_jobs(context, force: bool = False) -> tuple[list, list[str], list, l
     size, n = int(settings.texture_size), int(settings.direction_res)
     if n % 4:
         raise InputError(f"direction_res {n} is not a multiple of 4: use {max(4, n - n % 4)} or {n + 4 - n % 4}")
+    for obj in objects:
+        common.follow_rename(scene, obj)  # a renamed object's files under its new name: not baked again
     states, occluders = scene_state(context, objects)
     jobs, skipped, rematerialed = [], [], []
     notes = [f"not baked, hidden or disabled for rendering: {', '.join(o.name for o in hidden)}"] if hidden else []
@@ -159,7 +161,7 @@ def finish_jobs(context, jobs, skipped=(), rematerialed=()) -> str:
 
 
 class NBF_OT_bake_transport(common.ModalStart, bpy.types.Operator):
-    """Bake per-texel visibility and diffuse transport of the selected meshes (Esc cancels)"""
+    """Bake per-texel visibility, transport and glossy material data of the selected meshes (Esc cancels)"""
 
     bl_idname = "nbf.bake_transport"
     bl_label = "Bake Transport"

@@ -289,13 +289,18 @@ def adoption_done(filepath: str = "") -> None:
     _ADOPTED.clear()
 
 
+def _safe(name: str) -> str:
+    """A name's characters that are safe in a file name (the others become '_')."""
+    return re.sub(r"[^A-Za-z0-9._-]+", "_", name).strip(".") or "object"
+
+
 def object_stem(obj) -> str:
     """The cache file stem of an object: its name where that is a safe file name, else the safe
     characters plus a hash of the exact name, so names that differ only in unsafe characters
     ("Rock A", "Rock_A", two all-non-ASCII names) or only in case (on case-insensitive disks) never
     share files."""
     name = obj.name
-    safe = re.sub(r"[^A-Za-z0-9._-]+", "_", name).strip(".") or "object"
+    safe = _safe(name)
     twins = [o for o in bpy.data.objects if o.name != name and o.name.lower() == name.lower()]
     if safe == name and not twins and len(name) <= STEM_MAX:
         return name
@@ -308,6 +313,57 @@ STEM_MAX = 100  # characters of a name kept in a cache file's name
 
 def bake_path(scene, obj) -> str:
     return os.path.join(cache_dir(scene), f"{object_stem(obj)}.nbfbake.npz")
+
+
+def follow_rename(scene, obj) -> int:
+    """An object renamed since its bake: its links point at cache files named after its old name.
+    Those files are given its new name too (hard links, or copies where the disk has none; the old
+    names stay, so an undone rename still finds them) and the links point there, so Bake Transport,
+    Train and Encode skip what is unchanged instead of baking and training it again.
+
+    Only where the old name is nobody's now: a copy of a baked object shares the original's link
+    (the original still has that name), and bakes its own. Returns the number of files linked."""
+    old = resolve(obj.nbf.bake_file)
+    new = bake_path(scene, obj)
+    if not old or old == new or not os.path.isfile(old) or os.path.exists(new):
+        return 0
+    folder, name = os.path.split(old)
+    if os.path.normpath(folder) != os.path.normpath(os.path.dirname(new)) or not name.endswith(".nbfbake.npz"):
+        return 0  # another cache folder (a changed Cache Folder setting) is not a rename
+    stem, new_stem = name.removesuffix(".nbfbake.npz"), object_stem(obj)
+    others = [o for o in bpy.data.objects if o != obj]
+    if any(o.nbf.bake_file and resolve(o.nbf.bake_file) == old for o in others) or _stem_taken(stem, others):
+        return 0
+    linked = 0
+    for prop in FILE_PROPS:
+        path = resolve(getattr(obj.nbf, prop))
+        base = os.path.basename(path)
+        if not path or os.path.dirname(path) != folder or not base.startswith(stem + ".") or not os.path.isfile(path):
+            continue
+        target = os.path.join(folder, new_stem + base[len(stem):])
+        if not os.path.exists(target):
+            try:
+                os.link(path, target)
+            except OSError:
+                tmp = target + ".tmp"
+                shutil.copy2(path, tmp)
+                os.replace(tmp, target)
+            linked += 1
+        setattr(obj.nbf, prop, stored_path(target))
+    return linked
+
+
+def _stem_taken(stem: str, objects) -> bool:
+    """Whether one of `objects` has this cache file stem (object_stem, called only for names that
+    could give it: it compares every object's name)."""
+    head = stem.rsplit("-", 1)[0]
+    for o in objects:
+        if o.name == stem:
+            return True
+        if "-" in stem and _safe(o.name)[:STEM_MAX] == head \
+                and object_stem(o) == stem:
+            return True
+    return False
 
 
 def stored_path(path: str) -> str:

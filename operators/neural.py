@@ -225,6 +225,7 @@ def train_plan(context, objects) -> tuple[list, list[str]]:
     config = fit_config(scene)
     todo, skipped = [], []
     for obj in objects:
+        common.follow_rename(scene, obj)  # a renamed object's model under its new name: not trained again
         path, bake = load_bake(obj)
         for kind in kinds_of(bake):
             camera = camera_for(scene, obj, kind)
@@ -254,6 +255,7 @@ def encode_objects(context, objects) -> tuple[list[str], list[str]]:
     scene = context.scene
     done, skipped = [], []
     for obj in objects:
+        common.follow_rename(scene, obj)
         _, bake = load_bake(obj)
         for kind in kinds_of(bake):
             path = common.resolve(getattr(obj.nbf, _model_prop(kind)))

@@ -15,7 +15,7 @@ class NBF_PT_main(bpy.types.Panel):
         layout = self.layout
         settings = context.scene.nbf
         col = layout.column()
-        col.template_ID(settings, "env_image", open="image.open")
+        col.template_ID(settings, "env_image", open="image.open", text="Environment")
         col.prop(settings, "rotation")
         col.prop(settings, "method")
         if settings.method not in ('REFERENCE', 'NEURAL'):  # NEURAL's latent is always 192 floats

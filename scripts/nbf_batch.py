@@ -21,8 +21,13 @@ import traceback
 import bpy
 
 
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # a usage mistake is bad input too: one line, exit 2
+        self.exit(2, f"nbf: {message} (--help lists the options)\n")
+
+
 def parse(argv):
-    ap = argparse.ArgumentParser(prog="blender -b scene.blend --python nbf_batch.py --",
+    ap = _Parser(prog="blender -b scene.blend --python nbf_batch.py --",
                                  description="NBF headless bake and shade")
     ap.add_argument("--objects", nargs="+", required=True, help="names of the mesh objects to bake")
     ap.add_argument("--env", required=True,

@@ -993,6 +993,10 @@ def test_batch_script_bakes_shades_and_reports_bad_input(blender, tmp_path, caps
         assert batch.run(["--objects", "Plane", "--env", env, "--out", where, *args]) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and err[0].startswith(f"nbf: {message}"), err
+    with pytest.raises(SystemExit) as stop:  # a usage mistake: one line too, not argparse's usage block
+        batch.run(["--objects", "Plane", "--env", env, "--out", str(out), "--bogus"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert stop.value.code == 2 and err == ["nbf: unrecognized arguments: --bogus (--help lists the options)"]
     # a bundled HDRI by name, a baseline's budget, and progress lines where Blender shows no bar
     assert batch.run(["--objects", "Plane", "--env", "studio", "--out", str(out), "--method", "PCA",
                       "--budget", "24", "--texture-size", "12"]) == 0
@@ -1272,6 +1276,32 @@ def test_a_renamed_object_keeps_its_bake(blender):
     recv[0].name = "Floor"
     assert bpy.ops.nbf.shade() == {'FINISHED'}
     assert "NBF_Floor" in bpy.data.images
+
+
+def test_a_renamed_object_is_not_baked_or_trained_again(blender):
+    bpy = blender
+    recv, _ = _neural_setup(bpy)
+    assert bpy.ops.nbf.bake_neural_basis() == {'FINISHED'}
+    before = pixels(bpy, "NBF_Plane").copy()
+    old = {p: bpy.path.abspath(getattr(recv[0].nbf, p)) for p in ("bake_file", "model_file", "latent_file")}
+    recv[0].name = "Floor"
+    assert bpy.ops.nbf.bake_neural_basis() == {'FINISHED'}
+    steps = _summary(bpy)["steps"]
+    assert steps["bake"]["baked"] == [] and steps["train"]["trained"] == [] and steps["encode"]["encoded"] == []
+    for prop, path in old.items():  # its files under its new name, the old ones kept (an undone rename)
+        new = bpy.path.abspath(getattr(recv[0].nbf, prop))
+        assert os.path.basename(new).startswith("Floor.") and os.path.isfile(new) and os.path.isfile(path)
+    assert np.allclose(pixels(bpy, "NBF_Floor"), before, rtol=1e-6, atol=1e-7)
+    # a copy of it shares its link while the original keeps the name: the copy bakes its own
+    copy = recv[0].copy()
+    bpy.context.scene.collection.objects.link(copy)
+    recv[0].select_set(False)
+    copy.select_set(True)
+    bpy.context.view_layer.objects.active = copy
+    assert bpy.ops.nbf.bake_transport() == {'FINISHED'}
+    path = bpy.path.abspath(copy.nbf.bake_file)
+    assert os.path.basename(path) == f"{copy.name}.nbfbake.npz" and os.path.isfile(path)
+    assert os.path.basename(bpy.path.abspath(recv[0].nbf.bake_file)) == "Floor.nbfbake.npz"
 
 
 def test_a_packed_environment_image_works(blender):

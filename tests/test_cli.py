@@ -77,6 +77,14 @@ def test_bake_then_shade(tmp_path):
      "--model, --latents set NEURAL's shading"),
     (["shade", "BAKE", "--method", "PCA", "--budget", "5000"], "--budget 5000: use 1 to 4096"),
     (["shade", "BAKE", "--rotation", "inf", "0", "0"], "--rotation inf 0.0 0.0: give three finite angles"),
+    # before any work: the bake is not read
+    (["shade", "missing.nbfbake.npz", "--method", "SH", "--light-rotation", "network"], "use it with --method NEURAL"),
+    (["pretrain-transport", "--epochs", "20000"], "--epochs 20000: use 1 to 10000"),
+    (["pretrain-transport", "--epochs", "1"], "is a folder: give a file name (.safetensors)"),
+    # usage mistakes are bad input too: one line, not argparse's usage block
+    (["shade", "BAKE", "--bogus"], "nbf: unrecognized arguments: --bogus"),
+    (["frobnicate"], "invalid choice: 'frobnicate'"),
+    (["encode", "BAKE"], "nbf: encode: the following arguments are required: --model"),
 ])
 def test_bad_input_exits_2_with_one_line(tmp_path, args, message):
     if "BAKE" in args:
