@@ -11,7 +11,9 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 def blender_ext_tool():
     code = ("import bpy, os; print(os.path.join(bpy.utils.system_resource('SCRIPTS'), "
             "'addons_core', 'bl_pkg', 'cli', 'blender_ext.py'))")
-    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip()
+    # the last line: bpy 5.3 logs its colour management config on stdout as it is imported
+    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          check=True).stdout.strip().splitlines()[-1]
 
 
 def test_validate_build_and_install_into_a_clean_blender(tmp_path):
