@@ -82,7 +82,7 @@ def first_change(live, scene, runs: int = 3) -> dict:
                 live.interactive = lambda mode=mode: mode
                 scene.nbf["rotation"] = (0.3, 0.1 * i, 1.0 + 0.1 * (i + mode))
                 t = time.perf_counter()
-                live.reshade(scene, exact=False)
+                live.reshade(scene, exact=False, stale_glossy=mode)  # as a dragged setting's update runs it
                 times.append(time.perf_counter() - t)
                 if mode:
                     for thread in list(live._FAST_BUILDS.values()):

@@ -161,17 +161,25 @@ def stop_running_jobs() -> None:
 
 
 def restore_running_busy() -> None:
-    """After an undo or redo (Edit > Undo from the menu passes through a running job; its Ctrl+Z
-    does not): the restored settings hold the Busy line of before the run, or none. Each running
-    job's scene shows its own again, so that the panel says a job runs and refuses another."""
+    """After an undo or redo the settings are the undo step's, the Busy line among them: that of
+    before a running job (Edit > Undo from the menu passes through a job; its Ctrl+Z does not), or
+    that of a job that ended since (a step pushed while it ran). Each scene shows its running job's
+    line again, or none: a stale one would refuse every NBF job until the file is reloaded."""
+    notes = {}
     for op in list(RUNNING):
         try:
-            scene = next((s for s in bpy.data.scenes if s.as_pointer() == op._scene_pointer), None)
-            note = getattr(op, "busy_note", "")
-            if scene is not None and note and scene.nbf.busy != note:
-                scene.nbf.busy = note
+            notes[op._scene_pointer] = getattr(op, "busy_note", "") or "a job runs"
         except ReferenceError:  # an operator Blender already freed
             continue
+    for scene in bpy.data.scenes:
+        settings = getattr(scene, "nbf", None)
+        if settings is None:
+            continue
+        note = notes.get(scene.as_pointer(), "")
+        if settings.busy != note:
+            settings.busy = note
+        if not note and settings.progress:
+            settings.progress = 0.0
 
 
 class _SceneContext:
@@ -325,8 +333,8 @@ def follow_rename(scene, obj) -> int:
     (the original still has that name), and bakes its own. Returns the number of files linked."""
     old = resolve(obj.nbf.bake_file)
     new = bake_path(scene, obj)
-    if not old or old == new or not os.path.isfile(old) or os.path.exists(new):
-        return 0
+    if not old or old == new or not os.path.isfile(old) or (os.path.exists(new) and not _same_file(old, new)):
+        return 0  # the new name's own bake (another object's before, or a stale one) is not this one
     folder, name = os.path.split(old)
     if os.path.normpath(folder) != os.path.normpath(os.path.dirname(new)) or not name.endswith(".nbfbake.npz"):
         return 0  # another cache folder (a changed Cache Folder setting) is not a rename
@@ -341,16 +349,34 @@ def follow_rename(scene, obj) -> int:
         if not path or os.path.dirname(path) != folder or not base.startswith(stem + ".") or not os.path.isfile(path):
             continue
         target = os.path.join(folder, new_stem + base[len(stem):])
-        if not os.path.exists(target):
-            try:
-                os.link(path, target)
-            except OSError:
-                tmp = target + ".tmp"
-                shutil.copy2(path, tmp)
-                os.replace(tmp, target)
-            linked += 1
+        if os.path.exists(target) and not _same_file(path, target):
+            continue  # a stale file of the new name: the step makes this one anew
+        # (a model's checkpoint goes too: a cancelled Train resumes under the new name)
+        for src, dst in ((path, target), (path + ".checkpoint", target + ".checkpoint")):
+            if os.path.isfile(src) and not os.path.exists(dst):
+                _link_or_copy(src, dst)
+                linked += 1
         setattr(obj.nbf, prop, stored_path(target))
     return linked
+
+
+def _same_file(a: str, b: str) -> bool:
+    """One file under both names: a hard link, or one name on a disk that ignores case."""
+    try:
+        return os.path.samefile(a, b)
+    except OSError:
+        return False
+
+
+def _link_or_copy(src: str, dst: str) -> None:
+    """dst as a hard link of src, or where the disk has none a copy (written beside and renamed)."""
+    try:
+        os.link(src, dst)
+    except OSError:
+        from ..nbf_addon import io
+
+        with io.atomic_path(dst) as tmp:
+            shutil.copy2(src, tmp)
 
 
 def _stem_taken(stem: str, objects) -> bool:

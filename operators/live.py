@@ -18,8 +18,9 @@
 Interactive updates use envmap.FastRotation (a few ms a rotation, shading within a few percent of the
 exact resample); background runs and renders use the exact resample. With NEURAL and Light Rotation
 'Rotate Latent (R)' both use the light latent rotated by the rotation network (lightcode.LightCode).
-A new environment's fast light (or light latent) is built by a worker thread, not in the update
-that picked it (seconds for a large map); the settled pass shades exactly meanwhile.
+A newly picked environment's fast light (or light latent) is built by a worker thread when a setting
+is dragged in the viewport (about a second for a bundled map); the settled pass shades exactly
+meanwhile. Frame changes build it in place, so playback and scripted renders never show an old light.
 Only objects shaded before (their NBF_<object> image exists) are re-shaded.
 """
 from __future__ import annotations
@@ -112,7 +113,7 @@ def uses_network_rotation(scene) -> bool:
 _CODES: dict = {}  # (image key, n) -> lightcode.LightCode, one environment at a time
 
 
-def light_code(image_key, n: int, equirect, content, generation=None):
+def light_code(image_key, n: int, equirect, content, generation=None, wanted=None):
     """The environment's light latent for R, kept per image and direction_res. `content` identifies
     the pixels `equirect` (shade.image_content_key): a cached code of other pixels (the image was
     edited in place) is rebuilt. A worker thread may call this (it touches no bpy data); it passes
@@ -123,7 +124,7 @@ def light_code(image_key, n: int, equirect, content, generation=None):
     if code is None or getattr(code, "content", None) != content:
         code = lightcode.LightCode(envmap.sanitize(equirect).radiance, n)
         code.content = content
-        if generation is None or generation == _GENERATION[0]:
+        if _keep(image_key, generation, wanted):
             for k in [k for k in list(_CODES) if k[0] != image_key]:
                 _CODES.pop(k, None)
             _CODES[(image_key, n)] = code
@@ -131,47 +132,76 @@ def light_code(image_key, n: int, equirect, content, generation=None):
 
 
 _FAST_BUILDS: dict = {}  # (kind, image key, n) -> the worker thread building that interactive light
+_FAST_WANTED: dict = {}  # kind ("fast", "code") -> the image key the UI asked for last
+_FAST_FAILED: set = set()  # (kind, image key, n) whose build failed: built in place then, which says why
 
 
-def _fast_light(scene, n: int):
+def _fast_light(scene, n: int, defer: bool = False):
     """The interactive light: an (n^2, 3) map from the fast rotation, or with R a
     lightcode.RotatedLight, which NEURAL projects without decoding (np.asarray decodes it).
 
-    None in a viewport session when this environment's fast light is not built yet: building it
-    takes seconds for a large map (1.4 s for a bundled 1024 x 512 HDRI, about 4 s at 4K), so a
-    worker thread builds it while the UI stays responsive; the settled pass shades exactly
-    meanwhile, and the drags after it rotate the built light. In background mode it is built here."""
+    Building it for a newly picked environment takes about a second for a bundled 1024 x 512 HDRI
+    (benchmarks/live_step.py) and more at 4K. With `defer` (a setting dragged in a viewport
+    session) a worker thread builds it, one at a time, and this returns None until it is cached:
+    the UI stays responsive, and the settled pass shades exactly meanwhile. Frame changes
+    (playback, a scripted render) and background mode build it here."""
     image = scene.nbf.env_image
     image_key = image_state(image)
     rotation = sphere.euler_xyz_matrix(scene.nbf.rotation)
-    if uses_network_rotation(scene):  # a few ms more than the fast rotation, and the same light Shade gives
-        code = _CODES.get((image_key, n))  # cached: a drag reads no pixels (the settled pass checks them)
-        if code is None:
+    network = uses_network_rotation(scene)  # a few ms more than the fast rotation, and the light Shade gives
+    kind = "code" if network else "fast"
+    cached = (_CODES if network else _FAST).get((image_key, n))  # a drag reads no pixels (the settle checks them)
+    if cached is None:
+        key = (kind, image_key, n)
+        defer = defer and interactive() and key not in _FAST_FAILED
+        if defer:
+            _FAST_WANTED[kind] = image_key
+            if any(t.is_alive() for k, t in list(_FAST_BUILDS.items()) if k[0] == kind):
+                return None  # one build at a time (this one, or an earlier pick's): a later event starts it
+        pixels = extract.environment_equirect(image)
+        if network:
             from .shade import image_content_key
 
-            pixels = extract.environment_equirect(image)
-            content = image_content_key(image.name, image.filepath_raw, pixels)
-            if interactive():
-                _build_fast("code", image_key, n, functools.partial(
-                    light_code, image_key, n, pixels, content, _GENERATION[0]))
-                return None
-            code = light_code(image_key, n, pixels, content)
-        return code.rotated(rotation)  # NEURAL projects it undecoded
-    fast = _FAST.get((image_key, n))
-    if fast is None:
-        pixels = extract.environment_equirect(image)
-        if interactive():
-            _build_fast("fast", image_key, n, functools.partial(_store_fast, image_key, n, pixels, _GENERATION[0]))
+            build = functools.partial(light_code, image_key, n, pixels,
+                                      image_content_key(image.name, image.filepath_raw, pixels))
+        else:
+            build = functools.partial(_store_fast, image_key, n, pixels)
+        if defer:
+            thread = threading.Thread(target=_run_fast_build, args=(key, build, _GENERATION[0]),
+                                      name="NBF fast light", daemon=True)
+            for k in [k for k, t in list(_FAST_BUILDS.items()) if not t.is_alive()]:
+                _FAST_BUILDS.pop(k, None)
+            _FAST_BUILDS[key] = thread
+            thread.start()
             return None
-        fast = _store_fast(image_key, n, pixels)
-    return fast.light(rotation)
+        cached = build()
+    return cached.rotated(rotation) if network else cached.light(rotation)
 
 
-def _store_fast(image_key, n: int, pixels, generation=None):
-    """Build the FastRotation of these pixels and keep it (unless a file was loaded meanwhile:
-    `generation` is the caller's _GENERATION). A worker thread may call this."""
+def _run_fast_build(key, build, generation: int) -> None:
+    """A worker's build of an interactive light: kept if the UI still wants that environment and no
+    file was loaded meanwhile; a failure is remembered (the next update builds it in place, and
+    says why)."""
+    kind, image_key, _ = key
+    if _FAST_WANTED.get(kind) != image_key:
+        return  # another environment was picked before this build started
+    try:
+        build(generation, wanted=kind)
+    except Exception:  # noqa: BLE001
+        _FAST_FAILED.add(key)
+
+
+def _keep(image_key, generation, wanted) -> bool:
+    """Whether a built light is cached: not when a file was loaded since (`generation`), nor, for a
+    worker's interactive light (`wanted`), when another environment was picked meanwhile."""
+    return ((generation is None or generation == _GENERATION[0])
+            and (wanted is None or _FAST_WANTED.get(wanted) == image_key))
+
+
+def _store_fast(image_key, n: int, pixels, generation=None, wanted=None):
+    """Build the FastRotation of these pixels and keep it (see _keep). A worker thread may call this."""
     fast = envmap.FastRotation(envmap.sanitize(pixels).radiance, n)
-    if generation is None or generation == _GENERATION[0]:
+    if _keep(image_key, generation, wanted):
         for k in [k for k in list(_FAST) if k[0] != image_key]:
             _FAST.pop(k, None)  # one environment at a time (one fine map per direction_res): they are large
         _FAST[(image_key, n)] = fast
@@ -183,19 +213,6 @@ def wait_fast_build(kind: str, image_key, n: int) -> None:
     thread = _FAST_BUILDS.get((kind, image_key, n))
     if thread is not None and thread is not threading.current_thread():
         thread.join()
-
-
-def _build_fast(kind: str, image_key, n: int, build) -> None:
-    """Start a worker thread on an interactive light, unless one is building it already."""
-    key = (kind, image_key, n)
-    thread = _FAST_BUILDS.get(key)
-    if thread is not None and thread.is_alive():
-        return
-    for k in [k for k, t in list(_FAST_BUILDS.items()) if not t.is_alive()]:
-        _FAST_BUILDS.pop(k, None)
-    thread = threading.Thread(target=_run_builds, args=([build],), name="NBF fast light", daemon=True)
-    _FAST_BUILDS[key] = thread
-    thread.start()
 
 
 def reshade(scene, exact: bool, stale_glossy: bool = False) -> bool:
@@ -236,7 +253,7 @@ def reshade(scene, exact: bool, stale_glossy: bool = False) -> bool:
             light = shade_op.light_map(scene, shader.n)[0]
         else:
             if shader.n not in lights:
-                lights[shader.n] = _fast_light(scene, shader.n)
+                lights[shader.n] = _fast_light(scene, shader.n, defer=stale_glossy)
             light = lights[shader.n]
             if light is None:
                 deferred = True
@@ -439,10 +456,19 @@ def on_undo(*_args):
     """Undo and redo restore the settings without their update callbacks, and not the NBF images'
     pixels (image buffers are not in the undo steps): re-shade every scene whose light key moved
     (the others cost one key). A running job's Busy line, which the undo took back, returns."""
-    common.restore_running_busy()
+    try:
+        common.restore_running_busy()
+    except Exception as e:  # noqa: BLE001 - a handler must never raise into Blender
+        print(f"NBF: could not restore the Busy line after an undo: {type(e).__name__}: {e}")
     for scene in bpy.data.scenes:
         if getattr(scene, "nbf", None) is None or scene.nbf.env_image is None or not shaded_objects(scene):
             continue  # nothing of NBF's to re-shade: an undo in any file passes through here
+        last = _LAST_KEY.get(scene.as_pointer())
+        try:
+            if last is not None and last[0] == light_key(scene):
+                continue  # its light did not move (an object it shares with another scene keeps what it shows)
+        except Exception:  # noqa: BLE001 - the re-shade meets it again and says why
+            pass
         _safe_reshade(scene, exact=not interactive(), stale_glossy=True)
         if interactive():
             _settle_later(scene)
@@ -504,7 +530,7 @@ def clear_caches(models: bool = False) -> None:
     arrays do not stay in memory in a module Blender keeps imported."""
     from . import shade
 
-    for cache in (_LAST_KEY, _WRITER, _FAST, _FAST_BUILDS, _CODES, _CAMERA_SEEN, _PENDING, _BUILDS, _SAID, shade._BAKES, shade._SHADERS,
+    for cache in (_LAST_KEY, _WRITER, _FAST, _FAST_BUILDS, _FAST_WANTED, _FAST_FAILED, _CODES, _CAMERA_SEEN, _PENDING, _BUILDS, _SAID, shade._BAKES, shade._SHADERS,
                   shade._GLOSSY, shade._LIGHTS) + ((shade._NEURAL,) if models else ()):
         cache.clear()
 

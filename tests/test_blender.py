@@ -584,6 +584,14 @@ def test_an_undo_from_the_menu_under_a_running_job_keeps_its_busy_line(blender):
     assert _tick(op, ctx, lambda r: r != {'RUNNING_MODAL'}) == {'FINISHED'}, op.reports
     assert os.path.isfile(bpy.path.abspath(bpy.data.objects["Plane"].nbf.model_file))
     _assert_released(bpy, ctx)
+    # an undo step pushed while a job ran holds its Busy line: undone to after the job ended, it
+    # would refuse every NBF job until the file is reloaded
+    bpy.context.scene.nbf.busy, bpy.context.scene.nbf.progress = "Training (Esc to cancel)", 0.4
+    bpy.ops.ed.undo_push(message="moved during the job")
+    bpy.ops.ed.undo_push(message="later")
+    bpy.ops.ed.undo()
+    assert bpy.context.scene.nbf.busy == "" and bpy.context.scene.nbf.progress == 0.0
+    assert bpy.types.NBF_OT_train.poll(bpy.context)
 
 
 def test_a_modal_train_finishes_in_its_own_scene_after_a_scene_switch(blender):
@@ -1292,6 +1300,13 @@ def test_a_renamed_object_is_not_baked_or_trained_again(blender):
         new = bpy.path.abspath(getattr(recv[0].nbf, prop))
         assert os.path.basename(new).startswith("Floor.") and os.path.isfile(new) and os.path.isfile(path)
     assert np.allclose(pixels(bpy, "NBF_Floor"), before, rtol=1e-6, atol=1e-7)
+    # an undo of that bake gives the links their old names back: the next bake links them again
+    for prop, path in old.items():
+        setattr(recv[0].nbf, prop, path)
+    assert bpy.ops.nbf.bake_neural_basis() == {'FINISHED'}
+    steps = _summary(bpy)["steps"]
+    assert steps["bake"]["baked"] == [] and steps["train"]["trained"] == [] and steps["encode"]["encoded"] == []
+    assert os.path.basename(bpy.path.abspath(recv[0].nbf.bake_file)) == "Floor.nbfbake.npz"
     # a copy of it shares its link while the original keeps the name: the copy bakes its own
     copy = recv[0].copy()
     bpy.context.scene.collection.objects.link(copy)

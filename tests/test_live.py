@@ -59,6 +59,10 @@ def test_an_object_in_two_scenes_is_shaded_under_the_light_of_the_scene_that_ask
     assert np.allclose(pixels(bpy, "NBF_Plane"), under_other, rtol=1e-6, atol=1e-7)
     live.on_frame_change(first)
     assert np.allclose(pixels(bpy, "NBF_Plane"), under_first, rtol=1e-6, atol=1e-7)
+    count = live.STATS["reshades"]
+    live.on_undo()  # an undo moves neither scene's light: the shared image keeps what it shows
+    assert live.STATS["reshades"] == count
+    assert np.allclose(pixels(bpy, "NBF_Plane"), under_first, rtol=1e-6, atol=1e-7)
     bpy.context.window.scene = first
     bpy.data.scenes.remove(other)
 
@@ -438,7 +442,7 @@ def viewport(monkeypatch):
     if bpy.app.timers.is_registered(live.settled):
         bpy.app.timers.unregister(live.settled)
     live._PENDING.clear()
-    for thread in live._BUILDS.values():
+    for thread in list(live._BUILDS.values()) + list(live._FAST_BUILDS.values()):
         thread.join(timeout=60)
     live._BUILDS.clear()
 
@@ -519,6 +523,39 @@ def test_a_new_environment_s_interactive_light_is_built_by_a_worker_not_the_ui_t
     scene.nbf.rotation = (0.6, 0.1, 2.0)  # the next drag rotates the built light, at once
     assert live.STATS["reshades"] == count + 2 and len(builders) == built
     assert not np.array_equal(pixels(bpy, "NBF_Plane"), settled)
+
+
+def test_a_frame_change_under_a_new_environment_builds_its_light_in_place(live_scene, viewport):
+    bpy, live = live_scene
+    scene = bpy.context.scene
+    live.clear_caches()
+    before = pixels(bpy, "NBF_Plane").copy()
+    count = live.STATS["reshades"]
+    scene.nbf["rotation"] = (0.4, 0.1, 2.5)  # as an animated value is written
+    live.on_frame_change(scene)  # playback, or a render a script runs: the light of this frame, now
+    assert live.STATS["reshades"] == count + 1 and not live._FAST_BUILDS
+    assert not np.array_equal(pixels(bpy, "NBF_Plane"), before)
+
+
+def test_a_worker_s_light_is_dropped_after_a_file_load_or_another_pick(live_scene, viewport):
+    bpy, live = live_scene
+    scene = bpy.context.scene
+    live.clear_caches()
+    scene.nbf.rotation = (0.4, 0.1, 2.5)  # deferred: a worker builds the light
+    (thread,) = live._FAST_BUILDS.values()
+    live._GENERATION[0] += 1  # a file loaded meanwhile (on_load's counter)
+    thread.join(timeout=60)
+    assert live._FAST == {}
+    scene.nbf.rotation = (0.5, 0.1, 2.5)  # built again, and kept
+    for thread in list(live._FAST_BUILDS.values()):
+        thread.join(timeout=60)
+    assert len(live._FAST) == 1
+    live._FAST.clear()
+    scene.nbf.rotation = (0.6, 0.1, 2.5)
+    (thread,) = live._FAST_BUILDS.values()
+    live._FAST_WANTED["fast"] = ("another environment",)  # picked while it builds
+    thread.join(timeout=60)
+    assert live._FAST == {}
 
 
 def test_an_interactive_rotation_is_replaced_by_the_exact_shade_once_it_settles(live_scene, viewport):
