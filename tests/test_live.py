@@ -266,7 +266,7 @@ def test_objects_that_share_a_direction_res_rotate_the_light_once(blender, monke
     sc.nbf.light_rotation = rotation
     calls = []
     real = live._fast_light
-    monkeypatch.setattr(live, "_fast_light", lambda scene, n: calls.append(n) or real(scene, n))
+    monkeypatch.setattr(live, "_fast_light", lambda scene, n, **kw: calls.append(n) or real(scene, n, **kw))
     before = {n: pixels(bpy, f"NBF_{n}").copy() for n in names}
     sc.nbf["rotation"] = (0.1, 0.0, 2.5)  # no update callback: the interactive pass alone
     assert live.reshade(sc, exact=False)
