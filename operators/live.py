@@ -3,7 +3,8 @@
 - Property update callbacks on scene.nbf's env_image, rotation, method, budget, light rotation and
   sun core (the N-panel and Python assignments).
 - A frame_change_post handler for keyframes and drivers, which the animation system writes without
-  calling update callbacks: F12 and `blender -b -a` render each frame under its own rotation.
+  calling update callbacks: F12, `blender -b -a` and Viewport Render Animation render each frame
+  under its own rotation, with the exact light (`rendering`).
 - A depsgraph_update_post handler notices camera moves. Once nothing has changed for SETTLE_S, a
   timer re-shades exactly: the glossy highlights toward the moved camera, and the exact light in
   place of the interactive approximation, so a still F12 render and a saved file hold the exact
@@ -474,11 +475,25 @@ def on_undo(*_args):
             _settle_later(scene)
 
 
+VIEWPORT_RENDER = ("RENDER_OT_opengl", "render.opengl")  # the operator's idname, in either spelling
+
+
+def rendering(wm=None) -> bool:
+    """A render runs, whose frames must hold the exact light: F12 or Render Animation (a render
+    job), or View > Viewport Render Animation or Keyframes, the modal operator render.opengl, which
+    runs no job and calls no render handler (it is found among the windows' modal operators)."""
+    if bpy.app.is_job_running("RENDER"):
+        return True
+    wm = bpy.context.window_manager if wm is None else wm
+    return any(op.bl_idname in VIEWPORT_RENDER for window in getattr(wm, "windows", ())
+               for op in getattr(window, "modal_operators", ()))
+
+
 @persistent
 def on_frame_change(scene, depsgraph=None):
-    rendering = bool(bpy.app.is_job_running("RENDER"))
-    _safe_reshade(scene, exact=not interactive() or rendering)
-    if interactive() and not rendering:  # playback or scrubbing: exact once it stops
+    render = rendering()
+    _safe_reshade(scene, exact=not interactive() or render)
+    if interactive() and not render:  # playback or scrubbing: exact once it stops
         _settle_later(scene)
 
 

@@ -537,6 +537,25 @@ def test_a_frame_change_under_a_new_environment_builds_its_light_in_place(live_s
     assert not np.array_equal(pixels(bpy, "NBF_Plane"), before)
 
 
+def test_a_viewport_render_animation_frame_is_shaded_exactly(live_scene, viewport, monkeypatch):
+    from types import SimpleNamespace as NS
+
+    bpy, live = live_scene
+    scene = bpy.context.scene
+    # View > Viewport Render Animation runs no render job: it is the modal render.opengl
+    assert not live.rendering()
+    assert live.rendering(NS(windows=[NS(modal_operators=[]), NS(modal_operators=[NS(bl_idname="RENDER_OT_opengl")])]))
+    assert not live.rendering(NS(windows=[NS(modal_operators=[NS(bl_idname="VIEW3D_OT_rotate")])]))
+    monkeypatch.setattr(live, "rendering", lambda wm=None: True)  # one runs
+    live._PENDING.clear()
+    scene.nbf["rotation"] = (0.4, 0.1, 2.5)  # the frame's animated value, as the animation system writes it
+    live.on_frame_change(scene)
+    frame = pixels(bpy, "NBF_Plane").copy()
+    assert scene.name not in live._PENDING  # nothing left to settle: the frame is exact already
+    bpy.ops.nbf.shade()
+    assert np.allclose(pixels(bpy, "NBF_Plane"), frame, rtol=1e-6, atol=1e-7)
+
+
 def test_a_worker_s_light_is_dropped_after_a_file_load_or_another_pick(live_scene, viewport):
     bpy, live = live_scene
     scene = bpy.context.scene
