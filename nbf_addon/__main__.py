@@ -303,6 +303,36 @@ def _fit(bake, kind, camera, config, out, checkpoint=None, json_lines=False, can
     return model
 
 
+def _same_path(a: str, b: str) -> bool:
+    """One file under two names (the same path, a symbolic or a hard link)."""
+    if os.path.realpath(a) == os.path.realpath(b):
+        return True
+    try:
+        return os.path.samefile(a, b)
+    except OSError:  # one of them does not exist
+        return False
+
+
+def _checkpoint_file(path: str, a) -> str:
+    """Check train's checkpoint before any work: the fit writes it and deletes it once the model is
+    saved, so it must be no other file of the run (the bake, the model, the cancel file) and, where
+    it exists, a training checkpoint (neural.is_fit_checkpoint), not a file of the user's."""
+    from . import neural
+
+    if path.endswith(("/", os.sep)) or os.path.isdir(path):
+        raise InputError(f"--checkpoint {path} is a folder: give a file name")
+    _output_file(path)
+    same = [name for name, other in (("the bake", a.bake), ("--out", a.out), ("--cancel-file", a.cancel_file))
+            if other and _same_path(other, path)]
+    if same:
+        raise InputError(f"--checkpoint {path} is {same[0]}: training writes and then deletes its checkpoint; "
+                         "name another file")
+    if os.path.exists(path) and not neural.is_fit_checkpoint(path):
+        raise InputError(f"--checkpoint {path} exists and is not a training checkpoint: training would overwrite "
+                         "and then delete it; name another file")
+    return path
+
+
 def cmd_train(a) -> int:
     """Fit the scene model to a bake (the per-scene fine-tune); the training worker of nbf.train."""
     from . import neural
@@ -314,6 +344,7 @@ def cmd_train(a) -> int:
     if a.camera is not None:
         a.camera = limits.finite3("--camera", a.camera, "coordinates")
     _output_file(a.out, ".safetensors")
+    a.checkpoint = _checkpoint_file(a.checkpoint or a.out + ".checkpoint", a)
     bake = BakeResult.load(a.bake)
     config = neural.FitConfig(epochs=a.epochs, seed=a.seed, glossy_core=a.glossy_core, base=not a.no_base)
     if a.config:  # the whole fit configuration, as nbf.train passes it

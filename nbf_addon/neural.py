@@ -1099,6 +1099,17 @@ def _save_fit_checkpoint(path, run_key, weights, moments, epoch, history) -> Non
         save_file(tensors, tmp, metadata=meta)
 
 
+def is_fit_checkpoint(path: str) -> bool:
+    """Whether `path` is a checkpoint `fit` wrote (of any run)."""
+    from safetensors import safe_open
+
+    try:
+        with safe_open(path, framework="numpy") as f:
+            return (f.metadata() or {}).get("format") == "nbf-fit-checkpoint-1"
+    except Exception:  # noqa: BLE001 - anything safetensors cannot read is not one
+        return False
+
+
 def _load_fit_checkpoint(path, run_key, params, opt):
     """-> (epoch, history); a checkpoint of another run or an unreadable one starts afresh."""
     import torch

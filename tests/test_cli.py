@@ -165,6 +165,30 @@ def test_train_encode_shade_neural(tmp_path):
     assert r.returncode == 2 and "--sun-core -1" in r.stderr
 
 
+def test_train_refuses_a_checkpoint_that_is_another_file_before_any_work(tmp_path):
+    """The fit writes its checkpoint and deletes it once the model is saved: a --checkpoint naming
+    the bake, the model, a file of the user's or a folder would lose that file."""
+    assert run("bake", "--texture-size", "8", "--direction-res", "8", "--out", str(tmp_path)).returncode == 0
+    bake, model = tmp_path / "Plane.nbfbake.npz", tmp_path / "m.safetensors"
+    mine = tmp_path / "notes.txt"
+    mine.write_text("mine")
+    (tmp_path / "folder").mkdir()
+    baked = bake.read_bytes()
+    for checkpoint, message in ((bake, "is the bake"), (model, "is --out"), (mine, "is not a training checkpoint"),
+                                (tmp_path / "folder", "is a folder")):
+        r = run("train", str(bake), "--epochs", "1", "--out", str(model), "--checkpoint", str(checkpoint))
+        lines = r.stderr.strip().splitlines()
+        assert r.returncode == 2 and len(lines) == 1 and message in lines[0], r.stderr
+    assert bake.read_bytes() == baked and mine.read_text() == "mine" and not model.exists()
+    # a checkpoint of its own, left by a cancelled run, is resumed and then removed
+    checkpoint = tmp_path / "fit.ckpt"
+    r = run("train", str(bake), "--epochs", "2", "--out", str(model), "--checkpoint", str(checkpoint),
+            "--cancel-file", str(mine))  # cancelled at once: the cancel file exists
+    assert checkpoint.exists(), r.stderr
+    r = run("train", str(bake), "--epochs", "2", "--out", str(model), "--checkpoint", str(checkpoint))
+    assert r.returncode == 0 and model.exists() and not checkpoint.exists(), r.stderr
+
+
 def test_neural_files_that_do_not_belong_are_refused_by_the_command_line(tmp_path):
     assert run("bake", "--texture-size", "16", "--direction-res", "16", "--out", str(tmp_path)).returncode == 0
     bake = str(tmp_path / "Plane.nbfbake.npz")
