@@ -104,11 +104,17 @@ def _albedo_input(material):
     return None
 
 
-def image_pixels(image) -> np.ndarray:
-    """(H, W, 4) float32 pixels of a bpy Image, bpy row order (row 0 at the bottom)."""
+def require_pixels(image) -> None:
+    """Refuse an image Blender cannot read (a missing, truncated or foreign file): its size is 0."""
     w, h = image.size
     if w == 0 or h == 0:
         raise InputError(f"image '{image.name}' has no pixels (missing file?): reload or replace it")
+
+
+def image_pixels(image) -> np.ndarray:
+    """(H, W, 4) float32 pixels of a bpy Image, bpy row order (row 0 at the bottom)."""
+    require_pixels(image)
+    w, h = image.size
     px = np.empty(w * h * image.channels, dtype=np.float32)
     image.pixels.foreach_get(px)
     px = px.reshape(h, w, image.channels)

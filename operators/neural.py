@@ -30,7 +30,7 @@ import bpy
 from ..nbf_addon import io, neural
 from ..nbf_addon.bake import BakeResult
 from ..nbf_addon.errors import Cancelled, InputError
-from . import common
+from . import common, extract
 
 ADDON_ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))  # holds nbf_addon/
 KINDS = ("diffuse", "glossy")
@@ -506,6 +506,7 @@ class NBF_OT_bake_neural_basis(_Modal, bpy.types.Operator):
 
         if context.scene.nbf.env_image is None:  # before minutes of work, not after
             raise InputError("no environment image: pick one in the NBF panel (scene.nbf.env_image)")
+        extract.require_pixels(context.scene.nbf.env_image)  # and one that can be read (its file there)
         self._t0 = time.perf_counter()
         self._timings = {}
         objects, hidden = common.split_hidden(context, common.selected_meshes(context))

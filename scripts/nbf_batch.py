@@ -121,9 +121,14 @@ def run(argv) -> int:
     if not os.path.isfile(env):
         return fail(f"environment file not found: {a.env}")
     try:
-        scene.nbf.env_image = bpy.data.images.load(os.path.abspath(env), check_existing=True)
+        image = bpy.data.images.load(os.path.abspath(env), check_existing=True)
     except RuntimeError as e:
         return fail(f"cannot load {a.env}: {e}")
+    if 0 in tuple(image.size):  # loaded lazily: a file Blender cannot decode has no pixels, found here
+        if image.users == 0:
+            bpy.data.images.remove(image)
+        return fail(f"cannot read {a.env} as an image (truncated, or not an image): give an .exr or .hdr file")
+    scene.nbf.env_image = image
     if a.rotation is not None:
         scene.nbf.rotation = a.rotation
     if a.texture_size is not None:

@@ -246,6 +246,18 @@ def test_no_environment_keeps_earlier_results(blender):
     assert os.path.getmtime(bake_file) == stamp
 
 
+def test_bake_neural_basis_refuses_an_unreadable_environment_before_any_work(blender, tmp_path):
+    bpy = blender
+    recv, _ = setup_scene(bpy)
+    junk = tmp_path / "sky.exr"
+    junk.write_text("not an image")  # Blender loads images lazily: this one has no pixels
+    bpy.context.scene.nbf.env_image = bpy.data.images.load(str(junk))
+    with pytest.raises(RuntimeError, match="has no pixels"):
+        bpy.ops.nbf.bake_neural_basis()
+    assert not recv[0].nbf.bake_file and not recv[0].nbf.model_file  # nothing baked or trained first
+    assert bpy.context.scene.nbf.method != 'NEURAL'
+
+
 def test_nan_and_inf_in_the_environment_are_treated_as_black(blender):
     bpy = blender
     setup_scene(bpy, env=None)
@@ -1001,6 +1013,11 @@ def test_batch_script_bakes_shades_and_reports_bad_input(blender, tmp_path, caps
         assert batch.run(["--objects", "Plane", "--env", env, "--out", where, *args]) == 2
         err = capsys.readouterr().err.strip().splitlines()
         assert len(err) == 1 and err[0].startswith(f"nbf: {message}"), err
+    junk = tmp_path / "junk.exr"  # a file Blender cannot decode: refused before the bake, not at the shade
+    junk.write_text("not an image")
+    assert batch.run(["--objects", "Plane", "--env", str(junk), "--out", str(out)]) == 2
+    assert capsys.readouterr().err.strip().splitlines()[-1].startswith(f"nbf: cannot read {junk} as an image")
+    assert str(junk) not in [bpy.path.abspath(i.filepath) for i in bpy.data.images]
     with pytest.raises(SystemExit) as stop:  # a usage mistake: one line too, not argparse's usage block
         batch.run(["--objects", "Plane", "--env", env, "--out", str(out), "--bogus"])
     err = capsys.readouterr().err.strip().splitlines()
