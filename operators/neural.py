@@ -262,11 +262,14 @@ def encode_objects(context, objects) -> tuple[list[str], list[str]]:
             if not path or not os.path.isfile(path):
                 raise InputError(f"'{obj.name}' has no {kind} model: run Train (nbf.train) first")
             model = neural.SceneModel.load(path)
-            camera = camera_for(scene, obj, kind)
+            # glossy latents are encoded toward the camera the model was trained toward, which the
+            # model's key holds: a camera moved since (during a Bake Neural Basis's training, say)
+            # leaves the model and its latents valid, and Shade re-encodes toward the new view
+            trained = model.info.get("camera") if kind == "glossy" else None
+            camera = tuple(trained) if trained is not None else camera_for(scene, obj, kind)
             expected = neural.source_key(bake, kind, camera, neural.FitConfig(**_config_dict(model)))
             if model.source_hash != expected:
-                raise InputError(f"'{obj.name}': its {kind} model was trained on another bake or camera: "
-                                 "run Train again")
+                raise InputError(f"'{obj.name}': its {kind} model was trained on another bake: run Train again")
             out = latent_path(scene, obj, kind)
             if os.path.isfile(out) and neural.stored_latent_key(out) == (model.hash, model.source_hash):
                 setattr(obj.nbf, _latent_prop(kind), common.stored_path(out))

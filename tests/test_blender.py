@@ -407,6 +407,31 @@ def test_bake_neural_basis_glossy_trains_a_tpi_model_toward_the_camera(blender):
     assert rel(shaded('NEURAL'), moved_ref) < 0.05
 
 
+def test_a_camera_moved_after_training_still_encodes_and_shades(blender):
+    """Bake Neural Basis trains for minutes while the user works on: a camera moved meanwhile (or
+    before Encode) keeps the glossy model valid. Its latents are encoded toward the view it was
+    trained for, and Shade re-encodes toward the new one."""
+    from nbf_addon import neural
+
+    bpy = blender
+    recv, _ = _neural_setup(bpy, glossy=True)
+    sc = bpy.context.scene
+    assert bpy.ops.nbf.bake_transport() == {'FINISHED'} and bpy.ops.nbf.train() == {'FINISHED'}
+    sc.camera.location = (1.0, -4.0, 3.5)
+    bpy.context.view_layer.update()
+    assert bpy.ops.nbf.encode() == {'FINISHED'}
+    plane = recv[0]
+    model = neural.SceneModel.load(bpy.path.abspath(plane.nbf.glossy_model_file))
+    assert neural.stored_latent_key(bpy.path.abspath(plane.nbf.glossy_latent_file)) == (model.hash, model.source_hash)
+    sc.nbf.method = 'REFERENCE'
+    assert bpy.ops.nbf.shade() == {'FINISHED'}
+    reference = pixels(bpy, "NBF_Plane")[:, :3].copy()
+    sc.nbf.method = 'NEURAL'
+    assert bpy.ops.nbf.shade() == {'FINISHED'}
+    neural_px = pixels(bpy, "NBF_Plane")[:, :3]
+    assert np.sqrt(np.mean((neural_px - reference) ** 2) / np.mean(reference ** 2)) < 0.05
+
+
 def test_neural_shade_refuses_latents_of_another_model(blender):
     bpy = blender
     _neural_setup(bpy)
