@@ -123,13 +123,42 @@ def prepare_jobs(context, force: bool = False) -> tuple[list, list[str], list, l
     return jobs, notes, skipped, rematerialed
 
 
+def _still_there(obj, name: str):
+    """The object a job was planned for, or None where it is gone: a reference held across a long
+    modal run dies when the object is deleted, or when an undo step (Edit > Undo, which a running
+    job lets through) reloads the data; then the object of that name, if there is one again."""
+    try:
+        obj.name  # noqa: B018 - raises ReferenceError for a removed object
+        return obj
+    except ReferenceError:
+        return bpy.data.objects.get(name)
+
+
+def _names(objects) -> list[str]:
+    """The names of the objects still there (others were deleted during the run)."""
+    names = []
+    for obj in objects:
+        try:
+            names.append(obj.name)
+        except ReferenceError:
+            pass
+    return names
+
+
 def finish_jobs(context, jobs, skipped=(), rematerialed=()) -> str:
-    """Save each finished bake atomically and link it from the object; returns the summary line."""
+    """Save each finished bake atomically and link it from the object; returns the summary line.
+    An object deleted while it was baked is named, and the others' bakes are still saved."""
     scene = context.scene
     rays = texels = skipped_texels = 0
     seconds = 0.0
     backend = threads = None
-    for obj, job in jobs:
+    saved, gone = [], []
+    for planned, job in jobs:
+        obj = _still_there(planned, job.object_name)
+        if obj is None:
+            gone.append(job.object_name)
+            continue
+        saved.append((obj, job))
         result = job.result()
         path = common.bake_path(scene, obj)
         result.save(path)
@@ -142,9 +171,12 @@ def finish_jobs(context, jobs, skipped=(), rematerialed=()) -> str:
         skipped_texels += st["uncovered_texels"]
         seconds += st["step_seconds"]  # traced time: jobs run one after another
         backend, threads = st["backend"], st["threads"]
+    jobs = saved
     n = jobs[0][1].n if jobs else 0
     rate = rays / seconds / 1e6 if seconds > 0 else 0.0
     parts = []
+    if gone:
+        parts.append(f"not saved, deleted during the bake: {', '.join(gone[:4])}{' and more' if len(gone) > 4 else ''}")
     if jobs:
         parts.append(f"Baked {len(jobs)} object(s): {texels} texels x {n * n} directions, {rays / 1e6:.1f} M rays "
                      f"in {seconds:.2f} s ({rate:.1f} M rays/s, {backend}, {threads} threads)")
@@ -152,11 +184,12 @@ def finish_jobs(context, jobs, skipped=(), rematerialed=()) -> str:
         if backend == "bvhtree":
             parts.append("traced with Blender's BVHTree on one thread: install embreex in the NBF preferences "
                          "for bakes about 40x faster a core, on every core (docs/benchmarks.md)")
+    rematerialed, skipped = _names(rematerialed), _names(skipped)
     if rematerialed:
         parts.append(f"{len(rematerialed)} object(s) with new materials only, their visibility kept (no rays): "
-                     f"{', '.join(o.name for o in rematerialed[:4])}")
+                     f"{', '.join(rematerialed[:4])}")
     if skipped:
-        parts.append(f"{len(skipped)} unchanged object(s) not re-baked: {', '.join(o.name for o in skipped[:4])}")
+        parts.append(f"{len(skipped)} unchanged object(s) not re-baked: {', '.join(skipped[:4])}")
     return "; ".join(parts)
 
 

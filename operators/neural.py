@@ -514,6 +514,7 @@ class NBF_OT_bake_neural_basis(_Modal, bpy.types.Operator):
         self._timings = {}
         objects, hidden = common.split_hidden(context, common.selected_meshes(context))
         self._names, self._hidden = [o.name for o in objects], [o.name for o in hidden]
+        self._planned = list(zip(objects, self._names))  # followed through the bake (_follow_objects)
         self._jobs, self._notes, self._bake_skipped, self._rematerialed = prepare_jobs(context)
         if context.scene.camera is None:  # glossy texels are trained toward it: say so before the bake
             pending = {o.name for o, _ in self._jobs}
@@ -535,13 +536,30 @@ class NBF_OT_bake_neural_basis(_Modal, bpy.types.Operator):
         return [bpy.data.objects[n] for n in self._names]
 
     def _save_bakes(self, context, jobs):
-        from .bake_transport import finish_jobs
+        from .bake_transport import _still_there, finish_jobs
 
         self._bake_message = finish_jobs(context, jobs, self._bake_skipped, self._rematerialed)
-        self._baked = [o.name for o, _ in jobs]
+        self._baked = [obj.name for obj in (_still_there(o, j.object_name) for o, j in jobs) if obj is not None]
+
+    def _follow_objects(self) -> None:
+        """After the bake: an object deleted meanwhile is left out of the training, with a note (its
+        bake was not saved), and one renamed is followed. Later, a deleted object stops the run
+        (`_objects`)."""
+        from .bake_transport import _still_there
+
+        names, gone = [], []
+        for obj, name in self._planned:
+            obj = _still_there(obj, name)
+            (gone.append(name) if obj is None else names.append(obj.name))
+        if not names:
+            raise InputError(f"{', '.join(gone)} was deleted during the bake: nothing left to train")
+        if gone:
+            self._notes.append(f"left out, deleted during the bake: {', '.join(gone)}")
+        self._names = names
 
     def _after_bake(self, context):
         self._save_bakes(context, self._jobs)
+        self._follow_objects()
         self._timings["bake"] = round(time.perf_counter() - self._t0, 3)
         self._t1 = time.perf_counter()
         self._todo, self._train_skipped = train_plan(context, self._objects())

@@ -794,6 +794,27 @@ def test_modal_bake_neural_basis_esc_while_baking_keeps_the_finished_bakes(blend
     _assert_released(bpy, ctx)
 
 
+def test_modal_bake_neural_basis_goes_on_without_an_object_deleted_while_baking(blender):
+    bpy = blender
+    import blender_scene
+
+    recv, _ = _neural_setup(bpy)
+    second = blender_scene.mesh_object(scenes.default_scene()[0][0])
+    second.location.z = -2.0
+    second.select_set(True)
+    ctx = _UIContext(bpy)
+    op = _modal_instance(bpy.types.NBF_OT_bake_neural_basis)
+    assert op._begin(ctx) == {'RUNNING_MODAL'} and len(op._jobs) == 2, op.reports
+    _tick(op, ctx, lambda r: op._bake_index == 1)
+    first, kept = (o.name for o, _ in op._jobs)
+    bpy.data.objects.remove(bpy.data.objects[first])
+    assert _tick(op, ctx, lambda r: r != {'RUNNING_MODAL'}) == {'FINISHED'}, op.reports
+    assert os.path.isfile(bpy.path.abspath(bpy.data.objects[kept].nbf.model_file))
+    assert _summary(bpy)["steps"]["bake"]["baked"] == [kept] and _summary(bpy)["objects"] == [kept]
+    assert "left out, deleted during the bake: " + first in bpy.context.scene.nbf.last_notes
+    _assert_released(bpy, ctx)
+
+
 # ---------------------------------------------------------------- UI and registration
 class RecordingLayout:
     """Stands in for bpy's UILayout: records every call, returns itself for sub-layouts."""
@@ -1661,6 +1682,18 @@ def test_modal_bake_transport_esc_keeps_the_finished_bakes(blender):
     _assert_released(bpy, ctx)
     assert bpy.ops.nbf.bake_transport() == {'FINISHED'}  # the next bake skips the kept one
     assert "1 unchanged object(s) not re-baked" in bpy.context.scene.nbf.last_report
+
+
+def test_modal_bake_transport_an_object_deleted_during_the_bake_is_named_and_the_rest_saved(blender):
+    bpy = blender
+    op, ctx = _two_object_transport_bake(bpy)
+    _tick(op, ctx, lambda r: op._index == 1)  # the first traced, the second under way
+    first, second = (o.name for o, _ in op._jobs)
+    bpy.data.objects.remove(bpy.data.objects[first])  # the user deletes it meanwhile
+    assert _tick(op, ctx, lambda r: r != {'RUNNING_MODAL'}) == {'FINISHED'}, op.reports
+    assert "not saved, deleted during the bake: " + first in op.reports[-1][1]
+    assert os.path.isfile(bpy.path.abspath(bpy.data.objects[second].nbf.bake_file))
+    _assert_released(bpy, ctx)
 
 
 def test_modal_bake_transport_dropped_by_blender_releases_everything(blender):
