@@ -198,7 +198,7 @@ class NBF_OT_bake_transport(common.ModalStart, bpy.types.Operator):
 
     bl_idname = "nbf.bake_transport"
     bl_label = "Bake Transport"
-    bl_options = {'REGISTER', 'UNDO'}
+    bl_options = common.LONG_JOB_OPTIONS
     intact = "earlier bakes are intact"
 
     # SKIP_SAVE: a button fills the properties it does not set from the last run, so without it one

@@ -54,6 +54,12 @@ def _keep_notes(context, notes):
         scene.nbf.last_notes = "; ".join(notes)
 
 
+# the long jobs' options: UNDO (a finished run is one undo step) without REGISTER, so that Repeat
+# Last (Shift+R) and Adjust Last Operation (F9) cannot re-run minutes of baking or training through
+# execute(), which blocks the UI thread with no progress bar and no Esc; the buttons run them modal
+LONG_JOB_OPTIONS = {'UNDO'}
+
+
 class ModalStart(Reported):
     """Reported, and invoke(): execute() where no window can run a modal operator (background
     mode, where timers never fire), else _begin(), which starts the modal run.

@@ -414,7 +414,7 @@ class NBF_OT_train(_Modal, bpy.types.Operator):
 
     bl_idname = "nbf.train"
     bl_label = "Train"
-    bl_options = {'REGISTER', 'UNDO'}
+    bl_options = common.LONG_JOB_OPTIONS
     intact = "earlier models are intact"
 
     @classmethod
@@ -497,7 +497,7 @@ class NBF_OT_bake_neural_basis(_Modal, bpy.types.Operator):
 
     bl_idname = "nbf.bake_neural_basis"
     bl_label = "Bake Neural Basis"
-    bl_options = {'REGISTER', 'UNDO'}
+    bl_options = common.LONG_JOB_OPTIONS
 
     @classmethod
     def poll(cls, context):

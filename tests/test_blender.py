@@ -1470,6 +1470,24 @@ def test_undo_after_a_bake_and_redo(blender):
     assert bpy.ops.nbf.shade() == {'FINISHED'}
 
 
+def test_long_jobs_are_one_undo_step_and_not_repeated_on_the_ui_thread(blender):
+    """Bake Transport, Train and Bake Neural Basis push their own undo step, and are not registered
+    for Repeat Last (Shift+R) or Adjust Last Operation (F9), which would re-run minutes of work
+    through execute() on the UI thread, with no progress bar and no Esc."""
+    bpy = blender
+    setup_scene(bpy)
+    bpy.ops.ed.undo_push(message="before bake")
+    assert bpy.ops.nbf.bake_transport('EXEC_DEFAULT', True) == {'FINISHED'}  # undo=True: as a button runs it
+    baked = bpy.data.objects["Plane"].nbf.bake_file
+    bpy.ops.ed.undo()
+    assert bpy.data.objects["Plane"].nbf.bake_file == ""
+    bpy.ops.ed.redo()  # the step the operator pushed itself
+    assert bpy.data.objects["Plane"].nbf.bake_file == baked
+    for op in (bpy.types.NBF_OT_bake_transport, bpy.types.NBF_OT_train, bpy.types.NBF_OT_bake_neural_basis):
+        assert op.bl_options == {'UNDO'}, op
+    assert not [op for op in bpy.context.window_manager.operators if op.bl_idname.startswith("NBF_OT_bake")]
+
+
 def test_two_scenes_in_one_file_keep_their_own_light(blender):
     bpy = blender
     import blender_scene
