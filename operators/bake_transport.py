@@ -265,7 +265,9 @@ class NBF_OT_bake_transport(common.ModalStart, bpy.types.Operator):
         except Exception as e:  # noqa: BLE001 - e.g. the object was deleted mid-bake
             self._stop(self._release_context(context))  # the window's context where the job's scene is gone
             message = str(e) if isinstance(e, InputError) else f"{type(e).__name__}: {e}"
-            return self.failed(context, f"Bake stopped ({message}); earlier bakes are intact")
+            result = self.failed(context, f"Bake stopped ({message}); earlier bakes are intact")
+            common.undo_step("Bake Transport (stopped)")
+            return result
 
     def _modal(self, context, event):
         if event.type == 'Z' and (event.ctrl or event.oskey):
@@ -276,6 +278,8 @@ class NBF_OT_bake_transport(common.ModalStart, bpy.types.Operator):
             self._stop(context)
             self.report({'WARNING'}, "Bake cancelled; " + (f"kept the finished bakes ({kept})" if kept
                                                            else "earlier bakes are intact"))
+            if kept:
+                common.undo_step("Bake Transport (cancelled)")  # the kept bakes' links
             return {'CANCELLED'}
         if event.type != 'TIMER':
             return {'PASS_THROUGH'}

@@ -54,6 +54,17 @@ def _keep_notes(context, notes):
         scene.nbf.last_notes = "; ".join(notes)
 
 
+def undo_step(message: str) -> None:
+    """An undo step for what a modal run kept although it ended cancelled or failed: Blender pushes
+    none for a run that returns CANCELLED, yet its finished bakes, trained models and notes are
+    written, and without a step of their own the next Ctrl+Z would go back past them and drop
+    those links silently (the next run would then bake and train them again)."""
+    try:
+        bpy.ops.ed.undo_push(message=message)
+    except RuntimeError:  # no undo stack here: nothing to push onto
+        pass
+
+
 # the long jobs' options: UNDO (a finished run is one undo step) without REGISTER, so that Repeat
 # Last (Shift+R) and Adjust Last Operation (F9) cannot re-run minutes of baking or training through
 # execute(), which blocks the UI thread with no progress bar and no Esc; the buttons run them modal

@@ -369,15 +369,17 @@ class _Modal(common.ModalStart):
             return self._modal(context, event)
         except InputError as e:
             self._stop(self._release_context(context))  # the window's context where the job's scene is gone
-            return self.failed(context, str(e))
+            result = self.failed(context, str(e))
         except Cancelled as e:
             self._stop(context)
             self.report({'WARNING'}, str(e))
             context.scene.nbf.last_notes = str(e)
-            return {'CANCELLED'}
+            result = {'CANCELLED'}
         except Exception as e:  # noqa: BLE001 - the timer, bake threads and the worker never stay behind
             self._stop(context)
-            return self.failed(context, f"stopped ({type(e).__name__}: {e}); earlier results are intact")
+            result = self.failed(context, f"stopped ({type(e).__name__}: {e}); earlier results are intact")
+        common.undo_step(f"{self.bl_label} (stopped)")  # what it kept before it stopped
+        return result
 
     def _cancelling(self, context) -> bool:
         """Esc was pressed: True while the worker is still stopping (the UI stays responsive)."""

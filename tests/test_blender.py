@@ -785,6 +785,7 @@ def test_modal_bake_neural_basis_esc_while_baking_keeps_the_finished_bakes(blend
     ctx = _UIContext(bpy)
     op = _modal_instance(bpy.types.NBF_OT_bake_neural_basis)
     assert op._begin(ctx) == {'RUNNING_MODAL'} and len(op._jobs) == 2, op.reports
+    bpy.ops.ed.undo_push(message="before the run")
     _tick(op, ctx, lambda r: op._bake_index == 1)
     first, second = (bpy.data.objects[o.name] for o, _ in op._jobs)
     assert op.modal(ctx, _event('ESC')) == {'CANCELLED'}
@@ -792,6 +793,11 @@ def test_modal_bake_neural_basis_esc_while_baking_keeps_the_finished_bakes(blend
     assert os.path.isfile(bpy.path.abspath(first.nbf.bake_file)) and not second.nbf.bake_file
     assert not first.nbf.model_file
     _assert_released(bpy, ctx)
+    name, kept = first.name, first.nbf.bake_file
+    bpy.ops.ed.undo()  # the kept bake is an undo step of its own
+    assert not bpy.data.objects[name].nbf.bake_file
+    bpy.ops.ed.redo()
+    assert bpy.data.objects[name].nbf.bake_file == kept
 
 
 def test_modal_bake_neural_basis_goes_on_without_an_object_deleted_while_baking(blender):
@@ -1712,6 +1718,23 @@ def test_modal_bake_transport_an_object_deleted_during_the_bake_is_named_and_the
     assert "not saved, deleted during the bake: " + first in op.reports[-1][1]
     assert os.path.isfile(bpy.path.abspath(bpy.data.objects[second].nbf.bake_file))
     _assert_released(bpy, ctx)
+
+
+def test_what_a_cancelled_run_kept_is_an_undo_step_of_its_own(blender):
+    """Blender pushes no undo step for a run that ends CANCELLED: without one of its own, the next
+    Ctrl+Z would go back past the bakes and models an Esc kept and drop their links."""
+    bpy = blender
+    op, ctx = _two_object_transport_bake(bpy)
+    bpy.ops.ed.undo_push(message="before the bake")
+    _tick(op, ctx, lambda r: op._index == 1)
+    first = op._jobs[0][0].name
+    assert op.modal(ctx, _event('ESC')) == {'CANCELLED'}
+    kept = bpy.data.objects[first].nbf.bake_file
+    assert kept
+    bpy.ops.ed.undo()  # back to before the bake
+    assert not bpy.data.objects[first].nbf.bake_file
+    bpy.ops.ed.redo()  # and forward to the kept bake, a step of its own
+    assert bpy.data.objects[first].nbf.bake_file == kept
 
 
 def test_modal_bake_transport_dropped_by_blender_releases_everything(blender):
