@@ -18,6 +18,7 @@ from __future__ import annotations
 import json
 import os
 import queue
+import shutil
 import subprocess
 import sys
 import threading
@@ -240,11 +241,25 @@ def train_plan(context, objects) -> tuple[list, list[str]]:
     return todo, skipped
 
 
-def finish_training(name, kind, out) -> list[str]:
-    """Link the trained model from its object; the warnings about the fit (a poor one is said)."""
+def finish_training(scene, name, kind, out) -> list[str]:
+    """Link the trained model from its object; the warnings about the fit (a poor one is said).
+    The worker wrote to the cache folder of the time the plan was made: where the file was saved
+    to a new folder since (its first save, or Save As, during the training), the model is copied
+    into the cache folder it has now, as the save did with the files already there
+    (common.adopt_cache), so that the next run finds it and does not train it again."""
     obj = bpy.data.objects.get(name)
     if obj is None:
         raise InputError(f"'{name}' was deleted or renamed during training; its model is at {out}")
+    here = model_path(scene, obj, kind)
+    if os.path.normpath(here) != os.path.normpath(out):
+        try:
+            os.makedirs(os.path.dirname(here), exist_ok=True)
+            with io.atomic_path(here) as tmp:
+                shutil.copy2(out, tmp)
+        except OSError as e:
+            raise InputError(f"cannot copy {name}'s {kind} model into {os.path.dirname(here)}: "
+                             f"{e.strerror or e}; it is at {out}") from e
+        out = here
     setattr(obj.nbf, _model_prop(kind), common.stored_path(out))
     warning = neural.fit_warning(neural.stored_info(out), name, kind)
     return [warning] if warning else []
@@ -404,7 +419,7 @@ def _run_training(context, todo, progress=None, notes=None) -> list[str]:
         worker = Worker(path, kind, camera, out, config)
         final = worker.result(progress=None if progress is None else
                               (lambda f, i=i: progress((i + f) / max(1, len(todo)))))
-        warnings = finish_training(name, kind, out)
+        warnings = finish_training(context.scene, name, kind, out)
         if notes is not None:
             notes += warnings
         done.append(f"{name} {kind} in {final.get('seconds', 0):.0f} s")
@@ -458,7 +473,7 @@ class NBF_OT_train(_Modal, bpy.types.Operator):
         if self._worker.running:
             return {'RUNNING_MODAL'}
         final = self._worker.finished()
-        self._notes += finish_training(name, kind, out)
+        self._notes += finish_training(context.scene, name, kind, out)
         self._done.append(f"{name} {kind} in {final.get('seconds', 0):.0f} s")
         self._index, self._worker = self._index + 1, None
         if self._index < len(self._todo):
@@ -682,7 +697,7 @@ class NBF_OT_bake_neural_basis(_Modal, bpy.types.Operator):
                 if self._worker.running:
                     return {'RUNNING_MODAL'}
                 final = self._worker.finished()
-                self._notes += finish_training(name, kind, out)
+                self._notes += finish_training(context.scene, name, kind, out)
                 self._trained.append(f"{name} {kind} in {final.get('seconds', 0):.0f} s")
                 self._train_index, self._worker = self._train_index + 1, None
                 return {'RUNNING_MODAL'}

@@ -712,6 +712,30 @@ def test_modal_train_dropped_by_blender_stops_its_worker(blender):
     _assert_released(bpy, ctx)
 
 
+def test_a_file_saved_to_a_new_folder_during_training_keeps_the_model_beside_it(blender, tmp_path):
+    """The worker writes into the cache folder of the time the run began: a first save (or Save
+    As) meanwhile moves the cache beside the new .blend, and the model follows it there, so the next
+    run finds it and trains nothing."""
+    bpy = blender
+    recv, _ = _neural_setup(bpy)
+    # relative, as the default: an unsaved file's cache is then a temporary folder (one of this test's own)
+    bpy.context.scene.nbf.cache_dir = f"//{tmp_path.name}/"
+    import shutil
+    import conftest
+
+    shutil.rmtree(conftest.extension_module().operators.common.cache_dir(bpy.context.scene), ignore_errors=True)
+    assert not bpy.data.filepath and bpy.ops.nbf.bake_transport() == {'FINISHED'}
+    ctx = _UIContext(bpy)
+    op = _modal_instance(bpy.types.NBF_OT_train)
+    assert op._begin(ctx) == {'RUNNING_MODAL'}
+    bpy.ops.wm.save_as_mainfile(filepath=str(tmp_path / "scene.blend"))  # while the worker trains
+    assert _tick(op, ctx, lambda r: r != {'RUNNING_MODAL'}) == {'FINISHED'}, op.reports
+    model = bpy.path.abspath(recv[0].nbf.model_file)
+    assert os.path.dirname(model) == str(tmp_path / tmp_path.name) and os.path.isfile(model)
+    assert bpy.ops.nbf.train() == {'FINISHED'}
+    assert "unchanged" in bpy.context.scene.nbf.last_report, bpy.context.scene.nbf.last_report
+
+
 def test_modal_bake_neural_basis_runs_every_stage(blender):
     bpy = blender
     recv, _ = _neural_setup(bpy)
