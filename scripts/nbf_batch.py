@@ -5,12 +5,14 @@
 Runs "Bake Neural Basis" on the named objects (every visible mesh occludes): bake, train, encode
 and shade with NEURAL under the environment and rotation, skipping what did not change; or, with
 --method REFERENCE/PCA/SH/HAAR/HAAR_TPI/SG, bakes and shades with that method. Writes DIR/NBF_<object>.exr
+(a '/' or '\\' in a name becomes '_', with a hash of the name; summary.json's "files" maps each object)
 and DIR/summary.json (with the one-click summary: what ran, what was skipped, timings).
 --light-rotation network lights NEURAL through the rotation network R (lightcode).
 Exit code 0 on success, 2 on bad input with a one-line message, 1 on an internal error (with its
 traceback). Progress shows as "NBF: <step>: 40%" lines. Needs the NBF extension enabled.
 """
 import argparse
+import hashlib
 import json
 import math
 import os
@@ -19,6 +21,16 @@ import time
 import traceback
 
 import bpy
+
+
+def output_name(name: str) -> str:
+    """The file NBF_<object>.exr an object's texture is written to. Blender allows '/' (and '\\')
+    in object names, which would write elsewhere, outside the output folder with '..': those become
+    '_', with a hash of the exact name, so that 'a/b' and 'a_b' do not share a file."""
+    safe = name.replace("/", "_").replace("\\", "_")
+    if safe != name:
+        safe += "-" + hashlib.sha1(name.encode()).hexdigest()[:8]
+    return f"NBF_{safe}.exr"
 
 
 class _Parser(argparse.ArgumentParser):
@@ -165,8 +177,8 @@ def run(argv) -> int:
     try:
         os.makedirs(a.out, exist_ok=True)
         for name in a.objects:  # each file is written beside its target, then renamed into place
-            final = os.path.join(os.path.abspath(a.out), f"NBF_{name}.exr")
-            tmp = os.path.join(os.path.dirname(final), f".tmp-NBF_{name}.exr")
+            final = os.path.join(os.path.abspath(a.out), output_name(name))
+            tmp = os.path.join(os.path.dirname(final), ".tmp-" + output_name(name))
             image = bpy.data.images.get(f"NBF_{name}")
             if image is None:
                 return fail(f"'{name}' was not shaded: {scene.nbf.last_report or 'see the warnings above'}")
@@ -181,7 +193,7 @@ def run(argv) -> int:
                 if os.path.exists(tmp):
                     os.remove(tmp)
         summary = os.path.join(a.out, "summary.json")
-        record = {"objects": a.objects, "env": a.env, "rotation": list(scene.nbf.rotation),
+        record = {"objects": a.objects, "files": {name: output_name(name) for name in a.objects}, "env": a.env, "rotation": list(scene.nbf.rotation),
                   "method": scene.nbf.method, "light_rotation": scene.nbf.light_rotation,
                   "sun_core": int(scene.nbf.sun_core), "sun_visibility": scene.nbf.sun_visibility,
                   "timings_s": timings,

@@ -1003,6 +1003,27 @@ def test_register_unregister_ten_times(blender):
     assert hasattr(bpy.types.Scene, "nbf") and bpy.ops.nbf.bake_transport.poll() in (True, False)
 
 
+def test_batch_script_writes_an_object_with_a_slash_in_its_name_inside_the_output_folder(blender, tmp_path):
+    import importlib.util
+
+    bpy = blender
+    recv, _ = setup_scene(bpy, env=None)
+    spec = importlib.util.spec_from_file_location("nbf_batch", os.path.join(os.path.dirname(__file__), "..",
+                                                                            "scripts", "nbf_batch.py"))
+    batch = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(batch)
+    recv[0].name = "a/../../x"  # Blender allows it
+    name = recv[0].name
+    out = tmp_path / "deep" / "out"
+    assert batch.run(["--objects", name, "--env", "studio", "--out", str(out), "--method", "PCA",
+                      "--budget", "24", "--texture-size", "12"]) == 0
+    written = sorted(p.relative_to(tmp_path).as_posix() for p in tmp_path.rglob("*.exr"))
+    assert written == ["deep/out/" + batch.output_name(name)] and "/" not in batch.output_name(name)
+    with open(out / "summary.json") as f:
+        assert json.load(f)["files"] == {name: batch.output_name(name)}
+    assert batch.output_name("a_.._.._x") != batch.output_name(name)  # names that differ keep their own files
+
+
 def test_batch_script_bakes_shades_and_reports_bad_input(blender, tmp_path, capsys):
     import importlib.util
 
