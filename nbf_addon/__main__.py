@@ -159,10 +159,24 @@ def shade_bake(bake: BakeResult, equirect: np.ndarray, rotation, method: str = "
     return shader.shade(light)
 
 
+def output_paths(folder: str, stem: str) -> list[str]:
+    """The shaded texture's two files, checked before any work: a folder in the way of one fails
+    now, not after the shade (or the whole demo)."""
+    paths = [os.path.join(folder, f"{stem}{ext}") for ext in (".exr", ".png")]
+    for path in paths:
+        if os.path.isdir(path):
+            raise InputError(f"{path} is a folder: move it, or write elsewhere with --out")
+    return paths
+
+
 def write_outputs(folder: str, stem: str, bake: BakeResult, radiance: np.ndarray) -> None:
+    """The .exr and the .png together: each is written to a temporary file first, and both take
+    their place only once both are written, so a failure leaves the earlier pair as it was."""
+    exr, png = output_paths(folder, stem)
     tex = to_texture(bake, radiance)[::-1]  # files store row 0 at the top
-    io.write_exr(os.path.join(folder, f"{stem}.exr"), tex)
-    io.write_png(os.path.join(folder, f"{stem}.png"), io.tonemap_srgb8(tex[..., :3]))
+    with io.atomic_path(exr) as exr_tmp, io.atomic_path(png) as png_tmp:
+        io.write_exr(exr_tmp, tex)
+        io.write_png(png_tmp, io.tonemap_srgb8(tex[..., :3]))
 
 
 def _check_shade_options(a) -> None:
@@ -192,6 +206,7 @@ def cmd_shade(a) -> int:
     _check_shade_options(a)
     _output_folder(a.out)
     bake = BakeResult.load(a.bake)
+    output_paths(a.out, f"{bake.object_name}_shaded")
     equirect = _load_env(a.env)
     if bake.has_glossy:
         print(f"warning: {int(np.any(bake.glossy_tint > 0, axis=1).sum())} glossy texels are not shaded here (they "
@@ -222,6 +237,7 @@ def cmd_demo(a) -> int:
     a.rotation = limits.finite3("--rotation", a.rotation)
     equirect = _load_env(a.env)  # bad input fails before any work
     _output_folder(a.out)
+    output_paths(a.out, "shaded")
     t0 = time.perf_counter()
     bake = bake_default_scene(a.texture_size, a.direction_res, a.threads)[0]
     bake.save(os.path.join(a.out, f"{bake.object_name}.nbfbake.npz"))

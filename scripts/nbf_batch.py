@@ -174,26 +174,29 @@ def run(argv) -> int:
         except RuntimeError as e:  # the operator's ERROR report
             return fail(str(e).strip().removeprefix("Error: ").strip())
         timings[step] = round(time.perf_counter() - t0, 3)
+    images = {name: bpy.data.images.get(f"NBF_{name}") for name in a.objects}
+    unshaded = [name for name, image in images.items() if image is None]
+    if unshaded:  # before any file is written: the folder keeps the earlier run's files, all of them
+        return fail(f"'{unshaded[0]}' was not shaded: {scene.nbf.last_report or 'see the warnings above'}")
+    written = []  # (temporary, final): every file is written beside its target first, then all renamed
     try:
         os.makedirs(a.out, exist_ok=True)
-        for name in a.objects:  # each file is written beside its target, then renamed into place
+        for name, image in images.items():
             final = os.path.join(os.path.abspath(a.out), output_name(name))
             tmp = os.path.join(os.path.dirname(final), ".tmp-" + output_name(name))
-            image = bpy.data.images.get(f"NBF_{name}")
-            if image is None:
-                return fail(f"'{name}' was not shaded: {scene.nbf.last_report or 'see the warnings above'}")
+            written.append((tmp, final))
             copy = image.copy()
             try:
                 copy.filepath_raw = tmp
                 copy.file_format = 'OPEN_EXR'
                 copy.save()
-                os.replace(tmp, final)
-            finally:  # a failed save leaves no temporary file behind, nor the copy
+            finally:
                 bpy.data.images.remove(copy)
-                if os.path.exists(tmp):
-                    os.remove(tmp)
+        for tmp, final in written:
+            os.replace(tmp, final)
         summary = os.path.join(a.out, "summary.json")
-        record = {"objects": a.objects, "files": {name: output_name(name) for name in a.objects}, "env": a.env, "rotation": list(scene.nbf.rotation),
+        record = {"objects": a.objects, "files": {name: output_name(name) for name in a.objects}, "env": a.env,
+                  "rotation": list(scene.nbf.rotation),
                   "method": scene.nbf.method, "light_rotation": scene.nbf.light_rotation,
                   "sun_core": int(scene.nbf.sun_core), "sun_visibility": scene.nbf.sun_visibility,
                   "timings_s": timings,
@@ -207,6 +210,10 @@ def run(argv) -> int:
         os.replace(summary + ".tmp", summary)
     except (OSError, RuntimeError) as e:
         return fail(f"cannot write to {a.out}: {e}")
+    finally:  # a failed save leaves no temporary file behind
+        for tmp, _ in written:
+            if os.path.exists(tmp):
+                os.remove(tmp)
     print(f"nbf: {len(a.objects)} object(s) -> {a.out}")
     return 0
 

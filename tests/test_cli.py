@@ -189,6 +189,34 @@ def test_train_refuses_a_checkpoint_that_is_another_file_before_any_work(tmp_pat
     assert r.returncode == 0 and model.exists() and not checkpoint.exists(), r.stderr
 
 
+def test_shade_writes_its_exr_and_png_together_or_neither(tmp_path, monkeypatch):
+    assert run("bake", "--texture-size", "8", "--direction-res", "8", "--out", str(tmp_path)).returncode == 0
+    bake = str(tmp_path / "Plane.nbfbake.npz")
+    (tmp_path / "Plane_shaded.png").mkdir()  # a folder in the way of one of them: refused before the shade
+    r = run("shade", bake, "--out", str(tmp_path))
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 2 and len(lines) == 1 and "Plane_shaded.png is a folder" in lines[0], r.stderr
+    assert not (tmp_path / "Plane_shaded.exr").exists()
+    (tmp_path / "Plane_shaded.png").rmdir()
+    assert run("shade", bake, "--out", str(tmp_path)).returncode == 0
+    before = {p.name: p.read_bytes() for p in tmp_path.glob("Plane_shaded.*")}
+    assert sorted(before) == ["Plane_shaded.exr", "Plane_shaded.png"]
+    # the second of the two failing to write: the first keeps its earlier file too
+    from nbf_addon import __main__ as cli, io
+    from nbf_addon.bake import BakeResult
+    from nbf_addon.errors import InputError
+
+    def full_disk(path, rgb8):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(io, "write_png", full_disk)
+    loaded = BakeResult.load(bake)
+    with pytest.raises(InputError, match="No space left"):
+        cli.write_outputs(str(tmp_path), "Plane_shaded", loaded, np.ones((loaded.n_texels, 3), np.float32))
+    assert {p.name: p.read_bytes() for p in tmp_path.glob("Plane_shaded.*")} == before
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".tmp-")]
+
+
 def test_neural_files_that_do_not_belong_are_refused_by_the_command_line(tmp_path):
     assert run("bake", "--texture-size", "16", "--direction-res", "16", "--out", str(tmp_path)).returncode == 0
     bake = str(tmp_path / "Plane.nbfbake.npz")
