@@ -157,8 +157,11 @@ class Worker:
     def request_cancel(self) -> None:
         if not self.cancel_requested:
             self.cancel_requested = time.monotonic()
-            with open(self.cancel_file, "w"):
-                pass
+            try:
+                with open(self.cancel_file, "w"):
+                    pass
+            except OSError:  # its folder gone or read-only: it cannot be asked to stop, so it is stopped
+                self.proc.kill()
 
     def kill_if_overdue(self, grace: float = 15.0) -> None:
         """After a cancel request, a worker that has not stopped within `grace` seconds (it checks

@@ -736,6 +736,22 @@ def test_a_file_saved_to_a_new_folder_during_training_keeps_the_model_beside_it(
     assert "unchanged" in bpy.context.scene.nbf.last_report, bpy.context.scene.nbf.last_report
 
 
+def test_a_dropped_modal_train_stops_the_worker_even_when_its_cancel_file_cannot_be_written(blender, tmp_path):
+    bpy = blender
+    _neural_setup(bpy)
+    bpy.context.scene.nbf.train_epochs = 2000  # long enough to be running at the Esc
+    assert bpy.ops.nbf.bake_transport() == {'FINISHED'}
+    ctx = _UIContext(bpy)
+    op = _modal_instance(bpy.types.NBF_OT_train)
+    assert op._begin(ctx) == {'RUNNING_MODAL'}
+    op.modal(ctx, _event('TIMER'))
+    worker = op._worker
+    worker.cancel_file = str(tmp_path / "gone" / "cancel")  # the cache folder removed meanwhile
+    op.cancel(ctx)  # Blender drops the modal (a file load, quitting)
+    assert worker.proc.poll() is not None  # stopped, not left running
+    _assert_released(bpy, ctx)
+
+
 def test_modal_bake_neural_basis_runs_every_stage(blender):
     bpy = blender
     recv, _ = _neural_setup(bpy)
