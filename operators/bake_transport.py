@@ -119,19 +119,23 @@ def prepare_jobs(context, force: bool = False) -> tuple[list, list[str], list, l
         job = core_bake.BakeJob(samples, occluders, albedo, n, object_name=obj.name, content_hash=key,
                                 glossy_tint=tint, roughness=roughness, visibility_hash=arrays["visibility_hash"])
         job.uv_name = arrays["uv_name"]
+        job.session_uid = obj.session_uid  # which object it is, should the reference die (_still_there)
         jobs.append((obj, job))
     return jobs, notes, skipped, rematerialed
 
 
-def _still_there(obj, name: str):
+def _still_there(obj, name: str, uid: int | None):
     """The object a job was planned for, or None where it is gone: a reference held across a long
     modal run dies when the object is deleted, or when an undo step (Edit > Undo, which a running
-    job lets through) reloads the data; then the object of that name, if there is one again."""
+    job lets through) reloads the data. Then the object of that name, if it is the same object
+    (its session_uid, which an undo keeps): one added since under a deleted object's free name is
+    another object, and must not take its bake."""
     try:
         obj.name  # noqa: B018 - raises ReferenceError for a removed object
         return obj
     except ReferenceError:
-        return bpy.data.objects.get(name)
+        found = bpy.data.objects.get(name)
+        return found if found is not None and uid is not None and found.session_uid == uid else None
 
 
 def _names(objects) -> list[str]:
@@ -154,7 +158,7 @@ def finish_jobs(context, jobs, skipped=(), rematerialed=()) -> str:
     backend = threads = None
     saved, gone = [], []
     for planned, job in jobs:
-        obj = _still_there(planned, job.object_name)
+        obj = _still_there(planned, job.object_name, getattr(job, "session_uid", None))
         if obj is None:
             gone.append(job.object_name)
             continue

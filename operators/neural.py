@@ -534,7 +534,8 @@ class NBF_OT_bake_neural_basis(_Modal, bpy.types.Operator):
         self._timings = {}
         objects, hidden = common.split_hidden(context, common.selected_meshes(context))
         self._names, self._hidden = [o.name for o in objects], [o.name for o in hidden]
-        self._planned = list(zip(objects, self._names))  # followed through the bake (_follow_objects)
+        # followed through the bake (_follow_objects)
+        self._planned = [(o, o.name, o.session_uid) for o in objects]
         self._jobs, self._notes, self._bake_skipped, self._rematerialed = prepare_jobs(context)
         if context.scene.camera is None:  # glossy texels are trained toward it: say so before the bake
             pending = {o.name for o, _ in self._jobs}
@@ -559,7 +560,8 @@ class NBF_OT_bake_neural_basis(_Modal, bpy.types.Operator):
         from .bake_transport import _still_there, finish_jobs
 
         self._bake_message = finish_jobs(context, jobs, self._bake_skipped, self._rematerialed)
-        self._baked = [obj.name for obj in (_still_there(o, j.object_name) for o, j in jobs) if obj is not None]
+        self._baked = [obj.name for obj in (_still_there(o, j.object_name, j.session_uid) for o, j in jobs)
+                       if obj is not None]
 
     def _follow_objects(self) -> None:
         """After the bake: an object deleted meanwhile is left out of the training, with a note (its
@@ -568,8 +570,8 @@ class NBF_OT_bake_neural_basis(_Modal, bpy.types.Operator):
         from .bake_transport import _still_there
 
         names, gone = [], []
-        for obj, name in self._planned:
-            obj = _still_there(obj, name)
+        for obj, name, uid in self._planned:
+            obj = _still_there(obj, name, uid)
             (gone.append(name) if obj is None else names.append(obj.name))
         if not names:
             raise InputError(f"{', '.join(gone)} was deleted during the bake: nothing left to train")
@@ -586,6 +588,7 @@ class NBF_OT_bake_neural_basis(_Modal, bpy.types.Operator):
         self._train_index, self._worker = 0, None
 
     def _finish(self, context) -> str:
+        from .bake_transport import _names
         from .shade import shade_objects
 
         objects = self._objects()
@@ -618,8 +621,8 @@ class NBF_OT_bake_neural_basis(_Modal, bpy.types.Operator):
             "sun_core": int(scene.nbf.sun_core), "sun_visibility": scene.nbf.sun_visibility,
             "light_rotation": scene.nbf.light_rotation,
             "steps": {
-                "bake": {"baked": self._baked, "unchanged": [o.name for o in self._bake_skipped],
-                         "new_materials_only": [o.name for o in self._rematerialed]},
+                "bake": {"baked": self._baked, "unchanged": _names(self._bake_skipped),
+                         "new_materials_only": _names(self._rematerialed)},
                 "train": {"trained": self._trained, "skipped": self._train_skipped},
                 "encode": {"encoded": encoded, "skipped": encode_skipped},
                 "shade": shade_message,

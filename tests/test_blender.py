@@ -861,6 +861,29 @@ def test_modal_bake_neural_basis_goes_on_without_an_object_deleted_while_baking(
     _assert_released(bpy, ctx)
 
 
+def test_modal_bake_neural_basis_goes_on_without_an_unchanged_object_deleted_while_baking(blender):
+    bpy = blender
+    import blender_scene
+
+    recv, _ = _neural_setup(bpy)
+    second = blender_scene.mesh_object(scenes.default_scene()[0][0])
+    second.location.z = -2.0
+    recv[0].select_set(False)
+    second.select_set(True)
+    assert bpy.ops.nbf.bake_transport() == {'FINISHED'}  # the second is baked: unchanged in the run below
+    recv[0].select_set(True)
+    ctx = _UIContext(bpy)
+    op = _modal_instance(bpy.types.NBF_OT_bake_neural_basis)
+    assert op._begin(ctx) == {'RUNNING_MODAL'} and [o.name for o, _ in op._jobs] == [recv[0].name], op.reports
+    op.modal(ctx, _event('TIMER'))
+    plane, kept = second.name, recv[0].name
+    bpy.data.objects.remove(second)  # the unchanged one, deleted while the other bakes
+    assert _tick(op, ctx, lambda r: r != {'RUNNING_MODAL'}) == {'FINISHED'}, op.reports
+    assert _summary(bpy)["objects"] == [kept] and _summary(bpy)["steps"]["bake"]["unchanged"] == []
+    assert "left out, deleted during the bake: " + plane in bpy.context.scene.nbf.last_notes
+    _assert_released(bpy, ctx)
+
+
 # ---------------------------------------------------------------- UI and registration
 class RecordingLayout:
     """Stands in for bpy's UILayout: records every call, returns itself for sub-layouts."""
@@ -1775,9 +1798,14 @@ def test_modal_bake_transport_an_object_deleted_during_the_bake_is_named_and_the
     _tick(op, ctx, lambda r: op._index == 1)  # the first traced, the second under way
     first, second = (o.name for o, _ in op._jobs)
     bpy.data.objects.remove(bpy.data.objects[first])  # the user deletes it meanwhile
+    # and adds another object, which takes the free name: another object, not the one baked
+    newcomer = bpy.data.objects.new(first, bpy.data.meshes.new("newcomer"))
+    bpy.context.scene.collection.objects.link(newcomer)
+    assert newcomer.name == first
     assert _tick(op, ctx, lambda r: r != {'RUNNING_MODAL'}) == {'FINISHED'}, op.reports
     assert "not saved, deleted during the bake: " + first in op.reports[-1][1]
     assert os.path.isfile(bpy.path.abspath(bpy.data.objects[second].nbf.bake_file))
+    assert not newcomer.nbf.bake_file
     _assert_released(bpy, ctx)
 
 
