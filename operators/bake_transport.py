@@ -202,12 +202,13 @@ class NBF_OT_bake_transport(common.ModalStart, bpy.types.Operator):
 
     bl_idname = "nbf.bake_transport"
     bl_label = "Bake Transport"
-    bl_options = common.LONG_JOB_OPTIONS
+    bl_options = {'REGISTER', 'UNDO'}
     intact = "earlier bakes are intact"
 
     # SKIP_SAVE: a button fills the properties it does not set from the last run, so without it one
-    # Force Re-bake would make every later plain Bake Transport click re-trace every ray
-    force: bpy.props.BoolProperty(name="Force", default=False, options={'SKIP_SAVE'},
+    # Force Re-bake would make every later plain Bake Transport click re-trace every ray. HIDDEN: not
+    # in Adjust Last Operation (F9), whose redo would run the bake blocking (ModalStart.execute)
+    force: bpy.props.BoolProperty(name="Force", default=False, options={'SKIP_SAVE', 'HIDDEN'},
                                   description="Bake again even when nothing changed since the last bake")
 
     @classmethod

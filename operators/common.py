@@ -65,12 +65,6 @@ def undo_step(message: str) -> None:
         pass
 
 
-# the long jobs' options: UNDO (a finished run is one undo step) without REGISTER, so that Repeat
-# Last (Shift+R) and Adjust Last Operation (F9) cannot re-run minutes of baking or training through
-# execute(), which blocks the UI thread with no progress bar and no Esc; the buttons run them modal
-LONG_JOB_OPTIONS = {'UNDO'}
-
-
 class ModalStart(Reported):
     """Reported, and invoke(): execute() where no window can run a modal operator (background
     mode, where timers never fire), else _begin(), which starts the modal run.
@@ -79,6 +73,18 @@ class ModalStart(Reported):
     in the top bar passes through a running job, and the window's scene is then another one."""
 
     _scene_pointer = None
+
+    def execute(self, context):
+        # Repeat Last (Shift+R) and a redo from Adjust Last Operation (F9) call execute(), which
+        # bakes or trains blocking the UI thread for minutes, with no progress bar and no Esc: they
+        # are refused, and the buttons (or F3) run the job modal. (Their operators keep REGISTER:
+        # without it F9 would adjust the operator before them, undoing past the job's step.)
+        options = getattr(self, "options", None)
+        if getattr(options, "is_repeat_last", False) or getattr(options, "is_repeat", False):
+            return self.failed(context, f"{self.bl_label} is not repeated from Repeat Last or Adjust Last "
+                                        "Operation, which would run it blocking, with no progress bar and no "
+                                        "Esc: click its button (or find it with F3)")
+        return super().execute(context)
 
     def invoke(self, context, event):
         if bpy.app.background or context.window is None:

@@ -434,7 +434,7 @@ class NBF_OT_train(_Modal, bpy.types.Operator):
 
     bl_idname = "nbf.train"
     bl_label = "Train"
-    bl_options = common.LONG_JOB_OPTIONS
+    bl_options = {'REGISTER', 'UNDO'}
     intact = "earlier models are intact"
 
     @classmethod
@@ -517,7 +517,7 @@ class NBF_OT_bake_neural_basis(_Modal, bpy.types.Operator):
 
     bl_idname = "nbf.bake_neural_basis"
     bl_label = "Bake Neural Basis"
-    bl_options = common.LONG_JOB_OPTIONS
+    bl_options = {'REGISTER', 'UNDO'}
 
     @classmethod
     def poll(cls, context):

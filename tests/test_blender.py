@@ -1561,11 +1561,15 @@ def test_undo_after_a_bake_and_redo(blender):
 
 
 def test_long_jobs_are_one_undo_step_and_not_repeated_on_the_ui_thread(blender):
-    """Bake Transport, Train and Bake Neural Basis push their own undo step, and are not registered
-    for Repeat Last (Shift+R) or Adjust Last Operation (F9), which would re-run minutes of work
-    through execute() on the UI thread, with no progress bar and no Esc."""
+    """Bake Transport, Train and Bake Neural Basis push their own undo step; Repeat Last (Shift+R)
+    and a redo from Adjust Last Operation (F9), which call execute() and would run minutes of work
+    blocking the UI thread with no progress bar and no Esc, are refused; F9 has nothing to change."""
+    import types
+
+    import conftest
+
     bpy = blender
-    setup_scene(bpy)
+    recv, _ = setup_scene(bpy)
     bpy.ops.ed.undo_push(message="before bake")
     assert bpy.ops.nbf.bake_transport('EXEC_DEFAULT', True) == {'FINISHED'}  # undo=True: as a button runs it
     baked = bpy.data.objects["Plane"].nbf.bake_file
@@ -1573,9 +1577,18 @@ def test_long_jobs_are_one_undo_step_and_not_repeated_on_the_ui_thread(blender):
     assert bpy.data.objects["Plane"].nbf.bake_file == ""
     bpy.ops.ed.redo()  # the step the operator pushed itself
     assert bpy.data.objects["Plane"].nbf.bake_file == baked
-    for op in (bpy.types.NBF_OT_bake_transport, bpy.types.NBF_OT_train, bpy.types.NBF_OT_bake_neural_basis):
-        assert op.bl_options == {'UNDO'}, op
-    assert not [op for op in bpy.context.window_manager.operators if op.bl_idname.startswith("NBF_OT_bake")]
+    bpy.data.objects["Plane"].nbf.bake_file = ""
+    base = conftest.extension_module().operators.common.ModalStart
+    for op_class in (bpy.types.NBF_OT_bake_transport, bpy.types.NBF_OT_train, bpy.types.NBF_OT_bake_neural_basis):
+        assert op_class.bl_options == {'REGISTER', 'UNDO'}, op_class
+        for repeat in ({"is_repeat_last": True, "is_repeat": False}, {"is_repeat_last": False, "is_repeat": True}):
+            op = _modal_instance(op_class, base=base)
+            op.options, op.force = types.SimpleNamespace(**repeat), True
+            assert op.execute(bpy.context) == {'CANCELLED'}
+            assert op.reports[-1][0] == {'ERROR'} and "is not repeated from Repeat Last" in op.reports[-1][1]
+    assert bpy.data.objects["Plane"].nbf.bake_file == ""  # nothing was baked
+    force = bpy.ops.nbf.bake_transport.get_rna_type().properties["force"]
+    assert force.is_hidden and force.is_skip_save  # Adjust Last Operation shows nothing to change
 
 
 def test_two_scenes_in_one_file_keep_their_own_light(blender):
