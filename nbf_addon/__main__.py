@@ -329,10 +329,12 @@ def _same_path(a: str, b: str) -> bool:
         return False
 
 
-def _checkpoint_file(path: str, a) -> str:
+def _checkpoint_file(path: str, a, explicit: bool = True) -> str:
     """Check train's checkpoint before any work: the fit writes it and deletes it once the model is
     saved, so it must be no other file of the run (the bake, the model, the cancel file) and, where
-    it exists, a training checkpoint (neural.is_fit_checkpoint), not a file of the user's."""
+    `--checkpoint` names an existing file, a training checkpoint (neural.is_fit_checkpoint), not a
+    file of the user's. The default, MODEL.checkpoint, is the run's own name: a file there that is
+    no checkpoint (a truncated one) is started afresh and replaced, as before."""
     from . import neural
 
     if path.endswith(("/", os.sep)) or os.path.isdir(path):
@@ -343,7 +345,7 @@ def _checkpoint_file(path: str, a) -> str:
     if same:
         raise InputError(f"--checkpoint {path} is {same[0]}: training writes and then deletes its checkpoint; "
                          "name another file")
-    if os.path.exists(path) and not neural.is_fit_checkpoint(path):
+    if explicit and os.path.exists(path) and not neural.is_fit_checkpoint(path):
         raise InputError(f"--checkpoint {path} exists and is not a training checkpoint: training would overwrite "
                          "and then delete it; name another file")
     return path
@@ -360,7 +362,7 @@ def cmd_train(a) -> int:
     if a.camera is not None:
         a.camera = limits.finite3("--camera", a.camera, "coordinates")
     _output_file(a.out, ".safetensors")
-    a.checkpoint = _checkpoint_file(a.checkpoint or a.out + ".checkpoint", a)
+    a.checkpoint = _checkpoint_file(a.checkpoint or a.out + ".checkpoint", a, explicit=a.checkpoint is not None)
     bake = BakeResult.load(a.bake)
     config = neural.FitConfig(epochs=a.epochs, seed=a.seed, glossy_core=a.glossy_core, base=not a.no_base)
     if a.config:  # the whole fit configuration, as nbf.train passes it

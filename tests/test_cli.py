@@ -187,6 +187,11 @@ def test_train_refuses_a_checkpoint_that_is_another_file_before_any_work(tmp_pat
     assert checkpoint.exists(), r.stderr
     r = run("train", str(bake), "--epochs", "2", "--out", str(model), "--checkpoint", str(checkpoint))
     assert r.returncode == 0 and model.exists() and not checkpoint.exists(), r.stderr
+    # the default, MODEL.checkpoint, is the run's own name: a broken file there is started afresh
+    model.unlink()
+    (tmp_path / "m.safetensors.checkpoint").write_text("truncated")
+    r = run("train", str(bake), "--epochs", "1", "--out", str(model))
+    assert r.returncode == 0 and model.exists() and not (tmp_path / "m.safetensors.checkpoint").exists(), r.stderr
 
 
 def test_shade_writes_its_exr_and_png_together_or_neither(tmp_path, monkeypatch):
