@@ -175,8 +175,8 @@ def write_outputs(folder: str, stem: str, bake: BakeResult, radiance: np.ndarray
     exr, png = output_paths(folder, stem)
     tex = to_texture(bake, radiance)[::-1]  # files store row 0 at the top
     with io.atomic_path(exr) as exr_tmp, io.atomic_path(png) as png_tmp:
-        io.write_exr(exr_tmp, tex)
-        io.write_png(png_tmp, io.tonemap_srgb8(tex[..., :3]))
+        io.write_exr(exr_tmp, tex, atomic=False)  # the temporary files are these: errors name the files
+        io.write_png(png_tmp, io.tonemap_srgb8(tex[..., :3]), atomic=False)
 
 
 def _check_shade_options(a) -> None:

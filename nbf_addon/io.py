@@ -75,15 +75,17 @@ def atomic_write_json(path: str, data) -> None:
             f.write("\n")
 
 
-def write_exr(path: str, rgba: np.ndarray, header: dict | None = None, half: bool = False) -> None:
-    """(H, W, C) float image, row 0 at the top, to OpenEXR, atomically."""
+def write_exr(path: str, rgba: np.ndarray, header: dict | None = None, half: bool = False,
+              atomic: bool = True) -> None:
+    """(H, W, C) float image, row 0 at the top, to OpenEXR, atomically (atomic=False: straight to
+    `path`, for a caller that writes to a temporary file of its own)."""
     import OpenEXR
 
     px = np.ascontiguousarray(rgba, dtype=np.float16 if half else np.float32)
     name = "RGBA" if px.shape[2] == 4 else "RGB"
     hdr = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
     hdr.update(header or {})
-    with atomic_path(path) as tmp:
+    with (atomic_path(path) if atomic else contextlib.nullcontext(path)) as tmp:
         with OpenEXR.File(hdr, {name: px}) as f:
             f.write(tmp)
 
@@ -99,8 +101,9 @@ def tonemap_srgb8(rgb: np.ndarray, exposure: float | None = None) -> np.ndarray:
     return (srgb * 255.0 + 0.5).astype(np.uint8)
 
 
-def write_png(path: str, rgb8: np.ndarray) -> None:
-    """(H, W, 3) uint8, row 0 at the top, as PNG with zlib only (no imaging library needed)."""
+def write_png(path: str, rgb8: np.ndarray, atomic: bool = True) -> None:
+    """(H, W, 3) uint8, row 0 at the top, as PNG with zlib only (no imaging library needed);
+    atomically, or with atomic=False straight to `path`."""
     import struct
     import zlib
 
@@ -112,7 +115,7 @@ def write_png(path: str, rgb8: np.ndarray) -> None:
 
     png = (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0))
            + chunk(b"IDAT", zlib.compress(raw, 6)) + chunk(b"IEND", b""))
-    with atomic_path(path) as tmp:
+    with (atomic_path(path) if atomic else contextlib.nullcontext(path)) as tmp:
         with open(tmp, "wb") as f:
             f.write(png)
 

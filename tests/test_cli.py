@@ -211,13 +211,20 @@ def test_shade_writes_its_exr_and_png_together_or_neither(tmp_path, monkeypatch)
     from nbf_addon.bake import BakeResult
     from nbf_addon.errors import InputError
 
-    def full_disk(path, rgb8):
-        raise OSError(28, "No space left on device")
+    import builtins
 
-    monkeypatch.setattr(io, "write_png", full_disk)
+    real_open = builtins.open
+
+    def full_disk(file, mode="r", *args, **kwargs):  # the PNG's temporary file cannot be written
+        if str(file).endswith(".png") and "w" in mode:
+            raise OSError(28, "No space left on device")
+        return real_open(file, mode, *args, **kwargs)
+
     loaded = BakeResult.load(bake)
-    with pytest.raises(InputError, match="No space left"):
+    monkeypatch.setattr(builtins, "open", full_disk)
+    with pytest.raises(InputError, match="cannot write Plane_shaded.png: No space left"):
         cli.write_outputs(str(tmp_path), "Plane_shaded", loaded, np.ones((loaded.n_texels, 3), np.float32))
+    monkeypatch.undo()
     assert {p.name: p.read_bytes() for p in tmp_path.glob("Plane_shaded.*")} == before
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".tmp-")]
 
