@@ -712,18 +712,18 @@ def test_modal_train_dropped_by_blender_stops_its_worker(blender):
     _assert_released(bpy, ctx)
 
 
-def test_a_file_saved_to_a_new_folder_during_training_keeps_the_model_beside_it(blender, tmp_path):
+def test_a_file_saved_to_a_new_folder_during_training_keeps_the_model_beside_it(blender, tmp_path, monkeypatch):
     """The worker writes into the cache folder of the time the run began: a first save (or Save
     As) meanwhile moves the cache beside the new .blend, and the model follows it there, so the next
     run finds it and trains nothing."""
     bpy = blender
     recv, _ = _neural_setup(bpy)
-    # relative, as the default: an unsaved file's cache is then a temporary folder (one of this test's own)
-    bpy.context.scene.nbf.cache_dir = f"//{tmp_path.name}/"
-    import shutil
-    import conftest
+    # relative, as the default: an unsaved file's cache is then in the system's temporary folder,
+    # here one of this test's own
+    import tempfile
 
-    shutil.rmtree(conftest.extension_module().operators.common.cache_dir(bpy.context.scene), ignore_errors=True)
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path / "tmp"))
+    bpy.context.scene.nbf.cache_dir = f"//{tmp_path.name}/"
     assert not bpy.data.filepath and bpy.ops.nbf.bake_transport() == {'FINISHED'}
     ctx = _UIContext(bpy)
     op = _modal_instance(bpy.types.NBF_OT_train)
