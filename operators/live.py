@@ -5,7 +5,9 @@
 - A frame_change_post handler for keyframes and drivers, which the animation system writes without
   calling update callbacks: F12, `blender -b -a` and Viewport Render Animation render each frame
   under its own rotation, with the exact light (`rendering`).
-- A depsgraph_update_post handler notices camera moves. Once nothing has changed for SETTLE_S, a
+- render_init / render_complete / render_cancel handlers mark a render a script starts (no render
+  job), so that its frames take the exact light too.
+- A depsgraph_update_post handler notices camera moves, and edits of the environment image. Once nothing has changed for SETTLE_S, a
   timer re-shades exactly: the glossy highlights toward the moved camera, and the exact light in
   place of the interactive approximation, so a still F12 render and a saved file hold the exact
   result (viewport sessions only: in background mode timers never fire and every update is exact).
@@ -234,7 +236,7 @@ def reshade(scene, exact: bool, stale_glossy: bool = False) -> bool:
     if last in ((key, exact), (key, True)) and not _written_by_another(scene, objects):
         STATS["skipped"] += 1
         return False
-    lights = {}  # direction_res -> the interactive light: objects that share one rotate it once
+    lights = {}  # direction_res -> the light: objects that share one read (and rotate) it once
     skipped = []  # an object this method cannot shade (no model, a lost bake) keeps its texture
     shaded = 0
     deferred = False  # an object whose interactive light a worker is building: the settle shades it
@@ -250,8 +252,10 @@ def reshade(scene, exact: bool, stale_glossy: bool = False) -> bool:
             skipped.append(f"'{obj.name}': its bake file belongs to another bake: Bake Transport again")
             continue
         # the light is the scene's: an error there (an unreadable environment) stops the pass
-        if exact:
-            light = shade_op.light_map(scene, shader.n)[0]
+        if exact:  # read once a pass for each direction resolution, as the interactive light is
+            if shader.n not in lights:
+                lights[shader.n] = shade_op.light_map(scene, shader.n)[0]
+            light = lights[shader.n]
         else:
             if shader.n not in lights:
                 lights[shader.n] = _fast_light(scene, shader.n, defer=stale_glossy)
@@ -478,11 +482,25 @@ def on_undo(*_args):
 VIEWPORT_RENDER = ("RENDER_OT_opengl", "render.opengl")  # the operator's idname, in either spelling
 
 
+_RENDERING = [False]  # between render_init and render_complete / render_cancel
+
+
+@persistent
+def on_render_init(*_args):
+    _RENDERING[0] = True
+
+
+@persistent
+def on_render_end(*_args):
+    _RENDERING[0] = False
+
+
 def rendering(wm=None) -> bool:
     """A render runs, whose frames must hold the exact light: F12 or Render Animation (a render
-    job), or View > Viewport Render Animation or Keyframes, the modal operator render.opengl, which
+    job), a render a script starts with bpy.ops.render.render() (no job: its render handlers say
+    so), or View > Viewport Render Animation or Keyframes, the modal operator render.opengl, which
     runs no job and calls no render handler (it is found among the windows' modal operators)."""
-    if bpy.app.is_job_running("RENDER"):
+    if _RENDERING[0] or bpy.app.is_job_running("RENDER"):
         return True
     wm = bpy.context.window_manager if wm is None else wm
     return any(op.bl_idname in VIEWPORT_RENDER for window in getattr(wm, "windows", ())
@@ -506,6 +524,26 @@ def on_follow_camera(settings, _context) -> None:
         _settle_later(scene)
 
 
+_IMAGE_SEEN: dict = {}  # scene name -> image_state of its environment last seen by the depsgraph handler
+
+
+def _environment_edited(scene, depsgraph) -> None:
+    """An image changed: where it is the scene's environment (reloaded, its colour space changed, a
+    paint stroke), the light is read again once the edits stop, as a Cycles world would show it.
+    A stroke on an image already dirty keeps its image_state, so the last key is forgotten where
+    the depsgraph names the image itself."""
+    image = scene.nbf.env_image
+    if image is None:
+        return
+    state = image_state(image)
+    named = any(getattr(u.id, "original", u.id) == image for u in depsgraph.updates)
+    if named or _IMAGE_SEEN.get(scene.name, state) != state:
+        if named:
+            _LAST_KEY.pop(scene.as_pointer(), None)
+        _settle_later(scene)
+    _IMAGE_SEEN[scene.name] = state
+
+
 @persistent
 def on_depsgraph_update(scene, depsgraph=None):
     """A camera move (the object, a parent, a constraint, lock-camera-to-view navigation) waits for
@@ -513,6 +551,8 @@ def on_depsgraph_update(scene, depsgraph=None):
     read. Renders and frame changes have their own paths, so this only serves the viewport."""
     from .shade import camera_position
 
+    if depsgraph is not None and interactive() and depsgraph.id_type_updated('IMAGE'):
+        _environment_edited(scene, depsgraph)
     if not scene.nbf.follow_camera:
         return
     cam = camera_position(scene)
@@ -545,7 +585,8 @@ def clear_caches(models: bool = False) -> None:
     arrays do not stay in memory in a module Blender keeps imported."""
     from . import shade
 
-    for cache in (_LAST_KEY, _WRITER, _FAST, _FAST_BUILDS, _FAST_WANTED, _FAST_FAILED, _CODES, _CAMERA_SEEN, _PENDING, _BUILDS, _SAID, shade._BAKES, shade._SHADERS,
+    for cache in (_LAST_KEY, _WRITER, _FAST, _FAST_BUILDS, _FAST_WANTED, _FAST_FAILED, _CODES, _CAMERA_SEEN,
+                  _IMAGE_SEEN, _PENDING, _BUILDS, _SAID, shade._BAKES, shade._SHADERS,
                   shade._GLOSSY, shade._LIGHTS) + ((shade._NEURAL,) if models else ()):
         cache.clear()
 
@@ -553,6 +594,7 @@ def clear_caches(models: bool = False) -> None:
 @persistent
 def on_load(*_args):
     _GENERATION[0] += 1
+    _RENDERING[0] = False  # no render outlives a load
     clear_caches()
     # no job outlives a load (Blender cancels modal operators first), but a file saved while one
     # ran keeps its Busy text and progress, which would refuse every NBF job in the loaded file
@@ -563,6 +605,8 @@ def on_load(*_args):
 
 
 HANDLERS = ((bpy.app.handlers.frame_change_post, on_frame_change), (bpy.app.handlers.save_pre, on_save),
+            (bpy.app.handlers.render_init, on_render_init), (bpy.app.handlers.render_complete, on_render_end),
+            (bpy.app.handlers.render_cancel, on_render_end),
             (bpy.app.handlers.load_post, on_load), (bpy.app.handlers.depsgraph_update_post, on_depsgraph_update),
             (bpy.app.handlers.save_post, on_save_post), (bpy.app.handlers.undo_post, on_undo),
             (bpy.app.handlers.redo_post, on_undo))

@@ -308,16 +308,18 @@ def test_handlers_are_registered_once_and_removed(live_scene):
     def ours():
         return [h for hs in (bpy.app.handlers.frame_change_post, bpy.app.handlers.save_pre,
                              bpy.app.handlers.load_post, bpy.app.handlers.depsgraph_update_post,
-                             bpy.app.handlers.save_post, bpy.app.handlers.undo_post, bpy.app.handlers.redo_post)
+                             bpy.app.handlers.save_post, bpy.app.handlers.undo_post, bpy.app.handlers.redo_post,
+                             bpy.app.handlers.render_init, bpy.app.handlers.render_complete,
+                             bpy.app.handlers.render_cancel)
                 for h in hs if h.__module__.endswith("operators.live")]
 
     for _ in range(3):
         ext.register()
-    assert len(ours()) == 7
+    assert len(ours()) == 10
     ext.unregister()
     assert ours() == []
     ext.register()
-    assert len(ours()) == 7
+    assert len(ours()) == 10
 
 
 def test_a_renamed_object_keeps_being_shaded_live_and_its_texture_follows_the_name(live_scene):
@@ -554,6 +556,68 @@ def test_a_viewport_render_animation_frame_is_shaded_exactly(live_scene, viewpor
     assert scene.name not in live._PENDING  # nothing left to settle: the frame is exact already
     bpy.ops.nbf.shade()
     assert np.allclose(pixels(bpy, "NBF_Plane"), frame, rtol=1e-6, atol=1e-7)
+
+
+def test_a_render_a_script_starts_in_the_ui_is_shaded_exactly(live_scene, viewport):
+    """bpy.ops.render.render() from a script runs no render job; its render handlers say it runs."""
+    bpy, live = live_scene
+    scene = bpy.context.scene
+    live.on_render_init(scene)
+    try:
+        assert live.rendering()
+        live._PENDING.clear()
+        scene.nbf["rotation"] = (0.3, 0.2, 2.2)  # the frame's animated value
+        live.on_frame_change(scene)
+        frame = pixels(bpy, "NBF_Plane").copy()
+        assert scene.name not in live._PENDING
+    finally:
+        live.on_render_end(scene)
+    assert not live.rendering()
+    bpy.ops.nbf.shade()
+    assert np.allclose(pixels(bpy, "NBF_Plane"), frame, rtol=1e-6, atol=1e-7)
+
+
+def test_an_edited_environment_image_is_read_again_once_edits_stop(live_scene, viewport):
+    from types import SimpleNamespace as NS
+
+    bpy, live = live_scene
+    scene = bpy.context.scene
+    image = scene.nbf.env_image
+    live._PENDING.clear()
+    images_changed = NS(id_type_updated=lambda kind: kind == 'IMAGE', updates=[])
+    live.on_depsgraph_update(scene, images_changed)  # another image: nothing to do
+    assert scene.name not in live._PENDING
+    image.colorspace_settings.name = 'Non-Color'  # the environment itself changed
+    live.on_depsgraph_update(scene, images_changed)
+    assert scene.name in live._PENDING
+    live._PENDING.clear()
+    live._LAST_KEY[scene.as_pointer()] = "shaded"
+    # a paint stroke on an image already dirty keeps its state: the depsgraph names the image
+    live.on_depsgraph_update(scene, NS(id_type_updated=lambda kind: kind == 'IMAGE', updates=[NS(id=image)]))
+    assert scene.name in live._PENDING and scene.as_pointer() not in live._LAST_KEY
+
+
+def test_one_shade_reads_the_environment_once_for_objects_that_share_a_resolution(blender, monkeypatch):
+    import blender_scene
+    import conftest
+    from nbf_addon import scenes
+
+    bpy = blender
+    setup_scene(bpy)
+    second = blender_scene.mesh_object(scenes.default_scene()[0][0])
+    second.location.z = -2.0
+    second.select_set(True)
+    assert bpy.ops.nbf.bake_transport() == {'FINISHED'}
+    ext = conftest.extension_module().operators
+    reads = []
+    real = ext.extract.environment_equirect
+    monkeypatch.setattr(ext.extract, "environment_equirect", lambda image: reads.append(1) or real(image))
+    assert bpy.ops.nbf.shade() == {'FINISHED'}
+    assert len(reads) == 1  # two objects, one read of the pixels
+    reads.clear()
+    ext.live._LAST_KEY.clear()
+    ext.live.reshade(bpy.context.scene, exact=True)  # the exact live pass: once too
+    assert len(reads) == 1
 
 
 def test_a_worker_s_light_is_dropped_after_a_file_load_or_another_pick(live_scene, viewport):
