@@ -8,9 +8,9 @@
 - render_init / render_complete / render_cancel handlers mark a render a script starts (no render
   job), so that its frames take the exact light too.
 - A depsgraph_update_post handler notices camera moves, and edits of the environment image. Once
-  nothing has changed for SETTLE_S, a timer re-shades exactly: the glossy highlights toward the moved camera, and the exact light in
-  place of the interactive approximation, so a still F12 render and a saved file hold the exact
-  result (viewport sessions only: in background mode timers never fire and every update is exact).
+  nothing has changed for SETTLE_S, a timer re-shades exactly: the glossy highlights toward the
+  moved camera, and the exact light in place of the interactive approximation, so a still F12
+  render and a saved file hold the exact result (viewport sessions only: in background mode timers never fire and every update is exact).
   What takes long there (the exact light resample, glossy shaders toward a moved camera) is built
   by a worker thread first, so the viewport stays responsive; until then the last glossy shader
   stands in.
