@@ -10,8 +10,8 @@
 - A depsgraph_update_post handler notices camera moves, and edits of the environment image. Once
   nothing has changed for SETTLE_S, a timer re-shades exactly: the glossy highlights toward the
   moved camera, and the exact light in place of the interactive approximation, so a still F12
-  render and a saved file hold the exact result (viewport sessions only: in background mode timers never fire and every update is exact).
-  What takes long there (the exact light resample, glossy shaders toward a moved camera) is built
+  render and a saved file hold the exact result (viewport sessions only: in background mode
+  timers never fire and every update is exact). What takes long there (the exact light resample, glossy shaders toward a moved camera) is built
   by a worker thread first, so the viewport stays responsive; until then the last glossy shader
   stands in.
 - A key of everything that decides the light (environment, rotation, method, budget, NEURAL's sun
