@@ -101,6 +101,9 @@ def _texel_terms_plan(obj, kind, bake, camera=None):
     for k in list(_NEURAL):  # a snapshot: a worker thread may add entries meanwhile
         if k[0] not in bpy.data.objects:
             _NEURAL.pop(k, None)  # objects deleted or renamed since
+    from . import live
+
+    generation = live._GENERATION[0]  # a file load, or the extension disabled, since: not kept
 
     def build(source):
         cached = _NEURAL.get((name, kind))
@@ -115,7 +118,9 @@ def _texel_terms_plan(obj, kind, bake, camera=None):
                 latents = neural.read_latents(latent_path, GlossyTexels(bake) if kind == "glossy" else bake, model)
             terms = neural.NeuralShader(source, model, latents)
             terms.source = None  # the terms only: each shade gets this bake's source (its albedo)
-            cached = _NEURAL[(name, kind)] = (key, terms)
+            cached = (key, terms)
+            if generation == live._GENERATION[0]:  # a worker finishing after a load keeps nothing
+                _NEURAL[(name, kind)] = cached
         shader = copy.copy(cached[1])
         shader.source = source  # this bake's albedo (or tint)
         return shader

@@ -407,6 +407,24 @@ def test_bake_neural_basis_glossy_trains_a_tpi_model_toward_the_camera(blender):
     assert rel(shaded('NEURAL'), moved_ref) < 0.05
 
 
+def test_neural_terms_a_worker_builds_after_a_file_load_are_not_kept(blender):
+    """A worker thread building a shader's cached terms when a file loads (or the extension is
+    disabled) must not put them back in the cache that the load emptied."""
+    import conftest
+
+    bpy = blender
+    recv, _ = _neural_setup(bpy)
+    assert bpy.ops.nbf.bake_neural_basis() == {'FINISHED'}
+    ops = conftest.extension_module().operators
+    bake = ops.shade.bake_of(recv[0])[1]
+    ops.shade._NEURAL.clear()
+    build = ops.shade._texel_terms_plan(recv[0], "diffuse", bake)  # read on the UI thread
+    ops.live._GENERATION[0] += 1  # a file loaded while the worker ran
+    assert build(bake) is not None and ops.shade._NEURAL == {}
+    assert ops.shade._texel_terms_plan(recv[0], "diffuse", bake)(bake) is not None
+    assert list(ops.shade._NEURAL) == [(recv[0].name, "diffuse")]
+
+
 def test_a_camera_moved_after_training_still_encodes_and_shades(blender):
     """Bake Neural Basis trains for minutes while the user works on: a camera moved meanwhile (or
     before Encode) keeps the glossy model valid. Its latents are encoded toward the view it was
