@@ -119,34 +119,9 @@ def prepare_jobs(context, force: bool = False) -> tuple[list, list[str], list, l
         job = core_bake.BakeJob(samples, occluders, albedo, n, object_name=obj.name, content_hash=key,
                                 glossy_tint=tint, roughness=roughness, visibility_hash=arrays["visibility_hash"])
         job.uv_name = arrays["uv_name"]
-        job.session_uid = obj.session_uid  # which object it is, should the reference die (_still_there)
+        job.session_uid = obj.session_uid  # which object it is, should the reference die (common.still_there)
         jobs.append((obj, job))
     return jobs, notes, skipped, rematerialed
-
-
-def _still_there(obj, name: str, uid: int | None):
-    """The object a job was planned for, or None where it is gone: a reference held across a long
-    modal run dies when the object is deleted, or when an undo step (Edit > Undo, which a running
-    job lets through) reloads the data. Then the object of that name, if it is the same object
-    (its session_uid, which an undo keeps): one added since under a deleted object's free name is
-    another object, and must not take its bake."""
-    try:
-        obj.name  # noqa: B018 - raises ReferenceError for a removed object
-        return obj
-    except ReferenceError:
-        found = bpy.data.objects.get(name)
-        return found if found is not None and uid is not None and found.session_uid == uid else None
-
-
-def _names(objects) -> list[str]:
-    """The names of the objects still there (others were deleted during the run)."""
-    names = []
-    for obj in objects:
-        try:
-            names.append(obj.name)
-        except ReferenceError:
-            pass
-    return names
 
 
 def finish_jobs(context, jobs, skipped=(), rematerialed=()) -> str:
@@ -158,7 +133,7 @@ def finish_jobs(context, jobs, skipped=(), rematerialed=()) -> str:
     backend = threads = None
     saved, gone = [], []
     for planned, job in jobs:
-        obj = _still_there(planned, job.object_name, getattr(job, "session_uid", None))
+        obj = common.still_there(planned, job.object_name, getattr(job, "session_uid", None))
         if obj is None:
             gone.append(job.object_name)
             continue
@@ -188,7 +163,7 @@ def finish_jobs(context, jobs, skipped=(), rematerialed=()) -> str:
         if backend == "bvhtree":
             parts.append("traced with Blender's BVHTree on one thread: install embreex in the NBF preferences "
                          "for bakes about 40x faster a core, on every core (docs/benchmarks.md)")
-    rematerialed, skipped = _names(rematerialed), _names(skipped)
+    rematerialed, skipped = common.names_of(rematerialed), common.names_of(skipped)
     if rematerialed:
         parts.append(f"{len(rematerialed)} object(s) with new materials only, their visibility kept (no rays): "
                      f"{', '.join(rematerialed[:4])}")

@@ -54,6 +54,31 @@ def _keep_notes(context, notes):
         scene.nbf.last_notes = "; ".join(notes)
 
 
+def still_there(obj, name: str, uid: int | None):
+    """The object a job was planned for, or None where it is gone: a reference held across a long
+    modal run dies when the object is deleted, or when an undo step (Edit > Undo, which a running
+    job lets through) reloads the data. Then the object of that name, if it is the same object
+    (its session_uid, which an undo keeps): one added since under a deleted object's free name is
+    another object, and must not take its bake."""
+    try:
+        obj.name  # noqa: B018 - raises ReferenceError for a removed object
+        return obj
+    except ReferenceError:
+        found = bpy.data.objects.get(name)
+        return found if found is not None and uid is not None and found.session_uid == uid else None
+
+
+def names_of(objects) -> list[str]:
+    """The names of the objects still there (others were deleted during the run)."""
+    names = []
+    for obj in objects:
+        try:
+            names.append(obj.name)
+        except ReferenceError:
+            pass
+    return names
+
+
 def undo_step(message: str) -> None:
     """An undo step for what a modal run kept although it ended cancelled or failed: Blender pushes
     none for a run that returns CANCELLED, yet its finished bakes, trained models and notes are

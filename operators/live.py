@@ -11,9 +11,9 @@
   nothing has changed for SETTLE_S, a timer re-shades exactly: the glossy highlights toward the
   moved camera, and the exact light in place of the interactive approximation, so a still F12
   render and a saved file hold the exact result (viewport sessions only: in background mode
-  timers never fire and every update is exact). What takes long there (the exact light resample, glossy shaders toward a moved camera) is built
-  by a worker thread first, so the viewport stays responsive; until then the last glossy shader
-  stands in.
+  timers never fire and every update is exact). What takes long there (the exact light resample,
+  glossy shaders toward a moved camera) is built by a worker thread first, so the viewport stays
+  responsive; until then the last glossy shader stands in.
 - A key of everything that decides the light (environment, rotation, method, budget, NEURAL's sun
   core, and the camera when an object is glossy) is kept per scene: when nothing changed, nothing
   is recomputed.
@@ -252,17 +252,13 @@ def reshade(scene, exact: bool, stale_glossy: bool = False) -> bool:
             skipped.append(f"'{obj.name}': its bake file belongs to another bake: Bake Transport again")
             continue
         # the light is the scene's: an error there (an unreadable environment) stops the pass
-        if exact:  # read once a pass for each direction resolution, as the interactive light is
-            if shader.n not in lights:
-                lights[shader.n] = shade_op.light_map(scene, shader.n)[0]
-            light = lights[shader.n]
-        else:
-            if shader.n not in lights:
-                lights[shader.n] = _fast_light(scene, shader.n, defer=stale_glossy)
-            light = lights[shader.n]
-            if light is None:
-                deferred = True
-                continue
+        if shader.n not in lights:  # read (and rotated) once a pass for each direction resolution
+            lights[shader.n] = (shade_op.light_map(scene, shader.n)[0] if exact else
+                                _fast_light(scene, shader.n, defer=stale_glossy))
+        light = lights[shader.n]
+        if light is None:  # only the interactive light is deferred
+            deferred = True
+            continue
         try:
             radiance = shade_op.object_radiance(obj, scene, shader, light, stale_glossy=stale_glossy and not exact)
         except InputError as e:

@@ -557,21 +557,19 @@ class NBF_OT_bake_neural_basis(_Modal, bpy.types.Operator):
         return [bpy.data.objects[n] for n in self._names]
 
     def _save_bakes(self, context, jobs):
-        from .bake_transport import _still_there, finish_jobs
+        from .bake_transport import finish_jobs
 
         self._bake_message = finish_jobs(context, jobs, self._bake_skipped, self._rematerialed)
-        self._baked = [obj.name for obj in (_still_there(o, j.object_name, j.session_uid) for o, j in jobs)
+        self._baked = [obj.name for obj in (common.still_there(o, j.object_name, j.session_uid) for o, j in jobs)
                        if obj is not None]
 
     def _follow_objects(self) -> None:
         """After the bake: an object deleted meanwhile is left out of the training, with a note (its
         bake was not saved), and one renamed is followed. Later, a deleted object stops the run
         (`_objects`)."""
-        from .bake_transport import _still_there
-
         names, gone = [], []
         for obj, name, uid in self._planned:
-            obj = _still_there(obj, name, uid)
+            obj = common.still_there(obj, name, uid)
             (gone.append(name) if obj is None else names.append(obj.name))
         if not names:
             raise InputError(f"{', '.join(gone)} was deleted during the bake: nothing left to train")
@@ -588,7 +586,6 @@ class NBF_OT_bake_neural_basis(_Modal, bpy.types.Operator):
         self._train_index, self._worker = 0, None
 
     def _finish(self, context) -> str:
-        from .bake_transport import _names
         from .shade import shade_objects
 
         objects = self._objects()
@@ -621,8 +618,8 @@ class NBF_OT_bake_neural_basis(_Modal, bpy.types.Operator):
             "sun_core": int(scene.nbf.sun_core), "sun_visibility": scene.nbf.sun_visibility,
             "light_rotation": scene.nbf.light_rotation,
             "steps": {
-                "bake": {"baked": self._baked, "unchanged": _names(self._bake_skipped),
-                         "new_materials_only": _names(self._rematerialed)},
+                "bake": {"baked": self._baked, "unchanged": common.names_of(self._bake_skipped),
+                         "new_materials_only": common.names_of(self._rematerialed)},
                 "train": {"trained": self._trained, "skipped": self._train_skipped},
                 "encode": {"encoded": encoded, "skipped": encode_skipped},
                 "shade": shade_message,
