@@ -61,6 +61,28 @@ def sh_order_for(floats: int) -> int:
     return max(0, int(math.isqrt(max(1, floats))) - 1)
 
 
+def kept(method: str, n: int, floats: int) -> int:
+    """What a compressed method keeps of a budget of `floats` a texel at n^2 directions: SH's
+    order, PCA's basis size (before the cap at the texel count), the coefficients Haar keeps a
+    texel (of V and of the BRDF slice each, as a triple product) or SG's lobes. Budgets with the
+    same value build the same shader, so a cached one serves them all (operators/shade.py)."""
+    if method == "SH":
+        # no higher than the directions resolve: an order past direction_res - 2 fits the texels'
+        # quadrature, not the sphere (on the training HDRIs the error grows from there: 3.7% at
+        # order 6 against 3.8% at 7 at 8^2 directions, 1.3% at 14 against 1.6% at 15 at 16^2; the
+        # default budget's order 12 at 8^2 directions gave 87%)
+        return min(sh_order_for(floats), max(0, n - 2))
+    if method == "PCA":
+        return min(floats, n * n)
+    if method == "HAAR":
+        return max(1, min(n * n, floats // 2))
+    if method == "HAAR_TPI":
+        return max(1, min(n * n, floats // 4))
+    if method == "SG":
+        return max(1, floats // 4)
+    raise InputError(f"unknown method {method!r}: one of {', '.join(METHODS)}")
+
+
 # ---------------------------------------------------------------- Haar wavelets on the octahedral map
 def haar2d(maps: np.ndarray) -> np.ndarray:
     """Orthonormal 2D Haar transform (pyramid, non-standard decomposition) of (B, N, N) maps, N a
@@ -144,11 +166,7 @@ class SHShader(BasisShader):
 
     def __init__(self, bake, floats):
         super().__init__(bake, floats)
-        # no higher than the directions resolve: an order past direction_res - 2 fits the texels'
-        # quadrature, not the sphere (on the training HDRIs the error grows from there: 3.7% at
-        # order 6 against 3.8% at 7 at 8^2 directions, 1.3% at 14 against 1.6% at 15 at 16^2; the
-        # default budget's order 12 at 8^2 directions gave 87%)
-        self.order = min(sh_order_for(floats), max(0, self.n - 2))
+        self.order = kept(self.method, self.n, floats)
         self.floats_used = (self.order + 1) ** 2
         self.basis = real_sh(self.order, sphere.texel_directions(self.n)).astype(np.float32)  # (N^2, K)
         self.basis_t = np.ascontiguousarray(self.basis.T)
@@ -167,7 +185,7 @@ class PCAShader(BasisShader):
 
     def __init__(self, bake, floats):
         super().__init__(bake, floats)
-        k = min(floats, self.n * self.n, bake.n_texels)
+        k = min(kept(self.method, self.n, floats), bake.n_texels)
         # the eigenvectors are kept on the bake, so other budgets of the same bake reuse them
         v = getattr(bake, "_pca_eigenvectors", None)
         if v is None or v.shape[1] < k:
@@ -220,7 +238,7 @@ class HaarShader(BasisShader):
             raise InputError(f"Haar wavelets need a power-of-two direction_res (16, 32, 64, 128), the bake has "
                              f"{self.n}: bake again or pick another method")
         n2 = self.n * self.n
-        self.k = max(1, min(n2, floats // 2))
+        self.k = kept(self.method, self.n, floats)
         self.floats_used = 2 * self.k
         index = np.empty((bake.n_texels, self.k), np.int32)
         value = np.empty((bake.n_texels, self.k), np.float32)
@@ -250,7 +268,7 @@ class SGShader(BasisShader):
 
     def __init__(self, bake, floats):
         super().__init__(bake, floats)
-        self.k = max(1, floats // 4)
+        self.k = kept(self.method, self.n, floats)
         self.floats_used = 4 * self.k
         atoms = self._dictionary(self.n)  # (A, N^2), unit norm
         state = getattr(bake, "_sg_pursuit", None)
@@ -323,7 +341,7 @@ class HaarTPIShader(BasisShader):
                              f"{self.n}: bake again or pick another method")
         n, n2 = self.n, self.n * self.n
         chunk = chunk or max(1, (1 << 21) // n2)  # float64 maps of 16 MB a chunk: 512 texels at 64^2
-        self.k = max(1, min(n2, floats // 4))
+        self.k = kept(self.method, self.n, floats)
         self.floats_used = 4 * self.k
         parts, width = [], 1
         for a, b in self._chunks(chunk):

@@ -12,8 +12,9 @@
   moved camera, and the exact light in place of the interactive approximation, so a still F12
   render and a saved file hold the exact result (viewport sessions only: in background mode
   timers never fire and every update is exact). What takes long there (the exact light resample,
-  glossy shaders toward a moved camera) is built by a worker thread first, so the viewport stays
-  responsive; until then the last glossy shader stands in.
+  glossy shaders toward a moved camera, a compressed method's shader at a dragged Budget: seconds
+  for a Haar triple product or SG at 128^2 texels) is built by a worker thread first, so the
+  viewport stays responsive; until then the last glossy shader, or the last budget's, stands in.
 - A key of everything that decides the light (environment, rotation, method, budget, NEURAL's sun
   core, and the camera when an object is glossy) is kept per scene: when nothing changed, nothing
   is recomputed.
@@ -221,8 +222,9 @@ def wait_fast_build(kind: str, image_key, n: int) -> None:
 def reshade(scene, exact: bool, stale_glossy: bool = False) -> bool:
     """Re-shade the scene's shaded objects if the light changed; True when it did work.
     stale_glossy (a setting dragged in the viewport): a glossy shader built toward the previous
-    camera stands in for one toward the current camera, which the settled pass builds off the UI
-    thread. Frame changes never pass it, so an animated camera's highlights follow every frame."""
+    camera, and a compressed method's shader built at the previous budget, stand in for the
+    current ones, which the settled pass builds off the UI thread. Frame changes never pass it,
+    so an animated camera's highlights follow every frame."""
     from . import shade as shade_op
 
     objects = shaded_objects(scene)
@@ -243,7 +245,7 @@ def reshade(scene, exact: bool, stale_glossy: bool = False) -> bool:
     for obj in objects:
         try:
             shader = shade_op.shader_for(obj, scene.nbf.method, int(scene.nbf.budget), int(scene.nbf.sun_core),
-                                         scene.nbf.sun_visibility)
+                                         scene.nbf.sun_visibility, stale_ok=stale_glossy and not exact)
         except InputError as e:
             skipped.append(str(e))
             continue
@@ -399,7 +401,16 @@ def _build_in_background(scene) -> bool:
             seen = shade_op._LIGHTS.get(n)
             if seen is None or seen[0] != key:
                 builds.append(functools.partial(_store, shade_op._LIGHTS, n, seen, _GENERATION[0], make))
+        slots = set()  # a bake shared by two objects is built once
         for obj, bake in bakes:
+            # a compressed method's shader at a budget a drag stood another budget's in for
+            if scene.nbf.method != "NEURAL" and bake.has_diffuse:
+                slot, key, build = shade_op.basis_plan(obj, scene.nbf.method, int(scene.nbf.budget))
+                seen = shade_op._SHADERS.get(slot)
+                if slot not in slots and (seen is None or seen[0] != key):
+                    slots.add(slot)
+                    make = functools.partial(_keyed, key, build)
+                    builds.append(functools.partial(_store, shade_op._SHADERS, slot, seen, _GENERATION[0], make))
             rebuilt = False
             if bake.has_glossy:
                 key, build = shade_op.glossy_plan(obj, scene, bake)

@@ -137,29 +137,46 @@ def _neural_shader(obj, bake):
 
 
 def shader_for(obj, method: str = "REFERENCE", budget: int = 192, sun_core: int | None = None,
-               sun_visibility: str = "BITS"):
+               sun_visibility: str = "BITS", stale_ok: bool = False):
     """The shader of obj's bake for a method, cached until the bake file, the model or latent files
     (NEURAL) or the settings change. sun_core and sun_visibility: NEURAL's (scene.nbf.sun_core,
     None: the default; scene.nbf.sun_visibility), set on the cached shader, whose terms do not
-    depend on them."""
-    path, bake = bake_of(obj)
-    mtime = _BAKES[path][0]
+    depend on them. stale_ok (the live pass while a setting is dragged): a compressed method's
+    shader built at another budget of the same bake stands in for this budget's, which the settled
+    pass builds off the UI thread (`basis_plan`): at 128^2 texels a Haar triple product or SG
+    takes seconds to build."""
     if method == "NEURAL":
+        path, bake = bake_of(obj)
+        mtime = _BAKES[path][0]
         key = (mtime,) + tuple(_file_key(p) for p in _neural_files(obj, "diffuse")) if bake.has_diffuse else (mtime,)
-    else:
-        key = (mtime, budget if method != "REFERENCE" else 0)
-    shader = _SHADERS.get((path, method))
+        shader = _SHADERS.get((path, method))
+        if shader is None or shader[0] != key:
+            shader = _SHADERS[(path, method)] = (key, _neural_shader(obj, bake))
+        if hasattr(shader[1], "sun_core"):
+            shader[1].sun_core = neural.SUN_CORE if sun_core is None else int(sun_core)
+            shader[1].sun_visibility = sun_visibility
+            shader[1].lazy_planes = not _viewport()
+        return shader[1]
+    slot, key, build = basis_plan(obj, method, budget)
+    shader = _SHADERS.get(slot)
     if shader is None or shader[0] != key:
-        if method == "NEURAL":
-            made = _neural_shader(obj, bake)
-        else:
-            made = ReferenceShader(bake) if method == "REFERENCE" else bases.make_shader(method, bake, budget)
-        shader = _SHADERS[(path, method)] = (key, made)
-    if method == "NEURAL" and hasattr(shader[1], "sun_core"):
-        shader[1].sun_core = neural.SUN_CORE if sun_core is None else int(sun_core)
-        shader[1].sun_visibility = sun_visibility
-        shader[1].lazy_planes = not _viewport()
+        if stale_ok and shader is not None and shader[0][0] == key[0]:
+            return shader[1]  # the same bake at another budget
+        shader = _SHADERS[slot] = (key, build())
     return shader[1]
+
+
+def basis_plan(obj, method: str, budget: int):
+    """(cache slot, key, build) of obj's shader for REFERENCE or a compressed method. The bake is
+    read now; build() touches no bpy data, so a worker thread may run it. The key holds what the
+    method keeps of the budget (bases.kept), so budgets that build the same shader share it."""
+    path, bake = bake_of(obj)
+    key = (_BAKES[path][0], 0 if method == "REFERENCE" else bases.kept(method, bake.direction_res, budget))
+
+    def build():
+        return ReferenceShader(bake) if method == "REFERENCE" else bases.make_shader(method, bake, budget)
+
+    return (path, method), key, build
 
 
 def _viewport() -> bool:
@@ -203,22 +220,23 @@ def glossy_for(obj, scene, bake, stale_ok: bool = False):
 
     REFERENCE is the exact TPI; the compressed methods compress the glossy transport toward this
     camera like the diffuse one (a camera move rebuilds them). stale_ok (the live pass between
-    changes): when only the camera differs from the shader already built, that one is used, and
-    the settled pass rebuilds it toward the camera, off the UI thread."""
+    changes): when only the camera or the budget differs from the shader already built, that one
+    is used, and the settled pass rebuilds it, off the UI thread."""
     if not bake.has_glossy:
         return None
     key, build = glossy_plan(obj, scene, bake)
     cached = _GLOSSY.get(obj.name)
-    if cached is not None and (cached[0] == key or (stale_ok and _camera_only(cached[0], key))):
+    if cached is not None and (cached[0] == key or (stale_ok and _stands_in(cached[0], key))):
         return cached[1]
     shader = build()
     _GLOSSY[obj.name] = (key, shader)
     return shader
 
 
-def _camera_only(a, b) -> bool:
-    """Two glossy_plan keys that differ in their camera only."""
-    return a[0] == b[0] and a[2:] == b[2:]
+def _stands_in(a, b) -> bool:
+    """Two glossy_plan keys that differ in their camera or their budget only: the same bake,
+    method and neural files."""
+    return a[0] == b[0] and a[2] == b[2] and a[4:] == b[4:]
 
 
 def glossy_plan(obj, scene, bake):
@@ -231,7 +249,8 @@ def glossy_plan(obj, scene, bake):
     method, budget = scene.nbf.method, int(scene.nbf.budget)
     # which visibility planes relights read: the bits' or those decoded off the latent
     sun_planes = scene.nbf.sun_visibility if int(scene.nbf.sun_core) else None
-    key = (id(bake), cam, method, budget if method not in ("REFERENCE", "NEURAL") else 0)
+    kept = 0 if method in ("REFERENCE", "NEURAL") else bases.kept(method, bake.direction_res, budget)
+    key = (id(bake), cam, method, kept)
     terms = None
     if method == "NEURAL":
         key += tuple(_file_key(p) for p in _neural_files(obj, "glossy"))

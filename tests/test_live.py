@@ -733,6 +733,43 @@ def test_the_settled_pass_builds_off_the_ui_thread_and_shades_at_the_next_tick(b
     assert np.allclose(pixels(bpy, "NBF_Plane"), settled, rtol=1e-6, atol=1e-7)
 
 
+@pytest.mark.parametrize("glossy", [False, True])
+def test_a_dragged_budget_keeps_the_built_shader_and_the_worker_builds_the_new_one(blender, viewport, glossy):
+    """A triple-product or SG shader takes seconds to build at 128^2 texels: each step of a Budget
+    drag shades with the one built already, and the settled pass builds the new budget's off the
+    UI thread, then shades with it as Shade does."""
+    bpy, live = blender, viewport
+    shade = sys.modules[live.__name__.rsplit(".", 1)[0] + ".shade"]
+    if glossy:
+        recv, scene = _glossy_shaded(bpy)
+    else:
+        recv, _ = setup_scene(bpy, size=16, n=16, rotation=(0.3, 0.0, 1.0))
+        scene = bpy.context.scene
+        bpy.ops.nbf.bake_transport()
+        bpy.ops.nbf.shade()
+    live.on_depsgraph_update(scene)
+    _fast_light_built(live, scene)
+    scene.nbf.budget = 64
+    scene.nbf.method = 'HAAR'  # no HAAR shader yet: built in place
+    _settle(live, scene)
+    at_64 = pixels(bpy, "NBF_Plane").copy()
+    slot = (shade.common.resolve(recv[0].nbf.bake_file), 'HAAR')
+    built = (shade._GLOSSY["Plane"] if glossy else shade._SHADERS[slot])[1]
+    count = live.STATS["reshades"]
+    scene.nbf.budget = 16  # a drag: the 64-float shader stands in, nothing is built on the UI thread
+    assert live.STATS["reshades"] == count + 1
+    assert (shade._GLOSSY["Plane"] if glossy else shade._SHADERS[slot])[1] is built
+    scene.nbf.budget = 17  # Haar keeps the same 8 coefficients of 16 and 17 floats
+    assert _settle(live, scene) is None
+    now = (shade._GLOSSY["Plane"] if glossy else shade._SHADERS[slot])[1]
+    assert now is not built and (now.shader if glossy else now).floats_used == 16
+    settled = pixels(bpy, "NBF_Plane").copy()
+    assert not np.allclose(settled, at_64)
+    assert bpy.ops.nbf.shade() == {'FINISHED'}  # the 16-float shader is cached: Shade reuses it
+    assert (shade._GLOSSY["Plane"] if glossy else shade._SHADERS[slot])[1] is now
+    assert np.allclose(pixels(bpy, "NBF_Plane"), settled, rtol=1e-6, atol=1e-7)
+
+
 def test_a_change_during_the_build_waits_for_the_next_settle(blender, viewport):
     bpy = blender
     live = viewport
