@@ -399,14 +399,17 @@ class _Modal(common.ModalStart):
         common.undo_step(f"{self.bl_label} (stopped)")  # what it kept before it stopped
         return result
 
-    def _cancelling(self, context) -> bool:
-        """Esc was pressed: True while the worker is still stopping (the UI stays responsive)."""
+    def _cancelling(self, context, event):
+        """Esc was pressed: while the worker is still stopping, the modal result for `event` (the
+        UI stays responsive: only the timer's ticks and a second Esc are the job's, every other
+        event passes through, for the up to 15 s the worker may take to stop); None once it is
+        gone."""
         self._worker.kill_if_overdue()
         if self._worker.running:
             self._busy(context.scene, "Cancelling: the worker saves a checkpoint")
             common.redraw(context)
-            return True
-        return False
+            return {'RUNNING_MODAL'} if event.type in ('TIMER', 'ESC') else {'PASS_THROUGH'}
+        return None
 
     def _progress(self, context, fraction):
         context.window_manager.progress_update(fraction)
@@ -462,8 +465,9 @@ class NBF_OT_train(_Modal, bpy.types.Operator):
         if event.type == 'ESC' and self._worker is not None:
             self._worker.request_cancel()
         if self._worker is not None and self._worker.cancel_requested:
-            if self._cancelling(context):
-                return {'RUNNING_MODAL'}
+            waiting = self._cancelling(context, event)
+            if waiting is not None:
+                return waiting
             self._worker = None
             raise Cancelled("Train cancelled; the next Train resumes from the checkpoint")
         if event.type != 'TIMER':
@@ -674,8 +678,9 @@ class NBF_OT_bake_neural_basis(_Modal, bpy.types.Operator):
                 raise Cancelled(cancelled)
             self._worker.request_cancel()
         if self._worker is not None and self._worker.cancel_requested:
-            if self._cancelling(context):
-                return {'RUNNING_MODAL'}
+            waiting = self._cancelling(context, event)
+            if waiting is not None:
+                return waiting
             self._worker = None
             raise Cancelled(cancelled)
         if event.type != 'TIMER':

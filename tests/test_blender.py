@@ -700,6 +700,9 @@ def test_modal_train_esc_stops_the_worker_keeps_a_checkpoint_and_train_resumes(b
     _tick(op, ctx, lambda r: op._worker is not None and op._worker.seen)  # the first epoch has run
     worker = op._worker
     states = [op.modal(ctx, _event('ESC'))]
+    if worker.running:  # stopping: the viewport's own events pass through meanwhile
+        assert op.modal(ctx, _event('MOUSEMOVE')) == {'PASS_THROUGH'}
+        assert op.modal(ctx, _event('ESC')) == {'RUNNING_MODAL'}  # a second Esc is the job's
     states += [_tick(op, ctx, lambda r: r != {'RUNNING_MODAL'} or worker.running)]
     if worker.running:  # still stopping: the UI stays responsive, the panel says so
         assert "Cancelling" in sc.nbf.busy
