@@ -222,6 +222,20 @@ def stop_workers() -> None:
 
 
 # ---------------------------------------------------------------- plans
+TRAINING_MODULES = ("torch", "safetensors")  # what the training worker imports
+
+
+def require_training_modules() -> None:
+    """InputError naming Install Missing Modules where the training worker could not import what
+    it needs: said before a bake or a worker starts, not after minutes of work."""
+    from ..panels.preferences import available
+
+    lacking = [m for m in TRAINING_MODULES if not available(m)]
+    if lacking:
+        raise InputError(f"training needs torch and safetensors ({', '.join(lacking)} missing): Install Missing "
+                         "Modules in the NBF preferences (Edit > Preferences > Add-ons > NBF)")
+
+
 def train_plan(context, objects) -> tuple[list, list[str]]:
     """[(object name, kind, bake path, camera, out)] still to fit (names, not bpy objects: a long
     modal run must survive an object being deleted), and the skipped ones with their reason."""
@@ -446,6 +460,8 @@ class NBF_OT_train(_Modal, bpy.types.Operator):
 
     def _execute(self, context):
         todo, skipped = train_plan(context, common.selected_meshes(context))
+        if todo:
+            require_training_modules()
         t0 = time.perf_counter()
         notes = []
         with common.Progress(context, "Train") as progress:
@@ -457,6 +473,7 @@ class NBF_OT_train(_Modal, bpy.types.Operator):
         self._todo, self._skipped = train_plan(context, common.selected_meshes(context))
         if not self._todo:
             return self.execute(context)
+        require_training_modules()
         self._index, self._worker, self._done, self._t0 = 0, None, [], time.perf_counter()
         self._notes = []
         return self._start(context, "Training")
@@ -541,6 +558,15 @@ class NBF_OT_bake_neural_basis(_Modal, bpy.types.Operator):
         # followed through the bake (_follow_objects)
         self._planned = [(o, o.name, o.session_uid) for o in objects]
         self._jobs, self._notes, self._bake_skipped, self._rematerialed = prepare_jobs(context)
+        # a bake to run, or an object never trained, will need the training worker: no bake
+        # first where it could not start
+        if self._jobs or any(not (o.nbf.model_file or o.nbf.glossy_model_file) for o in objects):
+            try:
+                require_training_modules()
+            except InputError:
+                for _, job in self._jobs:
+                    job.close()
+                raise
         if context.scene.camera is None:  # glossy texels are trained toward it: say so before the bake
             pending = {o.name for o, _ in self._jobs}
             glossy = [o.name for o, job in self._jobs if job.glossy_tint is not None and np.any(job.glossy_tint > 0)]

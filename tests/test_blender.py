@@ -597,6 +597,26 @@ def _assert_released(bpy, ctx):
     assert bpy.context.scene.nbf.busy == ""
 
 
+def test_without_torch_training_is_refused_before_the_bake_and_the_worker(blender, monkeypatch):
+    import conftest
+
+    bpy = blender
+    preferences = conftest.extension_module().panels.preferences
+    recv, _ = _neural_setup(bpy)
+    monkeypatch.setattr(preferences, "available", lambda module: module != "torch")
+    with pytest.raises(RuntimeError, match="torch missing.*Install Missing Modules"):
+        bpy.ops.nbf.bake_neural_basis()
+    assert not recv[0].nbf.bake_file  # refused before the bake, not after it
+    assert bpy.context.scene.nbf.busy == ""
+    assert bpy.ops.nbf.bake_transport() == {'FINISHED'}  # baking needs no torch
+    with pytest.raises(RuntimeError, match="torch missing"):
+        bpy.ops.nbf.train()
+    ctx = _UIContext(bpy)
+    op = _modal_instance(bpy.types.NBF_OT_train)
+    assert op.guarded(op._begin, ctx) == {'CANCELLED'} and getattr(op, "_worker", None) is None
+    _assert_released(bpy, ctx)
+
+
 def test_modal_train_runs_to_the_end_with_progress(blender):
     bpy = blender
     recv, _ = _neural_setup(bpy)
