@@ -54,7 +54,10 @@ STATUS = {"line": ""}  # the running install's last pip line, shown in the prefe
 
 
 def pip_command(missing: list[str]) -> list[str]:
-    return [sys.executable, "-m", "pip", "install", "--upgrade", "--target", site_packages(), *missing]
+    # no version check: its "[notice] To update, run: ... pip install --upgrade pip" comes after
+    # an ERROR line, and Blender's own pip is usually older than the newest
+    return [sys.executable, "-m", "pip", "install", "--disable-pip-version-check", "--upgrade", "--target",
+            site_packages(), *missing]
 
 
 class NBF_OT_install_dependencies(bpy.types.Operator):
@@ -84,8 +87,10 @@ class NBF_OT_install_dependencies(bpy.types.Operator):
 
     def _finished(self, code: int, lines: list[str], missing: list[str]):
         if code:
-            last = [ln for ln in lines if ln.strip()][-1:] or ["unknown error"]
-            self.report({'ERROR'}, f"pip failed: {last[0].strip()}")
+            said = [ln.strip() for ln in lines if ln.strip()]
+            # pip's own reason (its last ERROR line), not a notice or hint printed after it
+            errors = [ln for ln in said if ln.startswith("ERROR:")]
+            self.report({'ERROR'}, f"pip failed: {(errors or said or ['unknown error'])[-1]}")
             return {'CANCELLED'}
         add_site_packages_to_path()
         importlib.invalidate_caches()

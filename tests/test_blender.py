@@ -1004,6 +1004,14 @@ def test_the_module_installer_pins_what_requirements_txt_pins(blender):
         assert pins[name] == version, requirement
 
 
+def test_the_module_install_runs_pip_without_its_version_check(blender):
+    import conftest
+
+    command = conftest.extension_module().panels.preferences.pip_command(["torch==2.15.0"])
+    assert command[1:4] == ["-m", "pip", "install"] and "--disable-pip-version-check" in command
+    assert command[-1] == "torch==2.15.0"
+
+
 def _fake_pip(monkeypatch, prefs, code: str):
     import sys
 
@@ -1033,7 +1041,10 @@ def test_modal_module_install_reports_a_pip_failure_and_esc_stops_pip(blender, m
 
     bpy = blender
     prefs = conftest.extension_module().panels.preferences
-    _fake_pip(monkeypatch, prefs, "import sys; print('ERROR: No matching distribution found for torch'); sys.exit(1)")
+    # pip's reason, not the notice pip prints after it
+    _fake_pip(monkeypatch, prefs, "import sys; print('ERROR: No matching distribution found for torch'); "
+                                  "print('', file=sys.stderr); print('[notice] To update, run: pip install --upgrade pip', "
+                                  "file=sys.stderr); sys.exit(1)")
     ctx = _UIContext(bpy)
     op = _modal_instance(bpy.types.NBF_OT_install_dependencies, base=object)
     assert op._begin(ctx) == {'RUNNING_MODAL'}
