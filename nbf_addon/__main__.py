@@ -206,7 +206,8 @@ def cmd_shade(a) -> int:
     _check_shade_options(a)
     _output_folder(a.out)
     bake = BakeResult.load(a.bake)
-    output_paths(a.out, f"{bake.object_name}_shaded")
+    stem = f"{io.name_stem(bake.object_name)}_shaded"  # in --out, whatever the object's name holds
+    output_paths(a.out, stem)
     equirect = _load_env(a.env)
     if bake.has_glossy:
         print(f"warning: {int(np.any(bake.glossy_tint > 0, axis=1).sum())} glossy texels are not shaded here (they "
@@ -221,7 +222,6 @@ def cmd_shade(a) -> int:
     radiance = shade_bake(bake, equirect, a.rotation, a.method, 192 if a.budget is None else a.budget, model,
                           latents, a.light_rotation.upper(), a.sun_core, (a.sun_visibility or "bits").upper())
     ms = (time.perf_counter() - t0) * 1e3
-    stem = f"{bake.object_name}_shaded"
     write_outputs(a.out, stem, bake, radiance)
     print(f"{os.path.join(a.out, stem)}.exr/.png: {a.method}, {bake.n_texels} texels in {ms:.0f} ms "
           "(including the environment resample and the method's set-up)")

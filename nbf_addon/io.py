@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import json
 import os
 import tempfile
@@ -15,6 +16,16 @@ def _umask() -> int:
     mask = os.umask(0)
     os.umask(mask)
     return mask
+
+
+def name_stem(name: str) -> str:
+    """A file name stem for an object's name, which Blender lets hold '/' and '\\' (with '..', a
+    path outside the output folder): those become '_', with a hash of the exact name, so that 'a/b'
+    and 'a_b' do not share a file (the batch script names its files by the same rule)."""
+    safe = name.replace("/", "_").replace("\\", "_")
+    if safe != name:
+        safe += "-" + hashlib.sha1(name.encode()).hexdigest()[:8]
+    return safe
 
 
 @contextlib.contextmanager

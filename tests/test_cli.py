@@ -229,6 +229,22 @@ def test_shade_writes_its_exr_and_png_together_or_neither(tmp_path, monkeypatch)
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".tmp-")]
 
 
+@pytest.mark.parametrize("name", ["../escaped", "Rock/Top", "a\\b"])
+def test_shade_writes_inside_out_whatever_the_object_s_name_holds(tmp_path, name):
+    """Blender allows '/' and '\\' in object names, and a bake keeps the object's name."""
+    from nbf_addon.bake import BakeResult
+
+    assert run("bake", "--texture-size", "8", "--direction-res", "8", "--out", str(tmp_path)).returncode == 0
+    bake = BakeResult.load(str(tmp_path / "Plane.nbfbake.npz"))
+    bake.object_name = name
+    bake.save(str(tmp_path / "named.nbfbake.npz"))
+    out = tmp_path / "deep" / "out"
+    r = run("shade", str(tmp_path / "named.nbfbake.npz"), "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    written = sorted(str(p.relative_to(tmp_path)) for p in tmp_path.rglob("*_shaded.*"))
+    assert len(written) == 2 and all(w.startswith("deep/out/") and w.count("/") == 2 for w in written), written
+
+
 def test_neural_files_that_do_not_belong_are_refused_by_the_command_line(tmp_path):
     assert run("bake", "--texture-size", "16", "--direction-res", "16", "--out", str(tmp_path)).returncode == 0
     bake = str(tmp_path / "Plane.nbfbake.npz")
