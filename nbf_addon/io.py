@@ -79,10 +79,23 @@ def atomic_savez(path: str, **arrays) -> None:
             np.savez(f, **arrays)
 
 
+def _strict(data):
+    """`data` with every NaN and infinity as None: JSON has no such numbers (json.dump would write
+    Infinity, which strict parsers refuse)."""
+    if isinstance(data, float):
+        return data if np.isfinite(data) else None
+    if isinstance(data, dict):
+        return {k: _strict(v) for k, v in data.items()}
+    if isinstance(data, (list, tuple)):
+        return [_strict(v) for v in data]
+    return data
+
+
 def atomic_write_json(path: str, data) -> None:
+    """Strict JSON: a NaN or infinite number (an error against a black reference) is written null."""
     with atomic_path(path) as tmp:
         with open(tmp, "w") as f:
-            json.dump(data, f, indent=2, sort_keys=True)
+            json.dump(_strict(data), f, indent=2, sort_keys=True, allow_nan=False)
             f.write("\n")
 
 

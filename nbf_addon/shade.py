@@ -94,10 +94,15 @@ def dilation_rings(bake: BakeResult, margin: int) -> list:
 
 
 def relative_rmse(estimate: np.ndarray, reference: np.ndarray, mask=None) -> float:
-    """sqrt(sum |e - r|^2 / sum |r|^2) over the masked texels (all channels)."""
+    """sqrt(sum |e - r|^2 / sum |r|^2) over the masked texels (all channels). A black reference
+    (a black environment, a receiver in full shadow) gives 0 where the estimate is black too, and
+    inf where it is not."""
     e = np.asarray(estimate, dtype=np.float64)
     r = np.asarray(reference, dtype=np.float64)
     if mask is not None:
         e, r = e[mask], r[mask]
     den = float(np.sum(r * r))
-    return float(np.sqrt(np.sum((e - r) ** 2) / den)) if den > 0 else float("inf")
+    num = float(np.sum((e - r) ** 2))
+    if den > 0:
+        return float(np.sqrt(num / den))
+    return 0.0 if num == 0 else float("inf")

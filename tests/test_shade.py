@@ -200,3 +200,23 @@ def test_glossy_rows_over_the_live_directions_equal_ggx_everywhere(scene):
     again = glossy.GlossyReferenceShader(bake, camera).core(size=8)
     np.testing.assert_array_equal(core, again[0])
     np.testing.assert_allclose(values, again[1], rtol=1e-5, atol=1e-6 * values.max())
+
+
+def test_relative_error_against_a_black_reference_and_its_json(tmp_path):
+    """A black environment or a receiver in full shadow: black against black is no error, and a
+    summary holding an infinite error stays strict JSON (null), which any parser reads."""
+    import json
+
+    from nbf_addon import io
+
+    black = np.zeros((4, 3), np.float32)
+    assert relative_rmse(black, black) == 0.0
+    assert relative_rmse(black + 1, black) == float("inf")
+    path = str(tmp_path / "summary.json")
+    io.atomic_write_json(path, {"errors": {"a": float("inf"), "b": [float("nan"), 0.5]}, "n": 3})
+
+    def refuse(constant):
+        raise ValueError(f"not JSON: {constant}")
+
+    with open(path) as f:
+        assert json.load(f, parse_constant=refuse) == {"errors": {"a": None, "b": [None, 0.5]}, "n": 3}
