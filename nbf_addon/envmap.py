@@ -47,10 +47,10 @@ def read_exr(path: str) -> np.ndarray:
         raise InputError("the OpenEXR module is missing: install it from the NBF preferences") from e
     if not os.path.isfile(path):
         raise InputError(f"environment file not found: {path}")
-    from .io import quiet_stderr
+    from .io import quiet_output
 
     try:
-        with quiet_stderr(), OpenEXR.File(path) as f:
+        with quiet_output(), OpenEXR.File(path) as f:
             channels = f.channels()
             if "RGB" in channels:
                 px = channels["RGB"].pixels

@@ -56,21 +56,37 @@ def atomic_path(path: str):
 
 
 @contextlib.contextmanager
-def quiet_stderr():
-    """Silence the C libraries' own messages on file descriptor 2 (OpenEXR prints its parse
-    errors there before Python sees them); the caller turns the failure into one line."""
-    try:
-        saved = os.dup(2)
-    except OSError:  # no descriptor 2 (some embedded hosts): nothing to silence
-        yield
-        return
-    try:
-        with open(os.devnull, "w") as null:
-            os.dup2(null.fileno(), 2)
+def quiet_output():
+    """Silence a library's own messages while it reads a file: the C libraries' on file descriptor
+    2 (OpenEXR prints its parse errors there before Python sees them) and the OpenEXR binding's
+    warnings printed to sys.stdout ("Warning: Exception raised reading pixel data ..." for a
+    truncated file); the caller turns the failure into one line."""
+    with contextlib.redirect_stdout(_NULL_TEXT):
+        try:
+            saved = os.dup(2)
+        except OSError:  # no descriptor 2 (some embedded hosts): nothing more to silence
             yield
-    finally:
-        os.dup2(saved, 2)
-        os.close(saved)
+            return
+        try:
+            with open(os.devnull, "w") as null:
+                os.dup2(null.fileno(), 2)
+                yield
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+
+
+class _NullText:
+    """A text stream that drops what is written to it."""
+
+    def write(self, text: str) -> int:
+        return len(text)
+
+    def flush(self) -> None:
+        pass
+
+
+_NULL_TEXT = _NullText()
 
 
 def atomic_savez(path: str, **arrays) -> None:

@@ -865,7 +865,7 @@ def read_latents(path: str, bake, model: SceneModel) -> np.ndarray:
     if not os.path.isfile(path):
         raise InputError(f"no latent texture at {path}: run Encode first")
     try:
-        with io.quiet_stderr(), OpenEXR.File(path) as f:
+        with io.quiet_output(), OpenEXR.File(path) as f:
             h = f.header()
             channels = f.channels()
             version = h.get("nbf_format_version")
@@ -1221,7 +1221,7 @@ def stored_latent_key(path: str) -> tuple | None:
     try:
         import OpenEXR
 
-        with io.quiet_stderr(), OpenEXR.File(path, header_only=True) as f:  # the header is only valid while open
+        with io.quiet_output(), OpenEXR.File(path, header_only=True) as f:  # the header is only valid while open
             h = f.header()
             return h.get("nbf_model_hash"), h.get("nbf_source_hash")
     except Exception:

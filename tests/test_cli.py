@@ -101,6 +101,20 @@ def test_bad_input_exits_2_with_one_line(tmp_path, args, message):
     assert len(lines) == 1 and message in lines[0] and "Traceback" not in r.stderr
 
 
+def test_a_truncated_environment_prints_one_line_and_nothing_on_stdout(tmp_path):
+    """OpenEXR's binding prints a warning to stdout as it fails on a truncated file."""
+    from nbf_addon import io
+
+    io.write_exr(str(tmp_path / "sky.exr"), np.ones((64, 128, 4), np.float32))
+    data = (tmp_path / "sky.exr").read_bytes()
+    (tmp_path / "cut.exr").write_bytes(data[:len(data) * 2 // 3])
+    assert run("bake", "--texture-size", "8", "--direction-res", "8", "--out", str(tmp_path)).returncode == 0
+    r = run("shade", str(tmp_path / "Plane.nbfbake.npz"), "--env", str(tmp_path / "cut.exr"), "--out", str(tmp_path))
+    assert r.returncode == 2 and r.stdout == "", r.stdout
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and "cut.exr" in lines[0], r.stderr
+
+
 def test_pretrain_rotation_leaves_a_training_hdri_out_to_validate_on(tmp_path):
     out = str(tmp_path / "r.safetensors")
     r = run("pretrain-rotation", "--steps", "1", "--json", "--validate-on", "forest", "--out", out)
