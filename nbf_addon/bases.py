@@ -235,8 +235,8 @@ class HaarShader(BasisShader):
     def __init__(self, bake, floats):
         super().__init__(bake, floats)
         if self.n & (self.n - 1):
-            raise InputError(f"Haar wavelets need a power-of-two direction_res (16, 32, 64, 128), the bake has "
-                             f"{self.n}: bake again or pick another method")
+            raise InputError(f"Haar wavelets need a power-of-two direction_res (8, 16, 32, 64, 128 or 256), the "
+                             f"bake has {self.n}: bake again or pick another method")
         n2 = self.n * self.n
         self.k = kept(self.method, self.n, floats)
         self.floats_used = 2 * self.k
@@ -337,8 +337,8 @@ class HaarTPIShader(BasisShader):
     def __init__(self, bake, floats, chunk: int | None = None):
         super().__init__(bake, floats)
         if self.n & (self.n - 1):
-            raise InputError(f"Haar wavelets need a power-of-two direction_res (16, 32, 64, 128), the bake has "
-                             f"{self.n}: bake again or pick another method")
+            raise InputError(f"Haar wavelets need a power-of-two direction_res (8, 16, 32, 64, 128 or 256), the "
+                             f"bake has {self.n}: bake again or pick another method")
         n, n2 = self.n, self.n * self.n
         chunk = chunk or max(1, (1 << 21) // n2)  # float64 maps of 16 MB a chunk: 512 texels at 64^2
         self.k = kept(self.method, self.n, floats)

@@ -111,6 +111,10 @@ def run(argv) -> int:
     if a.direction_res is not None and (not bounds["direction_res"][0] <= a.direction_res <= bounds["direction_res"][1]
                                         or a.direction_res % 4):
         return fail(f"--direction-res {a.direction_res}: use a multiple of 4 from %d to %d" % bounds["direction_res"])
+    n = scene.nbf.direction_res if a.direction_res is None else a.direction_res
+    if a.method in ("HAAR", "HAAR_TPI") and n & (n - 1):  # refused by the shade, after the bake: say it now
+        return fail(f"--method {a.method}: Haar wavelets need a power-of-two direction resolution (8, 16, 32, 64, "
+                    f"128 or 256), {'--direction-res' if a.direction_res is not None else 'the scene has'} {n}")
     if a.epochs is not None and not bounds["train_epochs"][0] <= a.epochs <= bounds["train_epochs"][1]:
         return fail(f"--epochs {a.epochs}: use %d to %d" % bounds["train_epochs"])
     if a.glossy_core is not None and not 0 <= a.glossy_core <= 256:

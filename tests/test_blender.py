@@ -1196,7 +1196,9 @@ def test_batch_script_bakes_shades_and_reports_bad_input(blender, tmp_path, caps
                            "--epochs, --sun-core: NEURAL's settings; use them with --method NEURAL"),
                           (["--method", "PCA", "--budget", "5000"], "--budget 5000: use 1 to 4096"),
                           (["--rotation", "nan", "0", "0"], "--rotation nan 0.0 0.0: give three finite angles"),
-                          (["--env", "nosuchsky"], "no HDRI named 'nosuchsky' ships with Blender")):
+                          (["--env", "nosuchsky"], "no HDRI named 'nosuchsky' ships with Blender"),
+                          (["--method", "HAAR_TPI", "--direction-res", "12"],
+                           "--method HAAR_TPI: Haar wavelets need a power-of-two direction resolution")):
         where = str(out if "nosuchsky" in args else blocker / "sub")  # the folder is checked before the environment
         assert batch.run(["--objects", "Plane", "--env", env, "--out", where, *args]) == 2
         err = capsys.readouterr().err.strip().splitlines()
