@@ -68,6 +68,18 @@ def still_there(obj, name: str, uid: int | None):
         return found if found is not None and uid is not None and found.session_uid == uid else None
 
 
+def find_object(name: str, uid: int | None):
+    """The object a job planned under `name`, by its session_uid: the object of that name where it
+    is that object, else the same object under a new name (renamed meanwhile); None where it is
+    gone, also where another object took the name. Without a uid, the object of that name."""
+    obj = bpy.data.objects.get(name)
+    if obj is not None and (uid is None or obj.session_uid == uid):
+        return obj
+    if uid is None:
+        return None
+    return next((o for o in bpy.data.objects if o.session_uid == uid), None)
+
+
 def names_of(objects) -> list[str]:
     """The names of the objects still there (others were deleted during the run)."""
     names = []

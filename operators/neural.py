@@ -237,8 +237,9 @@ def require_training_modules() -> None:
 
 
 def train_plan(context, objects) -> tuple[list, list[str]]:
-    """[(object name, kind, bake path, camera, out)] still to fit (names, not bpy objects: a long
-    modal run must survive an object being deleted), and the skipped ones with their reason."""
+    """[(object name, kind, bake path, camera, out, session_uid)] still to fit (names and uids, not
+    bpy objects: a long modal run must survive an object being deleted or renamed), and the skipped
+    ones with their reason."""
     scene = context.scene
     config = fit_config(scene)
     todo, skipped = [], []
@@ -252,21 +253,24 @@ def train_plan(context, objects) -> tuple[list, list[str]]:
                 setattr(obj.nbf, _model_prop(kind), common.stored_path(out))
                 skipped.append(f"{obj.name} {kind} model unchanged")
                 continue
-            todo.append((obj.name, kind, path, camera, out))
+            todo.append((obj.name, kind, path, camera, out, obj.session_uid))
         if not bake.has_glossy:
             skipped.append(f"{obj.name}: no glossy texels, so no BRDF slices, no glossy model and no TPI")
     return todo, skipped
 
 
-def finish_training(scene, name, kind, out) -> list[str]:
-    """Link the trained model from its object; the warnings about the fit (a poor one is said).
+def finish_training(scene, name, kind, out, uid=None) -> list[str]:
+    """Link the trained model from its object (found by its session_uid where it was renamed
+    during the training: the model is then copied under its new name); the warnings about the fit
+    (a poor one is said).
     The worker wrote to the cache folder of the time the plan was made: where the file was saved
     to a new folder since (its first save, or Save As, during the training), the model is copied
     into the cache folder it has now, as the save did with the files already there
     (common.adopt_cache), so that the next run finds it and does not train it again."""
-    obj = bpy.data.objects.get(name)
+    obj = common.find_object(name, uid)
     if obj is None:
-        raise InputError(f"'{name}' was deleted or renamed during training; its model is at {out}")
+        raise InputError(f"'{name}' was deleted during training; its model is at {out}")
+    name = obj.name
     here = model_path(scene, obj, kind)
     if os.path.normpath(here) != os.path.normpath(out):
         try:
@@ -435,11 +439,11 @@ def _run_training(context, todo, progress=None, notes=None) -> list[str]:
     """Train each of `todo` in turn, blocking; the done descriptions (warnings go to `notes`)."""
     config = fit_config(context.scene)
     done = []
-    for i, (name, kind, path, camera, out) in enumerate(todo):
+    for i, (name, kind, path, camera, out, uid) in enumerate(todo):
         worker = Worker(path, kind, camera, out, config)
         final = worker.result(progress=None if progress is None else
                               (lambda f, i=i: progress((i + f) / max(1, len(todo)))))
-        warnings = finish_training(context.scene, name, kind, out)
+        warnings = finish_training(context.scene, name, kind, out, uid)
         if notes is not None:
             notes += warnings
         done.append(f"{name} {kind} in {final.get('seconds', 0):.0f} s")
@@ -489,7 +493,7 @@ class NBF_OT_train(_Modal, bpy.types.Operator):
             raise Cancelled("Train cancelled; the next Train resumes from the checkpoint")
         if event.type != 'TIMER':
             return {'PASS_THROUGH'}
-        name, kind, path, camera, out = self._todo[self._index]
+        name, kind, path, camera, out, uid = self._todo[self._index]
         if self._worker is None:
             self._worker = Worker(path, kind, camera, out, fit_config(context.scene))
         fraction = self._worker.poll()
@@ -497,7 +501,7 @@ class NBF_OT_train(_Modal, bpy.types.Operator):
         if self._worker.running:
             return {'RUNNING_MODAL'}
         final = self._worker.finished()
-        self._notes += finish_training(context.scene, name, kind, out)
+        self._notes += finish_training(context.scene, name, kind, out, uid)
         self._done.append(f"{name} {kind} in {final.get('seconds', 0):.0f} s")
         self._index, self._worker = self._index + 1, None
         if self._index < len(self._todo):
@@ -557,6 +561,7 @@ class NBF_OT_bake_neural_basis(_Modal, bpy.types.Operator):
         self._names, self._hidden = [o.name for o in objects], [o.name for o in hidden]
         # followed through the bake (_follow_objects)
         self._planned = [(o, o.name, o.session_uid) for o in objects]
+        self._uids = {o.name: o.session_uid for o in objects}
         self._jobs, self._notes, self._bake_skipped, self._rematerialed = prepare_jobs(context)
         # a bake to run, or an object never trained, will need the training worker: no bake
         # first where it could not start
@@ -580,11 +585,15 @@ class NBF_OT_bake_neural_basis(_Modal, bpy.types.Operator):
         self._baked, self._todo, self._trained = [], [], []
 
     def _objects(self) -> list:
-        """The objects by name: one deleted during a long run is a clear error, not a crash."""
-        missing = [n for n in self._names if n not in bpy.data.objects]
+        """The objects, followed by session_uid through a rename: one deleted during a long run is a
+        clear error, not a crash."""
+        found = [(n, common.find_object(n, self._uids.get(n))) for n in self._names]
+        missing = [n for n, obj in found if obj is None]
         if missing:
-            raise InputError(f"{', '.join(missing)} was deleted or renamed during Bake Neural Basis: run it again")
-        return [bpy.data.objects[n] for n in self._names]
+            raise InputError(f"{', '.join(missing)} was deleted during Bake Neural Basis: run it again")
+        self._names = [obj.name for _, obj in found]  # renamed ones under their new names
+        self._uids = {obj.name: obj.session_uid for _, obj in found}
+        return [obj for _, obj in found]
 
     def _save_bakes(self, context, jobs):
         from .bake_transport import finish_jobs
@@ -601,6 +610,8 @@ class NBF_OT_bake_neural_basis(_Modal, bpy.types.Operator):
         for obj, name, uid in self._planned:
             obj = common.still_there(obj, name, uid)
             (gone.append(name) if obj is None else names.append(obj.name))
+            if obj is not None:
+                self._uids[obj.name] = obj.session_uid
         if not names:
             raise InputError(f"{', '.join(gone)} was deleted during the bake: nothing left to train")
         if gone:
@@ -723,7 +734,7 @@ class NBF_OT_bake_neural_basis(_Modal, bpy.types.Operator):
             self._stage = "train"
         if self._stage == "train":
             if self._train_index < len(self._todo):
-                name, kind, path, camera, out = self._todo[self._train_index]
+                name, kind, path, camera, out, uid = self._todo[self._train_index]
                 if self._worker is None:
                     self._worker = Worker(path, kind, camera, out, fit_config(context.scene))
                 fraction = self._worker.poll()
@@ -731,7 +742,7 @@ class NBF_OT_bake_neural_basis(_Modal, bpy.types.Operator):
                 if self._worker.running:
                     return {'RUNNING_MODAL'}
                 final = self._worker.finished()
-                self._notes += finish_training(context.scene, name, kind, out)
+                self._notes += finish_training(context.scene, name, kind, out, uid)
                 self._trained.append(f"{name} {kind} in {final.get('seconds', 0):.0f} s")
                 self._train_index, self._worker = self._train_index + 1, None
                 return {'RUNNING_MODAL'}
