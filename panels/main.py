@@ -1,5 +1,6 @@
 """The N-panel: 3D View > Sidebar > NBF."""
 import os
+import re
 
 import bpy
 
@@ -79,7 +80,13 @@ def bake_problem(obj) -> str:
     path = common.resolve(obj.nbf.bake_file)
     if not os.path.isfile(path):
         return "its bake file is missing: Bake Transport"
-    owner = bpy.data.objects.get(os.path.basename(path).removesuffix(".nbfbake.npz"))
+    stem = os.path.basename(path).removesuffix(".nbfbake.npz")
+    owner = bpy.data.objects.get(stem)
+    if owner is None and re.fullmatch(r".+-[0-9a-f]{8}", stem):
+        # a name that is no safe file name ("Rock A") has a hashed stem (common.object_stem): its
+        # owner is among the objects that share the link
+        owner = next((o for o in bpy.data.objects if o != obj and o.nbf.bake_file == obj.nbf.bake_file
+                      and common.object_stem(o) == stem), None)
     if owner is not None and owner != obj and owner.nbf.bake_file == obj.nbf.bake_file:
         return f"shares '{owner.name}''s bake (a copy): Bake Transport bakes its own"
     return ""

@@ -811,6 +811,29 @@ def test_modal_bake_neural_basis_runs_every_stage(blender):
     _assert_released(bpy, ctx)
 
 
+@pytest.mark.parametrize("job", ["train", "bake_neural_basis"])
+def test_an_object_renamed_during_training_gets_its_model_under_its_new_name(blender, job):
+    """F2 while the worker trains: the run follows the object (its session_uid) and finishes;
+    before, it failed with "deleted or renamed during training" and the next run trained again."""
+    bpy = blender
+    recv, _ = _neural_setup(bpy)
+    if job == "train":
+        assert bpy.ops.nbf.bake_transport() == {'FINISHED'}
+    ctx = _UIContext(bpy)
+    op = _modal_instance(getattr(bpy.types, f"NBF_OT_{job}"))
+    assert op._begin(ctx) == {'RUNNING_MODAL'}
+    _tick(op, ctx, lambda r: getattr(op, "_worker", None) is not None)  # training has started
+    recv[0].name = "Ground"
+    assert _tick(op, ctx, lambda r: r != {'RUNNING_MODAL'}) == {'FINISHED'}, op.reports
+    ground = bpy.data.objects["Ground"]
+    model = bpy.path.abspath(ground.nbf.model_file)
+    assert os.path.basename(model).startswith("Ground.") and os.path.isfile(model)
+    if job == "bake_neural_basis":  # encoded and shaded under its new name too
+        assert os.path.isfile(bpy.path.abspath(ground.nbf.latent_file)) and "NBF_Ground" in bpy.data.images
+    _assert_released(bpy, ctx)
+    assert bpy.ops.nbf.train() == {'FINISHED'} and "unchanged" in bpy.context.scene.nbf.last_report
+
+
 def test_modal_bake_neural_basis_finishes_in_its_own_scene_and_view_layer(blender):
     bpy = blender
     recv, _ = _neural_setup(bpy)
@@ -1401,22 +1424,26 @@ def _panel_object_line(bpy) -> tuple:
                 if n == "label" and str(k.get("text", "")).startswith(f"{name}: "))
 
 
-def test_the_panel_says_when_a_bake_link_does_not_hold(blender):
+@pytest.mark.parametrize("name", ["Plane", "Rock A"])
+def test_the_panel_says_when_a_bake_link_does_not_hold(blender, name):
+    """"Rock A" is no safe file name: its bake file has a hashed stem (common.object_stem)."""
     import os
 
     bpy = blender
     recv, _ = setup_scene(bpy)
-    assert bpy.ops.nbf.bake_transport() == {'FINISHED'}
     plane = recv[0]
-    assert _panel_object_line(bpy) == ("Plane: baked", 'CHECKMARK')
+    plane.name = name
+    assert bpy.ops.nbf.bake_transport() == {'FINISHED'}
+    assert _panel_object_line(bpy) == (f"{name}: baked", 'CHECKMARK')
     copy = plane.copy()  # a duplicate copies the settings, its bake link too
     bpy.context.scene.collection.objects.link(copy)
     bpy.context.view_layer.objects.active = copy
-    assert _panel_object_line(bpy) == (f"{copy.name}: shares 'Plane''s bake (a copy): Bake Transport bakes its own",
+    assert _panel_object_line(bpy) == (f"{copy.name}: shares '{name}''s bake (a copy): Bake Transport bakes its own",
                                        'ERROR')
     bpy.context.view_layer.objects.active = plane
+    assert _panel_object_line(bpy) == (f"{name}: baked", 'CHECKMARK')  # the original owns it
     os.remove(bpy.path.abspath(plane.nbf.bake_file))
-    assert _panel_object_line(bpy) == ("Plane: its bake file is missing: Bake Transport", 'ERROR')
+    assert _panel_object_line(bpy) == (f"{name}: its bake file is missing: Bake Transport", 'ERROR')
 
 
 def test_force_re_bake_is_not_remembered_for_the_next_click(blender):
