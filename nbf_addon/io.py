@@ -126,8 +126,27 @@ def write_exr(path: str, rgba: np.ndarray, header: dict | None = None, half: boo
     hdr = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
     hdr.update(header or {})
     with (atomic_path(path) if atomic else contextlib.nullcontext(path)) as tmp:
-        with OpenEXR.File(hdr, {name: px}) as f:
-            f.write(tmp)
+        write_exr_checked(tmp, hdr, {name: px}, path)
+
+
+def write_exr_checked(tmp: str, header: dict, channels: dict, path: str) -> None:
+    """OpenEXR.File(header, channels) written to `tmp` and read back whole before it may replace
+    `path`: OpenEXR reports no error where its last flush fails (a full disk, a file size limit),
+    and the truncated file would replace a good one. A failure is InputError naming `path`."""
+    import OpenEXR
+
+    wrote = sum(np.asarray(a).size for a in channels.values())
+    try:
+        with quiet_output():
+            with OpenEXR.File(header, channels) as f:
+                f.write(tmp)
+            # a cut-short file reads as no parts (the binding only prints a warning), or raises
+            with OpenEXR.File(tmp) as back:
+                read = sum(c.pixels.size for part in back.parts for c in part.channels.values())
+    except (RuntimeError, OSError) as e:
+        raise InputError(f"cannot write {os.path.basename(path)}: {e}") from e
+    if read != wrote:
+        raise InputError(f"cannot write {os.path.basename(path)}: it did not read back whole (a full disk?)")
 
 
 def tonemap_srgb8(rgb: np.ndarray, exposure: float | None = None) -> np.ndarray:

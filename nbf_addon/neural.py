@@ -850,8 +850,7 @@ def write_latents(path: str, bake, latents: np.ndarray, model: SceneModel) -> No
               "nbf_latent_shape": "x".join(map(str, LATENT_SHAPE)), "nbf_object": bake.object_name,
               "nbf_source_hash": model.source_hash}
     with io.atomic_path(path) as tmp:
-        with OpenEXR.File(header, channels) as f:
-            f.write(tmp)
+        io.write_exr_checked(tmp, header, channels, path)
 
 
 def read_latents(path: str, bake, model: SceneModel) -> np.ndarray:

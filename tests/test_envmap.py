@@ -1,4 +1,7 @@
 """Environment import: energy preservation, bad texels, EXR IO."""
+import os
+import sys
+
 import numpy as np
 import pytest
 
@@ -106,3 +109,37 @@ def test_fast_rotation_keeps_the_energy_and_shades_close_to_the_exact_resample(n
         approx = fast.light(r)
         assert np.allclose(envmap.octahedral_integral(approx, n), envmap.octahedral_integral(exact, n), rtol=0.01)
         assert shade.relative_rmse(ref.shade(approx), ref.shade(exact)) < 0.1
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="RLIMIT_FSIZE as Linux applies it")
+def test_an_exr_write_cut_short_by_the_disk_is_an_error_and_keeps_the_old_file(tmp_path):
+    """OpenEXR reports no error where its last flush fails: the file is read back before it may
+    replace the old one. A file size limit cuts the write short here, as a full disk would."""
+    import subprocess
+    import textwrap
+
+    script = textwrap.dedent(f"""
+        import resource, signal, sys
+        import numpy as np
+        from nbf_addon import io
+        from nbf_addon.errors import InputError
+        path = {str(tmp_path / "t.exr")!r}
+        img = np.zeros((256, 256, 4), np.float32)
+        img[:8, :8] = 1
+        io.write_exr(path, img)
+        good = open(path, "rb").read()
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+        resource.setrlimit(resource.RLIMIT_FSIZE, (len(good) - 20, resource.RLIM_INFINITY))
+        img[:8, :8] = np.random.default_rng(0).random((8, 8, 4))  # compresses less: a larger file
+        try:
+            io.write_exr(path, img)
+        except InputError as e:
+            print("refused:", e)
+        print("intact" if open(path, "rb").read() == good else "replaced")
+    """)
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    r = subprocess.run([sys.executable, "-c", script], cwd=root, capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.splitlines() == ["refused: cannot write t.exr: it did not read back whole (a full disk?)",
+                                     "intact"], r.stdout
+    assert [p.name for p in tmp_path.iterdir()] == ["t.exr"]  # no temporary file left
