@@ -25,11 +25,17 @@ class Sanitized:
 
 
 def sanitize(equirect) -> Sanitized:
-    """Documented handling of bad texels: NaN, +-Inf and negative values become 0 and are counted."""
+    """Documented handling of bad texels: NaN, +-Inf and negative values become 0 and are counted.
+    A map one texel high or wide (a 1 x 1 constant colour) is repeated to two, as Blender's
+    sampling of it reads: the same value along that axis."""
     a = np.asarray(equirect, dtype=np.float32)
-    if a.ndim != 3 or a.shape[2] < 3 or a.shape[0] < 2 or a.shape[1] < 2:
-        raise InputError(f"environment must be an H x W x 3 image, got shape {a.shape}")
+    if a.ndim != 3 or a.shape[2] < 3:
+        raise InputError(f"environment must be an H x W x 3 (or 4) image, got an array of shape {a.shape}")
+    if a.shape[0] == 0 or a.shape[1] == 0:
+        raise InputError(f"environment is an empty image ({a.shape[1]} x {a.shape[0]} pixels)")
     a = a[..., :3]
+    if a.shape[0] < 2 or a.shape[1] < 2:
+        a = np.repeat(np.repeat(a, 2 if a.shape[0] < 2 else 1, axis=0), 2 if a.shape[1] < 2 else 1, axis=1)
     bad = ~np.isfinite(a)
     neg = a < 0
     nonfinite = int(np.any(bad, axis=2).sum())
@@ -58,8 +64,18 @@ def read_exr(path: str) -> np.ndarray:
                 px = channels["RGBA"].pixels[..., :3]
             elif all(c in channels for c in "RGB"):
                 px = np.stack([channels[c].pixels for c in "RGB"], axis=-1)
+            elif "Y" in channels:  # a grey (luminance) map
+                y = np.asarray(channels["Y"].pixels, np.float32)
+                px = np.repeat(y.reshape(y.shape[:2] + (1,)), 3, axis=-1)
             else:
-                raise InputError(f"{os.path.basename(path)} has no RGB channels ({', '.join(channels)})")
+                # a layer of colour ("diffuse.R/G/B"), which the binding reads as one channel
+                # "diffuse" of 3 or 4 values: the map where there is one; of several, none is
+                rgb = [name for name, c in channels.items() if np.ndim(c.pixels) == 3 and c.pixels.shape[2] >= 3]
+                if len(rgb) != 1:
+                    raise InputError(f"{os.path.basename(path)} has no RGB channels"
+                                     f"{' but layers ' + ', '.join(rgb) + ': keep one of them' if rgb else ''} "
+                                     f"({', '.join(channels)})")
+                px = channels[rgb[0]].pixels[..., :3]
             return np.asarray(px, dtype=np.float32)
     except InputError:
         raise

@@ -60,6 +60,41 @@ def test_sanitize_zeroes_and_counts_nan_inf_and_negative():
 def test_sanitize_rejects_a_non_image():
     with pytest.raises(InputError, match="H x W x 3"):
         envmap.sanitize(np.ones((4, 4)))
+    with pytest.raises(InputError, match="empty image"):
+        envmap.sanitize(np.ones((0, 4, 3)))
+
+
+@pytest.mark.parametrize("shape", [(1, 1), (1, 64), (32, 1)])
+def test_a_map_one_texel_high_or_wide_is_read_as_blender_samples_it(shape):
+    """A 1 x 1 colour is a constant environment, not "must be an H x W x 3 image"."""
+    a = np.random.default_rng(0).uniform(0.5, 2.0, shape + (4,)).astype(np.float32)
+    clean = envmap.sanitize(a).radiance
+    want = a[..., :3]  # the same values, repeated along the short axis
+    want = np.repeat(want, 2, axis=0) if shape[0] == 1 else want
+    want = np.repeat(want, 2, axis=1) if shape[1] == 1 else want
+    np.testing.assert_array_equal(clean, want)
+    light = envmap.equirect_to_octahedral(clean, 8)
+    assert np.isfinite(light).all()
+    np.testing.assert_allclose(envmap.octahedral_integral(light, 8), envmap.equirect_integral(clean), rtol=1e-5)
+
+
+def test_grey_and_layered_exr_environments_are_read(tmp_path):
+    import OpenEXR
+
+    hdr = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+    y = np.random.default_rng(1).uniform(0, 3, (4, 8)).astype(np.float32)
+    with OpenEXR.File(hdr, {"Y": y}) as f:  # luminance only: grey
+        f.write(str(tmp_path / "grey.exr"))
+    np.testing.assert_array_equal(envmap.read_exr(str(tmp_path / "grey.exr")), np.repeat(y[..., None], 3, axis=2))
+    layer = {f"diffuse.{c}": np.full((4, 8), v, np.float32) for c, v in zip("RGB", (1.0, 2.0, 3.0))}
+    with OpenEXR.File(hdr, layer) as f:  # one layer of colour
+        f.write(str(tmp_path / "layer.exr"))
+    assert (envmap.read_exr(str(tmp_path / "layer.exr")) == [1.0, 2.0, 3.0]).all()
+    two = {f"{name}.{c}": np.ones((4, 8), np.float32) for name in ("a", "b") for c in "RGB"}
+    with OpenEXR.File(hdr, two) as f:  # two: which one is the sky is not ours to guess
+        f.write(str(tmp_path / "two.exr"))
+    with pytest.raises(InputError, match="no RGB channels but layers a, b: keep one of them"):
+        envmap.read_exr(str(tmp_path / "two.exr"))
 
 
 def test_exr_round_trip(tmp_path):
