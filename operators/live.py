@@ -592,10 +592,15 @@ def clear_caches(models: bool = False) -> None:
     arrays do not stay in memory in a module Blender keeps imported."""
     from . import shade
 
-    for cache in (_LAST_KEY, _WRITER, _FAST, _FAST_BUILDS, _FAST_WANTED, _FAST_FAILED, _CODES, _CAMERA_SEEN,
-                  _IMAGE_SEEN, _PENDING, _BUILDS, _SAID, shade._BAKES, shade._SHADERS,
+    for cache in (_LAST_KEY, _WRITER, _FAST, _FAST_WANTED, _FAST_FAILED, _CODES, _CAMERA_SEEN,
+                  _IMAGE_SEEN, _PENDING, _SAID, shade._BAKES, shade._SHADERS,
                   shade._GLOSSY, shade._LIGHTS) + ((shade._NEURAL,) if models else ()):
         cache.clear()
+    # the workers still running stay on record (their results are dropped: _GENERATION), so that
+    # the next drag or settle waits for them rather than starting a second build beside them
+    for builds in (_FAST_BUILDS, _BUILDS):
+        for key in [k for k, t in list(builds.items()) if not t.is_alive()]:
+            builds.pop(key, None)
 
 
 @persistent

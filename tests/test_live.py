@@ -488,6 +488,33 @@ def _fast_light_built(live, scene, n=16):
     assert live._fast_light(scene, n) is not None
 
 
+def test_a_file_load_keeps_the_record_of_a_running_light_build(blender, viewport):
+    """A load drops a running build's result, not its record: the next drag waits for it rather
+    than starting a second build beside it (about a second of both cores each)."""
+    import threading
+
+    bpy, live = blender, viewport
+    release = threading.Event()
+    old = threading.Thread(target=release.wait, daemon=True)  # a build of the file before, still running
+    old.start()
+    live._FAST_BUILDS[("fast", "the old file's image", 16)] = old
+    live.on_load()
+    assert live._FAST_BUILDS == {("fast", "the old file's image", 16): old}
+    setup_scene(bpy, size=16, n=16)
+    scene = bpy.context.scene
+    assert live._fast_light(scene, 16, defer=True) is None  # waits: one build at a time
+    assert list(live._FAST_BUILDS.values()) == [old]
+    release.set()
+    old.join(timeout=10)
+    assert live._fast_light(scene, 16, defer=True) is None  # now its own build starts
+    built = [t for t in live._FAST_BUILDS.values() if t is not old]
+    assert len(built) == 1
+    built[0].join(timeout=60)
+    assert live._fast_light(scene, 16, defer=True) is not None
+    live.clear_caches()
+    assert live._FAST_BUILDS == {}  # the finished ones go
+
+
 @pytest.mark.parametrize("rotation", ["RESAMPLE", "NETWORK"])
 def test_a_new_environment_s_interactive_light_is_built_by_a_worker_not_the_ui_thread(blender, viewport,
                                                                                      monkeypatch, rotation):
