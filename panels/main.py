@@ -72,9 +72,14 @@ class NBF_PT_main(bpy.types.Panel):
 
 def bake_problem(obj) -> str:
     """Why the object's bake link does not hold, cheaply enough for a panel draw ("" when it
-    does): its file is gone, or it is another object's (a duplicate copies its settings)."""
+    does): the object is linked (its bake, material and settings are the library's, and the
+    operators refuse it), its file is gone, or it is another object's (a duplicate copies its
+    settings)."""
     from ..operators import common
 
+    if obj.library is not None or obj.override_library is not None:  # what the operators refuse (selected_meshes)
+        what = "linked from a library" if obj.library is not None else "a library override"
+        return f"{what}: bake and shade it in its own file, or make it local"
     if not obj.nbf.bake_file:
         return ""
     path = common.resolve(obj.nbf.bake_file)

@@ -1455,6 +1455,7 @@ def test_force_re_bake_is_not_remembered_for_the_next_click(blender):
 def test_a_linked_object_is_refused_before_any_work(blender, tmp_path):
     bpy = blender
     setup_scene(bpy)
+    assert bpy.ops.nbf.bake_transport() == {'FINISHED'}  # baked in the library file
     library = str(tmp_path / "library.blend")
     bpy.data.libraries.write(library, {bpy.data.objects["Plane"]})
     with bpy.data.libraries.load(library, link=True) as (src, dst):
@@ -1466,6 +1467,9 @@ def test_a_linked_object_is_refused_before_any_work(blender, tmp_path):
     for op in (bpy.ops.nbf.bake_transport, bpy.ops.nbf.shade, bpy.ops.nbf.bake_neural_basis):
         with pytest.raises(RuntimeError, match="is linked from a library: its bake, material and settings would not"):
             op()
+    bpy.context.view_layer.objects.active = linked  # the panel says so too, not "baked" nor "Bake Transport"
+    assert _panel_object_line(bpy) == (f"{linked.name}: linked from a library: bake and shade it in its own file, "
+                                       "or make it local", 'ERROR')
 
 
 def test_edit_mode_with_a_modifier_it_hides_is_refused(blender):
