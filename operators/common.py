@@ -466,8 +466,27 @@ def resolve(path: str) -> str:
     return os.path.abspath(bpy.path.abspath(path)) if path else ""
 
 
+NAME_BYTES = 255  # Blender's longest data-block name, in UTF-8 bytes; a longer one is cut
+
+
 def result_image_name(obj) -> str:
-    return f"NBF_{obj.name}"
+    """NBF_<object>; where that is past Blender's name limit (an object name of 252 bytes or
+    more), cut to fit with a hash of the whole object name, so that Blender keeps the name as
+    given and two long names that share a start do not share an image."""
+    name = f"NBF_{obj.name}"
+    if len(name.encode("utf-8")) <= NAME_BYTES:
+        return name
+    digest = hashlib.sha1(obj.name.encode("utf-8")).hexdigest()[:8]
+    return name.encode("utf-8")[:NAME_BYTES - 9].decode("utf-8", "ignore") + "-" + digest
+
+
+def result_image_owned(name: str) -> bool:
+    """Whether an object has `name` as its result_image_name (a long name's is cut: every object
+    of such a name is checked)."""
+    if name[4:] in bpy.data.objects:
+        return True
+    return len(name.encode("utf-8")) >= NAME_BYTES - 9 and any(
+        len(o.name.encode("utf-8")) > NAME_BYTES - 4 and result_image_name(o) == name for o in bpy.data.objects)
 
 
 def write_result_image(obj, texture: np.ndarray, pack: bool = True):

@@ -65,7 +65,7 @@ def _follow_rename(obj) -> bool:
         tree = slot.material.node_tree if slot.material is not None else None
         node = tree.nodes.get("NBF Texture") if tree is not None else None
         image = getattr(node, "image", None)
-        if image is not None and image.name.startswith("NBF_") and image.name[4:] not in bpy.data.objects \
+        if image is not None and image.name.startswith("NBF_") and not common.result_image_owned(image.name) \
                 and common.result_image_name(obj) not in bpy.data.images:
             image.name = common.result_image_name(obj)
             return image.name == common.result_image_name(obj)

@@ -23,14 +23,32 @@ import traceback
 import bpy
 
 
+def _digest(name: str) -> str:
+    return hashlib.sha1(name.encode("utf-8")).hexdigest()[:8]
+
+
+def _cut(text: str, limit: int, name: str) -> str:
+    """`text` where it fits in `limit` UTF-8 bytes, else cut to fit with a hash of `name`."""
+    if len(text.encode("utf-8")) <= limit:
+        return text
+    return text.encode("utf-8")[:limit - 9].decode("utf-8", "ignore") + "-" + _digest(name)
+
+
 def output_name(name: str) -> str:
     """The file NBF_<object>.exr an object's texture is written to. Blender allows '/' (and '\\')
     in object names, which would write elsewhere, outside the output folder with '..': those become
-    '_', with a hash of the exact name, so that 'a/b' and 'a_b' do not share a file."""
+    '_', with a hash of the exact name, so that 'a/b' and 'a_b' do not share a file. A name too
+    long for a file name (255 bytes, with the '.tmp-' of its temporary) is cut, with its hash."""
     safe = name.replace("/", "_").replace("\\", "_")
     if safe != name:
-        safe += "-" + hashlib.sha1(name.encode()).hexdigest()[:8]
-    return f"NBF_{safe}.exr"
+        safe += "-" + _digest(name)
+    return _cut(f"NBF_{safe}", 255 - len(".tmp-") - len(".exr"), name) + ".exr"
+
+
+def result_image_name(name: str) -> str:
+    """The image Shade writes an object's texture to: NBF_<object>, cut to Blender's name limit
+    with a hash of the name (the rule of the extension's operators/common.result_image_name)."""
+    return _cut(f"NBF_{name}", 255, name)
 
 
 class _Parser(argparse.ArgumentParser):
@@ -178,7 +196,7 @@ def run(argv) -> int:
         except RuntimeError as e:  # the operator's ERROR report
             return fail(str(e).strip().removeprefix("Error: ").strip())
         timings[step] = round(time.perf_counter() - t0, 3)
-    images = {name: bpy.data.images.get(f"NBF_{name}") for name in a.objects}
+    images = {name: bpy.data.images.get(result_image_name(name)) for name in a.objects}
     unshaded = [name for name, image in images.items() if image is None]
     if unshaded:  # before any file is written: the folder keeps the earlier run's files, all of them
         return fail(f"'{unshaded[0]}' was not shaded: {scene.nbf.last_report or 'see the warnings above'}")

@@ -342,6 +342,40 @@ def test_a_copy_of_a_shaded_object_does_not_take_its_texture(live_scene):
     assert "NBF_Plane" in bpy.data.images
 
 
+@pytest.mark.parametrize("name", ["L" * 255, "é" * 127])
+def test_an_object_name_at_blender_s_length_limit_is_shaded_live_and_batch_named(blender, name):
+    """NBF_<name> past Blender's 255-byte limit would be cut by Blender, and the texture then not
+    found (a new image at every shade, no live pass): it is cut with a hash of the name."""
+    import conftest
+
+    bpy = blender
+    common = conftest.extension_module().operators.common
+    live = conftest.extension_module().operators.live
+    recv, _ = setup_scene(bpy, size=16, n=16, rotation=(0.0, 0.0, 0.0))
+    plane = recv[0]
+    plane.name = name
+    assert plane.name == name  # within Blender's limit itself
+    assert bpy.ops.nbf.bake_transport() == {'FINISHED'} and bpy.ops.nbf.shade() == {'FINISHED'}
+    image = common.result_image_name(plane)
+    assert len(image.encode()) <= 255 and image in bpy.data.images
+    assert bpy.ops.nbf.shade() == {'FINISHED'}  # shaded again into the same image, not a second one
+    assert [i.name for i in bpy.data.images if i.name.startswith("NBF_")] == [image]
+    copy = plane.copy()  # a copy has its own (cut) name and does not take the original's texture
+    bpy.context.scene.collection.objects.link(copy)
+    assert live.shaded_objects(bpy.context.scene) == [plane] and image in bpy.data.images
+    count = live.STATS["reshades"]
+    bpy.context.scene.nbf.rotation = (0.0, 0.0, 2.0)
+    assert live.STATS["reshades"] == count + 1
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("nbf_batch", os.path.join(os.path.dirname(__file__), "..",
+                                                                            "scripts", "nbf_batch.py"))
+    nbf_batch = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(nbf_batch)
+    assert nbf_batch.result_image_name(name) == image
+    assert len((".tmp-" + nbf_batch.output_name(name)).encode()) <= 255
+
+
 def test_a_bake_file_baked_again_behind_the_link_is_skipped_and_said(live_scene):
     """An undone re-bake restores the object's link and hash, not the file the re-bake wrote."""
     bpy, live = live_scene
