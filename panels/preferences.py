@@ -42,12 +42,56 @@ def add_site_packages_to_path():
         sys.path.append(path)
 
 
-def available(module: str) -> bool:
-    # find_spec, not import: drawing the preferences must not import torch
+def _found_at(module: str) -> str | None:
+    """Where Blender's Python would import `module` from (a file or a package folder), or None.
+    find_spec, not import: drawing the preferences must not import torch."""
     try:
-        return importlib.util.find_spec(module) is not None
+        spec = importlib.util.find_spec(module)
     except (ImportError, ValueError):
+        return None
+    if spec is None:
+        return None
+    return spec.origin or next(iter(spec.submodule_search_locations or ()), None) or module
+
+
+INCOMPLETE = ".nbf-install-incomplete"  # in site_packages(): the modules of an install that did not finish
+
+
+def incomplete() -> set[str]:
+    """The modules an install started and did not finish (Esc, a failure, Blender quitting): pip
+    may have left part of one, which find_spec finds, but which cannot be imported whole."""
+    try:
+        with open(os.path.join(site_packages(), INCOMPLETE)) as f:
+            return {line.strip() for line in f if line.strip()}
+    except OSError:
+        return set()
+
+
+def _mark_incomplete(modules) -> None:
+    """Record the modules an install is about to write (kept until it finishes)."""
+    folder = site_packages()
+    os.makedirs(folder, exist_ok=True)
+    with open(os.path.join(folder, INCOMPLETE), "w") as f:
+        f.write("".join(f"{m}\n" for m in sorted(set(modules) | incomplete())))
+
+
+def _mark_complete() -> None:
+    try:
+        os.remove(os.path.join(site_packages(), INCOMPLETE))
+    except FileNotFoundError:
+        pass
+
+
+def available(module: str) -> bool:
+    """Whether Blender's Python can import `module`, and it is not what an unfinished install left
+    in the extension's folder (the same module installed elsewhere, by hand, is found)."""
+    where = _found_at(module)
+    if where is None:
         return False
+    if module in incomplete():
+        folder = os.path.abspath(site_packages())
+        return os.path.commonpath([folder, os.path.abspath(where)]) != folder
+    return True
 
 
 STATUS = {"line": ""}  # the running install's last pip line, shown in the preferences
@@ -85,13 +129,21 @@ class NBF_OT_install_dependencies(bpy.types.Operator):
     def _missing(self):
         return [req for mod, req in DEPENDENCIES.items() if not available(mod)]
 
+    def _start_marks(self, missing: list[str]) -> None:
+        modules = {mod for mod, req in DEPENDENCIES.items() if req in missing}
+        try:
+            _mark_incomplete(modules)
+        except OSError:  # pip itself will say why it cannot write there
+            pass
+
     def _finished(self, code: int, lines: list[str], missing: list[str]):
-        if code:
+        if code:  # what pip wrote of these modules stays marked incomplete
             said = [ln.strip() for ln in lines if ln.strip()]
             # pip's own reason (its last ERROR line), not a notice or hint printed after it
             errors = [ln for ln in said if ln.startswith("ERROR:")]
             self.report({'ERROR'}, f"pip failed: {(errors or said or ['unknown error'])[-1]}")
             return {'CANCELLED'}
+        _mark_complete()
         add_site_packages_to_path()
         importlib.invalidate_caches()
         self.report({'INFO'}, f"Installed {', '.join(missing)} into {site_packages()}")
@@ -100,6 +152,7 @@ class NBF_OT_install_dependencies(bpy.types.Operator):
     def execute(self, context):
         """Blocking: scripts and background mode."""
         missing = self._missing()
+        self._start_marks(missing)
         try:
             r = subprocess.run(pip_command(missing), capture_output=True, text=True)
         except OSError as e:
@@ -115,6 +168,7 @@ class NBF_OT_install_dependencies(bpy.types.Operator):
 
     def _begin(self, context):
         self._missing_reqs = self._missing()
+        self._start_marks(self._missing_reqs)
         try:
             self._proc = subprocess.Popen(pip_command(self._missing_reqs), stdout=subprocess.PIPE,
                                           stderr=subprocess.STDOUT, text=True, bufsize=1)
@@ -162,8 +216,8 @@ class NBF_OT_install_dependencies(bpy.types.Operator):
     def modal(self, context, event):
         if event.type == 'ESC':
             self._stop(context)
-            self.report({'WARNING'}, "Install cancelled; run it again to finish (pip may have left some "
-                                     "modules installed)")
+            self.report({'WARNING'}, "Install cancelled; run it again to finish (the modules it had started "
+                                     "read as missing until then)")
             return {'CANCELLED'}
         if event.type != 'TIMER':
             return {'PASS_THROUGH'}

@@ -1038,8 +1038,50 @@ def test_the_module_install_runs_pip_without_its_version_check(blender):
 def _fake_pip(monkeypatch, prefs, code: str):
     import sys
 
+    import tempfile
+
     monkeypatch.setattr(prefs, "pip_command", lambda missing: [sys.executable, "-c", code])
     monkeypatch.setattr(prefs, "available", lambda module: module != "torch")  # one missing module
+    folder = tempfile.mkdtemp(prefix="nbf-site-")  # its marks of an unfinished install go here
+    monkeypatch.setattr(prefs, "site_packages", lambda: folder)
+
+
+def test_a_module_an_install_left_half_written_reads_as_missing(blender, monkeypatch, tmp_path):
+    """Esc during pip (or its failure) may leave part of a module in the extension's folder, which
+    find_spec finds: it reads as missing, so Install Missing Modules can finish it. (A module of its
+    own, as torch may be imported in this process already, where find_spec reads sys.modules.)"""
+    import importlib
+    import sys
+
+    import conftest
+
+    bpy = blender
+    prefs = conftest.extension_module().panels.preferences
+    folder = tmp_path / "site-packages"
+    folder.mkdir()
+    monkeypatch.setattr(prefs, "site_packages", lambda: str(folder))
+    monkeypatch.setattr(prefs, "DEPENDENCIES", {"embreex": prefs.DEPENDENCIES["embreex"],
+                                                "nbf_half_written": "nbf_half_written==1.0"})
+    monkeypatch.syspath_prepend(str(folder))
+    monkeypatch.setattr(prefs, "pip_command",
+                        lambda missing: [sys.executable, "-c", "import time; print('Installing', flush=True); "
+                                                               "time.sleep(60)"])
+    assert not prefs.available("nbf_half_written")
+    ctx = _UIContext(bpy)
+    op = _modal_instance(bpy.types.NBF_OT_install_dependencies, base=object)
+    assert op._begin(ctx) == {'RUNNING_MODAL'} and op._missing_reqs == ["nbf_half_written==1.0"]
+    assert op.modal(ctx, _event('ESC')) == {'CANCELLED'}
+    (folder / "nbf_half_written").mkdir()
+    (folder / "nbf_half_written" / "__init__.py").write_text("")  # what pip wrote before it was stopped
+    importlib.invalidate_caches()
+    assert prefs.incomplete() == {"nbf_half_written"}
+    assert not prefs.available("nbf_half_written") and prefs.available("embreex")  # the others as they were
+    assert op._missing() == ["nbf_half_written==1.0"]  # so the button is there to finish it
+    monkeypatch.setattr(prefs, "pip_command", lambda missing: [sys.executable, "-c", "print('Installed')"])
+    op = _modal_instance(bpy.types.NBF_OT_install_dependencies, base=object)
+    assert op._begin(ctx) == {'RUNNING_MODAL'}
+    assert _tick(op, ctx, lambda r: r != {'RUNNING_MODAL'}, seconds=30) == {'FINISHED'}
+    assert prefs.incomplete() == set() and prefs.available("nbf_half_written")
 
 
 def test_modal_module_install_shows_pip_lines_and_finishes(blender, monkeypatch):
