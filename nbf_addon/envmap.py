@@ -34,14 +34,14 @@ def sanitize(equirect) -> Sanitized:
     if a.shape[0] == 0 or a.shape[1] == 0:
         raise InputError(f"environment is an empty image ({a.shape[1]} x {a.shape[0]} pixels)")
     a = a[..., :3]
-    if a.shape[0] < 2 or a.shape[1] < 2:
-        a = np.repeat(np.repeat(a, 2 if a.shape[0] < 2 else 1, axis=0), 2 if a.shape[1] < 2 else 1, axis=1)
     bad = ~np.isfinite(a)
     neg = a < 0
-    nonfinite = int(np.any(bad, axis=2).sum())
+    nonfinite = int(np.any(bad, axis=2).sum())  # counted before a short axis is repeated: the file's texels
     negative = int(np.any(neg & ~bad, axis=2).sum())
     if nonfinite or negative:
         a = np.where(bad | neg, np.float32(0.0), a)
+    if a.shape[0] < 2 or a.shape[1] < 2:
+        a = np.repeat(np.repeat(a, 2 if a.shape[0] < 2 else 1, axis=0), 2 if a.shape[1] < 2 else 1, axis=1)
     return Sanitized(np.ascontiguousarray(a), nonfinite, negative)
 
 
@@ -64,6 +64,9 @@ def read_exr(path: str) -> np.ndarray:
                 px = channels["RGBA"].pixels[..., :3]
             elif all(c in channels for c in "RGB"):
                 px = np.stack([channels[c].pixels for c in "RGB"], axis=-1)
+            elif "RY" in channels or "BY" in channels:  # luminance and (subsampled) chroma
+                raise InputError(f"{os.path.basename(path)} stores its colour as luminance and chroma (Y, RY, BY): "
+                                 "save it as RGB")
             elif "Y" in channels:  # a grey (luminance) map
                 y = np.asarray(channels["Y"].pixels, np.float32)
                 px = np.repeat(y.reshape(y.shape[:2] + (1,)), 3, axis=-1)

@@ -6,6 +6,7 @@ import hashlib
 import json
 import os
 import tempfile
+import threading
 
 import numpy as np
 
@@ -18,13 +19,18 @@ def _umask() -> int:
     return mask
 
 
-def name_stem(name: str) -> str:
+def name_stem(name: str, limit: int = 255) -> str:
     """A file name stem for an object's name, which Blender lets hold '/' and '\\' (with '..', a
     path outside the output folder): those become '_', with a hash of the exact name, so that 'a/b'
-    and 'a_b' do not share a file (the batch script names its files by the same rule)."""
+    and 'a_b' do not share a file; a stem past `limit` UTF-8 bytes (a file name holds 255, and
+    Blender's names reach 255 too) is cut to fit, with the hash. The batch script names its files
+    by the same rule."""
+    digest = hashlib.sha1(name.encode("utf-8")).hexdigest()[:8]
     safe = name.replace("/", "_").replace("\\", "_")
     if safe != name:
-        safe += "-" + hashlib.sha1(name.encode()).hexdigest()[:8]
+        safe += "-" + digest
+    if len(safe.encode("utf-8")) > limit:
+        safe = safe.encode("utf-8")[:limit - 9].decode("utf-8", "ignore") + "-" + digest
     return safe
 
 
@@ -60,8 +66,10 @@ def quiet_output():
     """Silence a library's own messages while it reads a file: the C libraries' on file descriptor
     2 (OpenEXR prints its parse errors there before Python sees them) and the OpenEXR binding's
     warnings printed to sys.stdout ("Warning: Exception raised reading pixel data ..." for a
-    truncated file); the caller turns the failure into one line."""
-    with contextlib.redirect_stdout(_NULL_TEXT):
+    truncated file); the caller turns the failure into one line. Both are the process's, so one
+    thread at a time holds them (a live-pass worker and the UI thread may read EXRs together:
+    crossed exits would leave output silenced for good)."""
+    with _QUIET_LOCK, contextlib.redirect_stdout(_NULL_TEXT):
         try:
             saved = os.dup(2)
         except OSError:  # no descriptor 2 (some embedded hosts): nothing more to silence
@@ -74,6 +82,9 @@ def quiet_output():
         finally:
             os.dup2(saved, 2)
             os.close(saved)
+
+
+_QUIET_LOCK = threading.RLock()
 
 
 class _NullText:
@@ -130,23 +141,76 @@ def write_exr(path: str, rgba: np.ndarray, header: dict | None = None, half: boo
 
 
 def write_exr_checked(tmp: str, header: dict, channels: dict, path: str) -> None:
-    """OpenEXR.File(header, channels) written to `tmp` and read back whole before it may replace
+    """OpenEXR.File(header, channels) written to `tmp`, and checked whole before it may replace
     `path`: OpenEXR reports no error where its last flush fails (a full disk, a file size limit),
-    and the truncated file would replace a good one. A failure is InputError naming `path`."""
+    and the cut-short file would replace a good one. A failure is an OSError naming `path`, which
+    atomic_path turns into one line ("... the earlier file is intact")."""
     import OpenEXR
 
-    wrote = sum(np.asarray(a).size for a in channels.values())
     try:
         with quiet_output():
             with OpenEXR.File(header, channels) as f:
                 f.write(tmp)
-            # a cut-short file reads as no parts (the binding only prints a warning), or raises
-            with OpenEXR.File(tmp) as back:
-                read = sum(c.pixels.size for part in back.parts for c in part.channels.values())
-    except (RuntimeError, OSError) as e:
-        raise InputError(f"cannot write {os.path.basename(path)}: {e}") from e
-    if read != wrote:
-        raise InputError(f"cannot write {os.path.basename(path)}: it did not read back whole (a full disk?)")
+    except RuntimeError as e:  # OpenEXR's own errors
+        raise OSError(f"{e}") from e
+    if not exr_whole(tmp):
+        raise OSError("it did not read back whole (a full disk?)")
+
+
+def exr_whole(path: str) -> bool:
+    """Whether an EXR file holds all of its data. For a single-part scanline file (what NBF writes)
+    from its offset table alone, without decoding: each chunk's offset lies in the file and the
+    last chunk (its y, its size, its data) ends where the file ends. Other layouts are read back."""
+    import struct
+
+    size = os.path.getsize(path)
+    try:
+        with open(path, "rb") as f:
+            magic, version = struct.unpack("<iI", f.read(8))
+            if magic != 20000630 or version & 0x1E00:  # tiled, long names, deep or multi-part: read back
+                return _exr_reads_back(path)
+            while True:  # the header's attributes, up to an empty name
+                name = _cstring(f)
+                if not name:
+                    break
+                _cstring(f)  # the type
+                f.seek(struct.unpack("<i", f.read(4))[0], 1)
+            table = f.tell()
+            first = struct.unpack("<Q", f.read(8))[0]
+            count = (first - table) // 8
+            if count < 1 or first > size or (first - table) % 8:
+                return False
+            f.seek(table)
+            offsets = struct.unpack(f"<{count}Q", f.read(8 * count))
+            last = max(offsets)
+            if any(not table < o <= size - 8 for o in offsets):
+                return False
+            f.seek(last)
+            _, data = struct.unpack("<ii", f.read(8))
+            return last + 8 + data == size
+    except (OSError, struct.error, ValueError):
+        return False
+
+
+def _cstring(f) -> bytes:
+    out = bytearray()
+    while True:
+        c = f.read(1)
+        if not c:
+            raise ValueError("the file ends inside its header")
+        if c == b"\0":
+            return bytes(out)
+        out += c
+
+
+def _exr_reads_back(path: str) -> bool:
+    import OpenEXR
+
+    try:
+        with quiet_output(), OpenEXR.File(path) as back:
+            return bool(back.parts) and all(c.pixels is not None for p in back.parts for c in p.channels.values())
+    except Exception:  # noqa: BLE001 - any failure to read it is a file not whole
+        return False
 
 
 def tonemap_srgb8(rgb: np.ndarray, exposure: float | None = None) -> np.ndarray:

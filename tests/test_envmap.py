@@ -75,6 +75,8 @@ def test_a_map_one_texel_high_or_wide_is_read_as_blender_samples_it(shape):
     np.testing.assert_array_equal(clean, want)
     light = envmap.equirect_to_octahedral(clean, 8)
     assert np.isfinite(light).all()
+    a[0, 0, 0] = np.nan  # one bad texel of the file is one, not one a repeat
+    assert envmap.sanitize(a).nonfinite == 1
     np.testing.assert_allclose(envmap.octahedral_integral(light, 8), envmap.equirect_integral(clean), rtol=1e-5)
 
 
@@ -90,6 +92,11 @@ def test_grey_and_layered_exr_environments_are_read(tmp_path):
     with OpenEXR.File(hdr, layer) as f:  # one layer of colour
         f.write(str(tmp_path / "layer.exr"))
     assert (envmap.read_exr(str(tmp_path / "layer.exr")) == [1.0, 2.0, 3.0]).all()
+    chroma = {"Y": y, "RY": np.ones((4, 8), np.float32), "BY": np.ones((4, 8), np.float32)}
+    with OpenEXR.File(hdr, chroma) as f:  # colour as luminance and chroma: not read as grey
+        f.write(str(tmp_path / "chroma.exr"))
+    with pytest.raises(InputError, match=r"luminance and chroma \(Y, RY, BY\): save it as RGB"):
+        envmap.read_exr(str(tmp_path / "chroma.exr"))
     two = {f"{name}.{c}": np.ones((4, 8), np.float32) for name in ("a", "b") for c in "RGB"}
     with OpenEXR.File(hdr, two) as f:  # two: which one is the sky is not ours to guess
         f.write(str(tmp_path / "two.exr"))
@@ -175,6 +182,50 @@ def test_an_exr_write_cut_short_by_the_disk_is_an_error_and_keeps_the_old_file(t
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     r = subprocess.run([sys.executable, "-c", script], cwd=root, capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
-    assert r.stdout.splitlines() == ["refused: cannot write t.exr: it did not read back whole (a full disk?)",
-                                     "intact"], r.stdout
+    assert r.stdout.splitlines() == ["refused: cannot write t.exr: it did not read back whole (a full disk?); "
+                                     "the earlier file is intact", "intact"], r.stdout
     assert [p.name for p in tmp_path.iterdir()] == ["t.exr"]  # no temporary file left
+
+
+def test_a_whole_exr_reads_as_whole_and_a_cut_one_does_not(tmp_path):
+    """io.exr_whole reads a scanline file's offset table, without decoding it."""
+    path = str(tmp_path / "w.exr")
+    for shape, half in (((16, 16, 3), False), ((100, 37, 4), True), ((1, 1, 3), False)):
+        io.write_exr(path, np.random.default_rng(0).random(shape).astype(np.float32), half=half)
+        assert io.exr_whole(path), shape
+    data = open(path, "rb").read()
+    for cut in (1, 9, len(data) // 2, len(data) - 4):
+        open(path, "wb").write(data[:-cut])
+        assert not io.exr_whole(path), cut
+
+
+def test_quiet_output_from_two_threads_leaves_the_output_as_it_was():
+    """A live-pass worker and the UI thread may read EXRs together: their silencing must not cross
+    (the thread leaving last would put back the other's silenced stdout and descriptor 2)."""
+    import threading
+    import time
+
+    stdout, fd2 = sys.stdout, os.fstat(2)
+    inside, go, first_out = threading.Event(), threading.Event(), threading.Event()
+
+    def first():
+        with io.quiet_output():
+            inside.set()
+            go.wait(5)
+        first_out.set()
+
+    def second():
+        with io.quiet_output():
+            first_out.wait(5)  # leaves after the first
+
+    a = threading.Thread(target=first)
+    a.start()
+    inside.wait(5)
+    b = threading.Thread(target=second)
+    b.start()  # would enter while the first is inside
+    time.sleep(0.1)
+    go.set()
+    a.join(5)
+    b.join(5)
+    after = os.fstat(2)
+    assert sys.stdout is stdout and (after.st_dev, after.st_ino) == (fd2.st_dev, fd2.st_ino)
