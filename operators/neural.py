@@ -562,16 +562,10 @@ class NBF_OT_bake_neural_basis(_Modal, bpy.types.Operator):
         # followed through the bake (_follow_objects)
         self._planned = [(o, o.name, o.session_uid) for o in objects]
         self._uids = {o.name: o.session_uid for o in objects}
+        # whether anything needs training is known only after the bake: no bake (nor the
+        # materials-only rewrite of a bake file) where the training worker could not start
+        require_training_modules()
         self._jobs, self._notes, self._bake_skipped, self._rematerialed = prepare_jobs(context)
-        # a bake to run, or an object never trained, will need the training worker: no bake
-        # first where it could not start
-        if self._jobs or any(not (o.nbf.model_file or o.nbf.glossy_model_file) for o in objects):
-            try:
-                require_training_modules()
-            except InputError:
-                for _, job in self._jobs:
-                    job.close()
-                raise
         if context.scene.camera is None:  # glossy texels are trained toward it: say so before the bake
             pending = {o.name for o, _ in self._jobs}
             glossy = [o.name for o, job in self._jobs if job.glossy_tint is not None and np.any(job.glossy_tint > 0)]

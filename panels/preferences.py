@@ -90,7 +90,10 @@ def available(module: str) -> bool:
         return False
     if module in incomplete():
         folder = os.path.abspath(site_packages())
-        return os.path.commonpath([folder, os.path.abspath(where)]) != folder
+        try:
+            return os.path.commonpath([folder, os.path.abspath(where)]) != folder
+        except ValueError:  # on another drive (Windows): not in the folder
+            return True
     return True
 
 
