@@ -23,7 +23,7 @@ test: setup
 	$(PY) -m pytest -q tests
 
 bench: setup
-	$(PY) benchmarks/run.py $(if $(QUICK),--quick,) --out out/bench
+	$(PY) benchmarks/run.py $(if $(filter 1,$(QUICK)),--quick,) --out out/bench
 
 package: setup
 	@test -n "$(BLENDER_EXT)" || { echo "cannot find Blender's blender_ext.py: does .venv/bin/python import bpy?"; exit 1; }

@@ -206,7 +206,12 @@ def cmd_shade(a) -> int:
     _check_shade_options(a)
     _output_folder(a.out)
     bake = BakeResult.load(a.bake)
-    stem = f"{io.name_stem(bake.object_name)}_shaded"  # in --out, whatever the object's name holds
+    n = bake.direction_res
+    if a.method in ("HAAR", "HAAR_TPI") and n & (n - 1):  # refused before the environment is read
+        raise InputError(f"--method {a.method}: Haar wavelets need a power-of-two direction_res (8, 16, 32, 64, 128 "
+                         f"or 256), the bake has {n}: bake again or pick another method")
+    # in --out, whatever the object's name holds, and within a file name's 255 bytes
+    stem = f"{io.name_stem(bake.object_name, 255 - len('_shaded.exr'))}_shaded"
     output_paths(a.out, stem)
     equirect = _load_env(a.env)
     if bake.has_glossy:
@@ -244,7 +249,10 @@ def cmd_demo(a) -> int:
     t_bake = time.perf_counter() - t0
     t1 = time.perf_counter()
     config = neural.FitConfig(epochs=a.epochs)
-    model = _fit(bake, "diffuse", None, config, os.path.join(a.out, "model.safetensors"), quiet=False)
+    model_path = os.path.join(a.out, "model.safetensors")
+    kept = neural.stored_source_key(model_path) if os.path.isfile(model_path) else None
+    model = _fit(bake, "diffuse", None, config, model_path, quiet=False)
+    reused = kept is not None and kept == neural.source_key(bake, "diffuse", None, config)  # _fit's test
     t_train = time.perf_counter() - t1
     t2 = time.perf_counter()
     latents = neural.encode_source(bake, model)
@@ -268,7 +276,8 @@ def cmd_demo(a) -> int:
                       "shade": round(t_shade, 4)},
         "bake": {k: v for k, v in bake.stats.items()},
         "skipped": {"uncovered_texels": int(bake.stats.get("uncovered_texels", 0)),
-                    "glossy": "no glossy texels: DPI only, no BRDF slices, no TPI"},
+                    "glossy": "no glossy texels: DPI only, no BRDF slices, no TPI",
+                    **({"train": "model.safetensors is of this bake and these fit settings: reused"} if reused else {})},
         "model": {"hash": model.hash, **{k: v for k, v in model.info.items() if k != "config"}},
         "errors": {"rel_rmse_neural_vs_reference": relative_rmse(radiance, reference),
                    "rel_rmse_pca192_vs_reference": relative_rmse(pca_radiance, reference),

@@ -29,6 +29,10 @@ def test_demo_writes_shaded_exr_png_and_summary(tmp_path):
     assert summary["errors"]["rel_rmse_neural_vs_reference"] < 0.05
     assert (tmp_path / "Plane.latents.exr").exists() and (tmp_path / "model.safetensors").exists()
     assert (tmp_path / "shaded.exr").stat().st_size > 0 and (tmp_path / "shaded.png").read_bytes()[:4] == b"\x89PNG"
+    assert "train" not in summary["skipped"]
+    r = run("demo", "--texture-size", "16", "--direction-res", "16", "--epochs", "3", "--out", str(tmp_path))
+    assert r.returncode == 0, r.stderr  # again: the unchanged model is reused, and the summary says so
+    assert "reused" in json.loads((tmp_path / "summary.json").read_text())["skipped"]["train"]
 
 
 def test_bake_then_shade(tmp_path):
@@ -99,6 +103,15 @@ def test_bad_input_exits_2_with_one_line(tmp_path, args, message):
     assert r.returncode == 2
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and message in lines[0] and "Traceback" not in r.stderr
+
+
+def test_haar_on_a_bake_it_cannot_take_is_refused_before_the_environment_is_read(tmp_path):
+    assert run("bake", "--texture-size", "8", "--direction-res", "12", "--out", str(tmp_path)).returncode == 0
+    r = run("shade", str(tmp_path / "Plane.nbfbake.npz"), "--method", "HAAR_TPI", "--env", str(tmp_path / "no.exr"),
+            "--out", str(tmp_path))
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 2 and len(lines) == 1 and "need a power-of-two direction_res" in lines[0], r.stderr
+    assert "the bake has 12" in lines[0] and not list(tmp_path.glob("*_shaded.*"))
 
 
 def test_a_truncated_environment_prints_one_line_and_nothing_on_stdout(tmp_path):
@@ -243,7 +256,7 @@ def test_shade_writes_its_exr_and_png_together_or_neither(tmp_path, monkeypatch)
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".tmp-")]
 
 
-@pytest.mark.parametrize("name", ["../escaped", "Rock/Top", "a\\b"])
+@pytest.mark.parametrize("name", ["../escaped", "Rock/Top", "a\\b", "L" * 255, "a/" + "é" * 126])
 def test_shade_writes_inside_out_whatever_the_object_s_name_holds(tmp_path, name):
     """Blender allows '/' and '\\' in object names, and a bake keeps the object's name."""
     from nbf_addon.bake import BakeResult
