@@ -81,18 +81,25 @@ def make_occlusion(triangles: np.ndarray, backend: str = "auto"):
     raise InputError(f"unknown occlusion backend {backend!r}")
 
 
-def ray_offset(triangles: np.ndarray) -> float:
-    """Origin offset along the face normal that scales with the scene.
+def ray_offset(points: np.ndarray, triangles: np.ndarray | None = None) -> float:
+    """Origin offset along the face normal that scales with the surface being baked.
 
-    1e-4 of the scene diagonal keeps rays off their own face at any scale; the float32
-    coordinate term keeps it above Embree's precision when a scene sits far from the origin.
+    1e-4 of the receiver's own diagonal (`points`: its texels' positions, or any points) keeps rays
+    off their own face at any scale; the float32 coordinate term keeps it above Embree's precision
+    when it sits far from the origin. The scene (`triangles`) only gives a floor for a receiver of
+    no extent: scaled by the whole scene, a small object beside a large ground plane would start
+    its rays beyond the plane, and light would leak under it.
     """
-    tris = np.asarray(triangles, dtype=np.float64).reshape(-1, 3)
-    if not len(tris):
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    if not len(pts):
         return 1e-6
-    diag = float(np.linalg.norm(tris.max(axis=0) - tris.min(axis=0)))
-    magnitude = float(np.abs(tris).max())
-    return max(1e-4 * diag, 64.0 * np.finfo(np.float32).eps * magnitude, 1e-30)
+    diag = float(np.linalg.norm(pts.max(axis=0) - pts.min(axis=0)))
+    magnitude = float(np.abs(pts).max())
+    scene = 0.0
+    if triangles is not None and len(triangles):
+        tris = np.asarray(triangles, dtype=np.float64).reshape(-1, 3)
+        scene = float(np.linalg.norm(tris.max(axis=0) - tris.min(axis=0)))
+    return max(1e-4 * diag, 64.0 * np.finfo(np.float32).eps * magnitude, 1e-7 * scene, 1e-30)
 
 
 # ---------------------------------------------------------------- the bake
@@ -213,7 +220,7 @@ class BakeJob:
         self.n = direction_res
         self.dirs = sphere.texel_directions(direction_res)
         self.occlusion = make_occlusion(occluder_triangles, backend)
-        self.offset = ray_offset(occluder_triangles) if len(occluder_triangles) else 1e-6
+        self.offset = ray_offset(samples.position, occluder_triangles) if len(occluder_triangles) else 1e-6
         self.threads = max(1, threads or os.cpu_count() or 1)
         if self.occlusion.name != "embreex":
             self.threads = 1  # BVHTree calls hold the GIL

@@ -27,6 +27,17 @@ def test_a_thin_slab_neither_leaks_nor_shadows_itself():
     assert np.array_equal(down, np.tile(sphere.texel_directions(16)[:, 2] < 0, (len(pts), 1)))
 
 
+def test_a_small_object_beside_a_large_ground_plane_does_not_leak_light_under_it():
+    """A 1 cm box 1 mm above a 200 m ground: the box's bottom face sees only the ground. The rays'
+    offset scales with the box, not with the scene (whose 200 m put the origins under the plane)."""
+    ground = quad(100.0, 0.0)
+    box_bottom = quad(0.005, 0.001, flip=True)
+    pts = [[x, y, 0.001] for x in (-0.004, 0.0, 0.004) for y in (-0.004, 0.004)]
+    down = bake(point_samples(pts, [[0, 0, -1]] * len(pts)), np.concatenate([ground, box_bottom]))
+    assert down.visibility().sum() == 0
+    assert down.stats["ray_offset"] < 1e-4  # against the 2.8 cm of the scene's scale
+
+
 def test_a_thin_occluder_blocks_light_from_either_side():
     pts = [[0.0, 0.0, 0.0]]
     s = point_samples(pts, [[0, 0, 1]])
