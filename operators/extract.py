@@ -62,14 +62,56 @@ def receiver_arrays(obj, depsgraph) -> dict:
     return _world_triangles(obj, depsgraph, need_uv=True)
 
 
+GEOMETRY = {'MESH', 'CURVE', 'SURFACE', 'FONT', 'META'}  # the object types whose surfaces render as triangles
+
+
 def is_occluder(obj, view_layer) -> bool:
-    return obj.type == 'MESH' and obj.visible_get(view_layer=view_layer) and not obj.hide_render
+    return obj.type in GEOMETRY and obj.visible_get(view_layer=view_layer) and not obj.hide_render
+
+
+def _instance_positions(inst) -> np.ndarray | None:
+    """(T, 3, 3) world triangles of one depsgraph object instance, or None where it has none."""
+    obj = inst.object
+    try:
+        mesh = obj.to_mesh()
+    except RuntimeError:  # no surface to make a mesh of
+        return None
+    try:
+        if mesh is None:
+            return None
+        mesh.calc_loop_triangles()
+        co = np.empty(len(mesh.vertices) * 3, dtype=np.float32)
+        mesh.vertices.foreach_get("co", co)
+        tri_vert = np.empty(len(mesh.loop_triangles) * 3, dtype=np.int32)
+        mesh.loop_triangles.foreach_get("vertices", tri_vert)
+        m = np.array(inst.matrix_world, dtype=np.float64)
+        co = co.reshape(-1, 3).astype(np.float64) @ m[:3, :3].T + m[:3, 3]
+        return co[tri_vert.reshape(-1, 3)]
+    finally:
+        obj.to_mesh_clear()
 
 
 def occluder_triangles(scene, view_layer, depsgraph) -> np.ndarray:
-    """(T, 3, 3) float32 world triangles of every visible, renderable mesh object."""
-    parts = [_world_triangles(o, depsgraph, need_uv=False)["positions"]
-             for o in scene.objects if is_occluder(o, view_layer)]
+    """(T, 3, 3) float32 world triangles of everything visible and renderable that has a surface,
+    as Cycles shadows it: meshes, curves, text, surfaces and metaballs (modifiers applied), and the
+    instances of collection instances, particle systems and geometry nodes (each at its own
+    transform). An instance is left out where its instancer or its source object is hidden from
+    renders."""
+    parts = []
+    for inst in depsgraph.object_instances:
+        obj = inst.object
+        if obj.type not in GEOMETRY:
+            continue
+        if inst.is_instance:
+            parent = inst.parent.original if inst.parent is not None else None
+            if obj.original.hide_render or (parent is not None and (parent.hide_render or not
+                                                                     parent.visible_get(view_layer=view_layer))):
+                continue
+        elif not is_occluder(obj.original, view_layer):
+            continue
+        positions = _instance_positions(inst)
+        if positions is not None and len(positions):
+            parts.append(positions)
     if not parts:
         return np.zeros((0, 3, 3), dtype=np.float32)
     return np.concatenate(parts).astype(np.float32)

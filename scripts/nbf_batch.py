@@ -2,7 +2,7 @@
 
     blender -b scene.blend --python scripts/nbf_batch.py -- --objects Plane Floor --env sky.exr --out DIR
 
-Runs "Bake Neural Basis" on the named objects (every visible mesh occludes): bake, train, encode
+Runs "Bake Neural Basis" on the named objects (every visible mesh, curve, text and instance occludes): bake, train, encode
 and shade with NEURAL under the environment and rotation, skipping what did not change; or, with
 --method REFERENCE/PCA/SH/HAAR/HAAR_TPI/SG, bakes and shades with that method. Writes DIR/NBF_<object>.exr
 (a '/' or '\\' in a name becomes '_', with a hash of the name; summary.json's "files" maps each object)

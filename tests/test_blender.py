@@ -1494,6 +1494,47 @@ def test_force_re_bake_is_not_remembered_for_the_next_click(blender):
     assert blender.ops.nbf.bake_transport.get_rna_type().properties["force"].is_skip_save
 
 
+def test_instances_and_text_cast_shadows_as_in_cycles(blender):
+    """A collection instance (an Empty), and a text object: Cycles shadows both, so the bake does."""
+    import conftest
+
+    bpy = blender
+    ext = conftest.extension_module()
+    extract = ext.operators.extract
+    recv, _ = setup_scene(bpy, size=16, n=16)
+    scene, layer = bpy.context.scene, bpy.context.view_layer
+
+    def count():
+        return len(extract.occluder_triangles(scene, layer, bpy.context.evaluated_depsgraph_get()))
+
+    def lit():  # the plane's visible (texel, direction) pairs, after a bake of the scene as it is
+        for o in scene.objects:
+            o.select_set(o == recv[0])
+        assert bpy.ops.nbf.bake_transport() == {'FINISHED'}
+        path = bpy.path.abspath(recv[0].nbf.bake_file)
+        return int(ext.nbf_addon.bake.BakeResult.load(path).visibility().sum())
+
+    before, open_sky = count(), lit()
+    source = bpy.data.collections.new("Source")  # not in the scene: only its instance is
+    bpy.ops.mesh.primitive_cube_add(size=1.0, location=(0.0, 0.0, 0.8))
+    cube = bpy.context.active_object
+    for c in list(cube.users_collection):
+        c.objects.unlink(cube)
+    source.objects.link(cube)
+    instance = bpy.data.objects.new("Instance", None)
+    instance.instance_type, instance.instance_collection = 'COLLECTION', source
+    scene.collection.objects.link(instance)
+    assert count() == before + 12  # the instanced cube's triangles
+    under_instance = lit()
+    assert under_instance < open_sky  # it shadows the plane
+    bpy.ops.object.text_add(location=(1.0, 1.0, 0.5))
+    bpy.context.active_object.data.extrude = 0.05
+    with_text = count()
+    assert with_text > before + 12 and lit() < under_instance
+    instance.hide_render = True  # hidden from renders: not in Cycles' shadows either
+    assert count() == with_text - 12
+
+
 def test_a_linked_object_is_refused_before_any_work(blender, tmp_path):
     bpy = blender
     setup_scene(bpy)
