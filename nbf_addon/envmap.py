@@ -93,8 +93,9 @@ def row_solid_angles(rows: int, cols: int) -> np.ndarray:
     return (2.0 * np.pi / cols) * (np.sin(lat_edges[:-1]) - np.sin(lat_edges[1:]))
 
 
-def default_supersample(height: int, n: int) -> int:
-    """Sub-pixels a side per equirect pixel when resampling a map `height` rows high to n x n.
+def default_supersample(height: int, n: int, width: int | None = None) -> int:
+    """Sub-pixels a side per equirect pixel when resampling a map `height` rows high (and `width`
+    columns wide, 2 x height by default) to n x n.
 
     Each sub-pixel lands whole in one texel, so a texel's area is quantised by the sub-pixel
     grid: aim for 16 sub-pixels across a texel (about 1-2% per-texel error on smooth maps, none
@@ -104,7 +105,10 @@ def default_supersample(height: int, n: int) -> int:
     of 1024 texels black, and a uniform 128 x 256 map came out between 0.66 and 1.37 at 128^2
     (0.88 to 1.11 with 8 across). That costs about 100 n^2 sub-pixels at most, whatever the map's
     size; the bundled maps (512 rows) keep 2x2 to 4x4 up to 256^2."""
-    pixels_a_texel = (np.pi / height) / np.sqrt(sphere.texel_solid_angle(n))
+    # a pixel's larger side: its height (pi / rows), or its width at the equator (2 pi / columns)
+    # where the map is wider than 2:1 would make it
+    width = 2 * height if width is None else width
+    pixels_a_texel = max(np.pi / height, 2 * np.pi / width) / np.sqrt(sphere.texel_solid_angle(n))
     return int(np.clip(np.ceil(16.0 * pixels_a_texel), 2, max(4, np.ceil(8.0 * pixels_a_texel))))
 
 
@@ -135,7 +139,7 @@ def equirect_to_octahedral(equirect, n: int, rotation_matrix=None, supersample: 
     """
     a = np.asarray(equirect, dtype=np.float32)
     h, w = a.shape[:2]
-    s = default_supersample(h, n) if supersample is None else supersample
+    s = default_supersample(h, n, w) if supersample is None else supersample
     cols = w * s
     row_omega = row_solid_angles(h * s, cols)  # of one sub-pixel
     out = np.zeros((n * n, 3), dtype=np.float64)

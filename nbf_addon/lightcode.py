@@ -401,6 +401,10 @@ def split(equirect) -> tuple[np.ndarray, np.ndarray]:
     total = float((lum * weight).sum())
     if tau > 0 and float((np.minimum(lum, tau) * weight).sum()) < SKY_MIN_SHARE * total:
         rest = lum <= tau
+        if rest.any() and not (lum[rest] > 0).any():
+            # the rest is black (a lamp on a black world): the light is all the sun's, none a sky
+            # fit's (which rings negative around a single pixel)
+            return np.zeros_like(a), a.copy()
         if rest.any():
             tau = capped(SUN_FACTOR * float((lum * weight)[rest].sum() / weight[rest].sum()))
     if not tau > 0:
@@ -426,7 +430,7 @@ class LightCode:
         # the sun's sub-pixels: those equirect_to_octahedral resamples it with (its default
         # supersampling and the same jittered positions), so the sun splats as the resample does
         h, w = sun.shape[:2]
-        s = envmap.default_supersample(h, n)
+        s = envmap.default_supersample(h, n, w)
         omega = envmap.row_solid_angles(h * s, w * s)
         lit = (sun @ LUMINANCE) > 0
         dirs, energy = [np.zeros((0, 3))], [np.zeros((0, 3))]
@@ -506,10 +510,13 @@ class RotatedLight:
             return self._map.astype(dtype)
         return self._map.copy() if copy else self._map
 
-    def project(self, basis_t: np.ndarray, cache: dict | None = None) -> np.ndarray:
+    def project(self, basis_t: np.ndarray, cache: dict | None = None, without=None) -> np.ndarray:
         """basis_t (k, n^2) @ the map, (k, 3) float32. `cache`, a dict the caller keeps with its
         basis (NeuralShader does), holds basis_t K P for each rotation model it met; without one
-        that product is formed again at every call."""
+        that product is formed again at every call. without: (texels, radiance) taken out of the
+        sun's splat before its projection (NEURAL's sun core, which `neural.brightest` reads off
+        that splat), rather than subtracted from the sum after it, where a bright sun's rounding
+        would swallow the sky's share."""
         if basis_t.shape[1] != self.shape[0]:
             raise InputError(f"a basis of {basis_t.shape[1]} directions cannot project a light of {self.shape[0]}")
         model = self.code.model
@@ -519,4 +526,8 @@ class RotatedLight:
             if cache is not None:
                 cache[id(model)] = hit
         # unthreaded: a BLAS thread left spinning would take the core of the relight's helper thread
-        return linalg.unthreaded(hit[2], self.fz) + linalg.unthreaded(basis_t, self.sun)
+        sun = self.sun
+        if without is not None:
+            sun = np.array(sun, np.float32)
+            sun[without[0]] -= without[1]
+        return linalg.unthreaded(hit[2], self.fz) + linalg.unthreaded(basis_t, sun)

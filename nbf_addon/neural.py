@@ -739,17 +739,26 @@ class NeuralShader:
             light = np.asarray(light, np.float32)
         if light.shape != (self.n * self.n, 3):
             raise InputError(f"light map has shape {light.shape}, the bake needs ({self.n * self.n}, 3)")
+        if project is None and not np.isfinite(light).all():  # every precision alike, none hiding it
+            raise InputError("the light map holds NaN or infinite radiance: clean it first (envmap.sanitize)")
         sun = self._sun_terms(light)
         if dtype == np.float32:
-            code = self.dense.project(self.basis_t, light) if project is None else project(self.basis_t, self._r_cache)
-            if sun is not None:  # the network integrates the light less its sun core
-                code -= self.basis_t[:, sun[0]] @ sun[1]
+            # the network integrates the light less its sun core, which is taken out before the
+            # projection: projected whole and subtracted after, a 1e6 sun's rounding in float32 would
+            # swallow a dim sky's share (the shadowed texels' whole light)
+            lit = light
+            if sun is not None and project is None:
+                lit = np.array(light, np.float32)
+                lit[sun[0]] -= sun[1]
+            code = (self.dense.project(self.basis_t, lit) if project is None
+                    else project(self.basis_t, self._r_cache, without=sun))
             out = self.dense.dot(code)
             if self.core is not None:  # the lobe cores, from the map (R's output decoded: one cached product)
-                lit = light if project is None else np.asarray(light, np.float32)
-                if sun is not None:  # less the sun core's light, which the sun core integrates whole
-                    lit = np.array(lit, np.float32)
-                    lit[sun[0]] -= sun[1]
+                if project is not None:
+                    lit = np.asarray(light, np.float32)
+                    if sun is not None:  # less the sun core's light, which the sun core integrates whole
+                        lit = np.array(lit, np.float32)
+                        lit[sun[0]] -= sun[1]
                 _add_rows(out, self.core_radiance(lit))
             if sun is not None:
                 _add_rows(out, self.sun_radiance(*sun))

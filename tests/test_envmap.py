@@ -34,11 +34,13 @@ def test_a_small_bright_sun_keeps_its_integral(n, rotation):
     assert near_energy == pytest.approx(sun_energy, rel=0.1)
 
 
-@pytest.mark.parametrize("height, n", [(8, 32), (32, 64), (128, 128)])
-def test_a_uniform_map_smaller_than_the_octahedral_map_resamples_to_no_holes(height, n):
+@pytest.mark.parametrize("height, width, n", [(8, 16, 32), (32, 64, 64), (128, 256, 128), (64, 8, 32), (8, 8, 64),
+                                             (2, 2, 32)])
+def test_a_uniform_map_smaller_than_the_octahedral_map_resamples_to_no_holes(height, width, n):
     """Pixels larger than a texel: every texel still catches sub-pixels, within 15% of uniform
-    (before, an 8 x 16 map left a tenth of a 32^2 map black)."""
-    out = envmap.equirect_to_octahedral(np.ones((height, 2 * height, 3), np.float32), n)
+    (before, an 8 x 16 map left a tenth of a 32^2 map black). Maps that are not 2:1 too, whose
+    pixels are wider than they are high (before, a 64 x 8 map left texels black)."""
+    out = envmap.equirect_to_octahedral(np.ones((height, width, 3), np.float32), n)
     assert 0.85 < out.min() and out.max() < 1.15
     assert abs(out.mean() - 1.0) < 1e-3  # the integral is kept, as before
 

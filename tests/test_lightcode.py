@@ -41,6 +41,18 @@ def test_a_point_light_on_a_dark_sky_leaves_the_sky_smooth():
     assert light.min() > 0.5e-3 and np.abs(light - exact).sum() < 1e-4 * np.abs(exact).sum()
 
 
+@pytest.mark.parametrize("lamps", [1, 10])
+def test_a_point_light_on_a_black_world_is_all_sun(lamps):
+    """Nothing but a lamp: the sky's share is 0, and the light stays the sun's (before, the sky's
+    fit took the lamp, and the light rang negative by 15% of its peak)."""
+    eq = np.zeros((64, 128, 3), np.float32)
+    eq[20, 40:40 + lamps] = 1e6
+    sky, sun = lightcode.split(eq)
+    assert np.array_equal(sky + sun, eq) and sun.sum() > 0.99 * eq.sum()
+    light = lightcode.LightCode(eq, 16).light(sphere.euler_xyz_matrix((0.3, 0.2, 1.0)))
+    assert light.min() >= 0.0
+
+
 def test_encoder_recovers_a_latent_its_decoder_made():
     z = np.random.default_rng(1).normal(size=(lightcode.CENTRES, 3))
     np.testing.assert_allclose(lightcode.encode(_sky_from_latent(z, 64), 64), z, atol=1e-6 * np.abs(z).max())

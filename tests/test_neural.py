@@ -717,3 +717,13 @@ def test_the_glossy_sun_core_over_blocks_and_through_r(bake, sharp_glossy):
     # measured 0.14-0.40% without the core and 0.002-0.02% with it; counting the sun twice (in the
     # lobe cores too) gives 64-73%
     assert all(with_sun < 0.25 * without for with_sun, without in zip(errors[16], errors[0]))
+
+
+def test_a_light_with_nan_is_refused_in_every_precision(bake, model):
+    """fp32 would shade it NaN and half precision drop the network's part without a word."""
+    shader = neural.NeuralShader(bake, model)
+    light = np.ones((bake.direction_res ** 2, 3), np.float32)
+    light[5, 1] = np.nan
+    for precision in (np.float32, np.float16, "bfloat16"):
+        with pytest.raises(InputError, match="NaN or infinite radiance"):
+            shader.shade(light, precision)

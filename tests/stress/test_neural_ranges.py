@@ -46,12 +46,7 @@ def test_a_sun_below_the_horizon_leaves_the_sky_to_half_precision(sun_core):
     precision, the sky's survives (summed into one code, fp16 shaded every texel black)."""
     from nbf_addon import sphere
 
-    if "small" not in _CACHE:
-        rec, occ = scenes.default_scene()
-        s = rec[0].rasterize(16)
-        bake = BakeJob(s, scenes.all_triangles(rec + occ), np.full((len(s.texel_index), 3), 0.8, np.float32), 16).run()
-        _CACHE["small"] = bake, neural.fit(bake, config=neural.FitConfig(epochs=3, hidden=32, features=8, base=False))
-    bake, model = _CACHE["small"]
+    bake, model = _small()
     shader = neural.NeuralShader(bake, model, sun_core=sun_core)
     sky = envmap.equirect_to_octahedral(datasets._small_equirect("city"), 16,
                                         datasets.random_rotation(np.random.default_rng(1)))
@@ -62,6 +57,51 @@ def test_a_sun_below_the_horizon_leaves_the_sky_to_half_precision(sun_core):
     for precision, bound in ((np.float16, 0.01), ("bfloat16", 0.03)):
         half = shader.shade(dim, precision)
         assert np.all(np.isfinite(half)) and shade.relative_rmse(half, exact) < bound
+
+
+@pytest.mark.parametrize("network_rotation", [False, True])
+def test_fp32_keeps_a_dim_sky_in_the_shadows_of_a_sun_nine_decades_brighter(network_rotation):
+    """A 1e6 sun over a sky whose peak is 1e-3: the texels the sun does not reach are lit by the
+    sky alone. The sun core leaves the light before the projection (also R's light, off its sun's
+    splat), so float32 keeps the sky's share there; projected whole and subtracted after, the
+    sun's rounding swallowed it (267% error on those texels)."""
+    from nbf_addon import lightcode, sphere
+
+    bake, model = _small()
+    shader = neural.NeuralShader(bake, model)
+    reference = shade.ReferenceShader(bake)
+    sky = datasets._small_equirect("city")
+    dim = sky / np.float32(sky.max()) * np.float32(1e-3)
+    up = np.array([[0.31, 0.21, 0.93]])  # above the plane, behind the occluders for some texels
+    if network_rotation:  # R's light: the sun a pixel of the equirect map, which R's light splats
+        h, w = dim.shape[:2]
+        u, v = sphere.direction_to_equirect(up[0])
+        dim[min(h - 1, int((1.0 - v) * h)), min(w - 1, int(u * w))] = np.float32(1e6)  # row 0 at the top
+        light = lightcode.LightCode(dim, 16).rotated(np.eye(3))
+        sun = np.asarray(light.sun)
+        lit_by_sun = reference.shade(sun / max(float(sun.max()), 1e-30))[:, 0] > 0
+        exact = reference.shade(np.asarray(light))
+    else:
+        light = envmap.equirect_to_octahedral(dim, 16, datasets.random_rotation(np.random.default_rng(1)))
+        texel = sphere.direction_to_texel(up, 16)[0]
+        light[texel] = np.float32(1e6)
+        probe = np.zeros_like(light)
+        probe[texel] = 1.0
+        lit_by_sun = reference.shade(probe)[:, 0] > 0
+        exact = reference.shade(light)
+    shadowed = ~lit_by_sun
+    assert shadowed.sum() > 0 and lit_by_sun.sum() > 0
+    out = shader.shade(light)
+    assert shade.relative_rmse(out[shadowed], exact[shadowed]) < 0.1
+
+
+def _small():
+    if "small" not in _CACHE:
+        rec, occ = scenes.default_scene()
+        s = rec[0].rasterize(16)
+        bake = BakeJob(s, scenes.all_triangles(rec + occ), np.full((len(s.texel_index), 3), 0.8, np.float32), 16).run()
+        _CACHE["small"] = bake, neural.fit(bake, config=neural.FitConfig(epochs=3, hidden=32, features=8, base=False))
+    return _CACHE["small"]
 
 
 def test_the_bundled_sun_at_full_strength_in_every_precision():
@@ -93,15 +133,11 @@ def test_denormal_texels_neither_poison_nor_shift_the_result():
 @given(sun=st.floats(0.0, 6.0), sky=st.floats(-6.0, 0.0), up=st.booleans(),
        precision=st.sampled_from(["float16", "bfloat16"]))
 def test_a_sun_and_a_sky_up_to_twelve_decades_apart(sun, sky, up, precision):
-    """A one-texel sun of 10^sun over a sky whose peak is 10^sky. With the sun overhead, up to
-    twelve decades apart; with the sun below the plane's horizon only the sky lights it, and the
-    sun is kept within four decades of it (beyond that, fp32's own cancellation of the invisible
-    sun exceeds the sky's light and there is nothing left to compare)."""
+    """A one-texel sun of 10^sun over a sky whose peak is 10^sky, up to twelve decades apart,
+    overhead or below the plane's horizon, where only the sky lights it."""
     from nbf_addon import sphere
 
     shader, light = _shader()
-    if not up:
-        sun = min(sun, sky + 4.0)
     n = int(round(np.sqrt(len(light))))
     texel = sphere.direction_to_texel(np.array([[0.0, 0.0, 1.0 if up else -1.0]]), n)[0]
     mixed = light / np.float32(light.max()) * np.float32(10.0 ** sky)
