@@ -29,8 +29,13 @@ def scene_state(context, objects):
     for obj in objects:
         arrays = extract.receiver_arrays(obj, depsgraph)
         geometry = (arrays["positions"], arrays["uv"], arrays["normals"])
+        # the other UV maps, which image textures may read (their albedo moves with them); an object
+        # with one UV map keeps the key it had without them
+        others = sorted(k for k in arrays["uv_maps"] if k != arrays["uv_name"])
+        textures = {"uv_maps": others, "uv_render": arrays["uv_render"]} if others else {}
         key = core_bake.content_hash(*geometry, arrays["material_index"], extract.material_signature(obj),
-                                     occluder=occluder_key, texture_size=size, direction_res=n)
+                                     *(arrays["uv_maps"][k] for k in others), occluder=occluder_key,
+                                     texture_size=size, direction_res=n, **textures)
         arrays["visibility_hash"] = core_bake.content_hash(*geometry, occluder=occluder_key, texture_size=size,
                                                            direction_res=n, kind="visibility")
         states.append((obj, arrays, key))
@@ -45,7 +50,8 @@ def unchanged(scene, obj, key: str) -> bool:
 
 
 def _materials(obj, arrays, samples, n, notes):
-    albedo, tint, roughness, warnings = extract.texel_materials(obj, arrays["material_index"], samples)
+    albedo, tint, roughness, warnings = extract.texel_materials(obj, arrays["material_index"], samples,
+                                                                arrays.get("uv_maps"), arrays.get("uv_render"))
     notes += warnings
     floor = roughness_floor(n)
     glossy = np.any(tint > 0, axis=1)

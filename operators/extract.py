@@ -34,10 +34,17 @@ def _world_triangles(obj, depsgraph, need_uv: bool):
             uv_layer = mesh.uv_layers.active
             if uv_layer is None:
                 raise InputError(f"'{obj.name}' has no UV map: add one (UV > Smart UV Project) and bake again")
-            uv = np.empty(nl * 2, dtype=np.float32)
-            uv_layer.uv.foreach_get("vector", uv)
-            out["uv"] = uv.reshape(-1, 2)[tri_loop.reshape(-1, 3)]
+            corners = tri_loop.reshape(-1, 3)
+            out["uv_maps"] = {}  # every UV map's corner UVs: image textures read theirs (texel_materials)
+            for layer in mesh.uv_layers:
+                uv = np.empty(nl * 2, dtype=np.float32)
+                layer.uv.foreach_get("vector", uv)
+                out["uv_maps"][layer.name] = uv.reshape(-1, 2)[corners]
+                if layer.active_render:
+                    out["uv_render"] = layer.name
+            out["uv"] = out["uv_maps"][uv_layer.name]
             out["uv_name"] = uv_layer.name
+            out.setdefault("uv_render", uv_layer.name)
             # corner normals respect smooth/flat shading, sharp edges and custom normals
             cn = np.empty(nl * 3, dtype=np.float32)
             mesh.corner_normals.foreach_get("vector", cn)
@@ -186,19 +193,48 @@ def _sample_image(image, uv) -> np.ndarray:
             + (px[y1, x0] * (1 - fx) + px[y1, x1] * fx) * fy)
 
 
-def _socket_color(material, socket, uv, warnings):
-    """(n, 3) colour of a colour socket at the texels' UVs: its image texture, else its value."""
-    linked = socket.links[0].from_node if socket.is_linked else None
+def _live_link(socket):
+    """The socket's first link that is not muted (Cycles reads a muted link as none), or None."""
+    return next((link for link in socket.links if not link.is_muted), None) if socket.is_linked else None
+
+
+def _image_uv_map(material, node, warnings=None):
+    """The UV map an image texture node reads: the one a UV Map node names on its Vector input,
+    else None, the render-active map (what Cycles reads with the Vector unlinked, or linked to a
+    Texture Coordinate node's UV)."""
+    link = _live_link(node.inputs["Vector"])
+    if link is None:
+        return None
+    source = link.from_node
+    if source.type == 'UVMAP':
+        return source.uv_map or None
+    if warnings is not None and not (source.type == 'TEX_COORD' and link.from_socket.name == "UV"):
+        warnings.append(f"material '{material.name}': an image texture's Vector is driven by a '{source.type}' node; "
+                        "it is read at the render UV map as it is")
+    return None
+
+
+def _socket_color(material, socket, texel_uv, warnings):
+    """(n, 3) colour of a colour socket at the texels: its image texture, read at the texels' UVs
+    in the map it reads (`texel_uv(name)`: None for the render-active map), else its value."""
+    link = _live_link(socket)
+    linked = link.from_node if link is not None else None
     if linked is not None and linked.type == 'TEX_IMAGE' and linked.image is not None:
-        return _sample_image(linked.image, uv.astype(np.float64))
+        return _sample_image(linked.image, texel_uv(_image_uv_map(material, linked, warnings)).astype(np.float64))
     if linked is not None:
         warnings.append(f"material '{material.name}': {socket.name} is driven by a '{linked.type}' node; "
                         "its unlinked value is used")
-    return np.broadcast_to(np.array(socket.default_value[:3], dtype=np.float32), (len(uv), 3))
+    return np.broadcast_to(np.array(socket.default_value[:3], dtype=np.float32), (len(texel_uv(None)), 3))
 
 
-def texel_materials(obj, material_index: np.ndarray, samples):
+def texel_materials(obj, material_index: np.ndarray, samples, uv_maps: dict | None = None,
+                    uv_render: str | None = None):
     """Per covered texel: diffuse albedo (n, 3), glossy tint (n, 3), roughness (n,), and warnings.
+
+    Image textures are read at each texel's UV in the map they read (`uv_maps`: each map's corner
+    UVs, receiver_arrays'; `uv_render`, the render-active map's name), as Cycles reads them: the
+    texture's UV map need not be the one baked into (a lightmap). Without `uv_maps`, at the
+    baked map's UVs.
 
     A Diffuse BSDF's Color gives the albedo; a Glossy BSDF gives a GGX glossy tint and roughness.
     A Principled BSDF is split by its Metallic m: albedo (1 - m) Base Color, and a GGX lobe of tint
@@ -212,11 +248,29 @@ def texel_materials(obj, material_index: np.ndarray, samples):
     warnings = []
     slot_of_texel = material_index[samples.triangle]
     slots = obj.material_slots
+    read = {}  # UV map name -> every texel's UV in it
+
+    def uv_in(name):
+        name = uv_render if name is None else name
+        if uv_maps is None or name not in uv_maps:
+            if uv_maps is not None and name is not None:
+                warnings.append(f"'{obj.name}' has no UV map '{name}' that an image texture reads: read at its "
+                                "baked UV map")
+            return samples.uv
+        if name not in read:
+            corners = uv_maps[name][samples.triangle].astype(np.float64)  # (n, 3, 2)
+            read[name] = np.einsum("nk,nkc->nc", samples.barycentric.astype(np.float64), corners)
+        return read[name]
+
     for slot_index in np.unique(slot_of_texel):
         material = slots[slot_index].material if slot_index < len(slots) else None
         sel = slot_of_texel == slot_index
         if material is None:
             continue
+
+        def texel_uv(name, sel=sel):
+            return uv_in(name)[sel]
+
         node = _surface_bsdf(material)
         if node is not None and node.type == 'BSDF_GLOSSY':
             if node.distribution != 'GGX':
@@ -225,7 +279,7 @@ def texel_materials(obj, material_index: np.ndarray, samples):
             if node.inputs["Roughness"].is_linked:
                 warnings.append(f"material '{material.name}': a linked Roughness uses its unlinked value")
             albedo[sel] = 0.0
-            tint[sel] = _socket_color(material, node.inputs["Color"], samples.uv[sel], warnings)
+            tint[sel] = _socket_color(material, node.inputs["Color"], texel_uv, warnings)
             roughness[sel] = float(node.inputs["Roughness"].default_value)
             continue
         socket = _albedo_input(material)
@@ -233,7 +287,7 @@ def texel_materials(obj, material_index: np.ndarray, samples):
             warnings.append(f"material '{material.name}' has no Diffuse, Principled or Glossy BSDF at its output: "
                             f"albedo {DEFAULT_ALBEDO[0]} assumed")
             continue
-        color = _socket_color(material, socket, samples.uv[sel], warnings)
+        color = _socket_color(material, socket, texel_uv, warnings)
         metallic = _principled_value(node, "Metallic", material, warnings)
         if metallic > 0.0:
             if getattr(node, "distribution", "GGX") != 'GGX':
@@ -258,16 +312,25 @@ def _principled_value(node, name, material, warnings) -> float:
 
 
 def _image_fingerprint(socket) -> list[float]:
-    """Numbers that change when the image texture feeding a socket changes: path, size, file time, edits."""
-    if not (socket.is_linked and socket.links[0].from_node.type == 'TEX_IMAGE'):
+    """Numbers that change when the image texture feeding a socket changes: path, size, file time,
+    colour space, the UV map it reads, and for an image edited in memory (painted, not saved) a crc
+    of its pixels, so that every edit counts, not the first alone."""
+    link = _live_link(socket)
+    if link is None or link.from_node.type != 'TEX_IMAGE':
         return []
-    img = socket.links[0].from_node.image
+    node = link.from_node
+    img = node.image
     if img is None:
         return [0.0]
     path = bpy.path.abspath(img.filepath_raw) if img.filepath_raw else ""
     mtime = os.path.getmtime(path) if path and os.path.isfile(path) else 0.0
-    return [float(zlib.crc32(img.name.encode() + path.encode())), float(img.size[0]), float(img.size[1]), mtime,
-            float(img.is_dirty), float(img.packed_file.size if img.packed_file else 0)]
+    uv_map = _image_uv_map(None, node)
+    vals = [float(zlib.crc32(img.name.encode() + path.encode())), float(img.size[0]), float(img.size[1]), mtime,
+            float(img.is_dirty), float(img.packed_file.size if img.packed_file else 0),
+            float(zlib.crc32(img.colorspace_settings.name.encode() + (uv_map or "").encode()))]
+    if img.is_dirty and img.size[0] and img.size[1]:
+        vals.append(float(zlib.crc32(image_pixels(img).tobytes())))
+    return vals
 
 
 def material_signature(obj) -> np.ndarray:

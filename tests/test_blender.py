@@ -114,6 +114,80 @@ def test_albedo_from_slots_and_image_texture(blender):
     assert px[14, 1, 1] > 0.25 and px[14, 1, 0] == 0
 
 
+def _red_blue_texture(bpy, material, socket="Base Color"):
+    """An image texture into a Principled BSDF's `socket`: its left half red, its right half blue."""
+    tex = material.node_tree.nodes.new("ShaderNodeTexImage")
+    tex.image = bpy.data.images.new("red_blue", 64, 4, float_buffer=True)
+    px = np.zeros((4, 64, 4), np.float32)
+    px[:, :32] = (1.0, 0.0, 0.0, 1.0)
+    px[:, 32:] = (0.0, 0.0, 1.0, 1.0)
+    tex.image.pixels.foreach_set(px.ravel())
+    bsdf = material.node_tree.nodes.new("ShaderNodeBsdfPrincipled")
+    out = next(n for n in material.node_tree.nodes if n.type == 'OUTPUT_MATERIAL')
+    material.node_tree.links.new(bsdf.outputs[0], out.inputs["Surface"])
+    material.node_tree.links.new(tex.outputs["Color"], bsdf.inputs[socket])
+    return tex
+
+
+def _baked_albedo(bpy, obj):
+    import conftest
+
+    assert bpy.ops.nbf.bake_transport() == {'FINISHED'}
+    bake = conftest.extension_module().nbf_addon.bake.BakeResult.load(bpy.path.abspath(obj.nbf.bake_file))
+    return bake.albedo
+
+
+def test_an_image_texture_is_read_in_its_own_uv_map_not_the_baked_one(blender):
+    """A lightmap UV map active for the bake, the texture mapped by the render-active map (what
+    Cycles reads for an unlinked Vector) onto the red half: the albedo is red, not half blue."""
+    bpy = blender
+    recv, _ = setup_scene(bpy, env=None)
+    plane = recv[0]
+    mesh = plane.data
+    texture_map = mesh.uv_layers[0]
+    lightmap = mesh.uv_layers.new(name="Lightmap")  # a copy of the 0..1 layout
+    uv = np.empty(len(mesh.loops) * 2, np.float32)
+    texture_map.uv.foreach_get("vector", uv)
+    uv = uv.reshape(-1, 2)
+    uv[:, 0] = 0.05 + 0.4 * uv[:, 0]  # the texture's map: the red half only
+    texture_map.uv.foreach_set("vector", uv.ravel())
+    mesh.uv_layers.active = lightmap  # the map NBF bakes into
+    texture_map.active_render = True
+    _red_blue_texture(bpy, plane.material_slots[0].material)
+    albedo = _baked_albedo(bpy, plane)
+    assert np.allclose(albedo, (1.0, 0.0, 0.0), atol=1e-3)
+    # a UV Map node naming the lightmap instead: read there (the lightmap spans both halves)
+    tex = plane.material_slots[0].material.node_tree.nodes["Image Texture"]
+    node = plane.material_slots[0].material.node_tree.nodes.new("ShaderNodeUVMap")
+    node.uv_map = "Lightmap"
+    link = plane.material_slots[0].material.node_tree.links.new(node.outputs["UV"], tex.inputs["Vector"])
+    albedo = _baked_albedo(bpy, plane)  # the material changed: baked again
+    assert (albedo[:, 2] > 0.5).any() and (albedo[:, 0] > 0.5).any()
+    link.is_muted = True  # a muted link is none: the render-active map again
+    assert np.allclose(_baked_albedo(bpy, plane), (1.0, 0.0, 0.0), atol=1e-3)
+
+
+def test_every_unsaved_paint_edit_and_a_colour_space_change_re_bake(blender):
+    bpy = blender
+    recv, _ = setup_scene(bpy, env=None)
+    plane = recv[0]
+    tex = _red_blue_texture(bpy, plane.material_slots[0].material)
+    before = _baked_albedo(bpy, plane)
+    for value in (0.25, 0.5):  # two strokes, the image dirty after the first: each counts
+        px = np.array(tex.image.pixels[:], np.float32).reshape(4, 64, 4)
+        px[:, :32, 1] = value
+        tex.image.pixels.foreach_set(px.ravel())
+        tex.image.update()
+        assert tex.image.is_dirty
+        albedo = _baked_albedo(bpy, plane)
+        assert "unchanged" not in bpy.context.scene.nbf.last_report
+        assert np.isclose(albedo[:, 1].max(), value, atol=1e-3)
+    tex.image.colorspace_settings.name = 'Non-Color'
+    _baked_albedo(bpy, plane)
+    assert "unchanged" not in bpy.context.scene.nbf.last_report  # baked again (float pixels: the same albedo)
+    assert not np.array_equal(before, albedo)
+
+
 def test_world_transforms_and_modifiers_are_evaluated(blender):
     bpy = blender
     recv, occ = setup_scene(bpy, env="forest")
