@@ -21,6 +21,7 @@ class TexelSamples:
     geometric_normal: np.ndarray  # (n, 3) float32 unit face normal, on the side of `normal`
     uv: np.ndarray  # (n, 2) float32 texel centre
     skipped_faces: int  # faces with no UV area or no 3D area
+    outside_faces: int = 0  # faces reaching outside the 0..1 UV square (UDIM tiles): only the square is baked
 
     @property
     def covered(self) -> np.ndarray:
@@ -34,7 +35,8 @@ def rasterize(uv, positions, normals, size: int, max_candidates: int = 1 << 22) 
 
     uv: (T, 3, 2); positions: (T, 3, 3) world space; normals: (T, 3, 3) world corner normals.
     Where UV islands overlap, the later triangle wins. Faces with zero UV area cover no texel
-    centre; faces with zero 3D area have no normal and are dropped too; both are counted.
+    centre; faces with zero 3D area have no normal and are dropped too; both are counted. Faces
+    reaching outside the 0..1 square (UDIM tiles) are baked where they lie inside it, and counted.
     """
     uv = np.asarray(uv, dtype=np.float64)
     positions = np.asarray(positions, dtype=np.float64)
@@ -110,6 +112,7 @@ def rasterize(uv, positions, normals, size: int, max_candidates: int = 1 << 22) 
         geometric_normal=gn.astype(np.float32),
         uv=uvc.astype(np.float32),
         skipped_faces=int((~ok).sum()),
+        outside_faces=int((ok & ((uv.min(axis=1) < -1e-6) | (uv.max(axis=1) > 1.0 + 1e-6)).any(axis=1)).sum()),
     )
 
 

@@ -114,8 +114,14 @@ def prepare_jobs(context, force: bool = False) -> tuple[list, list[str], list, l
             continue
         samples = rasterize(arrays["uv"], arrays["positions"], arrays["normals"], size)
         if not len(samples.texel_index):
-            raise InputError(f"'{obj.name}' covers no texel of its UV map (all UV faces have zero area): "
-                             "unwrap it again")
+            why = ("its UV faces lie outside the 0-1 UV square" if samples.outside_faces
+                   else "all UV faces have zero area")
+            raise InputError(f"'{obj.name}' covers no texel of its UV map '{arrays['uv_name']}' ({why}): "
+                             "unwrap it again into the 0-1 square")
+        if samples.outside_faces:
+            notes.append(f"'{obj.name}': {samples.outside_faces} UV faces of '{arrays['uv_name']}' reach outside the "
+                         "0-1 UV square (UDIM tiles?): only the square is baked, and the NBF texture repeats over the "
+                         "rest; unwrap it into the square")
         if not force and _rematerial(scene, obj, arrays, samples, key, n, notes):
             rematerialed.append(obj)
             continue

@@ -188,6 +188,25 @@ def test_every_unsaved_paint_edit_and_a_colour_space_change_re_bake(blender):
     assert not np.array_equal(before, albedo)
 
 
+def test_uv_faces_outside_the_unit_square_are_said(blender):
+    """UDIM-like tiles: NBF bakes the 0-1 square, and says so rather than baking part silently."""
+    bpy = blender
+    recv, _ = setup_scene(bpy, env=None)
+    mesh = recv[0].data
+    layer = mesh.uv_layers.active
+    uv = np.empty(len(mesh.loops) * 2, np.float32)
+    layer.uv.foreach_get("vector", uv)
+    moved = uv.reshape(-1, 2).copy()
+    moved[list(mesh.polygons[0].loop_indices), 0] += 1.0  # one face in the next tile
+    layer.uv.foreach_set("vector", moved.ravel())
+    assert bpy.ops.nbf.bake_transport() == {'FINISHED'}
+    assert "reach outside the 0-1 UV square" in bpy.context.scene.nbf.last_notes
+    moved = uv.reshape(-1, 2) + np.float32(1.0)  # every face in the next tile
+    layer.uv.foreach_set("vector", moved.ravel())
+    with pytest.raises(RuntimeError, match="its UV faces lie outside the 0-1 UV square"):
+        bpy.ops.nbf.bake_transport()
+
+
 def test_world_transforms_and_modifiers_are_evaluated(blender):
     bpy = blender
     recv, occ = setup_scene(bpy, env="forest")
