@@ -108,6 +108,14 @@ def prepare_jobs(context, force: bool = False) -> tuple[list, list[str], list, l
     states, occluders = scene_state(context, objects)
     jobs, skipped, rematerialed = [], [], []
     notes = [f"not baked, hidden or disabled for rendering: {', '.join(o.name for o in hidden)}"] if hidden else []
+    # the bake reads the viewport's evaluated meshes (Python has no render-evaluated depsgraph)
+    differ = [(o.name, d) for o in scene.objects if extract.is_occluder(o, context.view_layer)
+              for d in extract.render_differences(o)]
+    if differ:
+        notes.append("baked as the viewport shows it, not as it renders: "
+                     + ", ".join(f"'{name}': {what}" for name, what in differ[:4])
+                     + (f" and {len(differ) - 4} more" if len(differ) > 4 else "")
+                     + "; set the viewport's modifiers as the render's to bake what renders")
     for obj, arrays, key in states:
         if not force and unchanged(scene, obj, key):
             skipped.append(obj)

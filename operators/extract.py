@@ -98,6 +98,20 @@ def _instance_positions(inst) -> np.ndarray | None:
         obj.to_mesh_clear()
 
 
+def render_differences(obj) -> list[str]:
+    """How obj's modifiers render otherwise than the viewport shows them, which the bake (the
+    viewport's evaluated mesh) does not see: a modifier on for one and off for the other, or a
+    Subdivision or Multiresolution level of its own for renders."""
+    out = []
+    for m in getattr(obj, "modifiers", ()):
+        if m.show_render != m.show_viewport:
+            out.append(f"{m.name} is {'on' if m.show_render else 'off'} in renders and "
+                       f"{'on' if m.show_viewport else 'off'} in the viewport")
+        elif m.show_render and m.type in ('SUBSURF', 'MULTIRES') and m.render_levels != m.levels:
+            out.append(f"{m.name} renders at level {m.render_levels}, the viewport's is {m.levels}")
+    return out
+
+
 def occluder_triangles(scene, view_layer, depsgraph) -> np.ndarray:
     """(T, 3, 3) float32 world triangles of everything visible and renderable that has a surface,
     as Cycles shadows it: meshes, curves, text, surfaces and metaballs (modifiers applied), and the

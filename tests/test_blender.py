@@ -207,6 +207,23 @@ def test_uv_faces_outside_the_unit_square_are_said(blender):
         bpy.ops.nbf.bake_transport()
 
 
+def test_modifiers_that_render_otherwise_than_the_viewport_are_said(blender):
+    """The bake reads the viewport's meshes: a Subdivision at its default levels (viewport 1,
+    render 2), or a modifier off in the viewport, renders what the bake does not see."""
+    bpy = blender
+    recv, occ = setup_scene(bpy, env=None)
+    assert bpy.ops.nbf.bake_transport() == {'FINISHED'}
+    assert "not as it renders" not in bpy.context.scene.nbf.last_notes
+    sub = occ[0].modifiers.new("Sub", 'SUBSURF')
+    sub.levels, sub.render_levels = 1, 2
+    arr = recv[0].modifiers.new("Arr", 'ARRAY')
+    arr.show_viewport = False
+    assert bpy.ops.nbf.bake_transport() == {'FINISHED'}
+    notes = bpy.context.scene.nbf.last_notes
+    assert "baked as the viewport shows it, not as it renders" in notes
+    assert "Sub renders at level 2, the viewport's is 1" in notes and "Arr is on in renders and off" in notes
+
+
 def test_world_transforms_and_modifiers_are_evaluated(blender):
     bpy = blender
     recv, occ = setup_scene(bpy, env="forest")
