@@ -93,32 +93,44 @@ def row_solid_angles(rows: int, cols: int) -> np.ndarray:
     return (2.0 * np.pi / cols) * (np.sin(lat_edges[:-1]) - np.sin(lat_edges[1:]))
 
 
-def default_supersample(height: int, n: int, width: int | None = None) -> int:
-    """Sub-pixels a side per equirect pixel when resampling a map `height` rows high (and `width`
-    columns wide, 2 x height by default) to n x n.
+def default_supersample(height: int, n: int, width: int | None = None) -> tuple[int, int]:
+    """Sub-pixels (down, across) each equirect pixel when resampling a map `height` rows high (and
+    `width` columns wide, 2 x height by default) to n x n.
 
     Each sub-pixel lands whole in one texel, so a texel's area is quantised by the sub-pixel
     grid: aim for 16 sub-pixels across a texel (about 1-2% per-texel error on smooth maps, none
-    on the integral), at 2x2 to 4x4 per pixel to bound the cost. Where that leaves fewer than 8
+    on the integral), at 2 to 4 a pixel side to bound the cost. Where that leaves fewer than 8
     sub-pixels across a texel (a map whose pixels are more than half a texel across: a small map,
     a fine octahedral map), it takes 8: with 4x4 a pixel, an 8 x 16 map at 32^2 directions left 96
     of 1024 texels black, and a uniform 128 x 256 map came out between 0.66 and 1.37 at 128^2
     (0.88 to 1.11 with 8 across). That costs about 100 n^2 sub-pixels at most, whatever the map's
-    size; the bundled maps (512 rows) keep 2x2 to 4x4 up to 256^2."""
-    # a pixel's larger side: its height (pi / rows), or its width at the equator (2 pi / columns)
-    # where the map is wider than 2:1 would make it
+    size; the bundled maps (512 rows) keep 2x2 to 4x4 up to 256^2. Each axis counts its own pixel
+    side, a pixel's height (pi / rows) and its width at the equator (2 pi / columns): the same for
+    a map twice as wide as high, and a map far from 2:1 is not oversampled along its short side."""
     width = 2 * height if width is None else width
-    pixels_a_texel = max(np.pi / height, 2 * np.pi / width) / np.sqrt(sphere.texel_solid_angle(n))
-    return int(np.clip(np.ceil(16.0 * pixels_a_texel), 2, max(4, np.ceil(8.0 * pixels_a_texel))))
+    texel = np.sqrt(sphere.texel_solid_angle(n))
+
+    def side(pixel):
+        across = pixel / texel  # how many texels one pixel side spans
+        return int(np.clip(np.ceil(16.0 * across), 2, max(4, np.ceil(8.0 * across))))
+
+    return side(np.pi / height), side(2 * np.pi / width)
 
 
-def jittered_subpixels(height: int, width: int, s: int):
-    """The sub-pixels `equirect_to_octahedral` resamples a height x width map with, s x s a pixel:
-    yields (r0, r1, u, v) for bands of sub-pixel rows r0..r1, u and v (r1 - r0, width s) their
-    equirect coordinates. Stratified jitter inside each sub-pixel turns the aliasing of the
-    sub-pixel grid against the texel edges into noise that averages out; the seed is fixed, so
-    every caller sees the same sub-pixels (lightcode's sun is resampled exactly so)."""
-    rows, cols = height * s, width * s
+def _axes(s) -> tuple[int, int]:
+    """A supersampling, one number for both axes or (down, across), as (down, across)."""
+    return (int(s), int(s)) if np.isscalar(s) else (int(s[0]), int(s[1]))
+
+
+def jittered_subpixels(height: int, width: int, s):
+    """The sub-pixels `equirect_to_octahedral` resamples a height x width map with, s x s a pixel
+    (or s = (down, across)): yields (r0, r1, u, v) for bands of sub-pixel rows r0..r1, u and v
+    (r1 - r0, width * across) their equirect coordinates. Stratified jitter inside each sub-pixel
+    turns the aliasing of the sub-pixel grid against the texel edges into noise that averages out;
+    the seed is fixed, so every caller sees the same sub-pixels (lightcode's sun is resampled
+    exactly so)."""
+    sr, sc = _axes(s)
+    rows, cols = height * sr, width * sc
     u = (np.arange(cols) + 0.5) / cols
     v = 1.0 - (np.arange(rows) + 0.5) / rows
     band = max(1, 262144 // cols)  # one source row band at a time keeps memory at O(cols * s)
@@ -131,24 +143,25 @@ def jittered_subpixels(height: int, width: int, s: int):
         yield r0, r1, uu, vv
 
 
-def equirect_to_octahedral(equirect, n: int, rotation_matrix=None, supersample: int | None = None) -> np.ndarray:
+def equirect_to_octahedral(equirect, n: int, rotation_matrix=None, supersample=None) -> np.ndarray:
     """Resample an equirect map to an n x n octahedral map of radiance, (n*n, 3) float32.
 
     With rotation matrix R (sphere.euler_xyz_matrix), texel d receives the map's light at q = R d:
     each sub-pixel seen at map direction q lands in the texel of world direction R^T q.
+    `supersample`: sub-pixels a pixel side, or (down, across); default_supersample's by default.
     """
     a = np.asarray(equirect, dtype=np.float32)
     h, w = a.shape[:2]
-    s = default_supersample(h, n, w) if supersample is None else supersample
-    cols = w * s
-    row_omega = row_solid_angles(h * s, cols)  # of one sub-pixel
+    sr, sc = _axes(default_supersample(h, n, w) if supersample is None else supersample)
+    cols = w * sc
+    row_omega = row_solid_angles(h * sr, cols)  # of one sub-pixel
     out = np.zeros((n * n, 3), dtype=np.float64)
     r_t = None if rotation_matrix is None else sphere.nearest_rotation(rotation_matrix).T
-    for r0, r1, uu, vv in jittered_subpixels(h, w, s):
+    for r0, r1, uu, vv in jittered_subpixels(h, w, (sr, sc)):
         q = sphere.equirect_to_direction(uu.ravel(), vv.ravel())
         d = q if r_t is None else q @ r_t.T  # d = R^T q, row-vector form q @ R
         idx = sphere.direction_to_texel(d, n)
-        src = a[(np.arange(r0, r1) // s)][:, np.arange(cols) // s]  # (r1-r0, cols, 3)
+        src = a[(np.arange(r0, r1) // sr)][:, np.arange(cols) // sc]  # (r1-r0, cols, 3)
         weight = np.repeat(row_omega[r0:r1], cols)
         for c in range(3):
             out[:, c] += np.bincount(idx, weights=src[..., c].ravel() * weight, minlength=n * n)

@@ -430,15 +430,15 @@ class LightCode:
         # the sun's sub-pixels: those equirect_to_octahedral resamples it with (its default
         # supersampling and the same jittered positions), so the sun splats as the resample does
         h, w = sun.shape[:2]
-        s = envmap.default_supersample(h, n, w)
-        omega = envmap.row_solid_angles(h * s, w * s)
+        sr, sc = envmap.default_supersample(h, n, w)
+        omega = envmap.row_solid_angles(h * sr, w * sc)
         lit = (sun @ LUMINANCE) > 0
         dirs, energy = [np.zeros((0, 3))], [np.zeros((0, 3))]
-        for r0, r1, uu, vv in envmap.jittered_subpixels(h, w, s) if lit.any() else ():
-            rows = np.arange(r0, r1) // s
-            ri, ci = np.nonzero(lit[rows][:, np.arange(w * s) // s])
+        for r0, r1, uu, vv in envmap.jittered_subpixels(h, w, (sr, sc)) if lit.any() else ():
+            rows = np.arange(r0, r1) // sr
+            ri, ci = np.nonzero(lit[rows][:, np.arange(w * sc) // sc])
             dirs.append(sphere.equirect_to_direction(uu[ri, ci], vv[ri, ci]))
-            energy.append(sun[rows[ri], ci // s].astype(np.float64) * omega[r0 + ri][:, None])
+            energy.append(sun[rows[ri], ci // sc].astype(np.float64) * omega[r0 + ri][:, None])
         self.sun_dirs = np.concatenate(dirs).astype(np.float64)
         energy = np.concatenate(energy)
         self.sun_energy = energy / sphere.texel_solid_angle(n)  # radiance over one texel

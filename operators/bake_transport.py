@@ -109,11 +109,14 @@ def prepare_jobs(context, force: bool = False) -> tuple[list, list[str], list, l
     jobs, skipped, rematerialed = [], [], []
     notes = [f"not baked, hidden or disabled for rendering: {', '.join(o.name for o in hidden)}"] if hidden else []
     # the bake reads the viewport's evaluated meshes (Python has no render-evaluated depsgraph)
-    differ = [(o.name, d) for o in scene.objects if extract.is_occluder(o, context.view_layer)
+    differ = [f"'{o.name}': {d}" for o in extract.occluder_sources(scene, context.view_layer,
+                                                                 context.evaluated_depsgraph_get())
               for d in extract.render_differences(o)]
+    if scene.render.use_simplify and scene.render.simplify_subdivision != scene.render.simplify_subdivision_render:
+        differ.insert(0, f"Simplify's Max Subdivision is {scene.render.simplify_subdivision_render} in renders "
+                         f"and {scene.render.simplify_subdivision} in the viewport")
     if differ:
-        notes.append("baked as the viewport shows it, not as it renders: "
-                     + ", ".join(f"'{name}': {what}" for name, what in differ[:4])
+        notes.append("baked as the viewport shows it, not as it renders: " + ", ".join(differ[:4])
                      + (f" and {len(differ) - 4} more" if len(differ) > 4 else "")
                      + "; set the viewport's modifiers as the render's to bake what renders")
     for obj, arrays, key in states:
@@ -121,6 +124,9 @@ def prepare_jobs(context, force: bool = False) -> tuple[list, list[str], list, l
             skipped.append(obj)
             continue
         samples = rasterize(arrays["uv"], arrays["positions"], arrays["normals"], size)
+        if not len(arrays["positions"]):
+            raise InputError(f"'{obj.name}' has no faces to bake: its evaluated mesh has none (a mesh of loose "
+                             "vertices or edges, or modifiers that remove every face)")
         if not len(samples.texel_index):
             why = ("its UV faces lie outside the 0-1 UV square" if samples.outside_faces
                    else "all UV faces have zero area")

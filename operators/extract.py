@@ -72,13 +72,38 @@ def receiver_arrays(obj, depsgraph) -> dict:
 GEOMETRY = {'MESH', 'CURVE', 'SURFACE', 'FONT', 'META'}  # the object types whose surfaces render as triangles
 
 
-def is_occluder(obj, view_layer) -> bool:
-    return obj.type in GEOMETRY and obj.visible_get(view_layer=view_layer) and not obj.hide_render
+def render_collections(scene) -> set:
+    """Names of the scene's collections that render: reached from the scene collection through no
+    collection disabled for rendering."""
+    out, todo = set(), [scene.collection]
+    while todo:
+        c = todo.pop()
+        if c.name not in out:
+            out.add(c.name)
+            todo += [child for child in c.children if not child.hide_render]
+    return out
 
 
-def _instance_positions(inst) -> np.ndarray | None:
-    """(T, 3, 3) world triangles of one depsgraph object instance, or None where it has none."""
-    obj = inst.object
+def renders(obj, view_layer, collections=None) -> bool:
+    """obj is visible in the view layer and renders: not disabled for rendering itself, and in at
+    least one collection that renders (`collections`: render_collections(scene), for many objects)."""
+    if obj.hide_render or not obj.visible_get(view_layer=view_layer):
+        return False
+    if collections is None:
+        collections = render_collections(view_layer.id_data)  # a view layer's id_data is its scene
+    return any(c.name in collections for c in obj.users_collection)
+
+
+def is_occluder(obj, view_layer, collections=None) -> bool:
+    """obj casts shadows in Cycles: it has a surface, renders, has shadow ray visibility, and is not
+    an instancer (particle emitter, vertex or face instancer) hidden from renders."""
+    return (obj.type in GEOMETRY and renders(obj, view_layer, collections) and obj.visible_shadow
+            and (not obj.is_instancer or obj.show_instancer_for_render))
+
+
+def _local_mesh(obj):
+    """(vertices (V, 3) float64, triangles (T, 3) int) of an evaluated object's surface in its own
+    space, or None where it has none."""
     try:
         mesh = obj.to_mesh()
     except RuntimeError:  # no surface to make a mesh of
@@ -91,9 +116,7 @@ def _instance_positions(inst) -> np.ndarray | None:
         mesh.vertices.foreach_get("co", co)
         tri_vert = np.empty(len(mesh.loop_triangles) * 3, dtype=np.int32)
         mesh.loop_triangles.foreach_get("vertices", tri_vert)
-        m = np.array(inst.matrix_world, dtype=np.float64)
-        co = co.reshape(-1, 3).astype(np.float64) @ m[:3, :3].T + m[:3, 3]
-        return co[tri_vert.reshape(-1, 3)]
+        return co.reshape(-1, 3).astype(np.float64), tri_vert.reshape(-1, 3)
     finally:
         obj.to_mesh_clear()
 
@@ -112,27 +135,51 @@ def render_differences(obj) -> list[str]:
     return out
 
 
+def occluder_sources(scene, view_layer, depsgraph) -> list:
+    """The original objects whose surfaces occlude: the scene's occluders and the sources of its
+    instances, each once (for notes about them; occluder_triangles reads the triangles)."""
+    collections = render_collections(scene)
+    out = {o.name_full: o for o in scene.objects if is_occluder(o, view_layer, collections)}
+    for inst in depsgraph.object_instances:
+        if inst.is_instance and inst.object.type in GEOMETRY:
+            out.setdefault(inst.object.original.name_full, inst.object.original)
+    return list(out.values())
+
+
 def occluder_triangles(scene, view_layer, depsgraph) -> np.ndarray:
-    """(T, 3, 3) float32 world triangles of everything visible and renderable that has a surface,
-    as Cycles shadows it: meshes, curves, text, surfaces and metaballs (modifiers applied), and the
-    instances of collection instances, particle systems and geometry nodes (each at its own
-    transform). An instance is left out where its instancer or its source object is hidden from
-    renders."""
+    """(T, 3, 3) float32 world triangles of everything that casts shadows in Cycles: meshes, curve
+    objects, text, surfaces and metaballs that render and have shadow ray visibility (modifiers
+    applied), and the instances of collection instances, particle systems and geometry nodes (each
+    at its own transform). An instance is left out where its instancer or its source object is
+    hidden from renders or casts no shadow. A mesh instanced many times (a scatter) is made into
+    triangles once."""
+    collections = render_collections(scene)
     parts = []
+    meshes = {}  # an instanced mesh's evaluated data -> its local surface, made once
     for inst in depsgraph.object_instances:
         obj = inst.object
         if obj.type not in GEOMETRY:
             continue
         if inst.is_instance:
-            parent = inst.parent.original if inst.parent is not None else None
-            if obj.original.hide_render or (parent is not None and (parent.hide_render or not
-                                                                     parent.visible_get(view_layer=view_layer))):
+            source, parent = obj.original, inst.parent.original if inst.parent is not None else None
+            if (source.hide_render or not source.visible_shadow
+                    or (parent is not None and not renders(parent, view_layer, collections))):
                 continue
-        elif not is_occluder(obj.original, view_layer):
+            # an instance's object is a temporary copy; the mesh it shows is its data
+            key = obj.data.as_pointer() if obj.type == 'MESH' and obj.data is not None else None
+            local = meshes.get(key) if key is not None else None
+            if local is None:
+                local = _local_mesh(obj)
+                if key is not None:
+                    meshes[key] = local
+        elif is_occluder(obj.original, view_layer, collections):
+            local = _local_mesh(obj)
+        else:
             continue
-        positions = _instance_positions(inst)
-        if positions is not None and len(positions):
-            parts.append(positions)
+        if local is None or not len(local[1]):
+            continue
+        m = np.array(inst.matrix_world, dtype=np.float64)
+        parts.append((local[0] @ m[:3, :3].T + m[:3, 3])[local[1]])
     if not parts:
         return np.zeros((0, 3, 3), dtype=np.float32)
     return np.concatenate(parts).astype(np.float32)
@@ -192,19 +239,35 @@ def _srgb_to_linear(c):
     return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
 
 
-def _sample_image(image, uv) -> np.ndarray:
-    """Bilinear, repeating lookup of an image at (n, 2) UVs -> (n, 3) linear colour."""
+def _sample_image(image, uv, extension: str = 'REPEAT', interpolation: str = 'Linear') -> np.ndarray:
+    """Lookup of an image at (n, 2) UVs -> (n, 3) linear colour, as an Image Texture node reads it:
+    its extension (REPEAT, EXTEND: the edge pixels go on, CLIP: black outside the image, MIRROR)
+    and its interpolation (Closest: the nearest pixel; Linear, and Cubic and Smart too: bilinear)."""
     px = image_pixels(image)[..., :3].astype(np.float64)
     if not image.is_float and image.colorspace_settings.name == 'sRGB':
         px = _srgb_to_linear(px)
     h, w = px.shape[:2]
-    x = np.mod(uv[:, 0], 1.0) * w - 0.5
-    y = np.mod(uv[:, 1], 1.0) * h - 0.5
-    x0, y0 = np.floor(x).astype(int), np.floor(y).astype(int)
-    fx, fy = (x - x0)[:, None], (y - y0)[:, None]
-    x0, x1, y0, y1 = x0 % w, (x0 + 1) % w, y0 % h, (y0 + 1) % h
-    return ((px[y0, x0] * (1 - fx) + px[y0, x1] * fx) * (1 - fy)
-            + (px[y1, x0] * (1 - fx) + px[y1, x1] * fx) * fy)
+    u, v = uv[:, 0].astype(np.float64), uv[:, 1].astype(np.float64)
+    if extension == 'MIRROR':  # a period of two images, the second mirrored
+        u, v = 1.0 - np.abs(np.mod(u, 2.0) - 1.0), 1.0 - np.abs(np.mod(v, 2.0) - 1.0)
+    elif extension == 'REPEAT':
+        u, v = np.mod(u, 1.0), np.mod(v, 1.0)
+
+    def index(i, size):  # a pixel index in range: wrapped where the image repeats, else the edge pixel
+        return i % size if extension == 'REPEAT' else np.clip(i, 0, size - 1)
+
+    x, y = u * w - 0.5, v * h - 0.5
+    if interpolation == 'Closest':
+        out = px[index(np.floor(y + 0.5).astype(int), h), index(np.floor(x + 0.5).astype(int), w)]
+    else:
+        x0, y0 = np.floor(x).astype(int), np.floor(y).astype(int)
+        fx, fy = (x - x0)[:, None], (y - y0)[:, None]
+        x0, x1, y0, y1 = index(x0, w), index(x0 + 1, w), index(y0, h), index(y0 + 1, h)
+        out = ((px[y0, x0] * (1 - fx) + px[y0, x1] * fx) * (1 - fy)
+               + (px[y1, x0] * (1 - fx) + px[y1, x1] * fx) * fy)
+    if extension == 'CLIP':
+        out[(u < 0.0) | (u > 1.0) | (v < 0.0) | (v > 1.0)] = 0.0
+    return out
 
 
 def _live_link(socket):
@@ -234,7 +297,11 @@ def _socket_color(material, socket, texel_uv, warnings):
     link = _live_link(socket)
     linked = link.from_node if link is not None else None
     if linked is not None and linked.type == 'TEX_IMAGE' and linked.image is not None:
-        return _sample_image(linked.image, texel_uv(_image_uv_map(material, linked, warnings)).astype(np.float64))
+        uv = texel_uv(_image_uv_map(material, linked, warnings)).astype(np.float64)
+        if linked.image.source == 'TILED' and len(uv) and (uv.min() < 0.0 or uv.max() > 1.0):
+            warnings.append(f"material '{material.name}': '{linked.image.name}' is a UDIM tiled image and the "
+                            "texels' UVs reach past its first tile: only the first tile is read")
+        return _sample_image(linked.image, uv, linked.extension, linked.interpolation)
     if linked is not None:
         warnings.append(f"material '{material.name}': {socket.name} is driven by a '{linked.type}' node; "
                         "its unlinked value is used")
@@ -327,7 +394,8 @@ def _principled_value(node, name, material, warnings) -> float:
 
 def _image_fingerprint(socket) -> list[float]:
     """Numbers that change when the image texture feeding a socket changes: path, size, file time,
-    colour space, the UV map it reads, and for an image edited in memory (painted, not saved) a crc
+    colour space, the UV map it reads, its extension and interpolation (where not the defaults,
+    Repeat and Linear), and for an image edited in memory (painted, not saved) a crc
     of its pixels, so that every edit counts, not the first alone."""
     link = _live_link(socket)
     if link is None or link.from_node.type != 'TEX_IMAGE':
@@ -342,6 +410,8 @@ def _image_fingerprint(socket) -> list[float]:
     vals = [float(zlib.crc32(img.name.encode() + path.encode())), float(img.size[0]), float(img.size[1]), mtime,
             float(img.is_dirty), float(img.packed_file.size if img.packed_file else 0),
             float(zlib.crc32(img.colorspace_settings.name.encode() + (uv_map or "").encode()))]
+    if (node.extension, node.interpolation) != ('REPEAT', 'Linear'):  # the defaults keep the key they had
+        vals.append(float(zlib.crc32(node.extension.encode() + node.interpolation.encode())))
     if img.is_dirty and img.size[0] and img.size[1]:
         vals.append(float(zlib.crc32(image_pixels(img).tobytes())))
     return vals

@@ -51,6 +51,20 @@ def result_image_name(name: str) -> str:
     return _cut(f"NBF_{name}", 255, name)
 
 
+def renders(obj, scene) -> bool:
+    """obj is visible in the view layer and renders, itself and through at least one of its
+    collections (the rule of the extension's operators/extract.renders)."""
+    if obj.hide_render or not obj.visible_get(view_layer=bpy.context.view_layer):
+        return False
+    rendered, todo = set(), [scene.collection]
+    while todo:
+        c = todo.pop()
+        if c.name not in rendered:
+            rendered.add(c.name)
+            todo += [child for child in c.children if not child.hide_render]
+    return any(c.name in rendered for c in obj.users_collection)
+
+
 class _Parser(argparse.ArgumentParser):
     def error(self, message):  # a usage mistake is bad input too: one line, exit 2
         self.exit(2, f"nbf: {message} (--help lists the options)\n")
@@ -105,8 +119,7 @@ def run(argv) -> int:
     outside = [n for n in a.objects if n not in bpy.context.view_layer.objects]
     if outside:
         return fail(f"not in the active view layer: {', '.join(outside)}: include their collections")
-    hidden = [n for n in a.objects if bpy.data.objects[n].hide_render
-              or not bpy.data.objects[n].visible_get(view_layer=bpy.context.view_layer)]
+    hidden = [n for n in a.objects if not renders(bpy.data.objects[n], scene)]
     if hidden:
         return fail(f"hidden or disabled for rendering: {', '.join(hidden)}: show them and enable them for rendering")
     # the settings' own bounds: Blender would clamp a value past them without a word

@@ -182,10 +182,15 @@ def test_every_unsaved_paint_edit_and_a_colour_space_change_re_bake(blender):
         albedo = _baked_albedo(bpy, plane)
         assert "unchanged" not in bpy.context.scene.nbf.last_report
         assert np.isclose(albedo[:, 1].max(), value, atol=1e-3)
+    assert not np.array_equal(before, albedo)
+    tex.image.pack()  # saved into the file: no longer dirty, so no pixel crc stands in for the colour space
+    assert not tex.image.is_dirty
+    _baked_albedo(bpy, plane)
+    assert bpy.ops.nbf.bake_transport() == {'FINISHED'} and "unchanged" in bpy.context.scene.nbf.last_report
     tex.image.colorspace_settings.name = 'Non-Color'
+    assert not tex.image.is_dirty
     _baked_albedo(bpy, plane)
     assert "unchanged" not in bpy.context.scene.nbf.last_report  # baked again (float pixels: the same albedo)
-    assert not np.array_equal(before, albedo)
 
 
 def test_uv_faces_outside_the_unit_square_are_said(blender):
@@ -222,6 +227,27 @@ def test_modifiers_that_render_otherwise_than_the_viewport_are_said(blender):
     notes = bpy.context.scene.nbf.last_notes
     assert "baked as the viewport shows it, not as it renders" in notes
     assert "Sub renders at level 2, the viewport's is 1" in notes and "Arr is on in renders and off" in notes
+    # a source seen only through a collection instance, and Simplify's levels, are said too
+    occ[0].modifiers.remove(sub)
+    recv[0].modifiers.remove(arr)
+    source = bpy.data.collections.new("Source")
+    bpy.ops.mesh.primitive_cube_add(size=0.2, location=(3.0, 3.0, 0.5))
+    cube = bpy.context.active_object
+    for c in list(cube.users_collection):
+        c.objects.unlink(cube)
+    source.objects.link(cube)
+    cube.modifiers.new("CubeSub", 'SUBSURF').render_levels = 3
+    instance = bpy.data.objects.new("Instance", None)
+    instance.instance_type, instance.instance_collection = 'COLLECTION', source
+    bpy.context.scene.collection.objects.link(instance)
+    render = bpy.context.scene.render
+    render.use_simplify, render.simplify_subdivision, render.simplify_subdivision_render = True, 0, 6
+    for o in bpy.context.scene.objects:
+        o.select_set(o == recv[0])
+    assert bpy.ops.nbf.bake_transport() == {'FINISHED'}
+    notes = bpy.context.scene.nbf.last_notes
+    assert f"'{cube.name}': CubeSub renders at level 3" in notes
+    assert "Simplify's Max Subdivision is 6 in renders and 0 in the viewport" in notes
 
 
 def test_world_transforms_and_modifiers_are_evaluated(blender):
@@ -1643,6 +1669,112 @@ def test_instances_and_text_cast_shadows_as_in_cycles(blender):
     assert with_text > before + 12 and lit() < under_instance
     instance.hide_render = True  # hidden from renders: not in Cycles' shadows either
     assert count() == with_text - 12
+
+
+def test_only_what_casts_shadows_in_cycles_occludes(blender):
+    """Shadow ray visibility off, a collection disabled for rendering, an emitter hidden from
+    renders: none of them shadows in Cycles, so none occludes in the bake. A particle scatter's
+    instances are each at their own place though their mesh is made into triangles once."""
+    import conftest
+
+    bpy = blender
+    extract = conftest.extension_module().operators.extract
+    recv, occ = setup_scene(bpy, size=16, n=16)
+    scene, layer = bpy.context.scene, bpy.context.view_layer
+
+    def occluders():
+        return extract.occluder_triangles(scene, layer, bpy.context.evaluated_depsgraph_get())
+
+    every = len(occluders())
+    pillar = sum(len(p.vertices) - 2 for p in occ[0].data.polygons)  # its triangles
+    occ[0].visible_shadow = False
+    assert len(occluders()) == every - pillar
+    occ[0].visible_shadow = True
+    hidden = bpy.data.collections.new("Hidden")
+    scene.collection.children.link(hidden)
+    for c in list(occ[0].users_collection):
+        c.objects.unlink(occ[0])
+    hidden.objects.link(occ[0])
+    assert len(occluders()) == every
+    hidden.hide_render = True  # the object renders nowhere else
+    assert len(occluders()) == every - pillar
+    for o in scene.objects:
+        o.select_set(o == occ[0])
+    with pytest.raises(RuntimeError, match="every selected mesh is hidden or disabled for rendering"):
+        bpy.ops.nbf.bake_transport()  # nor is it baked as a receiver
+    hidden.hide_render = False
+    # a scatter of 30 cubes over a far emitter plane, the emitter hidden from renders
+    bpy.ops.mesh.primitive_cube_add(size=0.1, location=(20.0, 0.0, 0.0))
+    cube = bpy.context.active_object
+    bpy.ops.mesh.primitive_plane_add(size=2.0, location=(20.0, 20.0, 0.0))
+    emitter = bpy.context.active_object
+    settings = emitter.modifiers.new("Scatter", 'PARTICLE_SYSTEM').particle_system.settings
+    settings.count, settings.frame_end, settings.render_type, settings.instance_object = 30, 1, 'OBJECT', cube
+    tris = occluders()
+    assert len(tris) == every + 12 + 2 + 30 * 12  # the cube, the emitter, the instances
+    scattered = tris[every + 14:].reshape(30, 12, 3, 3).mean(axis=(1, 2))  # each cube's centre
+    assert len(np.unique(np.round(scattered, 4), axis=0)) == 30  # each at its own particle
+    assert np.allclose(scattered[:, :2], (20.0, 20.0), atol=1.2)
+    emitter.show_instancer_for_render = False
+    assert len(occluders()) == every + 12 + 30 * 12
+    cube.visible_shadow = False  # the instances are the cube's: no shadow, none of them
+    assert len(occluders()) == every
+
+
+def test_image_texture_extension_and_interpolation_are_read_as_cycles_reads_them(blender):
+    """The texture's map runs past the image on the right: Repeat wraps (blue there), Extend holds
+    the edge, Clip is black past it; Closest takes whole pixels. A change of either re-bakes."""
+    bpy = blender
+    recv, _ = setup_scene(bpy, env=None)
+    plane = recv[0]
+    mesh = plane.data
+    uv = np.empty(len(mesh.loops) * 2, np.float32)
+    mesh.uv_layers[0].uv.foreach_get("vector", uv)
+    texture_map = mesh.uv_layers.new(name="Texture")
+    mapped = uv.reshape(-1, 2).copy()
+    mapped[:, 0] = 0.25 + mapped[:, 0]  # u from 0.25 to 1.25: red, then blue, then past the edge
+    texture_map.uv.foreach_set("vector", mapped.ravel())
+    texture_map.active_render = True
+    mesh.uv_layers.active = mesh.uv_layers[0]
+    tex = _red_blue_texture(bpy, plane.material_slots[0].material)
+    right = None
+    for extension, expect in (('REPEAT', (1.0, 0.0, 0.0)), ('EXTEND', (0.0, 0.0, 1.0)), ('CLIP', (0.0, 0.0, 0.0))):
+        tex.extension = extension
+        albedo = _baked_albedo(bpy, plane)
+        assert "unchanged" not in bpy.context.scene.nbf.last_report
+        bake = conftest_bake(bpy, plane)
+        u = (bake.texel_index % bake.texture_size + 0.5) / bake.texture_size  # the baked map's u of each texel
+        right = u > 0.85  # the texture's u past 1.1
+        assert np.allclose(albedo[right], expect, atol=1e-3), extension
+    tex.extension = 'REPEAT'
+    tex.image = bpy.data.images.new("two", 2, 1, float_buffer=True)  # one red pixel, one blue
+    tex.image.pixels.foreach_set(np.array([1, 0, 0, 1, 0, 0, 1, 1], np.float32))
+    blended = _baked_albedo(bpy, plane)
+    assert ((blended[:, 0] > 0.05) & (blended[:, 0] < 0.95)).any()  # Linear blends the two pixels
+    tex.interpolation = 'Closest'
+    albedo = _baked_albedo(bpy, plane)
+    assert "unchanged" not in bpy.context.scene.nbf.last_report
+    assert set(np.unique(np.round(albedo[:, 0], 6))) <= {0.0, 1.0}  # whole pixels, red or blue, never a blend
+
+
+def conftest_bake(bpy, obj):
+    import conftest
+
+    return conftest.extension_module().nbf_addon.bake.BakeResult.load(bpy.path.abspath(obj.nbf.bake_file))
+
+
+def test_a_mesh_without_faces_is_refused_by_name(blender):
+    bpy = blender
+    recv, _ = setup_scene(bpy, env=None)
+    mesh = bpy.data.meshes.new("Edges")
+    mesh.from_pydata([(0, 0, 0), (1, 0, 0)], [(0, 1)], [])
+    mesh.uv_layers.new(name="UVMap")
+    edges = bpy.data.objects.new("Edges", mesh)
+    bpy.context.scene.collection.objects.link(edges)
+    for o in bpy.context.scene.objects:
+        o.select_set(o == edges)
+    with pytest.raises(RuntimeError, match="'Edges' has no faces to bake"):
+        bpy.ops.nbf.bake_transport()
 
 
 def test_a_linked_object_is_refused_before_any_work(blender, tmp_path):

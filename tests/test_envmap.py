@@ -45,6 +45,20 @@ def test_a_uniform_map_smaller_than_the_octahedral_map_resamples_to_no_holes(hei
     assert abs(out.mean() - 1.0) < 1e-3  # the integral is kept, as before
 
 
+@pytest.mark.parametrize("height, width, n", [(1024, 8, 256), (8, 1024, 256), (64, 8, 32), (512, 1024, 256)])
+def test_supersampling_is_bounded_for_maps_far_from_2_to_1(height, width, n):
+    """Each axis counts its own pixel side: a map far narrower or wider than 2:1 is not oversampled
+    along its short side (one number for both axes gave a 1024 x 8 map 1.7e9 sub-pixels at 256^2),
+    and a 2:1 map's is what it was."""
+    down, across = envmap.default_supersample(height, n, width)
+    assert height * width * down * across <= 400 * n * n
+    texel = np.sqrt(sphere.texel_solid_angle(n))  # still 8 or more sub-pixels across a texel, each way
+    assert down * height * texel / np.pi >= min(8, 2 * height * texel / np.pi) - 1e-9
+    assert across * width * texel / (2 * np.pi) >= min(8, 2 * width * texel / (2 * np.pi)) - 1e-9
+    if width == 2 * height:
+        assert down == across
+
+
 def test_sanitize_zeroes_and_counts_nan_inf_and_negative():
     img = np.ones((8, 16, 3), np.float32)
     img[0, 0, 0] = np.nan
