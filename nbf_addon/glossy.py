@@ -181,7 +181,8 @@ class GlossyReferenceShader:
         a time, so each elementwise pass stays in the core's cache (64 texels: 15% faster than 256
         at 32^2 directions; threads gain nothing on this 2-core machine). A chunk whose texels'
         horizons leave out enough directions (`LIVE_SHARE`: a plane's chunks keep a hemisphere)
-        evaluates GGX at the others only; the rows are the same, bit for bit.
+        evaluates GGX at the others only; the rows are the same, to float32 rounding (numpy's
+        vector loops may round the last bit otherwise over arrays of another shape).
 
         core: also work out these texels' lobe cores of that size (`core()`) from the same GGX
         values, before the visibility multiplies them, instead of evaluating GGX again."""

@@ -194,7 +194,10 @@ def test_glossy_rows_over_the_live_directions_equal_ggx_everywhere(scene):
     want = glossy.ggx_slice_cos(g.dirs, bake.normal[g.active], g.views, g.roughness[g.active])
     want *= np.unpackbits(bake.visibility_bits[g.active], axis=1, count=256)
     rows = g.rows(core=8)
-    np.testing.assert_array_equal(rows, want)  # the same float32 operations on each entry
+    # the same float32 operations on each entry, though over arrays of other shapes, where numpy's
+    # vector loops may round the last bit otherwise on another CPU: a skipped live direction would
+    # be off by its whole value
+    np.testing.assert_allclose(rows, want, rtol=1e-5, atol=1e-7)
     # the cores worked out from those rows equal the cores worked out from GGX at the candidates
     core, values = g.core(size=8)
     again = glossy.GlossyReferenceShader(bake, camera).core(size=8)
