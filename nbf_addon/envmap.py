@@ -103,8 +103,9 @@ def default_supersample(height: int, n: int, width: int | None = None) -> tuple[
     sub-pixels across a texel (a map whose pixels are more than half a texel across: a small map,
     a fine octahedral map), it takes 8: with 4x4 a pixel, an 8 x 16 map at 32^2 directions left 96
     of 1024 texels black, and a uniform 128 x 256 map came out between 0.66 and 1.37 at 128^2
-    (0.88 to 1.11 with 8 across). That costs about 100 n^2 sub-pixels at most, whatever the map's
-    size; the bundled maps (512 rows) keep 2x2 to 4x4 up to 256^2. Each axis counts its own pixel
+    (0.88 to 1.11 with 8 across). Where that sets it (more than 4 a side) it costs 100 to 130 n^2
+    sub-pixels for a 2:1 map of any size (a 1024 x 8 one takes 227 n^2 at 256^2, 4 a side down its
+    short pixels); the bundled maps (512 rows) keep 2x2 to 4x4 up to 256^2. Each axis counts its own pixel
     side, a pixel's height (pi / rows) and its width at the equator (2 pi / columns): the same for
     a map twice as wide as high, and a map far from 2:1 is not oversampled along its short side."""
     width = 2 * height if width is None else width

@@ -124,9 +124,6 @@ def prepare_jobs(context, force: bool = False) -> tuple[list, list[str], list, l
             skipped.append(obj)
             continue
         samples = rasterize(arrays["uv"], arrays["positions"], arrays["normals"], size)
-        if not len(arrays["positions"]):
-            raise InputError(f"'{obj.name}' has no faces to bake: its evaluated mesh has none (a mesh of loose "
-                             "vertices or edges, or modifiers that remove every face)")
         if not len(samples.texel_index):
             why = ("its UV faces lie outside the 0-1 UV square" if samples.outside_faces
                    else "all UV faces have zero area")

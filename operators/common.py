@@ -12,7 +12,7 @@ import numpy as np
 import bpy
 
 from ..nbf_addon.errors import Cancelled, InputError
-from .extract import NBF_OUTPUT, render_collections, renders
+from .extract import NBF_OUTPUT, render_collections, renders, shows_itself
 
 
 class Reported:
@@ -284,12 +284,12 @@ def selected_meshes(context) -> list:
 
 
 def split_hidden(context, objects) -> tuple[list, list]:
-    """(bakeable, hidden): objects hidden in the view layer or disabled for rendering (themselves or
-    through their collections) are not baked."""
+    """(bakeable, hidden): objects hidden in the view layer or disabled for rendering (themselves,
+    through their collections, or as an instancer hidden from renders) are not baked."""
     keep, hidden = [], []
     collections = render_collections(context.scene)
     for o in objects:
-        (keep if renders(o, context.view_layer, collections) else hidden).append(o)
+        (keep if renders(o, context.view_layer, collections) and shows_itself(o) else hidden).append(o)
     if objects and not keep:
         raise InputError(f"every selected mesh is hidden or disabled for rendering ({', '.join(o.name for o in hidden[:3])}): "
                          "show them or enable them for rendering")

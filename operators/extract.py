@@ -31,6 +31,9 @@ def _world_triangles(obj, depsgraph, need_uv: bool):
         co = co.reshape(-1, 3).astype(np.float64) @ m[:3, :3].T + m[:3, 3]
         out["positions"] = co[tri_vert.reshape(-1, 3)]
         if need_uv:
+            if not nt:  # before the UV check: no UV map would help it
+                raise InputError(f"'{obj.name}' has no faces to bake: its evaluated mesh has none (a mesh of "
+                                 "loose vertices or edges, or modifiers that remove every face)")
             uv_layer = mesh.uv_layers.active
             if uv_layer is None:
                 raise InputError(f"'{obj.name}' has no UV map: add one (UV > Smart UV Project) and bake again")
@@ -94,11 +97,18 @@ def renders(obj, view_layer, collections=None) -> bool:
     return any(c.name in collections for c in obj.users_collection)
 
 
-def is_occluder(obj, view_layer, collections=None) -> bool:
-    """obj casts shadows in Cycles: it has a surface, renders, has shadow ray visibility, and is not
-    an instancer (particle emitter, vertex or face instancer) hidden from renders."""
+def shows_itself(obj, instancer: bool = False) -> bool:
+    """Blender renders obj's own surface: it is not an instancer (particle systems of any kind,
+    vertex, face or collection instancing; `instancer`: geometry-nodes instances, which only the
+    depsgraph knows of) with *Show Instancer for Render* off."""
+    return obj.show_instancer_for_render or not (instancer or obj.is_instancer or len(obj.particle_systems))
+
+
+def is_occluder(obj, view_layer, collections=None, instancer: bool = False) -> bool:
+    """obj casts shadows in Cycles: it has a surface, renders, shows itself (shows_itself) and has
+    Shadow ray visibility."""
     return (obj.type in GEOMETRY and renders(obj, view_layer, collections) and obj.visible_shadow
-            and (not obj.is_instancer or obj.show_instancer_for_render))
+            and shows_itself(obj, instancer))
 
 
 def _local_mesh(obj):
@@ -139,7 +149,7 @@ def occluder_sources(scene, view_layer, depsgraph) -> list:
     """The original objects whose surfaces occlude: the scene's occluders and the sources of its
     instances, each once (for notes about them; occluder_triangles reads the triangles)."""
     collections = render_collections(scene)
-    out = {o.name_full: o for o in scene.objects if is_occluder(o, view_layer, collections)}
+    out = {o.name_full: o for o in scene.objects if is_occluder(o, view_layer, collections)}  # as a note's list
     for inst in depsgraph.object_instances:
         if inst.is_instance and inst.object.type in GEOMETRY:
             out.setdefault(inst.object.original.name_full, inst.object.original)
@@ -156,14 +166,20 @@ def occluder_triangles(scene, view_layer, depsgraph) -> np.ndarray:
     collections = render_collections(scene)
     parts = []
     meshes = {}  # an instanced mesh's evaluated data -> its local surface, made once
+    parents = set()  # the objects that instance others
+    hiding = {}  # parts' index -> their object, where it would hide itself if it instanced others
     for inst in depsgraph.object_instances:
         obj = inst.object
+        if inst.is_instance and inst.parent is not None:
+            parents.add(inst.parent.original.name_full)
         if obj.type not in GEOMETRY:
             continue
         if inst.is_instance:
+            # Cycles takes an instance's ray visibility as its source's and its instancer's together
             source, parent = obj.original, inst.parent.original if inst.parent is not None else None
             if (source.hide_render or not source.visible_shadow
-                    or (parent is not None and not renders(parent, view_layer, collections))):
+                    or (parent is not None and (not parent.visible_shadow
+                                                or not renders(parent, view_layer, collections)))):
                 continue
             # an instance's object is a temporary copy; the mesh it shows is its data
             key = obj.data.as_pointer() if obj.type == 'MESH' and obj.data is not None else None
@@ -174,12 +190,16 @@ def occluder_triangles(scene, view_layer, depsgraph) -> np.ndarray:
                     meshes[key] = local
         elif is_occluder(obj.original, view_layer, collections):
             local = _local_mesh(obj)
+            if not obj.original.show_instancer_for_render:  # hidden after all if it instances (geometry nodes)
+                hiding[len(parts)] = obj.original.name_full
         else:
             continue
         if local is None or not len(local[1]):
+            hiding.pop(len(parts), None)
             continue
         m = np.array(inst.matrix_world, dtype=np.float64)
         parts.append((local[0] @ m[:3, :3].T + m[:3, 3])[local[1]])
+    parts = [p for i, p in enumerate(parts) if hiding.get(i) not in parents]
     if not parts:
         return np.zeros((0, 3, 3), dtype=np.float32)
     return np.concatenate(parts).astype(np.float32)
@@ -241,7 +261,8 @@ def _srgb_to_linear(c):
 
 def _sample_image(image, uv, extension: str = 'REPEAT', interpolation: str = 'Linear') -> np.ndarray:
     """Lookup of an image at (n, 2) UVs -> (n, 3) linear colour, as an Image Texture node reads it:
-    its extension (REPEAT, EXTEND: the edge pixels go on, CLIP: black outside the image, MIRROR)
+    its extension (REPEAT, EXTEND: the edge pixels go on, CLIP: black past the image, blended
+    into its edge pixels as bilinear lookups blend it, MIRROR)
     and its interpolation (Closest: the nearest pixel; Linear, and Cubic and Smart too: bilinear)."""
     px = image_pixels(image)[..., :3].astype(np.float64)
     if not image.is_float and image.colorspace_settings.name == 'sRGB':
@@ -253,18 +274,22 @@ def _sample_image(image, uv, extension: str = 'REPEAT', interpolation: str = 'Li
     elif extension == 'REPEAT':
         u, v = np.mod(u, 1.0), np.mod(v, 1.0)
 
-    def index(i, size):  # a pixel index in range: wrapped where the image repeats, else the edge pixel
-        return i % size if extension == 'REPEAT' else np.clip(i, 0, size - 1)
+    def pixel(yi, xi):  # wrapped where the image repeats, black past it with Clip, else the edge pixel
+        if extension == 'REPEAT':
+            return px[yi % h, xi % w]
+        out = px[np.clip(yi, 0, h - 1), np.clip(xi, 0, w - 1)]
+        if extension == 'CLIP':
+            out[(yi < 0) | (yi >= h) | (xi < 0) | (xi >= w)] = 0.0
+        return out
 
     x, y = u * w - 0.5, v * h - 0.5
     if interpolation == 'Closest':
-        out = px[index(np.floor(y + 0.5).astype(int), h), index(np.floor(x + 0.5).astype(int), w)]
+        out = pixel(np.floor(y + 0.5).astype(int), np.floor(x + 0.5).astype(int))
     else:
         x0, y0 = np.floor(x).astype(int), np.floor(y).astype(int)
         fx, fy = (x - x0)[:, None], (y - y0)[:, None]
-        x0, x1, y0, y1 = index(x0, w), index(x0 + 1, w), index(y0, h), index(y0 + 1, h)
-        out = ((px[y0, x0] * (1 - fx) + px[y0, x1] * fx) * (1 - fy)
-               + (px[y1, x0] * (1 - fx) + px[y1, x1] * fx) * fy)
+        out = ((pixel(y0, x0) * (1 - fx) + pixel(y0, x0 + 1) * fx) * (1 - fy)
+               + (pixel(y0 + 1, x0) * (1 - fx) + pixel(y0 + 1, x0 + 1) * fx) * fy)
     if extension == 'CLIP':
         out[(u < 0.0) | (u > 1.0) | (v < 0.0) | (v > 1.0)] = 0.0
     return out

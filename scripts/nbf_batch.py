@@ -53,8 +53,11 @@ def result_image_name(name: str) -> str:
 
 def renders(obj, scene) -> bool:
     """obj is visible in the view layer and renders, itself and through at least one of its
-    collections (the rule of the extension's operators/extract.renders)."""
+    collections, and is no instancer hidden from renders (the rule of the extension's
+    operators/extract.renders and shows_itself)."""
     if obj.hide_render or not obj.visible_get(view_layer=bpy.context.view_layer):
+        return False
+    if not obj.show_instancer_for_render and (obj.is_instancer or len(obj.particle_systems)):
         return False
     rendered, todo = set(), [scene.collection]
     while todo:

@@ -1710,15 +1710,50 @@ def test_only_what_casts_shadows_in_cycles_occludes(blender):
     emitter = bpy.context.active_object
     settings = emitter.modifiers.new("Scatter", 'PARTICLE_SYSTEM').particle_system.settings
     settings.count, settings.frame_end, settings.render_type, settings.instance_object = 30, 1, 'OBJECT', cube
-    tris = occluders()
+    made = []
+    local_mesh = extract._local_mesh
+    extract._local_mesh = lambda obj: made.append(obj.name) or local_mesh(obj)
+    try:
+        tris = occluders()
+    finally:
+        extract._local_mesh = local_mesh
     assert len(tris) == every + 12 + 2 + 30 * 12  # the cube, the emitter, the instances
+    assert made.count(cube.name) == 2  # the cube itself, and its instances' mesh once
     scattered = tris[every + 14:].reshape(30, 12, 3, 3).mean(axis=(1, 2))  # each cube's centre
     assert len(np.unique(np.round(scattered, 4), axis=0)) == 30  # each at its own particle
     assert np.allclose(scattered[:, :2], (20.0, 20.0), atol=1.2)
     emitter.show_instancer_for_render = False
     assert len(occluders()) == every + 12 + 30 * 12
+    emitter.visible_shadow = False  # an instancer without shadows: its instances cast none either
+    assert len(occluders()) == every + 12
+    emitter.visible_shadow = True
     cube.visible_shadow = False  # the instances are the cube's: no shadow, none of them
     assert len(occluders()) == every
+    cube.visible_shadow = True
+    bpy.data.objects.remove(emitter)
+    assert len(occluders()) == every + 12
+    # a hair emitter (no instances) hidden from renders, as Blender hides it: not there either
+    bpy.ops.mesh.primitive_plane_add(size=2.0, location=(20.0, -20.0, 0.0))
+    hairy = bpy.context.active_object
+    hair = hairy.modifiers.new("Hair", 'PARTICLE_SYSTEM').particle_system.settings
+    hair.type, hair.count = 'HAIR', 10
+    assert not hairy.is_instancer and len(occluders()) == every + 12 + 2
+    hairy.show_instancer_for_render = False
+    assert len(occluders()) == every + 12
+    hairy.show_instancer_for_render = True
+    # a collection instance whose Empty has Shadow off
+    source = bpy.data.collections.new("Source")
+    bpy.ops.mesh.primitive_cube_add(size=0.5, location=(-20.0, 0.0, 0.0))
+    block = bpy.context.active_object
+    for c in list(block.users_collection):
+        c.objects.unlink(block)
+    source.objects.link(block)
+    holder = bpy.data.objects.new("Holder", None)
+    holder.instance_type, holder.instance_collection = 'COLLECTION', source
+    scene.collection.objects.link(holder)
+    assert len(occluders()) == every + 12 + 2 + 12
+    holder.visible_shadow = False
+    assert len(occluders()) == every + 12 + 2
 
 
 def test_image_texture_extension_and_interpolation_are_read_as_cycles_reads_them(blender):
@@ -1746,7 +1781,11 @@ def test_image_texture_extension_and_interpolation_are_read_as_cycles_reads_them
         u = (bake.texel_index % bake.texture_size + 0.5) / bake.texture_size  # the baked map's u of each texel
         right = u > 0.85  # the texture's u past 1.1
         assert np.allclose(albedo[right], expect, atol=1e-3), extension
-    tex.extension = 'REPEAT'
+    mapped[:, 0] = 0.75 + uv.reshape(-1, 2)[:, 0]  # past 1.6 on the right: Mirror reads red, Repeat blue
+    texture_map.uv.foreach_set("vector", mapped.ravel())
+    for extension, expect in (('MIRROR', (1.0, 0.0, 0.0)), ('REPEAT', (0.0, 0.0, 1.0))):
+        tex.extension = extension
+        assert np.allclose(_baked_albedo(bpy, plane)[right], expect, atol=1e-3), extension
     tex.image = bpy.data.images.new("two", 2, 1, float_buffer=True)  # one red pixel, one blue
     tex.image.pixels.foreach_set(np.array([1, 0, 0, 1, 0, 0, 1, 1], np.float32))
     blended = _baked_albedo(bpy, plane)
@@ -1755,6 +1794,15 @@ def test_image_texture_extension_and_interpolation_are_read_as_cycles_reads_them
     albedo = _baked_albedo(bpy, plane)
     assert "unchanged" not in bpy.context.scene.nbf.last_report
     assert set(np.unique(np.round(albedo[:, 0], 6))) <= {0.0, 1.0}  # whole pixels, red or blue, never a blend
+    # Clip blends the edge pixels with the black past them, as a bilinear lookup does: at u = 0.99
+    # of the 2-pixel image, 48% of the way from the blue pixel's centre to the black beyond
+    import conftest
+
+    sample = conftest.extension_module().operators.extract._sample_image
+    at = np.array([[0.99, 0.5]])
+    assert np.allclose(sample(tex.image, at, 'CLIP'), (0.0, 0.0, 0.52))
+    assert np.allclose(sample(tex.image, at, 'EXTEND'), (0.0, 0.0, 1.0))
+    assert np.allclose(sample(tex.image, np.array([[1.01, 0.5]]), 'CLIP'), 0.0)
 
 
 def conftest_bake(bpy, obj):
@@ -1768,13 +1816,15 @@ def test_a_mesh_without_faces_is_refused_by_name(blender):
     recv, _ = setup_scene(bpy, env=None)
     mesh = bpy.data.meshes.new("Edges")
     mesh.from_pydata([(0, 0, 0), (1, 0, 0)], [(0, 1)], [])
-    mesh.uv_layers.new(name="UVMap")
     edges = bpy.data.objects.new("Edges", mesh)
     bpy.context.scene.collection.objects.link(edges)
     for o in bpy.context.scene.objects:
         o.select_set(o == edges)
-    with pytest.raises(RuntimeError, match="'Edges' has no faces to bake"):
-        bpy.ops.nbf.bake_transport()
+    for uv in (False, True):  # with no UV map it needs faces first, which no unwrap gives it
+        if uv:
+            mesh.uv_layers.new(name="UVMap")
+        with pytest.raises(RuntimeError, match="'Edges' has no faces to bake"):
+            bpy.ops.nbf.bake_transport()
 
 
 def test_a_linked_object_is_refused_before_any_work(blender, tmp_path):
