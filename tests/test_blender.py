@@ -32,6 +32,21 @@ def scene_camera(bpy, location=(0.0, -5.0, 3.0)):
     return cam
 
 
+def collection_instance(bpy, size, location, name="Instance"):
+    """(cube, empty): a cube in a collection that is not in the scene, and an Empty instancing that
+    collection into the scene (only the instance is in the scene)."""
+    source = bpy.data.collections.new("Source")
+    bpy.ops.mesh.primitive_cube_add(size=size, location=location)
+    cube = bpy.context.active_object
+    for c in list(cube.users_collection):
+        c.objects.unlink(cube)
+    source.objects.link(cube)
+    empty = bpy.data.objects.new(name, None)
+    empty.instance_type, empty.instance_collection = 'COLLECTION', source
+    bpy.context.scene.collection.objects.link(empty)
+    return cube, empty
+
+
 def pixels(bpy, name):
     img = bpy.data.images[name]
     px = np.empty(img.size[0] * img.size[1] * 4, np.float32)
@@ -230,16 +245,8 @@ def test_modifiers_that_render_otherwise_than_the_viewport_are_said(blender):
     # a source seen only through a collection instance, and Simplify's levels, are said too
     occ[0].modifiers.remove(sub)
     recv[0].modifiers.remove(arr)
-    source = bpy.data.collections.new("Source")
-    bpy.ops.mesh.primitive_cube_add(size=0.2, location=(3.0, 3.0, 0.5))
-    cube = bpy.context.active_object
-    for c in list(cube.users_collection):
-        c.objects.unlink(cube)
-    source.objects.link(cube)
+    cube, _ = collection_instance(bpy, 0.2, (3.0, 3.0, 0.5))
     cube.modifiers.new("CubeSub", 'SUBSURF').render_levels = 3
-    instance = bpy.data.objects.new("Instance", None)
-    instance.instance_type, instance.instance_collection = 'COLLECTION', source
-    bpy.context.scene.collection.objects.link(instance)
     render = bpy.context.scene.render
     render.use_simplify, render.simplify_subdivision, render.simplify_subdivision_render = True, 0, 6
     for o in bpy.context.scene.objects:
@@ -1651,15 +1658,7 @@ def test_instances_and_text_cast_shadows_as_in_cycles(blender):
         return int(ext.nbf_addon.bake.BakeResult.load(path).visibility().sum())
 
     before, open_sky = count(), lit()
-    source = bpy.data.collections.new("Source")  # not in the scene: only its instance is
-    bpy.ops.mesh.primitive_cube_add(size=1.0, location=(0.0, 0.0, 0.8))
-    cube = bpy.context.active_object
-    for c in list(cube.users_collection):
-        c.objects.unlink(cube)
-    source.objects.link(cube)
-    instance = bpy.data.objects.new("Instance", None)
-    instance.instance_type, instance.instance_collection = 'COLLECTION', source
-    scene.collection.objects.link(instance)
+    _, instance = collection_instance(bpy, 1.0, (0.0, 0.0, 0.8))
     assert count() == before + 12  # the instanced cube's triangles
     under_instance = lit()
     assert under_instance < open_sky  # it shadows the plane
@@ -1742,15 +1741,7 @@ def test_only_what_casts_shadows_in_cycles_occludes(blender):
     assert len(occluders()) == every + 12
     hairy.show_instancer_for_render = True
     # a collection instance whose Empty has Shadow off
-    source = bpy.data.collections.new("Source")
-    bpy.ops.mesh.primitive_cube_add(size=0.5, location=(-20.0, 0.0, 0.0))
-    block = bpy.context.active_object
-    for c in list(block.users_collection):
-        c.objects.unlink(block)
-    source.objects.link(block)
-    holder = bpy.data.objects.new("Holder", None)
-    holder.instance_type, holder.instance_collection = 'COLLECTION', source
-    scene.collection.objects.link(holder)
+    _, holder = collection_instance(bpy, 0.5, (-20.0, 0.0, 0.0), name="Holder")
     assert len(occluders()) == every + 12 + 2 + 12
     holder.visible_shadow = False
     assert len(occluders()) == every + 12 + 2
