@@ -25,13 +25,23 @@ def name_stem(name: str, limit: int = 255) -> str:
     and 'a_b' do not share a file; a stem past `limit` UTF-8 bytes (a file name holds 255, and
     Blender's names reach 255 too) is cut to fit, with the hash. The batch script names its files
     by the same rule."""
-    digest = hashlib.sha1(name.encode("utf-8")).hexdigest()[:8]
     safe = name.replace("/", "_").replace("\\", "_")
     if safe != name:
-        safe += "-" + digest
-    if len(safe.encode("utf-8")) > limit:
-        safe = safe.encode("utf-8")[:limit - 9].decode("utf-8", "ignore") + "-" + digest
-    return safe
+        safe += "-" + name_digest(name)
+    return cut_to(safe, limit, name)
+
+
+def name_digest(name: str) -> str:
+    """8 hex digits of a hash of `name`, which tell apart names that a cut or a replacement made
+    the same."""
+    return hashlib.sha1(name.encode("utf-8")).hexdigest()[:8]
+
+
+def cut_to(text: str, limit: int, name: str) -> str:
+    """`text` where it fits in `limit` UTF-8 bytes, else cut to fit with name_digest(name)."""
+    if len(text.encode("utf-8")) <= limit:
+        return text
+    return text.encode("utf-8")[:limit - 9].decode("utf-8", "ignore") + "-" + name_digest(name)
 
 
 @contextlib.contextmanager

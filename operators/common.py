@@ -1,7 +1,6 @@
 """Shared pieces of the operators: selection, cache paths, result images and material wiring."""
 from __future__ import annotations
 
-import hashlib
 import os
 import re
 import shutil
@@ -11,6 +10,7 @@ import numpy as np
 
 import bpy
 
+from ..nbf_addon import io
 from ..nbf_addon.errors import Cancelled, InputError
 from .extract import NBF_OUTPUT, render_collections, renders, shows_itself
 
@@ -375,7 +375,7 @@ def object_stem(obj) -> str:
     if safe == name and not twins and len(name) <= STEM_MAX:
         return name
     # a long name is cut (a file name holds 255 bytes, and the stem gets suffixes), its hash kept
-    return f"{safe[:STEM_MAX]}-{hashlib.sha1(name.encode('utf-8')).hexdigest()[:8]}"
+    return f"{safe[:STEM_MAX]}-{io.name_digest(name)}"
 
 
 STEM_MAX = 100  # characters of a name kept in a cache file's name
@@ -435,8 +435,6 @@ def _link_or_copy(src: str, dst: str) -> None:
     try:
         os.link(src, dst)
     except OSError:
-        from ..nbf_addon import io
-
         with io.atomic_path(dst) as tmp:
             shutil.copy2(src, tmp)
 
@@ -475,11 +473,7 @@ def result_image_name(obj) -> str:
     """NBF_<object>; where that is past Blender's name limit (an object name of 252 bytes or
     more), cut to fit with a hash of the whole object name, so that Blender keeps the name as
     given and two long names that share a start do not share an image."""
-    name = f"NBF_{obj.name}"
-    if len(name.encode("utf-8")) <= NAME_BYTES:
-        return name
-    digest = hashlib.sha1(obj.name.encode("utf-8")).hexdigest()[:8]
-    return name.encode("utf-8")[:NAME_BYTES - 9].decode("utf-8", "ignore") + "-" + digest
+    return io.cut_to(f"NBF_{obj.name}", NAME_BYTES, obj.name)
 
 
 def result_image_owned(name: str) -> bool:

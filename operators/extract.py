@@ -97,18 +97,18 @@ def renders(obj, view_layer, collections=None) -> bool:
     return any(c.name in collections for c in obj.users_collection)
 
 
-def shows_itself(obj, instancer: bool = False) -> bool:
+def shows_itself(obj) -> bool:
     """Blender renders obj's own surface: it is not an instancer (particle systems of any kind,
-    vertex, face or collection instancing; `instancer`: geometry-nodes instances, which only the
-    depsgraph knows of) with *Show Instancer for Render* off."""
-    return obj.show_instancer_for_render or not (instancer or obj.is_instancer or len(obj.particle_systems))
+    vertex, face or collection instancing) with *Show Instancer for Render* off. Geometry-nodes
+    instances only the depsgraph knows of: occluder_triangles looks for those."""
+    return obj.show_instancer_for_render or not (obj.is_instancer or len(obj.particle_systems))
 
 
-def is_occluder(obj, view_layer, collections=None, instancer: bool = False) -> bool:
+def is_occluder(obj, view_layer, collections=None) -> bool:
     """obj casts shadows in Cycles: it has a surface, renders, shows itself (shows_itself) and has
     Shadow ray visibility."""
     return (obj.type in GEOMETRY and renders(obj, view_layer, collections) and obj.visible_shadow
-            and shows_itself(obj, instancer))
+            and shows_itself(obj))
 
 
 def _local_mesh(obj):
@@ -149,7 +149,7 @@ def occluder_sources(scene, view_layer, depsgraph) -> list:
     """The original objects whose surfaces occlude: the scene's occluders and the sources of its
     instances, each once (for notes about them; occluder_triangles reads the triangles)."""
     collections = render_collections(scene)
-    out = {o.name_full: o for o in scene.objects if is_occluder(o, view_layer, collections)}  # as a note's list
+    out = {o.name_full: o for o in scene.objects if is_occluder(o, view_layer, collections)}
     for inst in depsgraph.object_instances:
         if inst.is_instance and inst.object.type in GEOMETRY:
             out.setdefault(inst.object.original.name_full, inst.object.original)
