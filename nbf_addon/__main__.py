@@ -156,7 +156,8 @@ def shade_bake(bake: BakeResult, equirect: np.ndarray, rotation, method: str = "
                                      sun_visibility=sun_visibility)
     else:
         shader = ReferenceShader(bake) if method == "REFERENCE" else bases.make_shader(method, bake, budget)
-    return shader.shade(light)
+    # a non-finite texel is refused before any file is written (docs/robustness.md)
+    return bases.check_finite(shader.shade(light), bake.object_name or "the bake")
 
 
 def output_paths(folder: str, stem: str) -> list[str]:

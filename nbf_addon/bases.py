@@ -124,6 +124,25 @@ def ihaar2d(coeffs: np.ndarray) -> np.ndarray:
 
 
 # ---------------------------------------------------------------- the shaders
+# A light brighter than this (2^64, about 1.8e19) is relit scaled down by a power of two
+# (BasisShader.shade): the relights' coefficients and sums reach many times the light, which
+# near float32's limit (about 3.4e38) overflows.
+LIGHT_SCALE_ABOVE = 2.0 ** 64
+
+
+def check_finite(radiance: np.ndarray, name: str) -> np.ndarray:
+    """radiance, once every value is finite; otherwise the one-line error that Shade, the live
+    pass and the command line give before anything is written (docs/robustness.md). An
+    environment is sanitised and scaled before the products, so what is left here is a radiance
+    past float32's range or a file that holds non-finite values."""
+    bad = ~np.isfinite(radiance)
+    if np.any(bad):
+        count = int(np.count_nonzero(bad.any(axis=-1))) if radiance.ndim > 1 else int(np.count_nonzero(bad))
+        raise InputError(f"'{name}': the shaded radiance is not finite at {count} texel(s) (past float32's "
+                         "range, about 3.4e38): nothing was written; use a dimmer environment")
+    return radiance
+
+
 class BasisShader:
     """Common interface: prepare once from a bake, then shade(light (N^2, 3)) -> (n_texels, 3)."""
 
@@ -136,6 +155,27 @@ class BasisShader:
         self.n = bake.direction_res
         self.floats = floats
         self.omega = sphere.texel_solid_angle(self.n)
+
+    def shade(self, light):
+        """light (N^2, 3) -> (n_texels, 3) float32 outgoing radiance.
+
+        A light brighter than LIGHT_SCALE_ABOVE is scaled down by a power of two before the
+        relight, and its result scaled back up: the projections and their sums run
+        through coefficients larger than the light (a Haar coefficient is up to N times its
+        light), so an environment of 1e38 (1e37 for SH) overflowed to Inf or NaN, where
+        REFERENCE's single product stayed finite (docs/robustness.md). A power of two scales
+        exactly, so the result is that of the light as given, and a dimmer light is relit as
+        before, bit for bit."""
+        light = self._check(light)
+        peak = float(np.max(np.abs(light))) if light.size else 0.0
+        if not peak > LIGHT_SCALE_ABOVE:  # NaN too: a light map is sanitised before it gets here
+            return self._relight(light)
+        exponent = math.frexp(peak)[1]
+        with np.errstate(over="ignore"):  # a result past float32 is refused by check_finite
+            return np.ldexp(self._relight(np.ldexp(light, -exponent)), exponent).astype(np.float32, copy=False)
+
+    def _relight(self, light):
+        raise NotImplementedError
 
     def _check(self, light):
         light = np.asarray(light, dtype=np.float32)
@@ -172,7 +212,7 @@ class SHShader(BasisShader):
         self.basis_t = np.ascontiguousarray(self.basis.T)
         self.dense = self._project(self.basis)
 
-    def shade(self, light):
+    def _relight(self, light):
         # both projections carry dOmega: Y is orthonormal over the sphere, not over texels
         light_coeffs = self.dense.project(self.basis_t, self._check(light)) * np.float32(self.omega)  # (K, 3)
         return linalg.tinted(self.bake.albedo, self.dense.dot(light_coeffs))
@@ -223,7 +263,7 @@ class PCAShader(BasisShader):
         w, u = np.linalg.eigh(small)
         return (q @ u[:, ::-1])[:, :k]
 
-    def shade(self, light):
+    def _relight(self, light):
         return linalg.tinted(self.bake.albedo, self.dense.dot(self.dense.project(self.basis_t, self._check(light))))
 
 
@@ -249,7 +289,7 @@ class HaarShader(BasisShader):
             value[a:b] = np.take_along_axis(c, top, axis=1) * self.omega
         self.sparse = linalg.SparseRows(value, index)  # each texel's kept coefficients; rows of zeros skipped
 
-    def shade(self, light):
+    def _relight(self, light):
         light = self._check(light)
         lc = haar2d(light.T.reshape(3, self.n, self.n)).reshape(3, -1).T.astype(np.float32)  # (N^2, 3)
         return linalg.tinted(self.bake.albedo, self.sparse.dot(lc))
@@ -315,7 +355,7 @@ class SGShader(BasisShader):
                 order[a:b, step] = pick
         return order, c0
 
-    def shade(self, light):
+    def _relight(self, light):
         projected = linalg.tall_skinny(self.atoms, self._check(light))  # (A, 3): each lobe against the light
         return linalg.tinted(self.bake.albedo, self.sparse.dot(projected))
 
@@ -376,7 +416,7 @@ class HaarTPIShader(BasisShader):
         rho = ggx_slice_cos(glossy.dirs, glossy.bake.normal[idx], glossy.views[a:b], glossy.roughness[idx])
         return v.astype(np.float64), rho.astype(np.float64)
 
-    def shade(self, light):
+    def _relight(self, light):
         light = self._check(light)
         lc = haar2d(light.T.reshape(3, self.n, self.n)).reshape(3, -1).T.astype(np.float32)  # (N^2, 3)
         return linalg.tinted(self.bake.albedo, self.sparse.dot(lc))

@@ -837,6 +837,14 @@ def encode_source(source, model: SceneModel, chunk: int = 2048) -> np.ndarray:
 
 
 # ---------------------------------------------------------------- latent textures (OpenEXR)
+# The largest latent a latent file may hold. A latent is a texel's transport row projected on
+# the model's orthonormal basis, so it is at most the row's norm: N (256 at most) times the row's
+# largest entry, which is 1/pi for a diffuse texel and, for a glossy one at the roughness floor
+# even at a grazing view, GGX's peak of about 1e5. A value past 1e15 comes from no bake, and the
+# network's first layer (which divides by zscale) would turn it into NaN.
+LATENT_MAX = 1e15
+
+
 def latent_channels() -> list[str]:
     return [f"z{i:03d}" for i in range(LATENT_SIZE)]
 
@@ -900,7 +908,14 @@ def read_latents(path: str, bake, model: SceneModel) -> np.ndarray:
     s = bake.texture_size
     if stack.shape[:2] != (s, s):
         raise InputError(f"{name} is {stack.shape[1]}x{stack.shape[0]}, the bake {s}x{s}: encode again")
-    return np.ascontiguousarray(stack[::-1].reshape(s * s, LATENT_SIZE)[bake.texel_index], np.float32)
+    z = np.ascontiguousarray(stack[::-1].reshape(s * s, LATENT_SIZE)[bake.texel_index], np.float32)
+    # A NaN, an Inf or an absurd value in a latent would shade NaN or garbage without a word
+    # (docs/robustness.md): such a file was edited or damaged, not written by Encode.
+    bad = ~np.isfinite(z) | (np.abs(z) > LATENT_MAX)
+    if np.any(bad):
+        raise InputError(f"{name} holds {int(np.count_nonzero(bad.any(axis=1)))} latent(s) that are not finite "
+                         f"or past {LATENT_MAX:g}: it is damaged, encode again")
+    return z
 
 
 # ---------------------------------------------------------------- fitting (torch; the training worker)

@@ -294,12 +294,13 @@ def object_radiance(obj, scene, shader, light, stale_glossy: bool = False) -> np
     out = shader.shade(light) if bake.has_diffuse else np.zeros((bake.n_texels, 3), np.float32)
     glossy = glossy_for(obj, scene, bake, stale_ok=stale_glossy)
     if glossy is None:
-        return out
+        # Shade and the live pass write only a finite result (docs/robustness.md)
+        return bases.check_finite(out, obj.name)
     terms = getattr(glossy, "shader", None)  # NEURAL's glossy terms: the Sun Core is a shade-time setting
     if isinstance(terms, neural.NeuralShader):
         terms.sun_core, terms.sun_visibility = int(scene.nbf.sun_core), scene.nbf.sun_visibility
         terms.lazy_planes = not _viewport()
-    return out + glossy.shade(light)
+    return bases.check_finite(out + glossy.shade(light), obj.name)
 
 
 def light_map(scene, n: int) -> tuple[np.ndarray, list[str]]:

@@ -1,0 +1,137 @@
+"""Faults a hostile tester tries (issue 33): extreme light, damaged files, shared caches, failed
+writes. Each test fails without its fix; docs/robustness.md lists the cases."""
+import os
+
+import numpy as np
+import pytest
+
+from nbf_addon import bases, scenes
+from nbf_addon.bake import BakeJob
+from nbf_addon.errors import InputError
+from nbf_addon.shade import ReferenceShader
+
+from test_blender import pixels, setup_scene
+
+
+@pytest.fixture(scope="module")
+def small_bake():
+    rec, occ = scenes.default_scene()
+    s = rec[0].rasterize(8)
+    return BakeJob(s, scenes.all_triangles(rec + occ), np.full((len(s.texel_index), 3), 0.8, np.float32), 8,
+                   content_hash="faults").run()
+
+
+def _bright_light(peak):
+    """An 8^2 light with some structure whose brightest texel is `peak`."""
+    rng = np.random.default_rng(3)
+    light = rng.uniform(0.25, 1.0, (64, 3)).astype(np.float32)
+    return light / light.max() * np.float32(peak)
+
+
+# ---------------------------------------------------------------- 5. never non-finite pixels
+@pytest.mark.parametrize("method", sorted(bases.METHODS))
+@pytest.mark.parametrize("peak", [1e38, 3e38])
+def test_an_environment_near_float32_s_limit_shades_finite_with_every_compressed_method(small_bake, method, peak):
+    light = _bright_light(peak)
+    shader = bases.make_shader(method, small_bake, 48)
+    with np.errstate(all="ignore"):
+        out = shader.shade(light)
+    assert np.all(np.isfinite(out))
+    # the same shade as of the light scaled down by 2^100, scaled back up
+    dim = shader.shade(np.ldexp(light, -100))
+    np.testing.assert_allclose(out, np.ldexp(dim, 100), rtol=1e-5, atol=1e-6 * float(np.abs(out).max()))
+
+
+def test_a_glossy_compressed_shade_near_float32_s_limit_is_finite(small_bake):
+    from nbf_addon.glossy import GlossyReferenceShader, GlossyTransport
+
+    exact = GlossyReferenceShader(small_bake, (0.5, -6.0, 4.0), roughness=np.full(small_bake.n_texels, 0.4),
+                                  tint=np.full((small_bake.n_texels, 3), 0.9, np.float32))
+    source = GlossyTransport(exact)
+    for method in sorted(bases.METHODS):
+        with np.errstate(all="ignore"):
+            out = source.scatter(bases.make_shader(method, source, 48).shade(_bright_light(1e38)))
+        assert np.all(np.isfinite(out)), method
+
+
+def test_a_radiance_past_float32_is_refused_by_name():
+    good = np.ones((4, 3), np.float32)
+    bases.check_finite(good, "Rock")  # nothing to say
+    for bad in (np.inf, np.nan):
+        r = good.copy()
+        r[2, 1] = bad
+        with pytest.raises(InputError, match="'Rock'.*not finite"):
+            bases.check_finite(r, "Rock")
+
+
+def test_an_environment_of_1e38_shades_finite_pixels_in_blender(blender):
+    bpy = blender
+    setup_scene(bpy, env=None)
+    env = bpy.data.images.new("blinding", 16, 8, float_buffer=True)
+    env.pixels.foreach_set(np.full(16 * 8 * 4, 1e38, np.float32))
+    sc = bpy.context.scene
+    sc.nbf.env_image = env
+    assert bpy.ops.nbf.bake_transport() == {'FINISHED'}
+    for method in ("REFERENCE", "SH", "PCA", "SG"):
+        sc.nbf.method = method
+        assert bpy.ops.nbf.shade() == {'FINISHED'}
+        out = pixels(bpy, "NBF_Plane")
+        assert np.isfinite(out).all() and out[:, :3].max() > 1e36, method
+
+
+def test_a_non_finite_shade_is_refused_and_keeps_the_texture_in_shade_and_the_live_pass(blender, monkeypatch):
+    bpy = blender
+    import conftest
+
+    ext = conftest.extension_module()
+    setup_scene(bpy)
+    assert bpy.ops.nbf.bake_transport() == {'FINISHED'} and bpy.ops.nbf.shade() == {'FINISHED'}
+    before = pixels(bpy, "NBF_Plane").copy()
+    real = ext.nbf_addon.shade.ReferenceShader.shade
+
+    def poisoned(self, light):
+        out = real(self, light)
+        out[0, 0] = np.nan
+        return out
+
+    monkeypatch.setattr(ext.nbf_addon.shade.ReferenceShader, "shade", poisoned)
+    with pytest.raises(RuntimeError, match="'Plane'.*not finite"):
+        bpy.ops.nbf.shade()
+    assert np.array_equal(pixels(bpy, "NBF_Plane"), before)
+    bpy.context.scene.nbf.rotation = (0.0, 0.0, 2.5)  # the live pass: skipped, said, texture kept
+    assert np.array_equal(pixels(bpy, "NBF_Plane"), before)
+    assert "not finite" in bpy.context.scene.nbf.last_report
+
+
+def test_the_command_line_refuses_a_non_finite_shade(small_bake, monkeypatch):
+    from nbf_addon import __main__ as cli
+
+    light_peak = np.float32(3e38)
+    monkeypatch.setattr(ReferenceShader, "shade", lambda self, light: np.full((small_bake.n_texels, 3), np.inf,
+                                                                              np.float32))
+    with pytest.raises(InputError, match="not finite"):
+        cli.shade_bake(small_bake, np.full((8, 16, 3), light_peak, np.float32), (0.0, 0.0, 0.0))
+
+
+@pytest.fixture(scope="module")
+def tiny_model(small_bake):
+    pytest.importorskip("torch")
+    from nbf_addon import neural
+
+    return neural.fit(small_bake, config=neural.FitConfig(epochs=1, hidden=16, features=4), source_hash="k")
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf, 1e30])
+def test_a_latent_texture_holding_nan_inf_or_1e30_is_refused_naming_the_file(small_bake, tiny_model, tmp_path, bad):
+    from nbf_addon import neural
+
+    path = str(tmp_path / "Plane.latents.exr")
+    z = neural.encode_source(small_bake, tiny_model)
+    neural.write_latents(path, small_bake, z, tiny_model)
+    neural.read_latents(path, small_bake, tiny_model)  # the good file reads
+    z = z.copy()
+    z[3, 7] = bad
+    neural.write_latents(path, small_bake, z, tiny_model)
+    with pytest.raises(InputError, match=r"Plane\.latents\.exr .*encode again"):
+        neural.read_latents(path, small_bake, tiny_model)
+    assert os.path.isfile(path)
