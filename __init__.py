@@ -24,6 +24,9 @@ def register():
         bpy.utils.register_class(cls)
     properties.register_properties()
     live.register_handlers()
+    from .operators import common
+
+    common.remove_ended_sessions()  # the temporary folders of sessions a crash or a kill ended
 
 
 def unregister():

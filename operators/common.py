@@ -297,11 +297,93 @@ def split_hidden(context, objects) -> tuple[list, list]:
 
 
 def cache_dir(scene) -> str:
-    """Absolute cache folder: scene.nbf.cache_dir, '//' beside the .blend or in a temp folder."""
+    """Absolute cache folder: scene.nbf.cache_dir, '//' beside the .blend or, for an unsaved file,
+    in this session's temporary folder (session_folder)."""
     raw = scene.nbf.cache_dir or "//nbf_cache/"
     if raw.startswith("//") and not bpy.data.filepath:
-        return os.path.join(tempfile.gettempdir(), "nbf_cache", raw[2:])
+        return os.path.join(session_folder(), raw[2:])
     return os.path.abspath(bpy.path.abspath(raw))
+
+
+_SESSION: list = []  # this Blender's temporary folder, made up at its first use
+
+
+def session_folder() -> str:
+    """The temporary folder of this Blender session's unsaved files:
+    <temp>/nbf_cache/session-<process id>-<random>. Two Blenders with unsaved files once shared
+    one folder, whose files are named by object only, so one session shaded the other's bake
+    (docs/robustness.md). It is removed when the session ends, or where that did not happen (a
+    crash, a kill) at the next start (remove_ended_sessions); the first save copies what it
+    holds beside the .blend (adopt_cache)."""
+    if not _SESSION:
+        import atexit
+        import secrets
+
+        _SESSION.append(os.path.join(tempfile.gettempdir(), "nbf_cache",
+                                     f"session-{os.getpid()}-{secrets.token_hex(4)}"))
+        atexit.register(_remove_session, _SESSION[0])
+    return _SESSION[0]
+
+
+def _remove_session(folder: str) -> None:
+    shutil.rmtree(folder, ignore_errors=True)
+
+
+def remove_ended_sessions() -> int:
+    """Remove the temporary folders of the sessions whose process is gone (at register: the next
+    start after a crash or a kill). A folder whose process may still run is kept. Returns the
+    number removed."""
+    root = os.path.join(tempfile.gettempdir(), "nbf_cache")
+    try:
+        names = os.listdir(root)
+    except OSError:
+        return 0
+    removed = 0
+    for name in names:
+        match = re.fullmatch(r"session-(\d+)-[0-9a-f]+", name)
+        if match and not _alive(int(match.group(1))):
+            shutil.rmtree(os.path.join(root, name), ignore_errors=True)
+            removed += 1
+    return removed
+
+
+def _alive(pid: int) -> bool:
+    """Whether process `pid` may still run; True wherever that is not known for certain, so a
+    running session's folder is never removed."""
+    if pid == os.getpid():
+        return True
+    if os.name == "nt":  # os.kill would end the process there, not probe it
+        try:
+            import ctypes
+
+            kernel = ctypes.windll.kernel32
+            handle = kernel.OpenProcess(0x1000, False, pid)  # PROCESS_QUERY_LIMITED_INFORMATION
+            if not handle:
+                return kernel.GetLastError() != 87  # ERROR_INVALID_PARAMETER: no such process
+            code = ctypes.c_ulong()
+            ok = kernel.GetExitCodeProcess(handle, ctypes.byref(code))
+            kernel.CloseHandle(handle)
+            return not ok or code.value == 259  # STILL_ACTIVE
+        except Exception:  # noqa: BLE001 - unknown: keep the folder
+            return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except OSError:  # another user's process, or no permission to ask: it runs
+        return True
+    return True
+
+
+def foreign_bake(obj, bake) -> str | None:
+    """The error for a bake file that holds another bake than the one obj's link was made for (an
+    undone re-bake restores the link and its hash, not the file), or None. Shade and the live pass
+    refuse such a file alike: shading it would put another geometry, at its own size, into the
+    object's texture (docs/robustness.md)."""
+    if bake.content_hash and obj.nbf.content_hash and bake.content_hash != obj.nbf.content_hash:
+        return (f"'{obj.name}': its bake file belongs to another bake (it was baked again since the link "
+                "was made): run Bake Transport (nbf.bake_transport) again")
+    return None
 
 
 FILE_PROPS = ("bake_file", "model_file", "latent_file", "glossy_model_file", "glossy_latent_file")
@@ -315,8 +397,8 @@ def adopt_cache(filepath: str) -> int:
     Save As elsewhere. A '//' cache then means another folder, so the NBF files of the objects are
     copied from the cache they are in (the temporary one of an unsaved file) into the cache beside
     the new .blend, and the objects point there: nothing is baked or trained again after the save.
-    Copies, not moves: other unsaved files share the temporary folder, and the old .blend still
-    uses its own. A save that leaves the session where it was (Save Copy, an autosave) gets the old
+    Copies, not moves: the old .blend still uses its own, and a Save Copy leaves the session
+    where it was. A save that leaves the session where it was (Save Copy, an autosave) gets the old
     paths back in `adoption_done`; the copy keeps its files. Returns the number of files copied."""
     _ADOPTED.clear()
     if not filepath:

@@ -249,9 +249,9 @@ def reshade(scene, exact: bool, stale_glossy: bool = False) -> bool:
         except InputError as e:
             skipped.append(str(e))
             continue
-        if shader.bake.content_hash and obj.nbf.content_hash and shader.bake.content_hash != obj.nbf.content_hash:
-            # the file was baked again after this link was made (an undone re-bake keeps the new file)
-            skipped.append(f"'{obj.name}': its bake file belongs to another bake: Bake Transport again")
+        foreign = common.foreign_bake(obj, shader.bake)
+        if foreign:
+            skipped.append(foreign)
             continue
         # the light is the scene's: an error there (an unreadable environment) stops the pass
         if shader.n not in lights:  # read (and rotated) once a pass for each direction resolution

@@ -389,8 +389,9 @@ def shade_objects(context, objects) -> tuple[str, list[str]]:
     notes += stale_notes(context, objects) + lobe_core_notes(scene, objects)
     lights = {}  # direction_res -> (light, notes): the environment read once for the objects that share one
     for obj, shader in shaders:
-        if shader.bake.content_hash and obj.nbf.content_hash and shader.bake.content_hash != obj.nbf.content_hash:
-            notes.append(f"'{obj.name}': its bake file belongs to another bake; bake again")
+        foreign = common.foreign_bake(obj, shader.bake)
+        if foreign:
+            raise InputError(foreign)
         if shader.n not in lights:
             lights[shader.n] = light_map(scene, shader.n)
         light, light_notes = lights[shader.n]

@@ -135,3 +135,74 @@ def test_a_latent_texture_holding_nan_inf_or_1e30_is_refused_naming_the_file(sma
     with pytest.raises(InputError, match=r"Plane\.latents\.exr .*encode again"):
         neural.read_latents(path, small_bake, tiny_model)
     assert os.path.isfile(path)
+
+
+# ---------------------------------------------------------------- 1. no session shades another's bake
+_OTHER_SESSION = r"""
+import os, sys
+sys.path[:0] = [{tests!r}, {root!r}]
+import conftest, bpy
+conftest.extension_module()
+bpy.ops.wm.read_factory_settings(use_empty=True)
+from test_blender import setup_scene
+recv, _ = setup_scene(bpy, size=32, scale=1.7)  # the same object name, other geometry, another size
+bpy.context.scene.nbf.cache_dir = "//nbf_cache/"  # the default: a temporary folder while unsaved
+assert bpy.ops.nbf.bake_transport() == {{'FINISHED'}}
+print("BAKE=" + bpy.path.abspath(recv[0].nbf.bake_file))
+"""
+
+
+def _run_other_session():
+    import subprocess
+    import sys
+
+    tests = os.path.dirname(os.path.abspath(__file__))
+    code = _OTHER_SESSION.format(tests=tests, root=os.path.dirname(tests))
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    return next(line[5:] for line in done.stdout.splitlines() if line.startswith("BAKE="))
+
+
+def test_two_unsaved_files_do_not_share_a_cache_folder(blender):
+    bpy = blender
+    recv, _ = setup_scene(bpy)
+    bpy.context.scene.nbf.cache_dir = "//nbf_cache/"
+    assert bpy.ops.nbf.bake_transport() == {'FINISHED'} and bpy.ops.nbf.shade() == {'FINISHED'}
+    mine = bpy.path.abspath(recv[0].nbf.bake_file)
+    before = pixels(bpy, "NBF_Plane").copy()
+    theirs = _run_other_session()  # another Blender, another unsaved file, the same object name
+    assert bpy.ops.nbf.shade() == {'FINISHED'}  # this session's own bake, not the other's
+    assert "another bake" not in bpy.context.scene.nbf.last_notes
+    assert tuple(bpy.data.images["NBF_Plane"].size) == (16, 16)
+    assert np.array_equal(pixels(bpy, "NBF_Plane"), before)
+    assert os.path.dirname(theirs) != os.path.dirname(mine) and os.path.isfile(mine)
+    assert not os.path.exists(os.path.dirname(theirs))  # that session's folder went with it
+
+
+def test_the_temporary_folders_of_sessions_that_ended_are_removed_at_the_next_start(blender):
+    import conftest
+    import subprocess
+    import sys
+
+    common = conftest.extension_module().operators.common
+    root = os.path.dirname(common.session_folder())
+    ended = subprocess.Popen([sys.executable, "-c", "pass"])
+    ended.wait()
+    gone = os.path.join(root, f"session-{ended.pid}-0123abcd")
+    os.makedirs(os.path.join(gone, "nbf_cache"))
+    open(os.path.join(gone, "nbf_cache", "Plane.nbfbake.npz"), "wb").close()
+    kept = common.session_folder()
+    os.makedirs(kept, exist_ok=True)
+    common.remove_ended_sessions()
+    assert not os.path.exists(gone) and os.path.isdir(kept)
+
+
+def test_a_bake_that_belongs_to_another_bake_is_an_error_in_shade(blender):
+    bpy = blender
+    setup_scene(bpy)
+    assert bpy.ops.nbf.bake_transport() == {'FINISHED'} and bpy.ops.nbf.shade() == {'FINISHED'}
+    before = pixels(bpy, "NBF_Plane").copy()
+    bpy.data.objects["Plane"].nbf.content_hash = "an earlier bake"  # an undone re-bake: the link, not the file
+    with pytest.raises(RuntimeError, match="'Plane': its bake file belongs to another bake.*Bake Transport"):
+        bpy.ops.nbf.shade()
+    assert np.array_equal(pixels(bpy, "NBF_Plane"), before)
