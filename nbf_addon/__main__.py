@@ -251,9 +251,8 @@ def cmd_demo(a) -> int:
     t1 = time.perf_counter()
     config = neural.FitConfig(epochs=a.epochs)
     model_path = os.path.join(a.out, "model.safetensors")
-    kept = neural.stored_source_key(model_path) if os.path.isfile(model_path) else None
+    reused = _reusable(model_path, neural.source_key(bake, "diffuse", None, config)) is not None  # _fit's test
     model = _fit(bake, "diffuse", None, config, model_path, quiet=False)
-    reused = kept is not None and kept == neural.source_key(bake, "diffuse", None, config)  # _fit's test
     t_train = time.perf_counter() - t1
     t2 = time.perf_counter()
     latents = neural.encode_source(bake, model)
@@ -297,6 +296,20 @@ def cmd_bench(a) -> int:
     return bench.main(quick=a.quick, out=a.out)
 
 
+def _reusable(out: str, key: str):
+    """The model at `out` where it was fitted to `key` and reads whole, else None. A model damaged
+    inside, its header intact, is fitted again: it fails to load with `train again`, and training
+    must then repair it, not stop at the same error (docs/robustness.md)."""
+    from . import neural
+
+    if not os.path.isfile(out) or neural.stored_source_key(out) != key:
+        return None
+    try:
+        return neural.SceneModel.load(out)
+    except InputError:
+        return None
+
+
 def _fit(bake, kind, camera, config, out, checkpoint=None, json_lines=False, cancel_file=None, quiet=True):
     """Fit (or reuse) the scene model of `bake` and save it to `out` atomically."""
     try:
@@ -305,8 +318,8 @@ def _fit(bake, kind, camera, config, out, checkpoint=None, json_lines=False, can
     except ImportError as e:
         raise _torch_missing(e) from e
     key = neural.source_key(bake, kind, camera, config)
-    if os.path.isfile(out) and neural.stored_source_key(out) == key:
-        model = neural.SceneModel.load(out)
+    model = _reusable(out, key)
+    if model is not None:
         if json_lines:
             print(json.dumps({"skipped": True, "reason": "unchanged", "out": out}), flush=True)
         return model

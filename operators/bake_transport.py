@@ -46,7 +46,7 @@ def unchanged(scene, obj, key: str) -> bool:
     """The object's bake file exists and was made from exactly this geometry, materials and settings."""
     path = common.resolve(obj.nbf.bake_file)
     return (bool(path) and path == common.bake_path(scene, obj) and obj.nbf.content_hash == key
-            and core_bake.stored_hash(path) == key)
+            and core_bake.stored_hash(path) == key and common.reads_whole(path, core_bake.BakeResult.load))
 
 
 def _materials(obj, arrays, samples, n, notes):
@@ -86,6 +86,7 @@ def _rematerial(scene, obj, arrays, samples, key, n, notes) -> bool:
         raise InputError(f"cannot write the bake of '{obj.name}' to {path}: {e.strerror or e}; "
                          "the earlier bake is intact") from e
     shade.remember_bake(path, new)  # what was just written, without reading it back
+    common.written_whole(path)
     obj.nbf.content_hash = key
     return True
 
@@ -164,6 +165,7 @@ def finish_jobs(context, jobs, skipped=(), rematerialed=()) -> str:
         result = job.result()
         path = common.bake_path(scene, obj)
         result.save(path)
+        common.written_whole(path)
         obj.nbf.bake_file = common.stored_path(path)
         obj.nbf.content_hash = result.content_hash
         obj.nbf.uv_map = job.uv_name

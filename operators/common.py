@@ -375,6 +375,42 @@ def _alive(pid: int) -> bool:
     return True
 
 
+_WHOLE: dict = {}  # path -> (mtime_ns, size, inode) of a cache file seen to read whole
+
+
+def reads_whole(path: str, read) -> bool:
+    """Whether the file at `path` reads whole: read(path) raises no InputError, so a bake's every
+    array matches its checksum (an .npz stores a CRC-32 of each), a model's weights their stored
+    hash, a latent texture decodes. The skip tests of Bake Transport, Train and Encode ask this as
+    well as the header's key: a file damaged inside, its header intact, failed to load with `bake
+    again` (`train again`, `encode again`), yet those steps skipped it as unchanged, so the step
+    the error named never repaired it (docs/robustness.md). A file seen whole is not read again
+    until it changes (its modification time, size or inode), so an unchanged step stays cheap."""
+    try:
+        st = os.stat(path)
+    except OSError:
+        return False
+    key = (st.st_mtime_ns, st.st_size, st.st_ino)
+    if _WHOLE.get(path) == key:
+        return True
+    try:
+        read(path)
+    except InputError:
+        return False
+    _WHOLE[path] = key
+    return True
+
+
+def written_whole(path: str) -> None:
+    """A file just written whole (renamed into place after its write finished): reads_whole need
+    not read it back."""
+    try:
+        st = os.stat(path)
+    except OSError:
+        return
+    _WHOLE[path] = (st.st_mtime_ns, st.st_size, st.st_ino)
+
+
 def foreign_bake(obj, bake) -> str | None:
     """The error for a bake file that holds another bake than the one obj's link was made for (an
     undone re-bake restores the link and its hash, not the file), or None. Shade and the live pass

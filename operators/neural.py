@@ -249,7 +249,8 @@ def train_plan(context, objects) -> tuple[list, list[str]]:
         for kind in kinds_of(bake):
             camera = camera_for(scene, obj, kind)
             out = model_path(scene, obj, kind)
-            if os.path.isfile(out) and neural.stored_source_key(out) == neural.source_key(bake, kind, camera, config):
+            if (os.path.isfile(out) and neural.stored_source_key(out) == neural.source_key(bake, kind, camera, config)
+                    and common.reads_whole(out, neural.SceneModel.load)):
                 setattr(obj.nbf, _model_prop(kind), common.stored_path(out))
                 skipped.append(f"{obj.name} {kind} model unchanged")
                 continue
@@ -307,13 +308,15 @@ def encode_objects(context, objects) -> tuple[list[str], list[str]]:
             if model.source_hash != expected:
                 raise InputError(f"'{obj.name}': its {kind} model was trained on another bake: run Train again")
             out = latent_path(scene, obj, kind)
-            if os.path.isfile(out) and neural.stored_latent_key(out) == (model.hash, model.source_hash):
+            target = GlossyTexels(bake) if kind == "glossy" else bake
+            if (os.path.isfile(out) and neural.stored_latent_key(out) == (model.hash, model.source_hash)
+                    and common.reads_whole(out, lambda p: neural.read_latents(p, target, model))):
                 setattr(obj.nbf, _latent_prop(kind), common.stored_path(out))
                 skipped.append(f"{obj.name} {kind} latents unchanged")
                 continue
             latents = neural.encode_source(neural.transport_source(bake, kind, camera), model)
-            target = GlossyTexels(bake) if kind == "glossy" else bake
             neural.write_latents(out, target, latents, model)
+            common.written_whole(out)
             setattr(obj.nbf, _latent_prop(kind), common.stored_path(out))
             done.append(f"{obj.name} {kind}")
     return done, skipped

@@ -206,3 +206,79 @@ def test_a_bake_that_belongs_to_another_bake_is_an_error_in_shade(blender):
     with pytest.raises(RuntimeError, match="'Plane': its bake file belongs to another bake.*Bake Transport"):
         bpy.ops.nbf.shade()
     assert np.array_equal(pixels(bpy, "NBF_Plane"), before)
+
+
+# ---------------------------------------------------------------- 3. the step an error names repairs the file
+def _damage_inside(path, member=None):
+    """Flip bytes inside the file's data, its header left intact: in a bake (an .npz) inside
+    `member`'s array, elsewhere near the end of the file."""
+    data = bytearray(open(path, "rb").read())
+    if member is not None:
+        import zipfile
+
+        with zipfile.ZipFile(path) as z:
+            info = z.getinfo(member)
+        at = info.header_offset + 30 + len(info.filename) + len(info.extra) + 200
+    else:
+        at = len(data) - 100
+    data[at] ^= 0xFF
+    data[at + 1] ^= 0x55
+    with open(path, "wb") as f:
+        f.write(bytes(data))
+
+
+def test_a_bake_damaged_inside_is_baked_again_by_the_step_its_error_names(blender):
+    bpy = blender
+    recv, _ = setup_scene(bpy)
+    assert bpy.ops.nbf.bake_transport() == {'FINISHED'} and bpy.ops.nbf.shade() == {'FINISHED'}
+    before = pixels(bpy, "NBF_Plane").copy()
+    path = bpy.path.abspath(recv[0].nbf.bake_file)
+    _damage_inside(path, "visibility_bits.npy")
+    with pytest.raises(RuntimeError, match="cannot read bake .*bake again"):
+        bpy.ops.nbf.shade()
+    assert bpy.ops.nbf.bake_transport() == {'FINISHED'}  # the step the error names
+    assert "unchanged" not in bpy.context.scene.nbf.last_report
+    assert bpy.ops.nbf.shade() == {'FINISHED'}
+    assert np.array_equal(pixels(bpy, "NBF_Plane"), before)
+    assert bpy.ops.nbf.bake_transport() == {'FINISHED'}  # whole again: unchanged
+    assert "unchanged" in bpy.context.scene.nbf.last_report
+
+
+def test_a_model_or_latent_file_damaged_inside_is_rebuilt_by_the_step_its_error_names(blender):
+    pytest.importorskip("torch")
+    bpy = blender
+    from test_blender import _neural_setup
+
+    recv, _ = _neural_setup(bpy)
+    assert bpy.ops.nbf.bake_neural_basis() == {'FINISHED'}
+    plane = recv[0]
+    model = bpy.path.abspath(plane.nbf.model_file)
+    _damage_inside(model)
+    with pytest.raises(RuntimeError, match="corrupted.*train again"):
+        bpy.ops.nbf.shade()
+    assert bpy.ops.nbf.train() == {'FINISHED'}
+    assert "unchanged" not in bpy.context.scene.nbf.last_report
+    assert bpy.ops.nbf.encode() == {'FINISHED'}
+    assert bpy.ops.nbf.shade() == {'FINISHED'}
+    _damage_inside(bpy.path.abspath(plane.nbf.latent_file))
+    with pytest.raises(RuntimeError, match="encode again"):
+        bpy.ops.nbf.shade()
+    assert bpy.ops.nbf.encode() == {'FINISHED'}
+    assert "unchanged" not in bpy.context.scene.nbf.last_report
+    assert bpy.ops.nbf.shade() == {'FINISHED'}
+    # and Bake Neural Basis, which runs all the steps, repairs either too
+    _damage_inside(model)
+    assert bpy.ops.nbf.bake_neural_basis() == {'FINISHED'}
+    assert bpy.ops.nbf.shade() == {'FINISHED'}
+
+
+def test_the_command_line_trains_again_over_a_model_damaged_inside(small_bake, tmp_path):
+    pytest.importorskip("torch")
+    from nbf_addon import __main__ as cli, neural
+
+    out = str(tmp_path / "model.safetensors")
+    config = neural.FitConfig(epochs=1, hidden=16, features=4)
+    first = cli._fit(small_bake, "diffuse", None, config, out)
+    _damage_inside(out)
+    again = cli._fit(small_bake, "diffuse", None, config, out)
+    assert neural.SceneModel.load(out).hash == again.hash == first.hash
