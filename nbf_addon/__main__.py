@@ -336,6 +336,9 @@ def _fit(bake, kind, camera, config, out, checkpoint=None, json_lines=False, can
     finally:
         close()
     model.info["camera"] = None if camera is None else [float(c) for c in camera]
+    note = neural.checkpoint_note(model.info, bake.object_name or "the bake", kind)
+    if note:
+        print(f"warning: {note}", file=sys.stderr, flush=True)
     model.save(out)
     if os.path.exists(checkpoint):
         os.unlink(checkpoint)  # the model holds everything now

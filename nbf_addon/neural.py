@@ -993,9 +993,10 @@ def fit(source, kind: str = "diffuse", config: FitConfig | None = None, checkpoi
     opt = torch.optim.Adam(params, lr=config.lr, betas=config.betas)
     run_key = hashlib.sha256(json.dumps([asdict(config), source_hash, kind, n,
                                          base_info.get("used") and base_info["hash"]]).encode()).hexdigest()[:16]
-    epoch, history = 0, []
+    epoch, history, discarded = 0, [], None
     if checkpoint and os.path.isfile(checkpoint):
-        epoch, history = _load_fit_checkpoint(checkpoint, run_key, params, opt)
+        epoch, history, discarded = _load_fit_checkpoint(checkpoint, run_key, params, opt)
+    resumed = epoch > 0
 
     def snapshot():
         """Weights, Adam moments, epoch and history at an epoch boundary (what a checkpoint holds:
@@ -1030,6 +1031,16 @@ def fit(source, kind: str = "diffuse", config: FitConfig | None = None, checkpoi
             loss = torch.mean((pred - rt[idx]) ** 2)
             value = float(loss.detach())
             if not math.isfinite(value) or (history and value > config.explode_factor * max(history[0], 1e-12)):
+                if resumed:
+                    # A run resumed from a checkpoint that diverges would diverge the same way at
+                    # every Train, for ever (docs/robustness.md): the checkpoint is discarded, and
+                    # the run starts afresh (its seed makes it the uninterrupted run).
+                    _discard(checkpoint)
+                    again = None if os.path.exists(checkpoint) else checkpoint  # one that stays is not resumed
+                    model = fit(source, kind, config, again, progress, cancelled, source_hash)
+                    model.info["checkpoint_discarded"] = (f"it diverged when resumed at epoch {epoch} "
+                                                          f"(loss {value:.3g})")
+                    return model
                 with torch.no_grad():
                     for p, q in zip(params, boundary[0]):
                         p.copy_(q)
@@ -1056,6 +1067,8 @@ def fit(source, kind: str = "diffuse", config: FitConfig | None = None, checkpoi
             "base": base_info,
             "relative_residual": left(history[-1]) if history else None,
             "fit_seconds": round(time.perf_counter() - t0, 2), "config": asdict(config)}
+    if discarded:
+        info["checkpoint_discarded"] = discarded
     return SceneModel(n, kind, basis, zscale, layers, (phi.detach().cpu().numpy() * np.float32(rscale)).copy(), config.w0,
                       source_hash, info, core_size)
 
@@ -1133,8 +1146,18 @@ def is_fit_checkpoint(path: str) -> bool:
         return False
 
 
+def _discard(path) -> None:
+    try:
+        os.unlink(path)
+    except OSError:
+        pass  # gone already; a file that stays is overwritten by the run's next checkpoint
+
+
 def _load_fit_checkpoint(path, run_key, params, opt):
-    """-> (epoch, history); a checkpoint of another run or an unreadable one starts afresh."""
+    """-> (epoch, history, why it was discarded or None); a checkpoint of another run or an
+    unreadable one starts afresh. One of this run holding a NaN or an Inf (in its weights, Adam's
+    moments or its loss history) is discarded: resumed, every Train would diverge at its first
+    batch, for ever (docs/robustness.md)."""
     import torch
     from safetensors import safe_open
 
@@ -1142,17 +1165,23 @@ def _load_fit_checkpoint(path, run_key, params, opt):
         with safe_open(path, framework="pt") as f:
             meta = f.metadata() or {}
             if meta.get("format") != "nbf-fit-checkpoint-1" or meta.get("run") != run_key:
-                return 0, []
+                return 0, [], None
             t = {k: f.get_tensor(k) for k in f.keys()}
+            history = json.loads(meta["history"])
     except Exception:
-        return 0, []
+        return 0, [], None
+    finite = all(bool(torch.isfinite(v).all()) for v in t.values()) and all(
+        isinstance(h, (int, float)) and math.isfinite(h) for h in history)
+    if not finite:
+        _discard(path)
+        return 0, [], "its weights or loss are not finite (NaN or Inf)"
     with torch.no_grad():
         for i, p in enumerate(params):
             p.copy_(t[f"param{i}"].to(p.device))
             if f"opt{i}.exp_avg" in t:
                 opt.state[p] = {"step": t[f"opt{i}.step"], "exp_avg": t[f"opt{i}.exp_avg"].to(p.device),
                                 "exp_avg_sq": t[f"opt{i}.exp_avg_sq"].to(p.device)}
-    return int(meta["epoch"]), json.loads(meta["history"])
+    return int(meta["epoch"]), history, None
 
 
 # ---------------------------------------------------------------- what a model was fitted to
@@ -1225,6 +1254,15 @@ def fit_warning(info: dict, name: str, kind: str) -> str | None:
     return (f"'{name}' {kind}: the neural model leaves {100 * left:.0f}% of the {kind} transport unexplained, "
             "so expect visible error: compare "
             "Method Haar Wavelets at the same Budget, or raise Direction Resolution")
+
+
+def checkpoint_note(info: dict, name: str, kind: str) -> str | None:
+    """What a fit says when it discarded its checkpoint (not finite, or diverging when resumed)
+    and trained afresh, or None."""
+    why = info.get("checkpoint_discarded")
+    if not why:
+        return None
+    return f"'{name}' {kind}: the training checkpoint was discarded ({why}); the model was trained afresh"
 
 
 def stored_info(path: str) -> dict:

@@ -283,8 +283,8 @@ def finish_training(scene, name, kind, out, uid=None) -> list[str]:
                              f"{e.strerror or e}; it is at {out}") from e
         out = here
     setattr(obj.nbf, _model_prop(kind), common.stored_path(out))
-    warning = neural.fit_warning(neural.stored_info(out), name, kind)
-    return [warning] if warning else []
+    info = neural.stored_info(out)
+    return [w for w in (neural.checkpoint_note(info, name, kind), neural.fit_warning(info, name, kind)) if w]
 
 
 def encode_objects(context, objects) -> tuple[list[str], list[str]]:

@@ -282,3 +282,68 @@ def test_the_command_line_trains_again_over_a_model_damaged_inside(small_bake, t
     _damage_inside(out)
     again = cli._fit(small_bake, "diffuse", None, config, out)
     assert neural.SceneModel.load(out).hash == again.hash == first.hash
+
+
+# ---------------------------------------------------------------- 4. a checkpoint that cannot resume
+_CK_CONFIG = dict(epochs=4, batch=16, hidden=16, features=4, checkpoint_every=10, base=False)
+
+
+def _checkpoint_of_a_cancelled_run(bake, path, source_hash="k"):
+    """A checkpoint of a run cancelled after its second epoch."""
+    from nbf_addon import neural
+    from nbf_addon.errors import Cancelled
+
+    config = neural.FitConfig(**_CK_CONFIG)
+    batches = -(-min(bake.n_texels, config.max_rows) // config.batch)
+    calls = {"n": 0}
+
+    def cancel_in_the_third_epoch():
+        calls["n"] += 1
+        return calls["n"] > 2 * batches
+
+    with pytest.raises(Cancelled):
+        neural.fit(bake, config=config, checkpoint=path, cancelled=cancel_in_the_third_epoch, source_hash=source_hash)
+    assert os.path.isfile(path)
+
+
+def _rewrite_checkpoint(path, change):
+    from safetensors import safe_open
+    from safetensors.numpy import save_file
+
+    with safe_open(path, framework="numpy") as f:
+        meta, tensors = f.metadata(), {k: f.get_tensor(k) for k in f.keys()}
+    change(tensors)
+    save_file(tensors, path, metadata=meta)
+
+
+@pytest.mark.parametrize("damage", ["nan", "exploding"])
+def test_a_checkpoint_that_is_not_finite_or_diverges_on_resume_is_discarded_and_said(small_bake, tmp_path,
+                                                                                     damage, capsys):
+    pytest.importorskip("torch")
+    from nbf_addon import __main__ as cli, neural
+
+    config = neural.FitConfig(**_CK_CONFIG)
+    fresh = neural.fit(small_bake, config=config, source_hash="k")
+    out = str(tmp_path / "m.safetensors")
+    ck = out + ".checkpoint"
+    _checkpoint_of_a_cancelled_run(small_bake, ck)
+
+    def poison(t):
+        if damage == "nan":
+            t["param0"][0, 0] = np.nan
+        else:  # finite, but the loss explodes at the first batch of the resumed run
+            for k in [k for k in t if k.startswith("param")]:
+                t[k] = (t[k] * np.float32(1e6)).astype(t[k].dtype)
+
+    _rewrite_checkpoint(ck, poison)
+    model = neural.fit(small_bake, config=config, checkpoint=ck, source_hash="k")
+    assert model.hash == fresh.hash  # trained afresh: what an uninterrupted run gives
+    note = neural.checkpoint_note(model.info, "Plane", "diffuse")
+    assert note and "discarded" in note and ("not finite" in note if damage == "nan" else "diverged" in note)
+    # the command line (the training worker) says so too
+    os.unlink(ck)  # the finished run's last checkpoint
+    _checkpoint_of_a_cancelled_run(small_bake, ck, neural.source_key(small_bake, "diffuse", None, config))
+    _rewrite_checkpoint(ck, poison)
+    capsys.readouterr()
+    assert cli._fit(small_bake, "diffuse", None, config, out, checkpoint=ck).hash == fresh.hash
+    assert "discarded" in capsys.readouterr().err
