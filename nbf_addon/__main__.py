@@ -318,6 +318,8 @@ def _fit(bake, kind, camera, config, out, checkpoint=None, json_lines=False, can
     except ImportError as e:
         raise _torch_missing(e) from e
     key = neural.source_key(bake, kind, camera, config)
+    for folder in {os.path.dirname(os.path.abspath(p)) for p in (out, checkpoint or out)}:
+        io.remove_stale_temporaries(folder)  # those a killed worker left mid-write (docs/robustness.md)
     model = _reusable(out, key)
     if model is not None:
         if json_lines:

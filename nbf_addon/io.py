@@ -5,6 +5,7 @@ import contextlib
 import hashlib
 import json
 import os
+import re
 import tempfile
 import threading
 
@@ -44,13 +45,69 @@ def cut_to(text: str, limit: int, name: str) -> str:
     return text.encode("utf-8")[:limit - 9].decode("utf-8", "ignore") + "-" + name_digest(name)
 
 
+def temporary_prefix() -> str:
+    """The start of the name of a temporary file this process writes, `.tmp-<process id>-`: a
+    writer killed mid-write (a SIGKILL during a checkpoint's write) leaves its temporary file for
+    good, and the process id in its name lets the next run tell it from one being written now
+    (remove_stale_temporaries, docs/robustness.md)."""
+    return f".tmp-{os.getpid()}-"
+
+
+_TEMPORARY = re.compile(r"\.tmp-(\d+)-")
+
+
+def remove_stale_temporaries(folder: str) -> int:
+    """Remove the temporary files in `folder` of writers whose process is gone (killed or crashed
+    mid-write); those of a process that may still run are kept. Returns how many were removed."""
+    try:
+        names = os.listdir(folder)
+    except OSError:
+        return 0
+    removed = 0
+    for name in names:
+        match = _TEMPORARY.match(name)
+        if match and not process_alive(int(match.group(1))):
+            with contextlib.suppress(OSError):
+                os.unlink(os.path.join(folder, name))
+                removed += 1
+    return removed
+
+
+def process_alive(pid: int) -> bool:
+    """Whether process `pid` may still run; True wherever that is not known for certain, so that
+    nothing a running process uses is ever removed."""
+    if pid == os.getpid():
+        return True
+    if os.name == "nt":  # os.kill would end the process there, not probe it
+        try:
+            import ctypes
+
+            kernel = ctypes.windll.kernel32
+            handle = kernel.OpenProcess(0x1000, False, pid)  # PROCESS_QUERY_LIMITED_INFORMATION
+            if not handle:
+                return kernel.GetLastError() != 87  # ERROR_INVALID_PARAMETER: no such process
+            code = ctypes.c_ulong()
+            ok = kernel.GetExitCodeProcess(handle, ctypes.byref(code))
+            kernel.CloseHandle(handle)
+            return not ok or code.value == 259  # STILL_ACTIVE
+        except Exception:  # noqa: BLE001 - unknown: it may run
+            return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except OSError:  # another user's process, or no permission to ask: it runs
+        return True
+    return True
+
+
 @contextlib.contextmanager
 def atomic_path(path: str):
     """Yields a temporary path beside `path`; on success it replaces `path`, on failure it vanishes."""
     folder = os.path.dirname(os.path.abspath(path)) or "."
     try:
         os.makedirs(folder, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=os.path.splitext(path)[1], dir=folder)
+        fd, tmp = tempfile.mkstemp(prefix=temporary_prefix(), suffix=os.path.splitext(path)[1], dir=folder)
         os.close(fd)
         os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; the result should read like any new file
     except OSError as e:

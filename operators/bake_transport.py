@@ -8,7 +8,7 @@ import numpy as np
 
 import bpy
 
-from ..nbf_addon import bake as core_bake
+from ..nbf_addon import bake as core_bake, io
 from ..nbf_addon.errors import InputError
 from ..nbf_addon.glossy import roughness_floor
 from ..nbf_addon.raster import rasterize
@@ -106,6 +106,7 @@ def prepare_jobs(context, force: bool = False) -> tuple[list, list[str], list, l
         raise InputError(f"direction_res {n} is not a multiple of 4: use {max(4, n - n % 4)} or {n + 4 - n % 4}")
     for obj in objects:
         common.follow_rename(scene, obj)  # a renamed object's files under its new name: not baked again
+    io.remove_stale_temporaries(common.cache_dir(scene))  # those of a writer killed mid-write
     states, occluders = scene_state(context, objects)
     jobs, skipped, rematerialed = [], [], []
     notes = [f"not baked, hidden or disabled for rendering: {', '.join(o.name for o in hidden)}"] if hidden else []

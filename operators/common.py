@@ -341,38 +341,10 @@ def remove_ended_sessions() -> int:
     removed = 0
     for name in names:
         match = re.fullmatch(r"session-(\d+)-[0-9a-f]+", name)
-        if match and not _alive(int(match.group(1))):
+        if match and not io.process_alive(int(match.group(1))):
             shutil.rmtree(os.path.join(root, name), ignore_errors=True)
             removed += 1
     return removed
-
-
-def _alive(pid: int) -> bool:
-    """Whether process `pid` may still run; True wherever that is not known for certain, so a
-    running session's folder is never removed."""
-    if pid == os.getpid():
-        return True
-    if os.name == "nt":  # os.kill would end the process there, not probe it
-        try:
-            import ctypes
-
-            kernel = ctypes.windll.kernel32
-            handle = kernel.OpenProcess(0x1000, False, pid)  # PROCESS_QUERY_LIMITED_INFORMATION
-            if not handle:
-                return kernel.GetLastError() != 87  # ERROR_INVALID_PARAMETER: no such process
-            code = ctypes.c_ulong()
-            ok = kernel.GetExitCodeProcess(handle, ctypes.byref(code))
-            kernel.CloseHandle(handle)
-            return not ok or code.value == 259  # STILL_ACTIVE
-        except Exception:  # noqa: BLE001 - unknown: keep the folder
-            return True
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except OSError:  # another user's process, or no permission to ask: it runs
-        return True
-    return True
 
 
 _WHOLE: dict = {}  # path -> (mtime_ns, size, inode) of a cache file seen to read whole
@@ -426,21 +398,32 @@ FILE_PROPS = ("bake_file", "model_file", "latent_file", "glossy_model_file", "gl
 
 
 _ADOPTED: list = []  # (object name, property, value before) of the save in progress
+_PENDING: dict = {}  # destination -> its copy, written beside it: put in place once the save succeeds
 
 
 def adopt_cache(filepath: str) -> int:
     """A save to a new folder (save_pre, with the new path): the first save of an unsaved file, or
     Save As elsewhere. A '//' cache then means another folder, so the NBF files of the objects are
     copied from the cache they are in (the temporary one of an unsaved file) into the cache beside
-    the new .blend, and the objects point there: nothing is baked or trained again after the save.
-    Copies, not moves: the old .blend still uses its own, and a Save Copy leaves the session
-    where it was. A save that leaves the session where it was (Save Copy, an autosave) gets the old
-    paths back in `adoption_done`; the copy keeps its files. Returns the number of files copied."""
+    the new .blend, and the objects point there, so the saved file holds those links: nothing is
+    baked or trained again after the save. Copies, not moves: the old .blend still uses its own,
+    and a Save Copy leaves the session where it was.
+
+    Each copy is written to a temporary file beside its destination and put in place only once
+    the save succeeded (adoption_done); a failed save (a full disk, save_post_fail) removes them
+    and gives the objects their links back (adoption_failed), so it changes nothing (before, the
+    objects were left linked to files that were never written beside a file that was never saved,
+    and the next Shade said `no bake`; docs/robustness.md). A copy that fails is removed at once,
+    and its object keeps its link. A save that leaves the session where it was (Save Copy, an
+    autosave) gets the old paths back in `adoption_done`; the copy keeps its files. Returns the
+    number of files copied; raises OSError, once the others are copied, for the first that
+    failed."""
     _ADOPTED.clear()
+    _discard_pending()
     if not filepath:
         return 0
     folder = os.path.dirname(os.path.abspath(filepath))
-    copied = 0
+    copied, failed = 0, None
     for scene in bpy.data.scenes:
         raw = scene.nbf.cache_dir or "//nbf_cache/"
         if not raw.startswith("//"):
@@ -448,6 +431,7 @@ def adopt_cache(filepath: str) -> int:
         old_dir, new_dir = os.path.normpath(cache_dir(scene)), os.path.normpath(os.path.join(folder, raw[2:]))
         if old_dir == new_dir:
             continue
+        io.remove_stale_temporaries(new_dir)  # those of a session killed during its save
         for obj in scene.objects:
             for prop in FILE_PROPS:
                 stored = getattr(obj.nbf, prop)
@@ -455,26 +439,75 @@ def adopt_cache(filepath: str) -> int:
                 if not path or os.path.dirname(path) != old_dir or not os.path.isfile(path):
                     continue
                 dest = os.path.join(new_dir, os.path.basename(path))
-                os.makedirs(new_dir, exist_ok=True)
-                tmp = dest + ".tmp"
-                shutil.copy2(path, tmp)
-                os.replace(tmp, dest)
+                if dest not in _PENDING:
+                    try:
+                        _PENDING[dest] = _copy_beside(path, dest)
+                    except OSError as e:
+                        failed = failed or e
+                        continue
+                    copied += 1
                 _ADOPTED.append((obj.name, prop, stored))
                 setattr(obj.nbf, prop, "//" + os.path.relpath(dest, folder).replace(os.sep, "/"))
-                copied += 1
+    if failed is not None:
+        raise failed
     return copied
 
 
+def _copy_beside(path: str, dest: str) -> str:
+    """A copy of `path` in a temporary file beside `dest`, removed again where the copy fails."""
+    folder = os.path.dirname(dest)
+    os.makedirs(folder, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=io.temporary_prefix(), suffix=os.path.splitext(dest)[1], dir=folder)
+    os.close(fd)
+    try:
+        shutil.copy2(path, tmp)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        raise
+    return tmp
+
+
+def _discard_pending() -> None:
+    for tmp in _PENDING.values():
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+    _PENDING.clear()
+
+
 def adoption_done(filepath: str = "") -> None:
-    """save_post: a session now at the new path keeps the new paths; otherwise (Save Copy, an
-    autosave) the session is where it was and gets its old paths back."""
+    """save_post: the copies take their places beside the saved file; a session now at the new
+    path keeps the new paths; otherwise (Save Copy, an autosave) the session is where it was and
+    gets its old paths back."""
+    for dest, tmp in list(_PENDING.items()):
+        try:
+            os.replace(tmp, dest)
+        except OSError as e:
+            print(f"NBF: could not put {os.path.basename(dest)} beside {filepath}: {e}")
+    _PENDING.clear()
     here = os.path.abspath(bpy.data.filepath) if bpy.data.filepath else ""
     if not filepath or here != os.path.abspath(filepath):
-        for name, prop, stored in _ADOPTED:
-            obj = bpy.data.objects.get(name)
-            if obj is not None:
-                setattr(obj.nbf, prop, stored)
+        _restore_links()
     _ADOPTED.clear()
+
+
+def adoption_failed(filepath: str = "") -> None:
+    """save_post_fail: the save wrote nothing, so the copies go and the objects get their links
+    back, as they were before it."""
+    _discard_pending()
+    _restore_links()
+    _ADOPTED.clear()
+
+
+def _restore_links() -> None:
+    for name, prop, stored in _ADOPTED:
+        obj = bpy.data.objects.get(name)
+        if obj is not None:
+            setattr(obj.nbf, prop, stored)
 
 
 def _safe(name: str) -> str:

@@ -586,6 +586,11 @@ def on_save_post(filepath="", *_args):
     common.adoption_done(filepath if isinstance(filepath, str) else "")
 
 
+@persistent
+def on_save_fail(filepath="", *_args):
+    common.adoption_failed(filepath if isinstance(filepath, str) else "")  # a failed save changes nothing
+
+
 def clear_caches(models: bool = False) -> None:
     """Forget every bake, shader, light and key the live pass and Shade hold (and with `models`,
     the neural models too): at a file load, and when the extension is disabled, so that its
@@ -620,7 +625,8 @@ HANDLERS = ((bpy.app.handlers.frame_change_post, on_frame_change), (bpy.app.hand
             (bpy.app.handlers.render_init, on_render_init), (bpy.app.handlers.render_complete, on_render_end),
             (bpy.app.handlers.render_cancel, on_render_end),
             (bpy.app.handlers.load_post, on_load), (bpy.app.handlers.depsgraph_update_post, on_depsgraph_update),
-            (bpy.app.handlers.save_post, on_save_post), (bpy.app.handlers.undo_post, on_undo),
+            (bpy.app.handlers.save_post, on_save_post), (bpy.app.handlers.save_post_fail, on_save_fail),
+            (bpy.app.handlers.undo_post, on_undo),
             (bpy.app.handlers.redo_post, on_undo))
 
 

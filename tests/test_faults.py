@@ -347,3 +347,74 @@ def test_a_checkpoint_that_is_not_finite_or_diverges_on_resume_is_discarded_and_
     capsys.readouterr()
     assert cli._fit(small_bake, "diffuse", None, config, out, checkpoint=ck).hash == fresh.hash
     assert "discarded" in capsys.readouterr().err
+
+
+# ---------------------------------------------------------------- 2. a failed save changes nothing
+def _temporaries(folder):
+    return sorted(f for f in os.listdir(folder) if f.endswith(".tmp") or f.startswith(".tmp-")) \
+        if os.path.isdir(folder) else []
+
+
+def test_a_failed_save_changes_nothing(blender, tmp_path):
+    bpy = blender
+    recv, _ = setup_scene(bpy)
+    bpy.context.scene.nbf.cache_dir = "//nbf_cache/"  # the default: a temporary folder while unsaved
+    assert bpy.ops.nbf.bake_transport() == {'FINISHED'} and bpy.ops.nbf.shade() == {'FINISHED'}
+    plane = recv[0]
+    temp_bake = plane.nbf.bake_file
+    project = tmp_path / "project"
+    os.makedirs(project / "scene.blend@")  # where Blender writes the file first: the save fails
+    with pytest.raises(RuntimeError):
+        bpy.ops.wm.save_as_mainfile(filepath=str(project / "scene.blend"))
+    assert not bpy.data.filepath
+    assert plane.nbf.bake_file == temp_bake  # the link is as it was
+    assert bpy.ops.nbf.shade() == {'FINISHED'}
+    assert bpy.ops.nbf.bake_transport() == {'FINISHED'} and "unchanged" in bpy.context.scene.nbf.last_report
+    cache = project / "nbf_cache"
+    assert _temporaries(cache) == [] and (not cache.exists() or os.listdir(cache) == [])
+    os.rmdir(project / "scene.blend@")  # the next save succeeds and brings the files
+    bpy.ops.wm.save_as_mainfile(filepath=str(project / "scene.blend"))
+    assert plane.nbf.bake_file == "//nbf_cache/Plane.nbfbake.npz" and (cache / "Plane.nbfbake.npz").is_file()
+    assert _temporaries(cache) == []
+
+
+def test_a_copy_that_fails_during_a_save_leaves_no_temporary_and_keeps_the_link(blender, tmp_path, monkeypatch):
+    import conftest
+
+    bpy = blender
+    common = conftest.extension_module().operators.common
+    recv, _ = setup_scene(bpy)
+    bpy.context.scene.nbf.cache_dir = "//nbf_cache/"
+    assert bpy.ops.nbf.bake_transport() == {'FINISHED'}
+    temp_bake = recv[0].nbf.bake_file
+
+    def full_disk(src, dst, *a, **k):
+        with open(dst, "wb") as f:
+            f.write(b"half")
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(common.shutil, "copy2", full_disk)
+    project = tmp_path / "project"
+    os.makedirs(project)
+    bpy.ops.wm.save_as_mainfile(filepath=str(project / "scene.blend"))  # the .blend itself is written
+    assert _temporaries(project / "nbf_cache") == []
+    assert recv[0].nbf.bake_file == temp_bake and os.path.isfile(temp_bake)
+    assert bpy.ops.nbf.shade() == {'FINISHED'}
+
+
+def test_temporary_files_of_a_killed_writer_are_removed_by_the_next_run(small_bake, tmp_path):
+    pytest.importorskip("torch")
+    import subprocess
+    import sys
+
+    from nbf_addon import __main__ as cli, neural
+
+    ended = subprocess.Popen([sys.executable, "-c", "pass"])
+    ended.wait()
+    killed = tmp_path / f".tmp-{ended.pid}-k2j4h1.checkpoint"  # a worker killed while it wrote
+    killed.write_bytes(b"half a checkpoint")
+    running = tmp_path / f".tmp-{os.getpid()}-a8d9s0.safetensors"  # a write that runs now
+    running.write_bytes(b"being written")
+    cli._fit(small_bake, "diffuse", None, neural.FitConfig(epochs=1, hidden=16, features=4),
+             str(tmp_path / "m.safetensors"))
+    assert not killed.exists() and running.exists()
