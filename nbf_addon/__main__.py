@@ -94,10 +94,15 @@ def _output_folder(path: str) -> str:
     """Create the output folder before any work, so a bad one fails at once with one line."""
     try:
         os.makedirs(path, exist_ok=True)
+        # a file made and removed says why a folder cannot be written to: os.access said
+        # `permission denied` for a read-only file system too (docs/robustness.md)
+        import tempfile
+
+        fd, probe = tempfile.mkstemp(prefix=io.temporary_prefix(), dir=path)
+        os.close(fd)
+        os.unlink(probe)
     except OSError as e:
-        raise InputError(f"cannot write to {path}: {e.strerror or e}") from e
-    if not os.access(path, os.W_OK):
-        raise InputError(f"cannot write to {path}: permission denied")
+        raise InputError(f"cannot write to {path}: {io.os_reason(e)}") from e
     return path
 
 

@@ -111,7 +111,7 @@ def atomic_path(path: str):
         os.close(fd)
         os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; the result should read like any new file
     except OSError as e:
-        raise InputError(f"cannot write to {folder}: {e.strerror or e}") from e
+        raise InputError(f"cannot write to {folder}: {os_reason(e)}") from e
     try:
         yield tmp
         # again: a writer that replaces the file (safetensors' save_file) leaves it 0600
@@ -122,10 +122,39 @@ def atomic_path(path: str):
     except BaseException as e:
         with contextlib.suppress(OSError):
             os.unlink(tmp)
-        if isinstance(e, OSError):
-            raise InputError(f"cannot write {os.path.basename(path)}: {e.strerror or e}; "
+        error = e if isinstance(e, OSError) else as_os_error(e)
+        if error is not None:
+            raise InputError(f"cannot write {os.path.basename(path)}: {os_reason(error)}; "
                              "the earlier file is intact") from e
         raise
+
+
+def os_reason(e: OSError) -> str:
+    """Why a write failed, in words: a full disk and a read-only file system said as such (a
+    read-only one was reported as `permission denied`, a full disk by its bare strerror or, from
+    safetensors, as `SafetensorError … os error 28`; docs/robustness.md)."""
+    import errno
+
+    code = getattr(e, "errno", None)
+    if code in (errno.ENOSPC, getattr(errno, "EDQUOT", -1)):
+        return f"the disk is full ({e.strerror or 'no space left'}): nothing was replaced"
+    if code == errno.EROFS:
+        return "it is on a read-only file system"
+    return e.strerror or str(e)
+
+
+_OS_ERROR = re.compile(r"os error (\d+)")
+
+
+def as_os_error(e: BaseException) -> OSError | None:
+    """The OSError inside a library's own exception that only names it in its text (safetensors'
+    Rust writer raises SafetensorError("… I/O error: No space left on device (os error 28)")), or
+    None where there is none."""
+    match = _OS_ERROR.search(str(e))
+    if match is None:
+        return None
+    code = int(match.group(1))
+    return OSError(code, os.strerror(code))
 
 
 @contextlib.contextmanager
@@ -168,9 +197,18 @@ _NULL_TEXT = _NullText()
 
 
 def atomic_savez(path: str, **arrays) -> None:
+    """np.savez's file (an uncompressed .npz, each array a member with its CRC-32), written
+    atomically. Its archive is closed here whatever happens: np.savez leaves it open when a write
+    fails (a full disk), and its ZipFile.__del__ later printed a traceback on stderr after the
+    one-line error (docs/robustness.md)."""
+    import zipfile
+
     with atomic_path(path) as tmp:
-        with open(tmp, "wb") as f:
-            np.savez(f, **arrays)
+        with open(tmp, "wb") as f, zipfile.ZipFile(f, mode="w", compression=zipfile.ZIP_STORED,
+                                                   allowZip64=True) as archive:
+            for key, value in arrays.items():
+                with archive.open(key + ".npy", "w", force_zip64=True) as member:  # as np.savez: gh-10776
+                    np.lib.format.write_array(member, np.asanyarray(value), allow_pickle=False)
 
 
 def _strict(data):

@@ -8,7 +8,7 @@ import numpy as np
 
 import bpy
 
-from ..nbf_addon import bake as core_bake, io
+from ..nbf_addon import bake as core_bake, io, limits
 from ..nbf_addon.errors import InputError
 from ..nbf_addon.glossy import roughness_floor
 from ..nbf_addon.raster import rasterize
@@ -104,6 +104,10 @@ def prepare_jobs(context, force: bool = False) -> tuple[list, list[str], list, l
     size, n = int(settings.texture_size), int(settings.direction_res)
     if n % 4:
         raise InputError(f"direction_res {n} is not a multiple of 4: use {max(4, n - n % 4)} or {n + 4 - n % 4}")
+    # the settings keep a value typed past their bounds, to be refused by name here, not clamped
+    # without a word (docs/robustness.md)
+    limits.check("Texture Size", size, limits.TEXTURE_SIZE)
+    limits.check("Direction Resolution", n, limits.DIRECTION_RES, multiple=4)
     for obj in objects:
         common.follow_rename(scene, obj)  # a renamed object's files under its new name: not baked again
     io.remove_stale_temporaries(common.cache_dir(scene))  # those of a writer killed mid-write

@@ -28,7 +28,7 @@ import numpy as np
 
 import bpy
 
-from ..nbf_addon import io, neural
+from ..nbf_addon import io, limits, neural
 from ..nbf_addon.bake import BakeResult
 from ..nbf_addon.errors import Cancelled, InputError
 from . import common, extract
@@ -66,7 +66,11 @@ def kinds_of(bake) -> list[str]:
 
 
 def fit_config(scene) -> neural.FitConfig:
-    return neural.FitConfig(epochs=int(scene.nbf.train_epochs), glossy_core=int(scene.nbf.glossy_core))
+    # the settings keep a value typed past their bounds, to be refused by name here, not clamped
+    # without a word (docs/robustness.md)
+    epochs = limits.check("Training Epochs", int(scene.nbf.train_epochs), limits.EPOCHS)
+    return neural.FitConfig(epochs=epochs, glossy_core=limits.check("Lobe Core", int(scene.nbf.glossy_core),
+                                                                    limits.CORE))
 
 
 def camera_for(scene, obj, kind):
@@ -186,6 +190,17 @@ class Worker:
         message = next((line for line in reversed(self.stderr) if line.startswith("nbf: ")), None)
         if message:
             raise InputError(message[5:])
+        if rc < 0:  # ended by a signal (a SIGKILL from the out-of-memory killer, say): it said nothing
+            import signal
+
+            try:
+                name = signal.Signals(-rc).name
+            except ValueError:
+                name = f"signal {-rc}"
+            kept = ("its checkpoint is kept: Train resumes from it" if os.path.isfile(self.out + ".checkpoint")
+                    else "it had saved no checkpoint yet: Train starts afresh")
+            raise InputError(f"the training worker was killed ({name}; the system may have run out of memory) "
+                             f"before it finished; {kept}; earlier models are intact")
         tail = self.stderr[-1] if self.stderr else "no message"
         raise InputError(f"the training worker failed (exit {rc}: {tail}); earlier models are intact")
 

@@ -25,6 +25,10 @@ METHODS = [
 
 
 class NBF_SceneSettings(bpy.types.PropertyGroup):
+    # The sizes, epochs, budget and cores hold their bounds (limits) as soft limits
+    # only: the UI's sliders stop there, but a value typed or set past them is kept, and the
+    # operator that uses it refuses it by name ("Texture Size 5000: use 8 to 4096"), where hard
+    # limits would clamp it without a word (docs/robustness.md).
     env_image: PointerProperty(name="Environment", type=bpy.types.Image,
                                description="Equirectangular HDR environment that lights the baked objects",
                                update=on_setting_change)
@@ -35,10 +39,11 @@ class NBF_SceneSettings(bpy.types.PropertyGroup):
     follow_camera: BoolProperty(name="Follow Camera", default=True, update=on_follow_camera,
                                 description="Re-shade glossy highlights toward the scene camera once it stops "
                                             "moving in the viewport (renders always use the frame's camera)")
-    texture_size: IntProperty(name="Texture Size", default=128, min=limits.TEXTURE_SIZE[0], max=limits.TEXTURE_SIZE[1],
+    texture_size: IntProperty(name="Texture Size", default=128, soft_min=limits.TEXTURE_SIZE[0],
+                              soft_max=limits.TEXTURE_SIZE[1],
                               description="Texels per side of the baked textures")
-    direction_res: IntProperty(name="Direction Resolution", default=32, min=limits.DIRECTION_RES[0],
-                               max=limits.DIRECTION_RES[1], step=4,
+    direction_res: IntProperty(name="Direction Resolution", default=32, soft_min=limits.DIRECTION_RES[0],
+                               soft_max=limits.DIRECTION_RES[1], step=4,
                                description="Side of the octahedral map of each spherical function "
                                            "(a multiple of 4)")
     method: EnumProperty(name="Method", items=METHODS, default="REFERENCE",
@@ -50,18 +55,19 @@ class NBF_SceneSettings(bpy.types.PropertyGroup):
                ("NETWORK", "Rotate Latent (R)", "Encode the environment once and rotate its latent with the rotation "
                                                 "network R; its sun turns exactly (NEURAL only)")],
         description="How NEURAL's light follows the rotation")
-    budget: IntProperty(name="Budget", default=192, min=limits.BUDGET[0], max=limits.BUDGET[1],
+    budget: IntProperty(name="Budget", default=192, soft_min=limits.BUDGET[0], soft_max=limits.BUDGET[1],
                         description="Floats per texel for the compressed methods (the paper's budget is 192)",
                         update=on_setting_change)
-    train_epochs: IntProperty(name="Training Epochs", default=120, min=limits.EPOCHS[0], max=limits.EPOCHS[1],
+    train_epochs: IntProperty(name="Training Epochs", default=120, soft_min=limits.EPOCHS[0], soft_max=limits.EPOCHS[1],
                               description="Epochs of the per-scene fit (Train); more is slower and a little more "
                                           "accurate")
-    glossy_core: IntProperty(name="Lobe Core", default=32, min=limits.CORE[0], max=limits.CORE[1],
+    glossy_core: IntProperty(name="Lobe Core", default=32, soft_min=limits.CORE[0], soft_max=limits.CORE[1],
                              description="NEURAL: directions of each glossy texel's reflection lobe kept exactly "
                                          "(their visibility bits, 32 a float). Sharp highlights on curved surfaces "
                                          "need them; 0 keeps none, for a faster camera move and relight. "
                                          "Applies at the next Train or Bake Neural Basis")
-    sun_core: IntProperty(name="Sun Core", default=16, min=limits.CORE[0], max=limits.CORE[1], update=on_setting_change,
+    sun_core: IntProperty(name="Sun Core", default=16, soft_min=limits.CORE[0], soft_max=limits.CORE[1],
+                          update=on_setting_change,
                           description="NEURAL: the environment's brightest directions (its sun) integrated "
                                       "exactly from the baked visibility, for sharp sun shadows and highlights; "
                                       "the network integrates the rest. 0 integrates everything through the "

@@ -10,7 +10,7 @@ import numpy as np
 
 import bpy
 
-from ..nbf_addon import bases, envmap, neural, sphere
+from ..nbf_addon import bases, envmap, limits, neural, sphere
 from ..nbf_addon.bake import BakeResult
 from ..nbf_addon.errors import InputError
 from ..nbf_addon.glossy import GlossyReferenceShader, GlossyTransport
@@ -145,6 +145,11 @@ def shader_for(obj, method: str = "REFERENCE", budget: int = 192, sun_core: int 
     shader built at another budget of the same bake stands in for this budget's, which the settled
     pass builds off the UI thread (`basis_plan`): at 128^2 texels a Haar triple product or SG
     takes seconds to build."""
+    # a setting typed past its bounds is refused by name, not clamped without a word
+    if method == "NEURAL" and sun_core is not None:
+        limits.check("Sun Core", int(sun_core), limits.CORE)
+    elif method != "REFERENCE":
+        limits.check("Budget", int(budget), limits.BUDGET)
     if method == "NEURAL":
         path, bake = bake_of(obj)
         mtime = _BAKES[path][0]

@@ -125,8 +125,9 @@ def run(argv) -> int:
     hidden = [n for n in a.objects if not renders(bpy.data.objects[n], scene)]
     if hidden:
         return fail(f"hidden or disabled for rendering: {', '.join(hidden)}: show them and enable them for rendering")
-    # the settings' own bounds: Blender would clamp a value past them without a word
-    bounds = {name: (scene.nbf.bl_rna.properties[name].hard_min, scene.nbf.bl_rna.properties[name].hard_max)
+    # the settings' own bounds (their soft limits: they keep a value past them, which NBF's
+    # operators refuse by name; docs/robustness.md), checked here before any work
+    bounds = {name: (scene.nbf.bl_rna.properties[name].soft_min, scene.nbf.bl_rna.properties[name].soft_max)
               for name in ("texture_size", "direction_res", "train_epochs", "budget")}
     neural_only = [flag for flag, value in (("--epochs", a.epochs), ("--glossy-core", a.glossy_core),
                                             ("--sun-core", a.sun_core), ("--sun-visibility", a.sun_visibility),

@@ -136,13 +136,14 @@ def test_a_write_that_fails_midway_leaves_the_old_bake_intact(tmp_path, monkeypa
     r.save(path)
     before = open(path, "rb").read()
 
-    def broken_savez(f, **arrays):
-        f.write(b"PK\x03\x04 half a file")
+    def broken_write(f, array, *a, **k):  # the first array's write finds the disk full
+        f.write(b"half an array")
         raise OSError(28, "No space left on device")
 
-    monkeypatch.setattr(np, "savez", broken_savez)
+    monkeypatch.setattr(np.lib.format, "write_array", broken_write)
     r.content_hash = "new"
-    with pytest.raises(InputError, match="No space left on device; the earlier file is intact"):
+    with pytest.raises(InputError, match=r"the disk is full \(No space left on device\): nothing was replaced; "
+                                         "the earlier file is intact"):
         r.save(path)
     assert open(path, "rb").read() == before
     assert [p.name for p in tmp_path.iterdir()] == ["Plane.nbfbake.npz"]  # the temporary file is gone

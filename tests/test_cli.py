@@ -249,7 +249,7 @@ def test_shade_writes_its_exr_and_png_together_or_neither(tmp_path, monkeypatch)
 
     loaded = BakeResult.load(bake)
     monkeypatch.setattr(builtins, "open", full_disk)
-    with pytest.raises(InputError, match="cannot write Plane_shaded.png: No space left"):
+    with pytest.raises(InputError, match=r"cannot write Plane_shaded.png: the disk is full \(No space left"):
         cli.write_outputs(str(tmp_path), "Plane_shaded", loaded, np.ones((loaded.n_texels, 3), np.float32))
     monkeypatch.undo()
     assert {p.name: p.read_bytes() for p in tmp_path.glob("Plane_shaded.*")} == before

@@ -418,3 +418,122 @@ def test_temporary_files_of_a_killed_writer_are_removed_by_the_next_run(small_ba
     cli._fit(small_bake, "diffuse", None, neural.FitConfig(epochs=1, hidden=16, features=4),
              str(tmp_path / "m.safetensors"))
     assert not killed.exists() and running.exists()
+
+
+# ---------------------------------------------------------------- 6. clear messages
+def test_a_full_disk_while_training_says_so_and_replaces_nothing(small_bake, tiny_model, tmp_path, monkeypatch):
+    import safetensors.numpy
+    import safetensors.torch
+    from safetensors import SafetensorError
+
+    from nbf_addon import neural
+
+    path = str(tmp_path / "m.safetensors")
+    tiny_model.save(path)
+    before = open(path, "rb").read()
+
+    def full_disk(tensors, filename, metadata=None):
+        with open(filename, "wb") as f:
+            f.write(b"half")
+        raise SafetensorError("Error while serializing: I/O error: No space left on device (os error 28)")
+
+    monkeypatch.setattr(safetensors.numpy, "save_file", full_disk)
+    monkeypatch.setattr(safetensors.torch, "save_file", full_disk)
+    with pytest.raises(InputError, match=r"cannot write m\.safetensors: the disk is full.*nothing was replaced"):
+        tiny_model.save(path)
+    assert open(path, "rb").read() == before
+    with pytest.raises(InputError, match=r"cannot write m\.safetensors\.checkpoint: the disk is full"):
+        neural.fit(small_bake, config=neural.FitConfig(epochs=1, hidden=16, features=4), checkpoint=path + ".checkpoint")
+    assert sorted(os.listdir(tmp_path)) == ["m.safetensors"]
+
+
+def test_a_failed_bake_write_is_one_line_with_no_traceback_after_it(small_bake, tmp_path, monkeypatch):
+    import gc
+    import sys
+
+    path = str(tmp_path / "Plane.nbfbake.npz")
+    small_bake.save(path)
+    before = open(path, "rb").read()
+    real = np.lib.format.write_array
+
+    def full_disk(fp, array, *a, **k):
+        if array.size > 100:  # the large arrays: the disk fills up
+            fp.write(b"\0" * 64)
+            raise OSError(28, "No space left on device")
+        return real(fp, array, *a, **k)
+
+    unraisable = []
+    monkeypatch.setattr(sys, "unraisablehook", unraisable.append)
+    monkeypatch.setattr(np.lib.format, "write_array", full_disk)
+    with pytest.raises(InputError, match=r"cannot write Plane\.nbfbake\.npz: the disk is full"):
+        small_bake.save(path)
+    gc.collect()
+    assert unraisable == []  # before: ZipFile.__del__'s traceback on stderr
+    assert open(path, "rb").read() == before and os.listdir(tmp_path) == ["Plane.nbfbake.npz"]
+
+
+def test_a_read_only_file_system_is_said_as_such(tmp_path, monkeypatch):
+    import errno
+    import tempfile
+
+    from nbf_addon import __main__ as cli, io
+
+    def read_only(*a, **k):
+        raise OSError(errno.EROFS, "Read-only file system")
+
+    monkeypatch.setattr(os, "access", lambda *a, **k: False)  # what os.access says there
+    monkeypatch.setattr(tempfile, "mkstemp", read_only)
+    with pytest.raises(InputError, match="read-only file system"):
+        cli._output_folder(str(tmp_path))
+    with pytest.raises(InputError, match="read-only file system"):
+        with io.atomic_path(str(tmp_path / "x.exr")):
+            pass
+
+
+def test_a_killed_training_worker_says_it_was_killed_and_keeps_its_checkpoint(blender, tmp_path):
+    pytest.importorskip("torch")
+    import time
+
+    import conftest
+
+    from nbf_addon import neural
+
+    bpy = blender
+    recv, _ = setup_scene(bpy, size=16, n=16)
+    assert bpy.ops.nbf.bake_transport() == {'FINISHED'}
+    ops = conftest.extension_module().operators
+    out = str(tmp_path / "m.safetensors")
+    worker = ops.neural.Worker(bpy.path.abspath(recv[0].nbf.bake_file), "diffuse", None, out,
+                               neural.FitConfig(epochs=400, checkpoint_every=1))
+    end = time.monotonic() + 120
+    while not os.path.isfile(out + ".checkpoint"):  # its first checkpoint is written
+        assert time.monotonic() < end and worker.running, worker.stderr
+        time.sleep(0.05)
+    worker.proc.kill()  # SIGKILL: what the system's out-of-memory killer sends
+    with pytest.raises(ops.neural.InputError, match="was killed.*checkpoint is kept"):
+        worker.finished()
+    assert os.path.isfile(out + ".checkpoint")
+
+
+def test_settings_past_their_bounds_are_refused_with_a_word_not_clamped(blender):
+    bpy = blender
+    setup_scene(bpy)
+    sc = bpy.context.scene
+    assert bpy.ops.nbf.bake_transport() == {'FINISHED'}
+    sc.nbf.texture_size = 5000
+    assert sc.nbf.texture_size == 5000  # kept as typed, so that it can be refused by name
+    with pytest.raises(RuntimeError, match="Texture Size 5000: use 8 to 4096"):
+        bpy.ops.nbf.bake_transport()
+    sc.nbf.texture_size = 16
+    sc.nbf.direction_res = 512
+    with pytest.raises(RuntimeError, match="Direction Resolution 512: use a multiple of 4 from 8 to 256"):
+        bpy.ops.nbf.bake_transport()
+    sc.nbf.direction_res = 8
+    sc.nbf.method = 'PCA'
+    sc.nbf.budget = 5000
+    with pytest.raises(RuntimeError, match="Budget 5000: use 1 to 4096"):
+        bpy.ops.nbf.shade()
+    sc.nbf.budget = 48
+    sc.nbf.train_epochs = 0
+    with pytest.raises(RuntimeError, match="Training Epochs 0: use 1 to 10000"):
+        bpy.ops.nbf.train()
