@@ -207,7 +207,7 @@ def atomic_savez(path: str, **arrays) -> None:
         with open(tmp, "wb") as f, zipfile.ZipFile(f, mode="w", compression=zipfile.ZIP_STORED,
                                                    allowZip64=True) as archive:
             for key, value in arrays.items():
-                with archive.open(key + ".npy", "w", force_zip64=True) as member:  # as np.savez: gh-10776
+                with archive.open(key + ".npy", "w", force_zip64=True) as member:  # zip64 always, as np.savez writes it
                     np.lib.format.write_array(member, np.asanyarray(value), allow_pickle=False)
 
 

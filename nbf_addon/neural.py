@@ -840,8 +840,9 @@ def encode_source(source, model: SceneModel, chunk: int = 2048) -> np.ndarray:
 # The largest latent a latent file may hold. A latent is a texel's transport row projected on
 # the model's orthonormal basis, so it is at most the row's norm: N (256 at most) times the row's
 # largest entry, which is 1/pi for a diffuse texel and, for a glossy one at the roughness floor
-# even at a grazing view, GGX's peak of about 1e5. A value past 1e15 comes from no bake, and the
-# network's first layer (which divides by zscale) would turn it into NaN.
+# even at a grazing view, GGX's peak of about 1e5. A value past 1e15 comes from no bake: such a
+# file was damaged or edited, and its texels would shade wrong without a word (a latent of 1e30
+# shades its texel at about 1e28).
 LATENT_MAX = 1e15
 
 
