@@ -537,3 +537,11 @@ def test_settings_past_their_bounds_are_refused_with_a_word_not_clamped(blender)
     sc.nbf.train_epochs = 0
     with pytest.raises(RuntimeError, match="Training Epochs 0: use 1 to 10000"):
         bpy.ops.nbf.train()
+    sc.nbf.train_epochs = 3
+    sc.nbf.glossy_core = 300
+    with pytest.raises(RuntimeError, match="Lobe Core 300: use 0 to 256"):
+        bpy.ops.nbf.train()
+    sc.nbf.method = 'NEURAL'
+    sc.nbf.sun_core = 300
+    with pytest.raises(RuntimeError, match="Sun Core 300: use 0 to 256"):
+        bpy.ops.nbf.shade()
