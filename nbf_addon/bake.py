@@ -120,6 +120,14 @@ class BakeResult:
     glossy_tint: np.ndarray | None = None  # (n, 3) float32: Glossy BSDF colour, 0 on diffuse texels
     roughness: np.ndarray | None = None  # (n,) float32
     visibility_hash: str = ""  # what the traced rays depend on (geometry, occluders, resolutions), not materials
+    # what the sun's shadow rays are traced from and against at shade time (sun.SunTrace): the
+    # occluders as baked (T, 3, 3), the receiver's triangles (R, 3, 3) and their UVs (R, 3, 2),
+    # each texel's triangle, and the ray offset; None in a bake made before they were stored
+    occluder_triangles: np.ndarray | None = None
+    receiver_positions: np.ndarray | None = None
+    receiver_uv: np.ndarray | None = None
+    texel_triangle: np.ndarray | None = None
+    ray_offset: float = 0.0
 
     def __post_init__(self):
         if self.glossy_tint is None:
@@ -138,6 +146,12 @@ class BakeResult:
     @property
     def n_texels(self) -> int:
         return len(self.texel_index)
+
+    @property
+    def can_trace_sun(self) -> bool:
+        """Whether the bake holds what sun.SunTrace traces from and against."""
+        return all(a is not None for a in (self.occluder_triangles, self.receiver_positions, self.receiver_uv,
+                                           self.texel_triangle))
 
     @property
     def has_glossy(self) -> bool:
@@ -168,7 +182,10 @@ class BakeResult:
                         position=self.position, normal=self.normal, albedo=self.albedo,
                         visibility_bits=self.visibility_bits, glossy_tint=self.glossy_tint, roughness=self.roughness,
                         object_name=np.array(self.object_name), content_hash=np.array(self.content_hash),
-                        visibility_hash=np.array(self.visibility_hash))
+                        visibility_hash=np.array(self.visibility_hash),
+                        **({"occluder_triangles": self.occluder_triangles, "receiver_positions": self.receiver_positions,
+                            "receiver_uv": self.receiver_uv, "texel_triangle": self.texel_triangle,
+                            "ray_offset": np.array(self.ray_offset, np.float64)} if self.can_trace_sun else {}))
 
     @classmethod
     def load(cls, path: str) -> "BakeResult":
@@ -186,7 +203,10 @@ class BakeResult:
                            content_hash=str(z["content_hash"]),
                            glossy_tint=z["glossy_tint"] if "glossy_tint" in z.files else None,
                            roughness=z["roughness"] if "roughness" in z.files else None,
-                           visibility_hash=str(z["visibility_hash"]) if "visibility_hash" in z.files else "")
+                           visibility_hash=str(z["visibility_hash"]) if "visibility_hash" in z.files else "",
+                           **({k: z[k] for k in ("occluder_triangles", "receiver_positions", "receiver_uv",
+                                                 "texel_triangle")} | {"ray_offset": float(z["ray_offset"])}
+                              if "texel_triangle" in z.files else {}))
         except InputError:
             raise
         except Exception as e:
@@ -213,7 +233,10 @@ class BakeJob:
                  direction_res: int, object_name: str = "", backend: str = "auto",
                  threads: int | None = None, chunk_rays: int = 1 << 21, content_hash: str = "",
                  glossy_tint: np.ndarray | None = None, roughness: np.ndarray | None = None,
-                 visibility_hash: str = ""):
+                 visibility_hash: str = "", receiver: tuple | None = None):
+        """receiver: (uv (R, 3, 2), positions (R, 3, 3)), the triangles `samples` were rasterised
+        from, kept with the occluders so that the sun's shadow rays can be traced at shade time
+        (sun.SunTrace); without it the bake shades the sun through the direction cells."""
         if direction_res < 4 or direction_res % 4:
             raise InputError(f"direction_res must be a multiple of 4 and at least 4, got {direction_res}")
         self.samples = samples
@@ -234,6 +257,8 @@ class BakeJob:
         self.glossy_tint, self.roughness = glossy_tint, roughness
         self.object_name = object_name
         self.content_hash, self.visibility_hash = content_hash, visibility_hash
+        self.occluder_triangles = np.asarray(occluder_triangles, np.float32).reshape(-1, 3, 3)
+        self.receiver = receiver
         self.cursor = 0
         self.rays = 0
         self.step_seconds = 0.0
@@ -304,6 +329,11 @@ class BakeJob:
             texel_index=s.texel_index, position=s.position.astype(np.float32), normal=s.normal,
             albedo=self.albedo, visibility_bits=self.bits, content_hash=self.content_hash,
             glossy_tint=self.glossy_tint, roughness=self.roughness, visibility_hash=self.visibility_hash,
+            **({} if self.receiver is None else {
+                "occluder_triangles": self.occluder_triangles,
+                "receiver_uv": np.asarray(self.receiver[0], np.float32).reshape(-1, 3, 2),
+                "receiver_positions": np.asarray(self.receiver[1], np.float32).reshape(-1, 3, 3),
+                "texel_triangle": np.asarray(s.triangle, np.int32), "ray_offset": float(self.offset)}),
             stats={"backend": self.occlusion.name, "threads": self.threads, "rays": self.rays,
                    "covered_texels": self.n_texels, "skipped_faces": s.skipped_faces,
                    "uncovered_texels": s.size * s.size - self.n_texels, "seconds": seconds,

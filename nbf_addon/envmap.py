@@ -223,7 +223,8 @@ class FastRotation:
     nbf.shade use the exact `equirect_to_octahedral`.
     """
 
-    def __init__(self, equirect, n: int, oversample: int | None = None, bright_fraction: float = 1 / 256):
+    def __init__(self, equirect, n: int, oversample: int | None = None, bright_fraction: float = 1 / 256,
+                 preserve_energy: bool = False):
         # 4x4 lookups a texel up to 32^2, 2x2 from 64^2 on: at 64^2 that is 1 ms a rotation
         # instead of 3.5, for a shading error against the exact resample of about 1% instead of
         # 0.4% on the training HDRIs (the render and Shade still use the exact resample)
@@ -246,6 +247,9 @@ class FastRotation:
         k = oversample
         self.sub = d.reshape(n, k, n, k, 3).transpose(0, 2, 1, 3, 4).reshape(n * n, k * k, 3)
         self.k2 = k * k
+        # preserve_energy: each rotation's map is scaled, a colour at a time, to the equirect's
+        # integral, which the gather alone keeps to 0.1-0.5% (the bright texels' splat is exact)
+        self.integral = equirect_integral(equirect) if preserve_energy else None
 
     def light(self, rotation_matrix) -> np.ndarray:
         r = sphere.nearest_rotation(rotation_matrix)
@@ -256,4 +260,7 @@ class FastRotation:
         target = sphere.direction_to_texel(self.bright_dirs @ r, self.n)
         for c in range(3):
             light[:, c] += np.bincount(target, weights=self.bright_value[:, c], minlength=self.n * self.n)
+        if self.integral is not None:
+            have = octahedral_integral(light, self.n)
+            light *= np.where(have > 0, self.integral / np.where(have > 0, have, 1.0), 1.0)
         return light.astype(np.float32)

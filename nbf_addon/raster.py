@@ -127,3 +127,41 @@ def erode(mask: np.ndarray, steps: int = 1) -> np.ndarray:
                 acc &= pad[dy : dy + m.shape[0], dx : dx + m.shape[1]]
         m = acc
     return m
+
+
+def _mirror(x: np.ndarray, top: np.ndarray) -> np.ndarray:
+    """x folded into [0, top] by mirror repeat, as Cycles folds a texel's jittered barycentric
+    coordinates back into its triangle (its bake's bake_clamp_mirror_repeat)."""
+    top = np.maximum(top, 1e-12)
+    k = np.floor(x / top)
+    r = x - k * top
+    return np.where(k.astype(np.int64) & 1, top - r, r)
+
+
+def footprint_points(texel_index, size: int, triangle, tri_uv, tri_pos, offsets) -> tuple[np.ndarray, np.ndarray]:
+    """(points (m, K, 3) float64, face normal (m, 3) float64, unit): where K sub-samples of each
+    texel of an S x S texture lie on its triangle. offsets (K, 2): each sub-sample's offset from the
+    texel's centre in texels, in [-1/2, 1/2]. A texel's centre moves by the offset in UV, and its
+    barycentric coordinates in the texel's own triangle are folded back into the triangle by mirror
+    repeat where the offset leaves it, as Cycles' bake samples a texel (docs/conventions.md,
+    *Textures*)."""
+    texel_index = np.asarray(texel_index, np.int64)
+    tri = np.asarray(triangle, np.int64)
+    t_uv = np.asarray(tri_uv, np.float64)[tri]  # (m, 3, 2)
+    t_pos = np.asarray(tri_pos, np.float64)[tri]  # (m, 3, 3)
+    col, row = texel_index % size, texel_index // size
+    centre = np.stack([(col + 0.5) / size, (row + 0.5) / size], axis=1)
+    uv = centre[:, None, :] + np.asarray(offsets, np.float64)[None] / size  # (m, K, 2)
+    e1, e2 = t_uv[:, 1] - t_uv[:, 0], t_uv[:, 2] - t_uv[:, 0]
+    det = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]
+    det = np.where(np.abs(det) > 1e-300, det, 1e-300)[:, None]
+    d = uv - t_uv[:, None, 0]
+    b1 = (d[..., 0] * e2[:, None, 1] - d[..., 1] * e2[:, None, 0]) / det
+    b2 = (e1[:, None, 0] * d[..., 1] - e1[:, None, 1] * d[..., 0]) / det
+    b1 = _mirror(b1, np.ones_like(b1))
+    b2 = _mirror(b2, 1.0 - b1)
+    p1, p2 = t_pos[:, 1] - t_pos[:, 0], t_pos[:, 2] - t_pos[:, 0]
+    points = t_pos[:, None, 0] + b1[..., None] * p1[:, None] + b2[..., None] * p2[:, None]
+    face = np.cross(p1, p2)
+    face /= np.maximum(np.linalg.norm(face, axis=1, keepdims=True), 1e-300)
+    return points, face

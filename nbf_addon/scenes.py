@@ -82,6 +82,51 @@ def uv_sphere(name, center, radius, segments=24, rings=12) -> MeshData:
     return MeshData(name, v, np.array(f), uv=np.array(uv, float), albedo=(0.5, 0.5, 0.5), smooth=True)
 
 
+def torus(name="Torus", major=1.0, minor=0.35, segments=12, sides=6, z=0.35) -> MeshData:
+    """A low-poly, flat-shaded torus lying on z = 0 (its axis vertical), its UVs the (around the
+    ring, around the tube) square: under a low sun one side of the ring shadows the other."""
+    f, uv, v = [], [], []
+    for i in range(segments):
+        a = 2 * np.pi * i / segments
+        for j in range(sides):
+            b = 2 * np.pi * j / sides
+            r = major + minor * np.cos(b)
+            v.append((r * np.cos(a), r * np.sin(a), z + minor * np.sin(b)))
+    for i in range(segments):
+        for j in range(sides):
+            a, b = i * sides + j, ((i + 1) % segments) * sides + j
+            c, d = ((i + 1) % segments) * sides + (j + 1) % sides, i * sides + (j + 1) % sides
+            u0, u1, w0, w1 = i / segments, (i + 1) / segments, j / sides, (j + 1) / sides
+            f += [(a, b, c), (a, c, d)]
+            uv += [[(u0, w0), (u1, w0), (u1, w1)], [(u0, w0), (u1, w1), (u0, w1)]]
+    return MeshData(name, np.array(v, float), np.array(f), uv=np.array(uv, float), albedo=(0.8, 0.8, 0.8))
+
+
+def sun_sky(width: int = 1024, sun_radiance: float = 4000.0, sun_diameter_deg: float = 1.5,
+            elevation_deg: float = 35.0, azimuth_deg: float = 30.0) -> np.ndarray:
+    """(width / 2, width, 3) float32 equirect: a blue sky over a dark ground, a warm patch low in the
+    sky, and a disc sun of `sun_radiance` and the given angular diameter, the order of the real sun
+    (0.53 degrees) to a hazy one. Built in code, so no evaluation HDRI is needed to test a sun."""
+    h = width // 2
+    v = 1.0 - (np.arange(h) + 0.5) / h
+    u = (np.arange(width) + 0.5) / width
+    uu, vv = np.meshgrid(u, v)
+    from .sphere import equirect_to_direction
+
+    d = equirect_to_direction(uu, vv)
+    up = np.clip(d[..., 2], 0.0, 1.0)
+    sky = np.where(d[..., 2][..., None] > 0, np.array([0.35, 0.55, 1.0]) * (0.4 + 0.6 * up[..., None]),
+                   np.array([0.08, 0.07, 0.06]))
+    def toward(el, az):
+        el, az = np.radians(el), np.radians(az)
+        return np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+    patch = d @ toward(8.0, 200.0) > np.cos(np.radians(12.0))
+    sky = np.where(patch[..., None], np.array([3.0, 1.6, 0.6]), sky)
+    disc = d @ toward(elevation_deg, azimuth_deg) > np.cos(np.radians(sun_diameter_deg / 2))
+    sky = np.where(disc[..., None], sun_radiance, sky)
+    return sky.astype(np.float32)
+
+
 def default_scene() -> tuple[list[MeshData], list[MeshData]]:
     """(baked objects, occluders): a 4 x 4 plane with a cube, a sphere and a pillar standing on it."""
     receivers = [plane()]
