@@ -81,7 +81,7 @@ def bake_default_scene(texture_size: int, direction_res: int, threads: int | Non
         albedo = np.tile(np.asarray(mesh.albedo, np.float32), (len(samples.texel_index), 1))
         key = content_hash(tris, albedo, texture_size=texture_size, direction_res=direction_res)
         job = BakeJob(samples, tris, albedo, direction_res, object_name=mesh.name, backend=backend,
-                      threads=threads, content_hash=key)
+                      threads=threads, content_hash=key, receiver=(mesh.uv, mesh.triangle_positions))
         update, close = _progress(f"bake {mesh.name}") if not quiet else (None, lambda: None)
         try:
             results.append(job.run(progress=update))
@@ -137,10 +137,26 @@ def cmd_bake(a) -> int:
 
 def shade_bake(bake: BakeResult, equirect: np.ndarray, rotation, method: str = "REFERENCE",
                budget: int = 192, model=None, latents=None, light_rotation: str = "RESAMPLE",
-               sun_core: int | None = None, sun_visibility: str = "BITS") -> np.ndarray:
+               sun_core: int | None = None, sun_visibility: str = "BITS", sun_shadows: str = "TRACED",
+               notes: list | None = None) -> np.ndarray:
+    """The bake's radiance under the environment: where Sun Shadows is TRACED (and the bake holds
+    its occluders) the environment's compact lights are traced at their true directions and the
+    rest goes through `method`, as Shade does in Blender; `notes` gathers what was traced."""
     from . import bases, neural
+    from . import sun as sun_light
 
     matrix = sphere.euler_xyz_matrix(rotation)
+    compact = None
+    if sun_shadows == "TRACED":
+        rest, compact = sun_light.split(equirect, bake.direction_res)
+        if len(compact) and not bake.can_trace_sun:
+            raise InputError(f"{bake.object_name}'s bake holds no occluders to trace the sun against: bake again, "
+                             "or shade with --sun-shadows cells")
+        if len(compact):
+            equirect = rest
+            sun_core = 0  # the sun has left the map: NEURAL's sun core has nothing to integrate
+            if notes is not None:
+                notes += [compact.summary] + compact.notes
     if light_rotation == "NETWORK":
         if method != "NEURAL":
             raise InputError("--light-rotation network rotates NEURAL's light latent: use it with --method NEURAL")
@@ -156,7 +172,11 @@ def shade_bake(bake: BakeResult, equirect: np.ndarray, rotation, method: str = "
                                      sun_visibility=sun_visibility)
     else:
         shader = ReferenceShader(bake) if method == "REFERENCE" else bases.make_shader(method, bake, budget)
-    return shader.shade(light)
+    radiance = shader.shade(light)
+    if compact is not None and len(compact):
+        tracer = sun_light.SunTrace(bake)
+        radiance = radiance + bake.albedo * tracer.diffuse(tracer.trace(compact, matrix))
+    return radiance
 
 
 def output_paths(folder: str, stem: str) -> list[str]:
@@ -224,9 +244,13 @@ def cmd_shade(a) -> int:
         _check_trained_on(bake, model, a.model)
     latents = neural.read_latents(a.latents, bake, model) if a.latents and model is not None else None
     t0 = time.perf_counter()
+    notes = []
     radiance = shade_bake(bake, equirect, a.rotation, a.method, 192 if a.budget is None else a.budget, model,
-                          latents, a.light_rotation.upper(), a.sun_core, (a.sun_visibility or "bits").upper())
+                          latents, a.light_rotation.upper(), a.sun_core, (a.sun_visibility or "bits").upper(),
+                          a.sun_shadows.upper(), notes)
     ms = (time.perf_counter() - t0) * 1e3
+    for note in notes:
+        print(note)
     write_outputs(a.out, stem, bake, radiance)
     print(f"{os.path.join(a.out, stem)}.exr/.png: {a.method}, {bake.n_texels} texels in {ms:.0f} ms "
           "(including the environment resample and the method's set-up)")
@@ -568,6 +592,9 @@ def parser() -> argparse.ArgumentParser:
     s.add_argument("--sun-visibility", choices=("bits", "decoded"), default=None,
                    help="NEURAL: the sun core's visibility from the bake's bits (bits, exact) or read off the "
                         "decoded latent (decoded: nothing stored beyond the latent)")
+    s.add_argument("--sun-shadows", choices=("traced", "cells"), default="traced",
+                   help="lights too compact for the direction cells (a sun) traced at their true directions "
+                        "(traced, the default) or sent through the cells with the rest (cells)")
     s.add_argument("--out", default="out/shade", help="output folder")
     s.set_defaults(run=cmd_shade)
 

@@ -35,9 +35,9 @@ def scene_state(context, objects):
         textures = {"uv_maps": others, "uv_render": arrays["uv_render"]} if others else {}
         key = core_bake.content_hash(*geometry, arrays["material_index"], extract.material_signature(obj),
                                      *(arrays["uv_maps"][k] for k in others), occluder=occluder_key,
-                                     texture_size=size, direction_res=n, **textures)
+                                     texture_size=size, direction_res=n, sun_trace=1, **textures)
         arrays["visibility_hash"] = core_bake.content_hash(*geometry, occluder=occluder_key, texture_size=size,
-                                                           direction_res=n, kind="visibility")
+                                                           direction_res=n, kind="visibility", sun_trace=1)
         states.append((obj, arrays, key))
     return states, occluders
 
@@ -140,7 +140,8 @@ def prepare_jobs(context, force: bool = False) -> tuple[list, list[str], list, l
         if samples.skipped_faces:
             notes.append(f"'{obj.name}': {samples.skipped_faces} zero-area faces skipped")
         job = core_bake.BakeJob(samples, occluders, albedo, n, object_name=obj.name, content_hash=key,
-                                glossy_tint=tint, roughness=roughness, visibility_hash=arrays["visibility_hash"])
+                                glossy_tint=tint, roughness=roughness, visibility_hash=arrays["visibility_hash"],
+                                receiver=(arrays["uv"], arrays["positions"]))
         job.uv_name = arrays["uv_name"]
         job.session_uid = obj.session_uid  # which object it is, should the reference die (common.still_there)
         jobs.append((obj, job))

@@ -106,7 +106,7 @@ def light_key(scene):
     # NEURAL's sun core, and where its visibility comes from (nothing, with no sun core)
     sun_core = (int(s.sun_core), s.sun_visibility if s.sun_core else None) if s.method == "NEURAL" else None
     return (image_key, tuple(round(float(a), 7) for a in s.rotation), s.method, budget, camera,
-            uses_network_rotation(scene), sun_core)
+            uses_network_rotation(scene), sun_core, s.sun_shadows)
 
 
 def uses_network_rotation(scene) -> bool:
@@ -244,7 +244,7 @@ def reshade(scene, exact: bool, stale_glossy: bool = False) -> bool:
     deferred = False  # an object whose interactive light a worker is building: the settle shades it
     for obj in objects:
         try:
-            shader = shade_op.shader_for(obj, scene.nbf.method, int(scene.nbf.budget), int(scene.nbf.sun_core),
+            shader = shade_op.shader_for(obj, scene.nbf.method, int(scene.nbf.budget), shade_op.sun_core(scene),
                                          scene.nbf.sun_visibility, stale_ok=stale_glossy and not exact)
         except InputError as e:
             skipped.append(str(e))
@@ -261,8 +261,15 @@ def reshade(scene, exact: bool, stale_glossy: bool = False) -> bool:
         if light is None:  # only the interactive light is deferred
             deferred = True
             continue
+        # the exact pass traces the compact lights that its map has left out; the interactive one
+        # keeps them in its map's cells, which stand in while a rotation is dragged
+        sun = shade_op.sun_of(scene, shader.n) if exact else None
+        if sun is not None and len(sun) and not shader.bake.can_trace_sun:
+            skipped.append(f"'{obj.name}': its bake predates traced sun shadows: Bake Transport again")
+            continue
         try:
-            radiance = shade_op.object_radiance(obj, scene, shader, light, stale_glossy=stale_glossy and not exact)
+            radiance = shade_op.object_radiance(obj, scene, shader, light, stale_glossy=stale_glossy and not exact,
+                                                sun=sun)
         except InputError as e:
             skipped.append(str(e))
             continue
@@ -594,7 +601,8 @@ def clear_caches(models: bool = False) -> None:
 
     for cache in (_LAST_KEY, _WRITER, _FAST, _FAST_WANTED, _FAST_FAILED, _CODES, _CAMERA_SEEN,
                   _IMAGE_SEEN, _PENDING, _SAID, shade._BAKES, shade._SHADERS,
-                  shade._GLOSSY, shade._LIGHTS) + ((shade._NEURAL,) if models else ()):
+                  shade._GLOSSY, shade._LIGHTS, shade._TRACES, shade._ENVIRONMENTS) + (
+                      (shade._NEURAL,) if models else ()):
         cache.clear()
     # the workers still running stay on record (their results are dropped: _GENERATION), so that
     # the next drag or settle waits for them rather than starting a second build beside them

@@ -66,6 +66,15 @@ class NBF_SceneSettings(bpy.types.PropertyGroup):
                                       "exactly from the baked visibility, for sharp sun shadows and highlights; "
                                       "the network integrates the rest. 0 integrates everything through the "
                                       "network (faster)")
+    sun_shadows: EnumProperty(
+        name="Sun Shadows", default="TRACED", update=on_setting_change,
+        items=[("TRACED", "Traced", "Lights too compact for the direction cells (a sun, a few lamps) leave the "
+                                    "environment map and are shaded at their true directions with shadow rays over "
+                                    "each texel's footprint, as Cycles bakes them; while a rotation is dragged the "
+                                    "cells stand in"),
+               ("CELLS", "Direction Cells", "The whole environment goes through the direction cells: a sun casts "
+                                            "its shadow from its cell's centre (faster, less exact)")],
+        description="How compact bright lights cast their shadows")
     sun_visibility: EnumProperty(
         name="Sun Visibility", default="BITS", update=on_setting_change,
         items=[("BITS", "Baked Bits", "The Sun Core reads the bake's visibility bits at the sun (exact; "

@@ -11,6 +11,7 @@ import numpy as np
 import bpy
 
 from ..nbf_addon import bases, envmap, neural, sphere
+from ..nbf_addon import sun as sun_light
 from ..nbf_addon.bake import BakeResult
 from ..nbf_addon.errors import InputError
 from ..nbf_addon.glossy import GlossyReferenceShader, GlossyTransport
@@ -25,6 +26,7 @@ _GLOSSY: dict = {}
 _SHADERS: dict = {}
 _NEURAL: dict = {}
 _LIGHTS: dict = {}
+_TRACES: dict = {}  # bake path -> (file key, sun.SunTrace): the sun's ray origins and the occluders' BVH
 
 
 def _file_key(path: str):
@@ -248,7 +250,7 @@ def glossy_plan(obj, scene, bake):
                          "toward it")
     method, budget = scene.nbf.method, int(scene.nbf.budget)
     # which visibility planes relights read: the bits' or those decoded off the latent
-    sun_planes = scene.nbf.sun_visibility if int(scene.nbf.sun_core) else None
+    sun_planes = scene.nbf.sun_visibility if sun_core(scene) else None
     kept = 0 if method in ("REFERENCE", "NEURAL") else bases.kept(method, bake.direction_res, budget)
     key = (id(bake), cam, method, kept)
     terms = None
@@ -288,27 +290,74 @@ class _Scattered:
         return self.source.scatter(self.shader.shade(light))
 
 
-def object_radiance(obj, scene, shader, light, stale_glossy: bool = False) -> np.ndarray:
-    """Diffuse (the chosen method; skipped for glossy-only objects) plus glossy radiance."""
+def object_radiance(obj, scene, shader, light, stale_glossy: bool = False, sun=None) -> np.ndarray:
+    """Diffuse (the chosen method; skipped for glossy-only objects) plus glossy radiance, plus the
+    compact light `sun` (sun.Sun, taken out of `light`) traced at its true directions."""
     bake = shader.bake
     out = shader.shade(light) if bake.has_diffuse else np.zeros((bake.n_texels, 3), np.float32)
     glossy = glossy_for(obj, scene, bake, stale_ok=stale_glossy)
-    if glossy is None:
-        return out
-    terms = getattr(glossy, "shader", None)  # NEURAL's glossy terms: the Sun Core is a shade-time setting
-    if isinstance(terms, neural.NeuralShader):
-        terms.sun_core, terms.sun_visibility = int(scene.nbf.sun_core), scene.nbf.sun_visibility
-        terms.lazy_planes = not _viewport()
-    return out + glossy.shade(light)
+    if glossy is not None:
+        terms = getattr(glossy, "shader", None)  # NEURAL's glossy terms: the Sun Core is a shade-time setting
+        if isinstance(terms, neural.NeuralShader):
+            terms.sun_core, terms.sun_visibility = sun_core(scene), scene.nbf.sun_visibility
+            terms.lazy_planes = not _viewport()
+        out = out + glossy.shade(light)
+    if sun is not None and len(sun):
+        out = out + traced_sun(obj, scene, bake, sun)
+    return out
+
+
+def sun_core(scene) -> int:
+    """NEURAL's Sun Core in effect: none where the sun is traced (its light has left the map)."""
+    return 0 if scene.nbf.sun_shadows == 'TRACED' else int(scene.nbf.sun_core)
+
+
+def sun_tracer(bake) -> sun_light.SunTrace:
+    """The bake's sun.SunTrace, kept until the bake changes (its ray origins and the occluders'
+    BVH are built once)."""
+    key = (id(bake), bake.content_hash)
+    held = _TRACES.get(bake.object_name)
+    if held is None or held[0] != key:
+        held = _TRACES[bake.object_name] = (key, sun_light.SunTrace(bake))
+    return held[1]
+
+
+def traced_sun(obj, scene, bake, sun) -> np.ndarray:
+    """(n_texels, 3): the sun's radiance, diffuse and glossy toward the scene camera, from shadow
+    rays at its true directions under scene.nbf's rotation (docs/conventions.md, *Sun*)."""
+    tracer = sun_tracer(bake)
+    rotation = sphere.euler_xyz_matrix(tuple(float(a) for a in scene.nbf.rotation))
+    rays = tracer.trace(sun, rotation)
+    out = np.zeros((bake.n_texels, 3), np.float32)
+    if bake.has_diffuse:
+        out += bake.albedo * tracer.diffuse(rays)
+    if bake.has_glossy:
+        cam = camera_position(scene)
+        rows = np.nonzero(np.any(bake.glossy_tint > 0, axis=1))[0]
+        views = np.asarray(cam, np.float64) - bake.position[rows].astype(np.float64)
+        views /= np.maximum(np.linalg.norm(views, axis=1, keepdims=True), 1e-12)
+        out[rows] += bake.glossy_tint[rows] * tracer.glossy(rays, rows, views, bake.roughness[rows])
+    return out
 
 
 def light_map(scene, n: int) -> tuple[np.ndarray, list[str]]:
-    """The environment of scene.nbf, rotated and resampled to an n x n octahedral map."""
+    """The environment of scene.nbf, rotated and resampled to an n x n octahedral map; where the
+    sun is traced (Sun Shadows), the map less its compact lights (`sun_of`)."""
+    entry = _light_entry(scene, n)
+    return entry[1], entry[2]
+
+
+def sun_of(scene, n: int):
+    """The compact lights (sun.Sun) that light_map(scene, n) has taken out of its map, or None."""
+    return _light_entry(scene, n)[3]
+
+
+def _light_entry(scene, n: int):
     key, make = light_plan(scene, n)
     entry = _LIGHTS.get(n)  # read once: a worker thread may replace it meanwhile (live.settled)
     if entry is None or entry[0] != key:
         entry = _LIGHTS[n] = make()
-    return entry[1], entry[2]
+    return entry
 
 
 def image_content_key(name: str, filepath: str, equirect: np.ndarray) -> tuple:
@@ -330,7 +379,8 @@ def light_plan(scene, n: int):
     network = live.uses_network_rotation(scene)  # NEURAL's light latent rotated by R (lightcode)
     image_key = live.image_state(image)
     content = image_content_key(image.name, image.filepath_raw, equirect)
-    key = content + (rotation, network)
+    traced = settings.sun_shadows == 'TRACED'
+    key = content + (rotation, network, traced)
     name = image.name
     generation = live._GENERATION[0]
 
@@ -339,15 +389,41 @@ def light_plan(scene, n: int):
         notes = []
         if clean.nonfinite:
             notes.append(f"environment '{name}': {clean.nonfinite} NaN/Inf texels treated as black")
-        if network:
+        resampler, sun = _environment(content + (traced,), clean.radiance, n, traced)
+        if sun is not None:
+            notes += sun.notes
+        if network and not traced:
             live.wait_fast_build("code", image_key, n)  # a drag's worker building this code: not twice
             code = live.light_code(image_key, n, equirect, content, generation)
             light = code.light(sphere.euler_xyz_matrix(rotation))
         else:
-            light = envmap.equirect_to_octahedral(clean.radiance, n, sphere.euler_xyz_matrix(rotation))
-        return key, light, notes
+            light = resampler.light(sphere.euler_xyz_matrix(rotation))
+        return key, light, notes, sun
 
     return key, make
+
+
+_ENVIRONMENTS: dict = {}  # (pixels' key, sun shadows, n) -> (resampler, sun): the last few environments
+_ENVIRONMENTS_KEPT = 4
+
+
+def _environment(content, radiance, n: int, traced: bool):
+    """(envmap.FastRotation, sun.Sun or None) of an environment at n x n directions, built once:
+    where the sun is traced, its compact lights leave the map first. Each rotation then costs a
+    gather of a 2n (4n up to 32^2) map made by the exact splat, its brightest texels splatted
+    exactly and every colour's integral kept (docs/conventions.md, *Environment import*):
+    about 10 ms at 128^2 directions against seconds for a full splat."""
+    key = (content, n)
+    held = _ENVIRONMENTS.get(key)
+    if held is None:
+        sun = None
+        if traced:  # its compact lights leave the map, to be traced at their true directions
+            radiance, sun = sun_light.split(radiance, n)
+        held = (envmap.FastRotation(radiance, n, preserve_energy=True), sun)
+        while len(_ENVIRONMENTS) >= _ENVIRONMENTS_KEPT:
+            _ENVIRONMENTS.pop(next(iter(_ENVIRONMENTS)), None)
+        _ENVIRONMENTS[key] = held
+    return held
 
 
 def stale_notes(context, objects) -> list[str]:
@@ -381,7 +457,7 @@ def shade_objects(context, objects) -> tuple[str, list[str]]:
     method = scene.nbf.method
     # everything is computed first, so a failure leaves every earlier result untouched
     t0 = time.perf_counter()
-    shaders = [(obj, shader_for(obj, method, int(scene.nbf.budget), int(scene.nbf.sun_core), scene.nbf.sun_visibility))
+    shaders = [(obj, shader_for(obj, method, int(scene.nbf.budget), sun_core(scene), scene.nbf.sun_visibility))
                for obj in objects]
     notes = []
     results = []
@@ -394,7 +470,11 @@ def shade_objects(context, objects) -> tuple[str, list[str]]:
             lights[shader.n] = light_map(scene, shader.n)
         light, light_notes = lights[shader.n]
         notes += [n for n in light_notes if n not in notes]
-        results.append((obj, shader, object_radiance(obj, scene, shader, light)))
+        sun = sun_of(scene, shader.n)
+        if sun is not None and len(sun) and not shader.bake.can_trace_sun:
+            raise InputError(f"'{obj.name}': its bake predates traced sun shadows: run Bake Transport again "
+                             "(or set Sun Shadows to Direction Cells)")
+        results.append((obj, shader, object_radiance(obj, scene, shader, light, sun=sun)))
     for obj, shader, radiance in results:
         image = common.write_result_image(obj, to_texture(shader.bake, radiance))
         common.wire_material(obj, image, obj.nbf.uv_map or obj.data.uv_layers.active.name)
@@ -414,8 +494,12 @@ def shade_objects(context, objects) -> tuple[str, list[str]]:
         live.forget(scene)  # the others still hold an interactive approximation
     ms = (time.perf_counter() - t0) * 1e3
     texels = sum(s.bake.n_texels for _, s in shaders)
-    budget = "" if method == "REFERENCE" else f" ({shaders[0][1].floats_used} floats a texel)"
-    return f"Shaded {len(objects)} object(s), {texels} texels, {method}{budget} in {ms:.0f} ms", notes
+    suns = [s.summary for s in (sun_of(scene, n) for n in lights) if s is not None and len(s)]
+    # a traced sun reads one number a texel more: its triangle, which places the footprint's rays
+    floats = shaders[0][1].floats_used + (1 if suns else 0) if method != "REFERENCE" else 0
+    budget = "" if method == "REFERENCE" else f" ({floats} floats a texel)"
+    traced = f"; {suns[0]}" if suns else ""
+    return f"Shaded {len(objects)} object(s), {texels} texels, {method}{budget} in {ms:.0f} ms{traced}", notes
 
 
 class NBF_OT_shade(common.Reported, bpy.types.Operator):

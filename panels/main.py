@@ -21,11 +21,13 @@ class NBF_PT_main(bpy.types.Panel):
         col.prop(settings, "method")
         if settings.method not in ('REFERENCE', 'NEURAL'):  # NEURAL's latent is always 192 floats
             col.prop(settings, "budget")
+        col.prop(settings, "sun_shadows")
         if settings.method == 'NEURAL':
             col.prop(settings, "light_rotation")
-            col.prop(settings, "sun_core")
-            if settings.sun_core:
-                col.prop(settings, "sun_visibility")
+            if settings.sun_shadows == 'CELLS':  # a traced sun leaves no sun in the map for a core
+                col.prop(settings, "sun_core")
+                if settings.sun_core:
+                    col.prop(settings, "sun_visibility")
         col.prop(settings, "follow_camera")
         col.separator()
         col.prop(settings, "texture_size")

@@ -97,6 +97,9 @@ def parse(argv):
     ap.add_argument("--sun-visibility", choices=("bits", "decoded"), default=None,
                     help="NEURAL: the Sun Core's visibility from the baked bits or read off the decoded latent "
                          "(default: the scene's Sun Visibility)")
+    ap.add_argument("--sun-shadows", choices=("traced", "cells"), default=None,
+                    help="compact lights (a sun) traced at their true directions, or through the direction cells "
+                         "(default: the scene's, Traced unless changed)")
     ap.add_argument("--light-rotation", choices=("resample", "network"), default=None,
                     help="NEURAL: encode the rotated environment (resample) or rotate its latent with the "
                          "rotation network R (network); default: the scene's setting")
@@ -193,6 +196,8 @@ def run(argv) -> int:
         scene.nbf.sun_core = a.sun_core
     if a.sun_visibility is not None:
         scene.nbf.sun_visibility = a.sun_visibility.upper()
+    if a.sun_shadows is not None:
+        scene.nbf.sun_shadows = a.sun_shadows.upper()
     if a.light_rotation is not None:
         scene.nbf.light_rotation = a.light_rotation.upper()
     if a.budget is not None:
@@ -237,6 +242,7 @@ def run(argv) -> int:
                   "rotation": list(scene.nbf.rotation),
                   "method": scene.nbf.method, "light_rotation": scene.nbf.light_rotation,
                   "sun_core": int(scene.nbf.sun_core), "sun_visibility": scene.nbf.sun_visibility,
+                  "sun_shadows": scene.nbf.sun_shadows,
                   "timings_s": timings,
                   "report": scene.nbf.last_report}
         one_click = scene.nbf.last_report.rsplit("summary: ", 1)[-1]  # Bake Neural Basis names its summary
