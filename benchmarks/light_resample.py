@@ -36,22 +36,14 @@ def median_ms(fn, repeat=15):
     return 1e3 * float(np.median(times))
 
 
-def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--env", default="city", help="a bundled HDRI (1024 x 512)")
-    p.add_argument("--directions", nargs="+", type=int, default=[32, 64, 128])
-    p.add_argument("--out", default="out/bench")
-    a = p.parse_args(argv)
-    equirect = envmap.sanitize(envmap.read_exr(envmap.bundled_hdri(a.env))).radiance
+def run(env: str = "city", directions=(32, 64, 128)) -> dict:
+    equirect = envmap.sanitize(envmap.read_exr(envmap.bundled_hdri(env))).radiance
     receivers, occluders = scenes.default_scene()
     samples = receivers[0].rasterize(64)
     rng = np.random.default_rng(7)
     rotations = [sphere.euler_xyz_matrix(rng.uniform(-np.pi, np.pi, 3)) for _ in range(15)]
     rows = []
-    print(f"{a.env} ({equirect.shape[1]} x {equirect.shape[0]})")
-    print("| directions | Sun Shadows | full splat ms | build s | rotated light ms | energy kept | shade vs splat |")
-    print("| --- | --- | --- | --- | --- | --- | --- |")
-    for n in a.directions:
+    for n in directions:
         bake = BakeJob(samples, scenes.all_triangles(receivers + occluders),
                        np.full((len(samples.texel_index), 3), 0.8, np.float32), n).run()
         reference = ReferenceShader(bake)
@@ -70,15 +62,35 @@ def main(argv=None) -> int:
                 light = fast.light(r)
                 kept.append(envmap.octahedral_integral(light, n) / envmap.equirect_integral(radiance))
                 errors.append(relative_rmse(reference.shade(light), reference.shade(exact)))
-            row = {"env": a.env, "direction_res": n, "sun_shadows": mode, "splat_ms": splat_ms, "build_s": build_s,
-                   "light_ms": light_ms, "energy_kept_min": float(np.min(kept)),
-                   "energy_kept_max": float(np.max(kept)), "shade_error_max": float(np.max(errors))}
-            rows.append(row)
-            print(f"| {n}² | {mode} | {splat_ms:.0f} | {build_s:.2f} | {light_ms:.1f} | "
-                  f"{row['energy_kept_min']:.6f}–{row['energy_kept_max']:.6f} | {100 * row['shade_error_max']:.2f}% |",
-                  flush=True)
+            rows.append({"direction_res": n, "sun_shadows": mode, "splat_ms": splat_ms, "build_s": build_s,
+                         "light_ms": light_ms, "energy_kept_min": float(np.min(kept)),
+                         "energy_kept_max": float(np.max(kept)), "shade_error_max": float(np.max(errors))})
+            print(markdown({"env": env, "shape": equirect.shape, "rows": rows[-1:]}).splitlines()[-1], flush=True)
+    return {"env": env, "shape": list(equirect.shape), "rows": rows}
+
+
+def markdown(result: dict) -> str:
+    h, w = result["shape"][:2]
+    lines = [f"## Shade's light against the full splat ({result['env']}, {w} x {h})", "",
+             "| directions | Sun Shadows | full splat ms | build s (once) | rotated light ms | energy kept | "
+             "REFERENCE shade vs the splat's |", "| --- | --- | --- | --- | --- | --- | --- |"]
+    for r in result["rows"]:
+        lines.append(f"| {r['direction_res']}² | {r['sun_shadows']} | {r['splat_ms']:.0f} | {r['build_s']:.2f} | "
+                     f"{r['light_ms']:.1f} | {r['energy_kept_min']:.6f}–{r['energy_kept_max']:.6f} | "
+                     f"{100 * r['shade_error_max']:.2f}% |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--env", default="city", help="a bundled HDRI (1024 x 512)")
+    p.add_argument("--directions", nargs="+", type=int, default=[32, 64, 128])
+    p.add_argument("--out", default="out/bench")
+    a = p.parse_args(argv)
     os.makedirs(a.out, exist_ok=True)
-    io.atomic_write_json(os.path.join(a.out, "light_resample.json"), {"rows": rows})
+    result = run(a.env, a.directions)
+    io.atomic_write_json(os.path.join(a.out, "light_resample.json"), result)
+    print(markdown(result))
     return 0
 
 

@@ -8,7 +8,8 @@ import sys
 import time
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-sys.path[:0] = [ROOT, os.path.join(ROOT, "tests")]  # tests/blender_scene.py builds the scene in bpy
+sys.path[:0] = [ROOT, os.path.join(ROOT, "tests"), os.path.dirname(os.path.abspath(__file__))]
+# (tests/blender_scene.py builds the scene in bpy; sunlit.py and light_resample.py are beside this)
 
 import bpy  # noqa: E402  (also makes mathutils importable)
 
@@ -228,8 +229,18 @@ def main():
     report["cycles_rebake"] = stage("Cycles rebakes", cycles_rebake, 64 if a.quick else 128,
                                     (16, 64) if a.quick else (16, 64, 256, 1024, 4096),
                                     neural_epochs=5 if a.quick else 120)
+    import light_resample
+    import sunlit
+
+    report["light_resample"] = stage("Shade's light", light_resample.run, "city", (32,) if a.quick else (32, 64, 128))
+    report["sunlit"] = stage("sunlit scenes against Cycles", sunlit.run, ("plane",) if a.quick else ("plane", "torus"),
+                             "sunrise", (32,) if a.quick else (32, 64, 128), a.quick, not a.quick, not a.quick)
     bench.write(report, a.out)
+    extra = light_resample.markdown(report["light_resample"]) + "\n" + sunlit.markdown(report["sunlit"])
+    with open(os.path.join(a.out, "report.md"), "a") as f:  # bench.write has just written it whole
+        f.write("\n" + extra)
     print(bench.markdown(report))
+    print(extra)
 
 
 if __name__ == "__main__":

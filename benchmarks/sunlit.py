@@ -4,9 +4,11 @@ Two cases the suite's scenes do not cover:
 - plane: the default plane and its three occluders under a built-in sky with a 1.5 degree sun of
   4000 and a warm patch (nbf_addon.scenes.sun_sky);
 - torus: a low-poly, flat-shaded torus shadowing itself under a low sun (a bundled HDRI, rotated
-  so that its sun stands 12 degrees high).
+  so that its sun stands 12 degrees high);
+- glossy: the plane as a GGX Glossy BSDF of roughness 0.3 under the same sky, against Cycles'
+  GLOSSY bake toward the camera (`--cases glossy`).
 
-Each is baked by Cycles (DIFFUSE {DIRECT, COLOR}, no denoising or adaptive sampling) and by NBF's
+Each is baked by Cycles (DIFFUSE, or GLOSSY, {DIRECT, COLOR}, no denoising or adaptive sampling) and by NBF's
 operators with Sun Shadows Traced and Direction Cells. The error is the relative RMSE over texels
 two or more from a UV border. Prints a table and writes sunlit.json under --out.
 
@@ -82,7 +84,23 @@ def world(image, rotation):
     nt.links.new(env.outputs["Color"], nt.nodes["Background"].inputs["Color"])
 
 
-def cycles_bake(obj, size, samples):
+def make_glossy(obj, roughness=0.3):
+    """obj's material as a GGX Glossy BSDF, seen from a camera that Cycles' GLOSSY bake uses."""
+    nt = obj.material_slots[0].material.node_tree
+    nt.nodes.remove(nt.nodes["Diffuse BSDF"])
+    g = nt.nodes.new("ShaderNodeBsdfGlossy")
+    g.distribution = 'GGX'
+    g.inputs["Roughness"].default_value = roughness
+    g.inputs["Color"].default_value = (0.9, 0.7, 0.5, 1.0)
+    nt.links.new(g.outputs["BSDF"], nt.nodes["Material Output"].inputs["Surface"])
+    cam = bpy.data.objects.new("Camera", bpy.data.cameras.new("Camera"))
+    bpy.context.scene.collection.objects.link(cam)
+    cam.location = (0.5, -6.0, 4.0)
+    bpy.context.scene.camera = cam
+    bpy.context.scene.render.bake.view_from = 'ACTIVE_CAMERA'
+
+
+def cycles_bake(obj, size, samples, bake_type='DIFFUSE'):
     scene = bpy.context.scene
     scene.render.engine = 'CYCLES'
     scene.cycles.device = 'CPU'
@@ -100,7 +118,7 @@ def cycles_bake(obj, size, samples):
         o.select_set(o == obj)
     bpy.context.view_layer.objects.active = obj
     t0 = time.perf_counter()
-    bpy.ops.object.bake(type='DIFFUSE', pass_filter={'DIRECT', 'COLOR'})
+    bpy.ops.object.bake(type=bake_type, pass_filter={'DIRECT', 'COLOR'})
     seconds = time.perf_counter() - t0
     px = np.empty(size * size * 4, np.float32)
     image.pixels.foreach_get(px)
@@ -127,7 +145,7 @@ def sun_rotation(equirect, elevation_deg: float) -> tuple:
 
 def build(case: str, hdri: str, work: str):
     bpy.ops.wm.read_factory_settings(use_empty=True)
-    if case == "plane":
+    if case in ("plane", "glossy"):
         receivers, occluders = scenes.default_scene()
         path = os.path.join(work, "sun_sky.exr")
         sky = scenes.sun_sky()
@@ -140,6 +158,8 @@ def build(case: str, hdri: str, work: str):
     objs = [mesh_object(m) for m in receivers + occluders]
     image = bpy.data.images.load(path, check_existing=True)
     world(image, rotation)
+    if case == "glossy":
+        make_glossy(objs[0])
     return objs[0], image, rotation
 
 
@@ -192,26 +212,16 @@ def timing(work: str, quick: bool) -> list[dict]:
     return rows
 
 
-def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--quick", action="store_true", help="256 Cycles samples (not converged), 64^2 texels")
-    p.add_argument("--hdri", default="sunrise", help="the torus's bundled HDRI (default sunrise)")
-    p.add_argument("--cases", nargs="+", default=["plane", "torus"])
-    p.add_argument("--directions", nargs="+", type=int, default=[32, 64, 128])
-    p.add_argument("--neural", action="store_true", help="also one-click Bake Neural Basis at the defaults")
-    p.add_argument("--timing", action="store_true",
-                   help="also time Shade after a rotation set from a script at 256^2 texels against a 64-sample "
-                        "Cycles rebake")
-    p.add_argument("--out", default="out/bench")
-    a = p.parse_args(argv)
-    size, samples = (64, 256) if a.quick else (128, 1024)
-    os.makedirs(a.out, exist_ok=True)
+def run(cases=("plane", "torus"), hdri="sunrise", directions=(32, 64, 128), quick=False, neural=False,
+        with_timing=False) -> dict:
+    """The benchmark's rows, as main() prints them (make bench calls this)."""
+    size, samples = (64, 256) if quick else (128, 1024)
     work = tempfile.mkdtemp(prefix="nbf-sunlit-")
     extension()
     rows = []
-    for case in a.cases:
-        obj, image, rotation = build(case, a.hdri, work)
-        cycles, cycles_s = cycles_bake(obj, size, samples)
+    for case in cases:
+        obj, image, rotation = build(case, hdri, work)
+        cycles, cycles_s = cycles_bake(obj, size, samples, 'GLOSSY' if case == "glossy" else 'DIFFUSE')
         sc = bpy.context.scene
         sc.nbf.env_image, sc.nbf.rotation, sc.nbf.texture_size = image, rotation, size
         sc.nbf.cache_dir = os.path.join(work, case) + os.sep
@@ -219,7 +229,7 @@ def main(argv=None) -> int:
             o.select_set(o == obj)
         bpy.context.view_layer.objects.active = obj
         inner = None
-        for n in a.directions:
+        for n in directions:
             sc.nbf.direction_res = n
             sc.nbf.method = 'REFERENCE'
             assert bpy.ops.nbf.bake_transport() == {'FINISHED'}
@@ -235,7 +245,7 @@ def main(argv=None) -> int:
                 rows.append({"case": case, "method": "REFERENCE", "direction_res": n, "sun_shadows": mode,
                              "error": err, "shade_ms": ms})
                 print(f"{case:6s} REFERENCE {n:4d}^2 {mode:7s} {100 * err:6.2f}%  (Shade {ms:.0f} ms)", flush=True)
-        if a.neural:
+        if neural and case != "glossy":  # (a glossy model is fitted toward one camera: issue #30)
             sc.nbf.direction_res = 32
             sc.nbf.sun_shadows = 'TRACED'
             sc.nbf.method = 'NEURAL'
@@ -245,14 +255,53 @@ def main(argv=None) -> int:
             px = nbf_image(obj, size)
             err = relative_rmse(px[inner, :3], cycles[inner, :3])
             rows.append({"case": case, "method": "NEURAL", "direction_res": 32, "sun_shadows": "TRACED",
-                         "error": err, "one_click_s": seconds})
+                         "error": err, "one_click_s": seconds, "report": sc.nbf.last_report})
             print(f"{case:6s} NEURAL    {32:4d}^2 TRACED  {100 * err:6.2f}%  (one click {seconds:.0f} s)", flush=True)
         rows.append({"case": case, "method": "CYCLES", "samples": samples, "seconds": cycles_s})
         print(f"{case:6s} Cycles {samples} samples: {cycles_s:.1f} s", flush=True)
-    if a.timing:
-        rows += timing(work, a.quick)
-    io.atomic_write_json(os.path.join(a.out, "sunlit.json"),
-                         {"texture_size": size, "cycles_samples": samples, "hdri": a.hdri, "rows": rows})
+    if with_timing:
+        rows += timing(work, quick)
+    return {"texture_size": size, "cycles_samples": samples, "hdri": hdri, "rows": rows}
+
+
+def markdown(result: dict) -> str:
+    """The report's tables: error against the converged Cycles bake, and Shade's time."""
+    lines = [f"## Sunlit scenes against Cycles ({result['texture_size']}² texels, Cycles {result['cycles_samples']} "
+             f"samples; torus under {result['hdri']})", "",
+             "| case | method | directions | Sun Shadows | relative RMSE | Shade / one click |", "| --- | --- | --- | --- | --- | --- |"]
+    for r in result["rows"]:
+        if r["case"] == "timing" or r["method"] == "CYCLES":
+            continue
+        when = f"{r['shade_ms']:.0f} ms" if "shade_ms" in r else f"{r['one_click_s']:.0f} s"
+        lines.append(f"| {r['case']} | {r['method']} | {r['direction_res']}² | {r['sun_shadows']} | "
+                     f"{100 * r['error']:.2f}% | {when} |")
+    timed = [r for r in result["rows"] if r["case"] == "timing"]
+    if timed:
+        shade = next(r for r in timed if r["method"] == "REFERENCE")
+        cyc = next(r for r in timed if r["method"].startswith("CYCLES"))
+        lines += ["", f"Shade after a rotation set from a script, {shade['texture_size']}² texels, 32² directions, "
+                      f"sun traced: {shade['shade_ms']:.0f} ms median ({100 * shade['error']:.2f}% from converged "
+                      f"Cycles); a 64-sample Cycles rebake {cyc['seconds']:.2f} s ({100 * cyc['error']:.2f}%): "
+                      f"{1e3 * cyc['seconds'] / shade['shade_ms']:.0f}x"]
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--quick", action="store_true", help="256 Cycles samples (not converged), 64^2 texels")
+    p.add_argument("--hdri", default="sunrise", help="the torus's bundled HDRI (default sunrise)")
+    p.add_argument("--cases", nargs="+", default=["plane", "torus"])
+    p.add_argument("--directions", nargs="+", type=int, default=[32, 64, 128])
+    p.add_argument("--neural", action="store_true", help="also one-click Bake Neural Basis at the defaults")
+    p.add_argument("--timing", action="store_true",
+                   help="also time Shade after a rotation set from a script at 256^2 texels against a 64-sample "
+                        "Cycles rebake")
+    p.add_argument("--out", default="out/bench")
+    a = p.parse_args(argv)
+    os.makedirs(a.out, exist_ok=True)
+    result = run(a.cases, a.hdri, a.directions, a.quick, a.neural, a.timing)
+    io.atomic_write_json(os.path.join(a.out, "sunlit.json"), result)
+    print(markdown(result))
     return 0
 
 

@@ -104,7 +104,8 @@ def light_key(scene):
     camera = camera_position(scene) if has_glossy(scene) else None
     budget = int(s.budget) if s.method in BUDGET_METHODS else None  # NEURAL and REFERENCE have no budget
     # NEURAL's sun core, and where its visibility comes from (nothing, with no sun core)
-    sun_core = (int(s.sun_core), s.sun_visibility if s.sun_core else None) if s.method == "NEURAL" else None
+    sun_core = (int(s.sun_core), s.sun_visibility if s.sun_core else None) \
+        if s.method == "NEURAL" and s.sun_shadows == 'CELLS' else None  # a traced sun leaves no core
     return (image_key, tuple(round(float(a), 7) for a in s.rotation), s.method, budget, camera,
             uses_network_rotation(scene), sun_core, s.sun_shadows)
 
@@ -255,15 +256,15 @@ def reshade(scene, exact: bool, stale_glossy: bool = False) -> bool:
             continue
         # the light is the scene's: an error there (an unreadable environment) stops the pass
         if shader.n not in lights:  # read (and rotated) once a pass for each direction resolution
-            lights[shader.n] = (shade_op.light_map(scene, shader.n)[0] if exact else
-                                _fast_light(scene, shader.n, defer=stale_glossy))
-        light = lights[shader.n]
+            # the exact pass's light leaves out the compact lights that it traces
+            lights[shader.n] = (shade_op.lit(scene, shader.n) if exact else
+                                (_fast_light(scene, shader.n, defer=stale_glossy), None, None))
+        light, _, sun = lights[shader.n]
         if light is None:  # only the interactive light is deferred
             deferred = True
             continue
         # the exact pass traces the compact lights that its map has left out; the interactive one
         # keeps them in its map's cells, which stand in while a rotation is dragged
-        sun = shade_op.sun_of(scene, shader.n) if exact else None
         if sun is not None and len(sun) and not shader.bake.can_trace_sun:
             skipped.append(f"'{obj.name}': its bake predates traced sun shadows: Bake Transport again")
             continue
@@ -601,7 +602,7 @@ def clear_caches(models: bool = False) -> None:
 
     for cache in (_LAST_KEY, _WRITER, _FAST, _FAST_WANTED, _FAST_FAILED, _CODES, _CAMERA_SEEN,
                   _IMAGE_SEEN, _PENDING, _SAID, shade._BAKES, shade._SHADERS,
-                  shade._GLOSSY, shade._LIGHTS, shade._TRACES, shade._ENVIRONMENTS) + (
+                  shade._GLOSSY, shade._LIGHTS, shade._TRACES, shade._ENVIRONMENTS, shade._REST_CODES) + (
                       (shade._NEURAL,) if models else ()):
         cache.clear()
     # the workers still running stay on record (their results are dropped: _GENERATION), so that

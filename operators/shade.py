@@ -342,22 +342,18 @@ def traced_sun(obj, scene, bake, sun) -> np.ndarray:
 
 def light_map(scene, n: int) -> tuple[np.ndarray, list[str]]:
     """The environment of scene.nbf, rotated and resampled to an n x n octahedral map; where the
-    sun is traced (Sun Shadows), the map less its compact lights (`sun_of`)."""
-    entry = _light_entry(scene, n)
-    return entry[1], entry[2]
+    sun is traced (Sun Shadows), the map less its compact lights (`lit`)."""
+    return lit(scene, n)[:2]
 
 
-def sun_of(scene, n: int):
-    """The compact lights (sun.Sun) that light_map(scene, n) has taken out of its map, or None."""
-    return _light_entry(scene, n)[3]
-
-
-def _light_entry(scene, n: int):
+def lit(scene, n: int) -> tuple:
+    """(light, notes, sun): light_map's, and the compact lights (sun.Sun) it has taken out of its
+    map to be traced, or None. The image's pixels are read once a call."""
     key, make = light_plan(scene, n)
     entry = _LIGHTS.get(n)  # read once: a worker thread may replace it meanwhile (live.settled)
     if entry is None or entry[0] != key:
         entry = _LIGHTS[n] = make()
-    return entry
+    return entry[1:]
 
 
 def image_content_key(name: str, filepath: str, equirect: np.ndarray) -> tuple:
@@ -389,10 +385,12 @@ def light_plan(scene, n: int):
         notes = []
         if clean.nonfinite:
             notes.append(f"environment '{name}': {clean.nonfinite} NaN/Inf texels treated as black")
-        resampler, sun = _environment(content + (traced,), clean.radiance, n, traced)
+        resampler, sun, rest = _environment(content + (traced,), clean.radiance, n, traced)
         if sun is not None:
             notes += sun.notes
-        if network and not traced:
+        if network and traced:  # R rotates the latent of the map less its traced lights
+            light = _rest_code(content, n, rest).light(sphere.euler_xyz_matrix(rotation))
+        elif network:
             live.wait_fast_build("code", image_key, n)  # a drag's worker building this code: not twice
             code = live.light_code(image_key, n, equirect, content, generation)
             light = code.light(sphere.euler_xyz_matrix(rotation))
@@ -403,13 +401,13 @@ def light_plan(scene, n: int):
     return key, make
 
 
-_ENVIRONMENTS: dict = {}  # (pixels' key, sun shadows, n) -> (resampler, sun): the last few environments
+_ENVIRONMENTS: dict = {}  # (pixels' key, sun shadows, n) -> (resampler, sun, rest): the last few environments
 _ENVIRONMENTS_KEPT = 4
 
 
 def _environment(content, radiance, n: int, traced: bool):
-    """(envmap.FastRotation, sun.Sun or None) of an environment at n x n directions, built once:
-    where the sun is traced, its compact lights leave the map first. Each rotation then costs a
+    """(envmap.FastRotation, sun.Sun or None, the map it rotates) of an environment at n x n
+    directions, built once: where the sun is traced, its compact lights leave the map first. Each rotation then costs a
     gather of a 2n (4n up to 32^2) map made by the exact splat, its brightest texels splatted
     exactly and every colour's integral kept (docs/conventions.md, *Environment import*):
     about 10 ms at 128^2 directions against seconds for a full splat."""
@@ -419,11 +417,28 @@ def _environment(content, radiance, n: int, traced: bool):
         sun = None
         if traced:  # its compact lights leave the map, to be traced at their true directions
             radiance, sun = sun_light.split(radiance, n)
-        held = (envmap.FastRotation(radiance, n, preserve_energy=True), sun)
+        held = (envmap.FastRotation(radiance, n, preserve_energy=True), sun, radiance)
         while len(_ENVIRONMENTS) >= _ENVIRONMENTS_KEPT:
             _ENVIRONMENTS.pop(next(iter(_ENVIRONMENTS)), None)
         _ENVIRONMENTS[key] = held
     return held
+
+
+_REST_CODES: dict = {}  # (pixels' key, n) -> lightcode.LightCode of the map less its traced lights
+
+
+def _rest_code(content, n: int, rest):
+    """R's light latent of an environment less its traced lights (Light Rotation: Rotate Latent
+    with Sun Shadows: Traced), the last one kept."""
+    from ..nbf_addon import lightcode
+
+    key = (content, n)
+    code = _REST_CODES.get(key)
+    if code is None:
+        code = lightcode.LightCode(rest, n)
+        _REST_CODES.clear()
+        _REST_CODES[key] = code
+    return code
 
 
 def stale_notes(context, objects) -> list[str]:
@@ -467,10 +482,9 @@ def shade_objects(context, objects) -> tuple[str, list[str]]:
         if shader.bake.content_hash and obj.nbf.content_hash and shader.bake.content_hash != obj.nbf.content_hash:
             notes.append(f"'{obj.name}': its bake file belongs to another bake; bake again")
         if shader.n not in lights:
-            lights[shader.n] = light_map(scene, shader.n)
-        light, light_notes = lights[shader.n]
+            lights[shader.n] = lit(scene, shader.n)
+        light, light_notes, sun = lights[shader.n]
         notes += [n for n in light_notes if n not in notes]
-        sun = sun_of(scene, shader.n)
         if sun is not None and len(sun) and not shader.bake.can_trace_sun:
             raise InputError(f"'{obj.name}': its bake predates traced sun shadows: run Bake Transport again "
                              "(or set Sun Shadows to Direction Cells)")
@@ -494,7 +508,7 @@ def shade_objects(context, objects) -> tuple[str, list[str]]:
         live.forget(scene)  # the others still hold an interactive approximation
     ms = (time.perf_counter() - t0) * 1e3
     texels = sum(s.bake.n_texels for _, s in shaders)
-    suns = [s.summary for s in (sun_of(scene, n) for n in lights) if s is not None and len(s)]
+    suns = [s.summary for _, _, s in lights.values() if s is not None and len(s)]
     # a traced sun reads one number a texel more: its triangle, which places the footprint's rays
     floats = shaders[0][1].floats_used + (1 if suns else 0) if method != "REFERENCE" else 0
     budget = "" if method == "REFERENCE" else f" ({floats} floats a texel)"

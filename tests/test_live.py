@@ -163,6 +163,7 @@ def test_the_rotation_network_path_reshades_and_stays_near_the_exact_light(blend
     live = conftest.extension_module().operators.live
     setup_scene(bpy, size=16, n=16, rotation=(0.3, -0.2, 1.1))
     sc = bpy.context.scene
+    sc.nbf.sun_shadows = 'CELLS'  # the Sun Core below integrates a sun that stays in the map
     sc.nbf.train_epochs = 3
     assert bpy.ops.nbf.bake_neural_basis() == {'FINISHED'} and sc.nbf.method == 'NEURAL'
     exact = pixels(bpy, "NBF_Plane")[:, :3].copy()
@@ -726,6 +727,7 @@ def test_decoded_sun_planes_are_built_by_the_worker_not_the_ui_thread(blender, v
     shade_op = conftest.extension_module().operators.shade
     recv, _ = setup_scene(bpy, size=16, n=16, rotation=(0.3, -0.2, 1.1))
     scene = bpy.context.scene
+    scene.nbf.sun_shadows = 'CELLS'  # the Sun Core, whose planes these are, integrates a sun in the map
     scene.nbf.train_epochs = 3
     assert bpy.ops.nbf.bake_neural_basis() == {'FINISHED'} and scene.nbf.method == 'NEURAL'
     _fast_light_built(live, scene)

@@ -181,3 +181,24 @@ def test_the_suns_world_direction_follows_the_rotation_convention():
         brightest = int(np.argmax(light @ envmap.LUMINANCE))
         mean = (compact.world_directions(rotation) * compact.energy[:, :1]).sum(axis=0)
         assert int(sphere.direction_to_texel(mean / np.linalg.norm(mean), 32)) == brightest
+
+
+def test_a_sun_on_a_cell_boundary_shades_as_its_neighbours(plane_bake):
+    """The traced sun does not see the direction cells: a sun exactly on a cell's edge shades as a
+    sun a hair to either side of it (within float rounding and the rays' own change)."""
+    one = np.full((128, 256, 3), 0.2, np.float32)
+    one[40, 100] = 2e4
+    _, compact = sun.split(one, 16)
+    q = compact.directions[0]
+    # a rotation about z that puts the sun's azimuth on the octahedral map's u = 1/2 edge (x = 0 plane)
+    azimuth = np.arctan2(q[1], q[0])
+    results = []
+    for eps in (-1e-7, 0.0, 1e-7):
+        z = azimuth - np.pi / 2 + eps  # world direction R^T q: the azimuth less z
+        rotation = sphere.euler_xyz_matrix((0.0, 0.0, z))
+        d = compact.world_directions(rotation)[0]
+        assert abs(d[0]) < 1e-6  # on the boundary between two octahedral cells
+        tracer = sun.SunTrace(plane_bake)
+        results.append(tracer.diffuse(tracer.trace(compact, rotation)))
+    assert np.allclose(results[0], results[1], rtol=1e-4, atol=1e-5 * results[1].max())
+    assert np.allclose(results[2], results[1], rtol=1e-4, atol=1e-5 * results[1].max())
