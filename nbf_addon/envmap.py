@@ -225,11 +225,12 @@ class FastRotation:
 
     def __init__(self, equirect, n: int, oversample: int | None = None, bright_fraction: float = 1 / 256,
                  preserve_energy: bool = False):
-        # 4x4 lookups a texel up to 32^2, 2x2 from 64^2 on: at 64^2 that is 1 ms a rotation
-        # instead of 3.5, for a shading error against the exact resample of about 1% instead of
-        # 0.4% on the training HDRIs (the render and Shade still use the exact resample)
+        # 4x4 lookups a texel at 32^2, 2x2 from 64^2 on: at 64^2 that is 1 ms a rotation instead
+        # of 3.5, for a shading error against the exact resample of about 1% instead of 0.4% on
+        # the training HDRIs. Below 32^2 the fine map stays 128^2 (8x8 lookups at 16^2, 16x16 at
+        # 8^2): a coarser one put an 8^2 shade 2.6% off the full splat
         if oversample is None:
-            oversample = 4 if n <= 32 else 2
+            oversample = max(2, min(16, 128 // n))
         self.n = n
         self.fine_n = n * oversample
         fine = equirect_to_octahedral(equirect, self.fine_n)

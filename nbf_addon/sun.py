@@ -224,7 +224,7 @@ class SunTrace:
             lum = np.ones(len(sun))
         cdf = np.cumsum(lum) / lum.sum()
         strata = (self.strata[None, :] + self.shift[:, None]) / self.rays  # (m, R) in [0, 1)
-        index = np.minimum(np.searchsorted(cdf, strata, side="right"), len(sun) - 1).astype(np.intp)
+        index = np.minimum(np.searchsorted(cdf, strata, side="right"), len(sun) - 1).astype(np.int32)
         p = lum / lum.sum()
         with np.errstate(divide="ignore", invalid="ignore"):
             energy = np.where(p[:, None] > 0, sun.energy / (p[:, None] * self.rays), 0.0).astype(np.float32)
@@ -276,7 +276,7 @@ class SunTrace:
         if not len(sun):  # a sunless map traces nothing
             m = self.n_texels
             return Rays(np.zeros((m, self.rays), np.float32), np.zeros((m, self.rays), bool),
-                        np.zeros((m, self.rays), np.intp), np.zeros((m, self.rays), np.float32),
+                        np.zeros((m, self.rays), np.int32), np.zeros((m, self.rays), np.float32),
                         np.zeros((1, 3), np.float32), np.zeros((0, 3), np.float32))
         dirs = sun.world_directions(rotation_matrix).astype(np.float32)
         index, energy = self._samples(sun)

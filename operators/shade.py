@@ -26,7 +26,7 @@ _GLOSSY: dict = {}
 _SHADERS: dict = {}
 _NEURAL: dict = {}
 _LIGHTS: dict = {}
-_TRACES: dict = {}  # bake path -> (file key, sun.SunTrace): the sun's ray origins and the occluders' BVH
+_TRACES: dict = {}  # object name -> ((bake id, content hash), sun.SunTrace): ray origins and the occluders' BVH
 
 
 def _file_key(path: str):
@@ -408,7 +408,7 @@ _ENVIRONMENTS_KEPT = 4
 def _environment(content, radiance, n: int, traced: bool):
     """(envmap.FastRotation, sun.Sun or None, the map it rotates) of an environment at n x n
     directions, built once: where the sun is traced, its compact lights leave the map first. Each rotation then costs a
-    gather of a 2n (4n up to 32^2) map made by the exact splat, its brightest texels splatted
+    gather of a finer map made by the exact splat (128^2, or 2n above 64^2), its brightest texels splatted
     exactly and every colour's integral kept (docs/conventions.md, *Environment import*):
     about 10 ms at 128^2 directions against seconds for a full splat."""
     key = (content, n)
@@ -418,8 +418,8 @@ def _environment(content, radiance, n: int, traced: bool):
         if traced:  # its compact lights leave the map, to be traced at their true directions
             radiance, sun = sun_light.split(radiance, n)
         held = (envmap.FastRotation(radiance, n, preserve_energy=True), sun, radiance)
-        while len(_ENVIRONMENTS) >= _ENVIRONMENTS_KEPT:
-            _ENVIRONMENTS.pop(next(iter(_ENVIRONMENTS)), None)
+        while len(_ENVIRONMENTS) >= _ENVIRONMENTS_KEPT:  # list(): a worker thread may insert meanwhile
+            _ENVIRONMENTS.pop(list(_ENVIRONMENTS)[0], None)
         _ENVIRONMENTS[key] = held
     return held
 

@@ -7,7 +7,7 @@ import pytest
 
 from nbf_addon import envmap, scenes, sphere
 from nbf_addon.bake import BakeJob
-from nbf_addon.shade import ReferenceShader
+from nbf_addon.shade import ReferenceShader, relative_rmse
 
 
 def setup_scene(bpy, size=16, n=8, scale=1.0, env="courtyard", rotation=(0.3, -0.2, 0.9)):
@@ -66,9 +66,15 @@ def test_bake_and_shade_match_the_core_library(blender):
     s = receivers[0].rasterize(16)
     job = BakeJob(s, scenes.all_triangles(receivers + occluders), np.full((len(s.texel_index), 3), 0.8, np.float32), 8)
     equirect = envmap.sanitize(envmap.read_exr(envmap.bundled_hdri("courtyard"))).radiance
-    light = envmap.equirect_to_octahedral(equirect, 8, sphere.euler_xyz_matrix((0.3, -0.2, 0.9)))
-    expected = ReferenceShader(job.run()).shade(light)
+    rotation = sphere.euler_xyz_matrix((0.3, -0.2, 0.9))
+    # Shade's light: the rotation of a finer exact splat, its integral kept (docs/conventions.md,
+    # *Environment import*); within 1% of the full splat's shading
+    light = envmap.FastRotation(equirect, 8, preserve_energy=True).light(rotation)
+    reference = ReferenceShader(job.run())
+    expected = reference.shade(light)
     assert np.allclose(px[s.texel_index, :3], expected, rtol=1e-4, atol=1e-6)
+    splat = reference.shade(envmap.equirect_to_octahedral(equirect, 8, rotation))
+    assert relative_rmse(px[s.texel_index, :3], splat) < 0.01
     assert np.all(px[:, 3] == 1.0)  # the plane covers its whole UV square
 
 
@@ -501,6 +507,7 @@ def test_bake_neural_basis_end_to_end_then_skips_everything(blender):
 def test_bake_neural_basis_glossy_trains_a_tpi_model_toward_the_camera(blender):
     bpy = blender
     recv, _ = _neural_setup(bpy, glossy=True)
+    bpy.context.scene.nbf.sun_shadows = 'CELLS'  # the Sun Core below integrates a sun left in the map
     assert bpy.ops.nbf.bake_neural_basis() == {'FINISHED'}
     plane = recv[0]
     for prop in ("model_file", "latent_file", "glossy_model_file", "glossy_latent_file"):
@@ -1122,6 +1129,12 @@ def test_panel_and_preferences_draw(blender):
     assert {"rotation", "method", "texture_size", "direction_res", "progress", "follow_camera"} <= set(props)
     assert "light_rotation" not in props and "sun_core" not in props  # REFERENCE: exact, whatever the light
     bpy.context.scene.nbf.method = 'NEURAL'
+    assert "sun_shadows" in props  # every method's sun
+    fake_neural = type("P", (), {"layout": RecordingLayout()})()
+    panel_cls.draw(fake_neural, bpy.context)
+    drawn = {a[1] for n, a, k in fake_neural.layout.calls if n == "prop"}
+    assert "light_rotation" in drawn and "sun_core" not in drawn  # a traced sun leaves no Sun Core
+    bpy.context.scene.nbf.sun_shadows = 'CELLS'
     fake_neural = type("P", (), {"layout": RecordingLayout()})()
     panel_cls.draw(fake_neural, bpy.context)
     assert {"light_rotation", "sun_core", "sun_visibility"} <= {a[1] for n, a, k in fake_neural.layout.calls

@@ -354,3 +354,31 @@ def test_a_truncated_environment_exr_is_a_one_line_error(tmp_path):
     r = run("shade", str(tmp_path / "Plane.nbfbake.npz"), "--env", str(broken), "--out", str(tmp_path))
     lines = r.stderr.strip().splitlines()
     assert r.returncode == 2 and len(lines) == 1 and "cannot read sky.exr as OpenEXR" in lines[0], r.stderr
+
+
+def test_shade_traces_a_sun_and_cells_sends_it_through_the_map(tmp_path):
+    """At 8^2 directions a cell is 25 degrees wide: the traced sun shades as a 32^2 bake does, the
+    cells do not."""
+    from nbf_addon import envmap, io, scenes
+
+    sky = scenes.sun_sky(256)
+    env = str(tmp_path / "sun.exr")
+    io.write_exr(env, np.concatenate([sky, np.ones(sky.shape[:2] + (1,), np.float32)], axis=2))
+    shaded = {}
+    for n in (8, 32):
+        out = tmp_path / str(n)
+        assert run("bake", "--texture-size", "16", "--direction-res", str(n), "--out", str(out)).returncode == 0
+        for mode in ("traced", "cells"):
+            r = run("shade", str(out / "Plane.nbfbake.npz"), "--env", env, "--sun-shadows", mode,
+                    "--out", str(out / mode))
+            assert r.returncode == 0, r.stderr
+            assert ("sun traced: 1 compact light" in r.stdout) == (mode == "traced")
+            shaded[n, mode] = envmap.read_exr(str(out / mode / "Plane_shaded.exr"))
+
+    def rel(a, b):
+        return float(np.sqrt(np.mean((a - b) ** 2) / np.mean(b ** 2)))
+
+    truth = shaded[32, "traced"]
+    assert rel(shaded[8, "traced"], truth) < 0.5 * rel(shaded[8, "cells"], truth)
+    # the rest of the sky through 8^2 cells: within 5% in the mean (4% in blue measured)
+    assert np.allclose(shaded[8, "traced"].mean(axis=(0, 1)), truth.mean(axis=(0, 1)), rtol=0.05)
