@@ -256,7 +256,9 @@ class FastRotation:
         r = sphere.nearest_rotation(rotation_matrix)
         q = self.sub.reshape(-1, 3) @ r.T  # R d for every sub-direction
         idx = sphere.direction_to_texel(q, self.fine_n)
-        light = self.fine[idx].reshape(self.n * self.n, self.k2, 3).mean(axis=1)
+        # the mean in float64: summed in float32, k^2 texels of a light near float32's limit
+        # (1e38) would overflow before the division
+        light = self.fine[idx].reshape(self.n * self.n, self.k2, 3).mean(axis=1, dtype=np.float64)
         # map direction q lands at world direction R^T q (row form: q @ R)
         target = sphere.direction_to_texel(self.bright_dirs @ r, self.n)
         for c in range(3):

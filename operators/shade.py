@@ -314,7 +314,9 @@ def object_radiance(obj, scene, shader, light, stale_glossy: bool = False, sun=N
 
 
 def sun_core(scene) -> int:
-    """NEURAL's Sun Core in effect: none where the sun is traced (its light has left the map)."""
+    """NEURAL's Sun Core in effect: none where the sun is traced (its light has left the map). A
+    value typed past its bounds is refused either way, by name."""
+    limits.check("Sun Core", int(scene.nbf.sun_core), limits.CORE)
     return 0 if scene.nbf.sun_shadows == 'TRACED' else int(scene.nbf.sun_core)
 
 
