@@ -519,8 +519,8 @@ def shade_objects(context, objects) -> tuple[str, list[str]]:
     texels = sum(s.bake.n_texels for _, s in shaders)
     suns = [s.summary for _, _, s in lights.values() if s is not None and len(s)]
     # a traced sun reads one number a texel more: its triangle, which places the footprint's rays
-    floats = shaders[0][1].floats_used + (1 if suns else 0) if method != "REFERENCE" else 0
-    budget = "" if method == "REFERENCE" else f" ({floats} floats a texel)"
+    sun_float = ", +1 for the traced sun" if suns else ""
+    budget = "" if method == "REFERENCE" else f" ({shaders[0][1].floats_used} floats a texel{sun_float})"
     traced = f"; {suns[0]}" if suns else ""
     return f"Shaded {len(objects)} object(s), {texels} texels, {method}{budget} in {ms:.0f} ms{traced}", notes
 
