@@ -332,8 +332,9 @@ def _remove_session(folder: str) -> None:
 def remove_ended_sessions() -> int:
     """Remove the temporary folders of the sessions whose process is gone (at register: the next
     start after a crash or a kill). A folder whose process may still run is kept. Returns the
-    number removed."""
-    root = os.path.join(tempfile.gettempdir(), "nbf_cache")
+    number removed. They are looked for beside this session's own folder: the temporary folder
+    Python names can change within a session (TMPDIR set after the first call)."""
+    root = os.path.dirname(session_folder())
     try:
         names = os.listdir(root)
     except OSError:
