@@ -200,6 +200,7 @@ def timing(work: str, quick: bool) -> list[dict]:
         rows.append({"case": "timing", "method": method, "texture_size": size, "shade_ms": ms, "runs_ms": times})
         print(f"timing {method} {size}^2 texels, 32^2 directions: Shade after a rotation {ms:.0f} ms "
               f"(median of {len(times)})", flush=True)
+    assert bpy.ops.nbf.show_own_material() == {'FINISHED'}  # Cycles bakes the material, not NBF's output
     bpy.context.scene.world.node_tree.nodes["Mapping"].inputs["Rotation"].default_value = angles[-1]
     inner = erode(px[:, 3].reshape(size, size) > 0.5, 2).ravel()
     converged, _ = cycles_bake(obj, size, 256 if quick else 1024)
@@ -290,7 +291,7 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--quick", action="store_true", help="256 Cycles samples (not converged), 64^2 texels")
     p.add_argument("--hdri", default="sunrise", help="the torus's bundled HDRI (default sunrise)")
-    p.add_argument("--cases", nargs="+", default=["plane", "torus"])
+    p.add_argument("--cases", nargs="*", default=["plane", "torus"])
     p.add_argument("--directions", nargs="+", type=int, default=[32, 64, 128])
     p.add_argument("--neural", action="store_true", help="also one-click Bake Neural Basis at the defaults")
     p.add_argument("--timing", action="store_true",

@@ -733,6 +733,11 @@ class NeuralShader:
         light's bright texels and the rest by theirs (the scales kept outside, like the latents'
         own), so a 3.5e4 sun or 1e6 radiance never overflows and a dim sky beside it never flushes
         to zero."""
+        scaled = _scaled_down(light)
+        if scaled is not None:  # a light near float32's limit, relit at 2^-e of itself (exact)
+            dim, exponent = scaled
+            with np.errstate(over="ignore"):  # a result past float32 is refused by bases.check_finite
+                return np.ldexp(self.shade(dim, dtype), exponent).astype(np.float32, copy=False)
         # a light rotated by R (lightcode.RotatedLight) projects itself without decoding the sky
         project = getattr(light, "project", None) if dtype == np.float32 else None
         if project is None:
@@ -800,6 +805,22 @@ class NeuralShader:
         if sun is not None:  # so does the sun core
             _add_rows(out, self.sun_radiance(*sun))
         return linalg.tinted(self.source.albedo, out)
+
+
+def _scaled_down(light):
+    """(light * 2^-e, e) for a light brighter than bases.LIGHT_SCALE_ABOVE, else None: NEURAL's
+    projections and its cores' sums run through terms many times the light, which near float32's
+    limit (1e38) overflow, as the baselines' did (bases.BasisShader.shade; docs/robustness.md).
+    A light rotated by R is judged by its sun's splat, its brightest part, and decoded only then."""
+    from .bases import LIGHT_SCALE_ABOVE
+
+    probe = getattr(light, "sun", light)
+    probe = np.asarray(probe)
+    peak = float(np.max(np.abs(probe))) if probe.size else 0.0
+    if not peak > LIGHT_SCALE_ABOVE:  # NaN too: refused by shade's own check
+        return None
+    exponent = math.frexp(peak)[1]
+    return np.ldexp(np.asarray(light, np.float32), -exponent).astype(np.float32), exponent
 
 
 def _add_rows(out: np.ndarray, add: np.ndarray) -> None:

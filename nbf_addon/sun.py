@@ -29,8 +29,8 @@ SUN_MAX_CELLS = 2.0
 # At most this many pixels are examined: a map with thousands of bright pixels (a city at night)
 # traces its brightest ones, and the rest goes through the cells, with a note.
 SUN_MAX_PIXELS = 2048
-# Shadow rays a texel, each from its own point of the texel's footprint (a 4 x 4 grid) toward a
-# sample of the sun drawn in proportion to its energy.
+# Shadow rays a texel along a shadow edge, each from its own point of the texel's footprint (a
+# 4 x 4 grid) toward a sample of the sun drawn in proportion to its energy; four elsewhere.
 SUN_RAYS = 16
 # GGX toward the sun never goes below this roughness: about one pixel of a 1024 x 512 map
 ROUGHNESS_FLOOR = 0.08
@@ -136,40 +136,38 @@ def split(equirect, n: int) -> tuple[np.ndarray, Sun]:
 
 
 def _ray_strata(count: int) -> tuple[np.ndarray, np.ndarray]:
-    """(offsets (count, 2) in texels, strata (count,)) of a texel's rays, count = 4 g^2: ray
-    j = 4 a + b lies in quadrant b of the texel, at point a of that quadrant's g x g grid, and draws
-    the sun's stratum 4 pi(b) + a (pi a fixed shuffle of the quadrants). So the first four rays
-    (a = 0) take one point in each quadrant and the sun's four quartiles: the coarse pass that
-    SunTrace refines where a shadow edge crosses."""
-    g = int(round(np.sqrt(count // 4)))
-    if count < 4 or 4 * g * g != count:
-        raise InputError(f"sun rays a texel must be four times a square (4, 16, 36, ...), got {count}")
-    c = (np.arange(g) + 0.5) / (2 * g)  # a quadrant's grid, in [0, 1/2)
-    qu, qv = np.meshgrid(c, c)
-    inner = np.stack([qu.ravel(), qv.ravel()], axis=1)  # (g^2, 2)
-    corner = np.array([[-0.5, -0.5], [0.0, -0.5], [-0.5, 0.0], [0.0, 0.0]])
-    shuffle = np.array([2, 0, 3, 1])
-    offsets = np.empty((count, 2))
-    strata = np.empty(count, np.int64)
-    for a in range(g * g):
-        for b in range(4):
-            offsets[4 * a + b] = corner[b] + inner[(a * 5) % (g * g) if g > 1 else 0]
-            strata[4 * a + b] = (count // 4) * shuffle[b] + a
-    return offsets, strata
+    """(offsets (4 + count, 2) in texels, strata (4 + count,)) of a texel's rays. The first four
+    are the coarse pass: one at the centre of each quadrant of the texel, drawing the sun's
+    quartile pi(b) (pi a fixed shuffle, so the points and the sun are not paired along one axis).
+    The other `count` (a square, g x g) are the fine pass: the centres of a g x g grid over the
+    texel, each drawing its own stratum of the sun in a fixed random order. Each pass is a
+    stratified sample of both the footprint and the sun on its own (SunTrace uses one or the
+    other for a texel, never a mix, so neither is biased toward a corner or a part of the sun)."""
+    g = int(round(np.sqrt(count)))
+    if count < 4 or g * g != count:
+        raise InputError(f"sun rays a texel must be a square number of at least 4 (4, 9, 16, ...), got {count}")
+    coarse = np.array([[-0.25, -0.25], [0.25, -0.25], [-0.25, 0.25], [0.25, 0.25]])
+    c = (np.arange(g) + 0.5) / g - 0.5
+    du, dv = np.meshgrid(c, c)
+    fine = np.stack([du.ravel(), dv.ravel()], axis=1)
+    order = np.random.default_rng(0x53554E).permutation(count)
+    return np.concatenate([coarse, fine]), np.concatenate([np.array([2, 0, 3, 1]), order])
 
 
 @dataclass
 class Rays:
-    """A trace's rays, (m, R) each: n.w of the ray's direction (0 below the horizon), whether it
-    reached the sun, its sun sample, and its weight's factor (R / 4 on the coarse rays of a texel
-    that needed no more, 0 on the rays it did not trace, else 1)."""
+    """A trace's rays, (m, 4 + R) each (the coarse pass's four, then the fine pass's R): n.w of the
+    ray's direction (0 below the horizon), whether it reached the sun, its sun sample, and its
+    weight's factor: 1/4 on the coarse rays of a texel that needed no more, 1/R on the fine rays of
+    one that did, 0 on the others."""
 
     cos: np.ndarray
     lit: np.ndarray
     index: np.ndarray
     scale: np.ndarray
-    energy: np.ndarray  # (k, 3): a ray's energy toward each sample at factor 1
+    energy: np.ndarray  # (k, 3): E_s / p_s, a ray's energy toward each sample at factor 1
     directions: np.ndarray  # (k, 3) float32 world directions of the samples
+    sun_energy: np.ndarray | None = None  # (k, 3) float64: the samples' own E_s
 
     def weighted(self) -> np.ndarray:
         """(m, R) float32: cos times lit times the factor, what a ray adds of its sample's energy."""
@@ -182,9 +180,9 @@ class SunTrace:
     texel) offset along the face normal by the bake's ray offset, against the bake's occluders.
 
     Each ray draws a sample of the sun in proportion to its energy, stratified. Four rays a texel
-    go first; a texel whose four agree with each other and with its eight neighbours' (lit, or
-    shadowed, throughout) is taken as uniform from them, and only the others, along shadow edges
-    and terminators, trace the rest. On the sunlit plane at 256^2 that is about 5 rays a texel."""
+    go first (_ray_strata); a texel whose four agree with each other and with its eight
+    neighbours' (lit, or shadowed, throughout) is shaded from them, and only the others, along
+    shadow edges and terminators, trace the fine pass's `rays` and are shaded from those."""
 
     def __init__(self, bake, rays: int = SUN_RAYS, threads: int | None = None):
         from .bake import make_occlusion
@@ -223,11 +221,13 @@ class SunTrace:
         if not lum.sum() > 0:
             lum = np.ones(len(sun))
         cdf = np.cumsum(lum) / lum.sum()
-        strata = (self.strata[None, :] + self.shift[:, None]) / self.rays  # (m, R) in [0, 1)
+        # each pass's strata over [0, 1): the coarse rays' quartiles, the fine rays' R strata
+        size = np.array([4] * 4 + [self.rays] * self.rays, np.float64)
+        strata = (self.strata[None, :] + self.shift[:, None]) / size[None, :]  # (m, 4 + R) in [0, 1)
         index = np.minimum(np.searchsorted(cdf, strata, side="right"), len(sun) - 1).astype(np.int32)
         p = lum / lum.sum()
         with np.errstate(divide="ignore", invalid="ignore"):
-            energy = np.where(p[:, None] > 0, sun.energy / (p[:, None] * self.rays), 0.0).astype(np.float32)
+            energy = np.where(p[:, None] > 0, sun.energy / p[:, None], 0.0).astype(np.float32)
         self._held = (sun, index, energy)
         return index, energy
 
@@ -275,8 +275,9 @@ class SunTrace:
         self.last_rays = 0
         if not len(sun):  # a sunless map traces nothing
             m = self.n_texels
-            return Rays(np.zeros((m, self.rays), np.float32), np.zeros((m, self.rays), bool),
-                        np.zeros((m, self.rays), np.int32), np.zeros((m, self.rays), np.float32),
+            k = 4 + self.rays
+            return Rays(np.zeros((m, k), np.float32), np.zeros((m, k), bool),
+                        np.zeros((m, k), np.int32), np.zeros((m, k), np.float32),
                         np.zeros((1, 3), np.float32), np.zeros((0, 3), np.float32))
         dirs = sun.world_directions(rotation_matrix).astype(np.float32)
         index, energy = self._samples(sun)
@@ -290,47 +291,91 @@ class SunTrace:
         state = np.where(seen == 0, 0, np.where(seen == 4, 1, 2)).astype(np.int8)
         fine = np.nonzero(self._uneven(state))[0]
         scale = np.zeros(cos.shape, np.float32)
-        scale[:, :4] = self.rays / 4.0
-        if self.rays > 4 and len(fine):
-            self._cast(lit, cos, index, dirs, fine, np.arange(4, self.rays))
-            scale[fine] = 1.0
-        return Rays(cos, lit, index, scale, energy, dirs)
+        scale[:, :4] = 0.25
+        if len(fine):  # a texel a shadow edge or a terminator crosses: its fine pass alone
+            self._cast(lit, cos, index, dirs, fine, np.arange(4, 4 + self.rays))
+            scale[fine, :4] = 0.0
+            scale[fine, 4:] = 1.0 / self.rays
+        return Rays(cos, lit, index, scale, energy, dirs, np.asarray(sun.energy, np.float64))
+
+    @staticmethod
+    def _fraction(weights: np.ndarray, lit: np.ndarray) -> np.ndarray:
+        """(m,) the share of a texel's rays' weight that reaches the sun (0 where it has none)."""
+        total = weights.sum(axis=1)
+        seen = (weights * lit).sum(axis=1)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            return np.where(total > 0, seen / np.where(total > 0, total, 1.0), 0.0).astype(np.float32)
+
+    def _unoccluded(self, rays: Rays, normal: np.ndarray, chunk: int = 4096) -> np.ndarray:
+        """(m, 3) sum_s E_s max(0, n.w_s), exact: n . (sum_s E_s w_s) where every sample is above a
+        texel's horizon (a cone test around the samples' mean direction), sample by sample where
+        some may be below it."""
+        d = rays.directions.astype(np.float64)
+        e = rays.sun_energy
+        n = np.asarray(normal, np.float64)
+        out = n @ (d.T @ e)  # (m, 3)
+        mean = (e @ envmap.LUMINANCE.astype(np.float64)) @ d
+        mean = mean / max(np.linalg.norm(mean), 1e-300)
+        spread = float(np.arccos(np.clip((d @ mean).min(), -1.0, 1.0)))
+        near = np.nonzero(n @ mean < np.sin(min(spread, np.pi / 2)) + 1e-6)[0]
+        for a in range(0, len(near), chunk):
+            rows = near[a:a + chunk]
+            out[rows] = np.maximum(n[rows] @ d.T, 0.0) @ e
+        return out
 
     def diffuse(self, rays: Rays) -> np.ndarray:
         """(m, 3) irradiance / pi from the sun, without albedo: sum_s E_s V_s max(0, n.w_s) / pi,
-        averaged over the texel's footprint."""
-        w = rays.weighted()
-        out = np.empty((len(w), 3), np.float32)
-        for c in range(3):
-            out[:, c] = (w * rays.energy[:, c][rays.index]).sum(axis=1)
-        out *= np.float32(1.0 / np.pi)
+        averaged over the texel's footprint, as the unoccluded sum (exact) times the share of the
+        rays' weight that reaches the sun. The rays draw samples in proportion to luminance, and a
+        sun's pixels differ in colour (a white core, an orange rim): weighting each ray by its
+        sample's colour would put that colour's noise into every sunlit texel, where this is exact
+        wherever a texel sees all of the sun or none of it."""
+        if rays.sun_energy is None or not len(rays.directions):
+            return np.zeros((len(rays.cos), 3), np.float32)
+        share = self._fraction(rays.cos * rays.scale, rays.lit)
+        out = (self._unoccluded(rays, self.normal) * share[:, None] / np.pi).astype(np.float32)
         return out
 
-    def glossy(self, rays: Rays, rows: np.ndarray, views: np.ndarray, roughness: np.ndarray) -> np.ndarray:
+    def glossy(self, rays: Rays, rows: np.ndarray, views: np.ndarray, roughness: np.ndarray,
+               exact_samples: int = 256, chunk: int = 2048) -> np.ndarray:
         """(len(rows), 3) GGX radiance from the sun toward the camera, without tint, for texels
         `rows` (their unit view directions `views` and roughness): sum_s E_s V_s rho(w_s, wo) n.w_s,
-        with rho as docs/conventions.md's *Glossy* (glossy._ggx_cos). The sun's directions are its
-        pixels' own, so no direction cell floors the roughness; ROUGHNESS_FLOOR keeps a mirror
-        from aliasing between the sun's samples."""
+        with rho as docs/conventions.md's *Glossy* (glossy._ggx_cos), as the unoccluded sum times
+        the share of the rays' rho-weighted weight that reaches the sun (as `diffuse`). The
+        unoccluded sum is exact up to `exact_samples` sun samples, estimated from the rays above
+        that. The sun's directions are its pixels' own, so no direction cell floors the roughness;
+        ROUGHNESS_FLOOR keeps a mirror from aliasing between the sun's samples."""
         from .glossy import _ggx_cos
 
-        if not len(rows):
-            return np.zeros((0, 3), np.float32)
+        if not len(rows) or rays.sun_energy is None or not len(rays.directions):
+            return np.zeros((len(rows), 3), np.float32)
         f32 = np.float32
-        index = rays.index[rows]
-        cos = rays.cos[rows].astype(f32)
         views = np.asarray(views, np.float64)
-        cos_o = np.einsum("mc,mc->m", self.normal[rows], views.astype(f32)).astype(f32)
-        half = np.take_along_axis(views @ rays.directions.T.astype(np.float64) + 1.0, index, axis=1).astype(f32)
+        normal = self.normal[rows]
+        cos_o = np.einsum("mc,mc->m", normal, views.astype(f32)).astype(f32)
         a2 = np.maximum(np.asarray(roughness, f32), f32(ROUGHNESS_FLOOR)) ** 4
-        rho = _ggx_cos(cos, cos_o, half, a2)
-        rho[cos_o <= 0] = 0.0  # seen from behind: nothing toward the camera, as the reference
-        rho *= rays.lit[rows] * rays.scale[rows]
-        rho[cos <= 0] = 0.0
-        out = np.empty((len(rows), 3), np.float32)
-        for c in range(3):
-            out[:, c] = (rho * rays.energy[:, c][index]).sum(axis=1)
-        return out
+        d64 = rays.directions.astype(np.float64)
+
+        def rho_cos(cos_i, half, at):
+            r = _ggx_cos(cos_i.astype(f32), cos_o[at], half.astype(f32), a2[at])
+            r[cos_i <= 0] = 0.0
+            r[cos_o[at] <= 0] = 0.0  # seen from behind: nothing toward the camera, as the reference
+            return r
+
+        index = rays.index[rows]
+        half = np.take_along_axis(views @ d64.T + 1.0, index, axis=1)
+        every = np.arange(len(rows))
+        weight = rho_cos(rays.cos[rows], half, every) * rays.scale[rows]
+        share = self._fraction(weight, rays.lit[rows])
+        if len(rays.directions) <= exact_samples:
+            unoccluded = np.empty((len(rows), 3), np.float64)
+            for a in range(0, len(rows), chunk):
+                at = every[a:a + chunk]
+                cos_i = normal[at].astype(np.float64) @ d64.T
+                unoccluded[at] = rho_cos(cos_i, views[at] @ d64.T + 1.0, at) @ rays.sun_energy
+        else:  # many samples: the rays' own estimate of the unoccluded sum
+            unoccluded = np.stack([(weight * rays.energy[:, c][index]).sum(axis=1) for c in range(3)], axis=1)
+        return (unoccluded * share[:, None]).astype(np.float32)
 
 
 def _cores() -> int:

@@ -727,3 +727,19 @@ def test_a_light_with_nan_is_refused_in_every_precision(bake, model):
     for precision in (np.float32, np.float16, "bfloat16"):
         with pytest.raises(InputError, match="NaN or infinite radiance"):
             shader.shade(light, precision)
+
+
+@pytest.mark.parametrize("peak", [1e38, 3e38])
+def test_a_light_near_float32_s_limit_relights_finite_and_exactly_scaled(bake, model, peak):
+    """NEURAL relights a light of 1e38 or 3e38 as the same light scaled down by 2^100, scaled back
+    up (a power of two is exact), where its sums overflowed before (docs/robustness.md)."""
+    n = bake.direction_res
+    light = _light("city", n, 5)
+    light = (light / light.max() * np.float32(peak)).astype(np.float32)
+    for sun_core in (0, neural.SUN_CORE):
+        shader = neural.NeuralShader(bake, model, sun_core=sun_core)
+        with np.errstate(all="ignore"):
+            out = shader.shade(light)
+        assert np.isfinite(out).all()
+        dim = shader.shade(np.ldexp(light, -100))
+        np.testing.assert_allclose(out, np.ldexp(dim, 100), rtol=1e-5, atol=1e-6 * float(np.abs(out).max()))

@@ -104,7 +104,7 @@ def test_the_traced_sun_matches_brute_force_rays(plane_bake):
     some = np.argsort(traced[:, 0])
     picks = np.concatenate([some[:2], some[-2:], some[np.searchsorted(traced[some, 0], traced[:, 0].max() / 2):][:3]])
     for t in picks:
-        origins = tracer.origins[t]  # the footprint's points, offset as the bake's rays are
+        origins = tracer.origins[t, 4:]  # the fine pass's points, offset as the bake's rays are
         visible = np.array([[not occlusion.occluded(o[None].astype(np.float32), d[None].astype(np.float32))[0]
                              for d in dirs] for o in origins], float)  # (points, samples)
         brute = (visible * np.maximum(lit[t], 0)).mean(axis=0) @ compact.energy / np.pi
