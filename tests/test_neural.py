@@ -736,6 +736,7 @@ def test_a_light_near_float32_s_limit_relights_finite_and_exactly_scaled(bake, m
     n = bake.direction_res
     light = _light("city", n, 5)
     light = (light / light.max() * np.float32(peak)).astype(np.float32)
+    light = np.maximum(light, np.float32(peak / 2))  # bright everywhere: its sums reach past float32
     for sun_core in (0, neural.SUN_CORE):
         shader = neural.NeuralShader(bake, model, sun_core=sun_core)
         with np.errstate(all="ignore"):
