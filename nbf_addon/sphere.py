@@ -4,12 +4,12 @@ Octahedral maps are Clarberg's equal-area octahedral parameterisation (as in pbr
 An N x N map stores texel (row, col) at flat index ``row * N + col``; its centre is
 (u, v) = ((col + 0.5) / N, (row + 0.5) / N) in the unit square. Every texel covers 4*pi/N^2 sr.
 
-Equirectangular maps follow CONTRACT.md: direction d = (x, y, z) -> u = 0.5 - atan2(y, x) / 2pi,
+Equirectangular maps follow docs/conventions.md: direction d = (x, y, z) -> u = 0.5 - atan2(y, x) / 2pi,
 v = 0.5 + asin(z) / pi, with v = 1 at the top. Arrays of equirect images in NBF are (H, W, C) with
 row 0 at the top (as OpenEXR stores them); bpy pixel buffers (row 0 at the bottom) are flipped
 once, where they are read.
 
-Rotation follows CONTRACT.md: with R = Euler(rotation, 'XYZ').to_matrix(), light arriving from
+Rotation follows docs/conventions.md: with R = Euler(rotation, 'XYZ').to_matrix(), light arriving from
 world direction d is the map's value at q = R d.
 """
 from __future__ import annotations
@@ -159,7 +159,7 @@ def nearest_rotation(matrix) -> np.ndarray:
 
 
 def direction_to_equirect(d):
-    """Direction(s) -> equirect (u, v), CONTRACT.md: u = 0.5 - atan2(y, x)/2pi, v = 0.5 + asin(z)/pi."""
+    """Direction(s) -> equirect (u, v), docs/conventions.md: u = 0.5 - atan2(y, x)/2pi, v = 0.5 + asin(z)/pi."""
     d = np.asarray(d, dtype=np.float64)
     u = 0.5 - np.arctan2(d[..., 1], d[..., 0]) / (2.0 * np.pi)
     v = 0.5 + np.arcsin(np.clip(d[..., 2], -1.0, 1.0)) / np.pi

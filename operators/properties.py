@@ -1,4 +1,4 @@
-"""Scene.nbf and Object.nbf settings (CONTRACT.md: Blender API)."""
+"""Scene.nbf and Object.nbf settings: the panel's, listed with their defaults in README.md, *Settings*."""
 import bpy
 
 from ..nbf_addon import limits

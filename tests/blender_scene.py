@@ -44,7 +44,7 @@ def load_env(name="courtyard"):
 
 
 def cycles_world(image, rotation):
-    """Texture Coordinate (Generated) -> Mapping (POINT, rotation) -> Environment Texture (CONTRACT.md)."""
+    """Texture Coordinate (Generated) -> Mapping (POINT, rotation) -> Environment Texture (docs/conventions.md, *Rotation*)."""
     world = bpy.data.worlds.new("NBF test world")
     bpy.context.scene.world = world
     world.use_nodes = True
