@@ -4,9 +4,9 @@ A light smaller than a direction cell casts its shadow from the cell's centre wh
 the octahedral map, so the shadow edge lands a cell's angle off (docs/conventions.md, *Sun*). Here
 such light leaves the map before it is resampled: `split` returns the rest of the map, which goes
 through the basis as before, and a `Sun` of samples at the pixels' own directions with their own
-energy. `SunTrace` shades the sun for every texel of a bake with a fixed number of shadow rays a
-texel, from points spread over the texel's footprint as Cycles' bake spreads its samples, against
-the occluders the bake traced. The rest plus the sun is the whole map's light: `split` conserves
+energy. `SunTrace` shades the sun for every texel of a bake with shadow rays (four a texel, 4 + 16
+along shadow edges) from points spread over the texel's footprint as Cycles' bake spreads its
+samples, against the occluders the bake traced. The rest plus the sun is the whole map's light: `split` conserves
 its energy exactly (to float rounding).
 """
 from __future__ import annotations
